@@ -63,16 +63,56 @@ def closer(d2: float, i: int, best_d2: float, best: int) -> bool:
     return d2 == best_d2 and i < best
 
 
+# Hits of one B vertex wait in a thread-local buffer of this many and go out with one
+# atomic reservation: a per-hit branch into the atomic counter mispredicts on about
+# one candidate in six, which cost more than the distance tests themselves.
+HIT_BUFFER = 32
+hit_indices = wp.types.vector(length=HIT_BUFFER, dtype=wp.int32)
+hit_distances_sq = wp.types.vector(length=HIT_BUFFER, dtype=wp.float32)
+
+
+@wp.func
+def flush_hits(
+    hit_a: hit_indices,
+    hit_d2: hit_distances_sq,
+    n: int,
+    ib: int,
+    best: int,
+    best_d2: float,
+    pairs: wp.array(dtype=wp.vec2i),
+    distance: wp.array(dtype=float),
+    count: wp.array(dtype=wp.int32),
+    needed: wp.array(dtype=wp.int32),
+):
+    """Writes the ``n`` buffered hits of B vertex ``ib`` as pairs, reserving their
+    slots with one atomic add, and returns the nearest (A index, d^2) among them and
+    (best, best_d2): the first met at the smallest distance."""
+    base = wp.atomic_add(count, 0, n)
+    capacity = pairs.shape[0]
+    for q in range(n):
+        slot = base + q
+        if slot < capacity:
+            pairs[slot] = wp.vec2i(hit_a[q], ib)
+            distance[slot] = wp.sqrt(hit_d2[q])
+        if hit_d2[q] < best_d2:
+            best = hit_a[q]
+            best_d2 = hit_d2[q]
+    if base + n > capacity:
+        wp.atomic_max(needed, 0, base + n)
+    return best, best_d2
+
+
 @wp.kernel
 def query_radius(
     grid: Grid,
-    bounds: wp.array(dtype=wp.vec3),
     counts_a: wp.array(dtype=wp.int32),
     offsets_a: wp.array(dtype=wp.int32),
     index_a: wp.array(dtype=wp.int32),
     sorted_positions_a: wp.array(dtype=wp.vec3),
     copied_a: int,
     positions_a: wp.array(dtype=wp.vec3),
+    counts_b: wp.array(dtype=wp.int32),
+    offsets_b: wp.array(dtype=wp.int32),
     order_b: wp.array(dtype=wp.int32),
     sorted_positions_b: wp.array(dtype=wp.vec3),
     vertices_b: wp.array(dtype=wp.int32),
@@ -86,37 +126,53 @@ def query_radius(
 ):
     """Every A vertex strictly closer than ``radius`` [m] to each B vertex.
 
-    One thread per B vertex, taken in voxel order (``order_b``: list position at
-    each slot; ``sorted_positions_b``: its position), so that consecutive threads
-    read the same A rows from cache. Searches the B vertex's voxel and its 26
-    neighbours, complete because v >= r. The three voxels of a row are adjacent in
-    the flat numbering, so each of the 9 rows is one contiguous run of slots: 9
-    range lookups instead of 27, and the inner loop walks contiguous memory.
-    The arrays come as plain arguments, not in the structs, because Warp's CPU
-    code specialises contiguous argument arrays to constant strides: a third
+    One thread per voxel of B's counting sort (``counts_b``, ``offsets_b``; the
+    extra last cell holds the B vertices outside the grid, which get no partner),
+    so the B vertices of a voxel are visited together and read the same A rows from
+    cache. Each searches its voxel and the 26 neighbours, complete because v >= r.
+    The three voxels of a row are adjacent in the flat numbering, so each of the 9
+    rows is one contiguous run of slots. The distance test is branch-free: every
+    candidate is written to the hit buffer and the buffer length grows by the test's
+    outcome. The arrays come as plain arguments, not in the structs, because Warp's
+    CPU code specialises contiguous argument arrays to constant strides: a third
     faster in this loop. The nearest partner is the first met at the smallest
     distance (exact ties only matter to which vertex the "normal" rule takes).
     """
-    t = wp.tid()
-    tb = order_b[t]
-    ib = vertices_b[tb]
-    x = sorted_positions_b[t]
+    cell = wp.tid()
+    b0 = offsets_b[cell]
+    b1 = b0 + counts_b[cell]
+    nx = grid.dims[0]
+    ny = grid.dims[1]
+    nz = grid.dims[2]
+    if cell == nx * ny * nz:
+        for t in range(b0, b1):
+            nearest[order_b[t]] = -1
+            nearest_distance[order_b[t]] = -1.0
+        return
+    if b1 == b0:
+        return
     r2 = radius * radius
-    capacity = pairs.shape[0]
-    best = int(-1)
-    best_d2 = float(r2)
-    c = voxel_coord(grid, grid_anchor(bounds), x)
-    if c[0] >= 0:
-        nx = grid.dims[0]
-        ny = grid.dims[1]
-        nz = grid.dims[2]
-        i0 = wp.max(c[0] - 1, 0)
-        i1 = wp.min(c[0] + 1, nx - 1)
-        j0 = wp.max(c[1] - 1, 0)
-        j1 = wp.min(c[1] + 1, ny - 1)
-        k = wp.max(c[2] - 1, 0)
-        k1 = wp.min(c[2] + 1, nz - 1)
-        # while loops: Warp's range iterator costs more in this loop
+    ci = cell % nx
+    cj = (cell / nx) % ny
+    ck = cell / (nx * ny)
+    i0 = wp.max(ci - 1, 0)
+    i1 = wp.min(ci + 1, nx - 1)
+    j0 = wp.max(cj - 1, 0)
+    j1 = wp.min(cj + 1, ny - 1)
+    k0 = wp.max(ck - 1, 0)
+    k1 = wp.min(ck + 1, nz - 1)
+    hit_a = hit_indices()
+    hit_d2 = hit_distances_sq()
+    # while loops: Warp's range iterator costs more in these loops
+    t = int(b0)
+    while t < b1:
+        x = sorted_positions_b[t]
+        tb = order_b[t]
+        ib = vertices_b[tb]
+        best = int(-1)
+        best_d2 = float(r2)
+        n = int(0)
+        k = int(k0)
         while k <= k1:
             j = int(j0)
             while j <= j1:
@@ -130,25 +186,24 @@ def query_radius(
                     else:
                         xa = positions_a[index_a[s]]
                     d2 = wp.length_sq(x - xa)
-                    if d2 < r2:
-                        ia = index_a[s]
-                        slot = wp.atomic_add(count, 0, 1)
-                        if slot < capacity:
-                            pairs[slot] = wp.vec2i(ia, ib)
-                            distance[slot] = wp.sqrt(d2)
-                        else:
-                            wp.atomic_max(needed, 0, slot + 1)
-                        if d2 < best_d2:
-                            best = ia
-                            best_d2 = d2
+                    hit_a[n] = index_a[s]
+                    hit_d2[n] = d2
+                    n += wp.where(d2 < r2, 1, 0)
+                    if n == HIT_BUFFER:
+                        best, best_d2 = flush_hits(hit_a, hit_d2, n, ib, best, best_d2, pairs, distance, count,
+                                                   needed)
+                        n = 0
                     s += 1
                 j += 1
             k += 1
-    nearest[tb] = best
-    if best >= 0:
-        nearest_distance[tb] = wp.sqrt(best_d2)
-    else:
-        nearest_distance[tb] = -1.0
+        if n > 0:
+            best, best_d2 = flush_hits(hit_a, hit_d2, n, ib, best, best_d2, pairs, distance, count, needed)
+        nearest[tb] = best
+        if best >= 0:
+            nearest_distance[tb] = wp.sqrt(best_d2)
+        else:
+            nearest_distance[tb] = -1.0
+        t += 1
 
 
 @wp.kernel

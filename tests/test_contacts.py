@@ -166,3 +166,34 @@ def test_empty_inputs_and_validation(device):
         find_contacts(a, a, 0.1, roi=([1, 1, 1], [0, 0, 0]))
     with pytest.raises(ValueError, match="voxel_budget"):
         find_contacts(np.random.default_rng(0).uniform(0, 100, (50, 3)), a, 0.01, mode="voxel", voxel_budget=10)
+
+
+@pytest.mark.parametrize("per_voxel", [2, 90])
+def test_nearest_partner_matches_brute_force(per_voxel, device):
+    """Each B vertex's nearest A partner and its distance, also when more hits than
+    the query's hit buffer holds (90 points per voxel) and for B points off the grid."""
+    import warp as wp
+
+    from voxcol.collision import VoxelData, VoxelDetector
+    from voxcol.collision.initializer import grid_shape
+
+    rng = np.random.default_rng(per_voxel)
+    r = 2.0 ** -5
+    side = 8 * r
+    n = int(per_voxel * 8 ** 3)
+    a = rng.uniform(0, side, (n, 3)).astype(np.float32)
+    b = np.concatenate([rng.uniform(0, side, (300, 3)), rng.uniform(2 * side, 3 * side, (20, 3))]).astype(np.float32)
+    dims, shift = grid_shape(np.full(3, side), r, r)
+    data = VoxelData(dims, shift, r, n, device=device)
+    all_a = wp.array(np.arange(n, dtype=np.int32), dtype=wp.int32, device=device)
+    all_b = wp.array(np.arange(len(b), dtype=np.int32), dtype=wp.int32, device=device)
+    det = VoxelDetector(data, all_a, all_b, r, capacity=len(b) * n)
+    det.detect(wp.array(a, dtype=wp.vec3, device=device), wp.array(b, dtype=wp.vec3, device=device))
+    d = np.linalg.norm(a[None, :, :].astype(np.float64) - b[:, None, :], axis=2)
+    want = np.where(d.min(axis=1) < r, d.argmin(axis=1), -1)
+    assert np.array_equal(det.nearest(), want)
+    assert (want[-20:] == -1).all() and (want >= 0).sum() > 250
+    got_d = det.contacts.nearest_distance.numpy()[: len(b)]
+    np.testing.assert_allclose(got_d[want >= 0], d.min(axis=1)[want >= 0], rtol=1e-5)
+    assert np.all(got_d[want < 0] == -1.0)
+    assert det.num_contacts == int((d < r).sum())

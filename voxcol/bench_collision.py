@@ -1,15 +1,16 @@
 """Benchmark: VoxelDetector against wp.HashGrid and brute force on the same points.
 
-    python -m voxcol.bench_collision [--sizes 10000 100000 1000000] [--repeats 5] [--device cpu]
+    python -m voxcol.bench_collision [--sizes 10000 100000 1000000] [--scenes cylinder_press] [--repeats 5]
 
-Two uniform point sets A and B of N points each fill a cube sized so that a B point
-has about 8 A points within the radius r (a power of two, so the voxel is exactly r
-and the hash cell is r too). Each method is measured warm (its structures allocated
-once, outside the timing) as build + query + pair output, the median of ``repeats``
-runs, bracketed by ``wp.synchronize()``. Every method writes its pairs through the
-same atomic-counter output into arrays of the same capacity, and all must find the
-same pairs. On the CPU every Warp launch runs on one thread, so all methods run on
-one thread.
+Uniform cases: two point sets A and B of N points each fill a cube sized so that a B
+point has about 8 A points within the radius r (a power of two, so the voxel is
+exactly r and the hash cell is r too). Scene cases: the two surfaces of a bundled
+scene's collision pair in full contact (see ``bench_scene``). Each method is measured
+warm (its structures allocated once, outside the timing) as build + query + pair
+output, the median of ``repeats`` runs, bracketed by ``wp.synchronize()``. Every
+method writes its pairs through the same atomic-counter output into arrays of the
+same capacity, and all must find the same pairs. On the CPU every Warp launch runs
+on one thread, so all methods run on one thread.
 """
 
 from __future__ import annotations
@@ -105,46 +106,37 @@ def _points(n: int, seed: int):
     return (rng.random((n, 3)) * side).astype(np.float32), side
 
 
-def bench_size(n: int, repeats: int, device, brute_limit: int = 20_000) -> dict:
-    """Times of every method [ms] at ``n`` points, and whether their pairs agree."""
-    device = wp.get_device(device)
-    a_np, side = _points(n, 1)
-    b_np, _ = _points(n, 2)
-    points_a = wp.array(a_np, dtype=wp.vec3, device=device)
-    points_b = wp.array(b_np, dtype=wp.vec3, device=device)
-    capacity = int(2 * NEIGHBOURS * n) + 1024
-    all_a = wp.array(np.arange(n, dtype=np.int32), dtype=wp.int32, device=device)
-    row = {"n": n}
+def _compare(label, detector, points_a, points_b, radius, capacity, repeats, device, hash_dims, brute) -> dict:
+    """Times ``detector`` (its structures allocated, warm) against wp.HashGrid at each
+    of ``hash_dims`` and, if ``brute``, brute force, on the same compact points; every
+    method writes pairs (index in points_a, index in points_b); all must agree."""
+    n_a, n_b = points_a.shape[0], points_b.shape[0]
+    row = {"case": label, "n_a": n_a, "n_b": n_b}
     results = {}
-
-    for label, copy in (("voxel", True), ("voxel_nocopy", False)):
-        dims, shift = grid_shape(np.full(3, side), RADIUS, RADIUS)
-        data = VoxelData(dims, shift, RADIUS, n, copy_positions=copy, device=device)
-        det = VoxelDetector(data, all_a, all_a, RADIUS, capacity=capacity)
-        row[label] = _median_ms(lambda: det.detect(points_a, points_b), repeats)
-        results[label] = _pairs(det.contacts)
+    row["voxel"] = _median_ms(detector, repeats)
+    results["voxel"] = detector.pairs_found()
 
     best = None
-    for dim in (32, 64, 128, 256):
+    for dim in hash_dims:
         grid = wp.HashGrid(dim, dim, dim, device=device)
-        hc = _contacts(capacity, n, device)
+        hc = _contacts(capacity, n_b, device)
 
         def run_hash():
             hc.count.zero_()
-            grid.build(points_a, RADIUS)
-            wp.launch(_hash_query, dim=n, inputs=[grid.id, points_a, points_b, RADIUS, hc], device=device)
+            grid.build(points_a, radius)
+            wp.launch(_hash_query, dim=n_b, inputs=[grid.id, points_a, points_b, radius, hc], device=device)
 
         ms = _median_ms(run_hash, repeats)
         if best is None or ms < best[0]:
             best = (ms, dim, _pairs(hc))
     row["hashgrid"], row["hash_dim"], results["hashgrid"] = best
 
-    if n <= brute_limit:
-        bc = _contacts(capacity, n, device)
+    if brute:
+        bc = _contacts(capacity, n_b, device)
 
         def run_brute():
             bc.count.zero_()
-            wp.launch(_brute_query, dim=n, inputs=[points_a, points_b, RADIUS, bc], device=device)
+            wp.launch(_brute_query, dim=n_b, inputs=[points_a, points_b, radius, bc], device=device)
 
         row["brute"] = _median_ms(run_brute, min(repeats, 5))
         results["brute"] = _pairs(bc)
@@ -155,32 +147,98 @@ def bench_size(n: int, repeats: int, device, brute_limit: int = 20_000) -> dict:
     return row
 
 
-def run(sizes=(10_000, 100_000, 1_000_000), repeats: int = 5, device="cpu", out=print) -> list[dict]:
-    """Times every method at each size, prints a table through ``out``, returns the rows."""
+class _Timed:
+    """A VoxelDetector run as the benchmark times it, and its pairs in compact numbering."""
+
+    def __init__(self, detector, positions_a, positions_b, to_compact_a=None, to_compact_b=None):
+        self.detector, self.positions_a, self.positions_b = detector, positions_a, positions_b
+        self.to_compact_a, self.to_compact_b = to_compact_a, to_compact_b
+
+    def __call__(self):
+        self.detector.detect(self.positions_a, self.positions_b)
+
+    def pairs_found(self) -> np.ndarray:
+        p = _pairs(self.detector.contacts)
+        if self.to_compact_a is not None:
+            p = np.stack([self.to_compact_a[p[:, 0]], self.to_compact_b[p[:, 1]]], axis=1)
+            p = p[np.lexsort((p[:, 1], p[:, 0]))]
+        return p
+
+
+def bench_size(n: int, repeats: int, device, brute_limit: int = 20_000) -> dict:
+    """Times of every method [ms] at ``n`` uniform points, and whether their pairs agree."""
+    device = wp.get_device(device)
+    a_np, side = _points(n, 1)
+    b_np, _ = _points(n, 2)
+    points_a = wp.array(a_np, dtype=wp.vec3, device=device)
+    points_b = wp.array(b_np, dtype=wp.vec3, device=device)
+    capacity = int(2 * NEIGHBOURS * n) + 1024
+    all_a = wp.array(np.arange(n, dtype=np.int32), dtype=wp.int32, device=device)
+    dims, shift = grid_shape(np.full(3, side), RADIUS, RADIUS)
+    data = VoxelData(dims, shift, RADIUS, n, device=device)
+    det = VoxelDetector(data, all_a, all_a, RADIUS, capacity=capacity)
+    return _compare(f"uniform {n}", _Timed(det, points_a, points_b), points_a, points_b, RADIUS, capacity, repeats,
+                    device, (32, 64, 128, 256), n <= brute_limit)
+
+
+def bench_scene(name: str, repeats: int, device, gap_fraction: float = 0.4) -> dict:
+    """The surfaces of a bundled scene's first collision pair, the way its Collision
+    detects them (its own grid, "half" option and surface vertex lists), with body A
+    moved rigidly along -z until its lowest surface vertex is ``gap_fraction`` of
+    the radius above B's highest: a full contact patch under A. wp.HashGrid and
+    brute force get the two surfaces as compact arrays, gathered outside the timing
+    (a cost the detector pays inside it)."""
+    from .scene import load_scene
+
+    device = wp.get_device(device)
+    world = load_scene(name).build(device=str(device))
+    col = next(iter(world.collisions.values()))
+    a, b = col.body_a, col.body_b
+    sa, sb = a.surface_vertices_np, b.surface_vertices_np
+    xa, xb = a.positions_np(), b.positions_np()
+    xa[:, 2] -= xa[sa, 2].min() - (xb[sb, 2].max() + gap_fraction * col.radius)
+    a.positions.assign(xa)
+    points_a = wp.array(xa[sa], dtype=wp.vec3, device=device)
+    points_b = wp.array(xb[sb], dtype=wp.vec3, device=device)
+    capacity = col.detector.capacity
+    to_a = np.full(a.num_vertices, -1, np.int64)
+    to_a[sa] = np.arange(len(sa))
+    to_b = np.full(b.num_vertices, -1, np.int64)
+    to_b[sb] = np.arange(len(sb))
+    timed = _Timed(col.detector, a.positions, b.positions, to_a, to_b)
+    return _compare(f"{name} surfaces", timed, points_a, points_b, col.radius, capacity, repeats, device,
+                    (16, 32, 64, 128), True)
+
+
+def run(sizes=(10_000, 100_000, 1_000_000), repeats: int = 5, device="cpu", scenes=("cylinder_press",),
+        out=print) -> list[dict]:
+    """Times every method on uniform points of each size and on each scene's surfaces,
+    prints a table through ``out``, returns the rows."""
     if repeats < 5:
         raise ValueError(f"repeats must be at least 5 (the median of 5 runs), got {repeats!r}")
     wp.init()
     rows = [bench_size(int(n), repeats, device) for n in sizes]
-    out(f"device {wp.get_device(device)}, radius {RADIUS} m, ~{NEIGHBOURS:g} neighbours, median of {repeats} "
-        "warm runs (build + query + pairs) [ms]")
-    out(f"{'N':>9} {'pairs':>9} {'voxel':>9} {'vox-nocpy':>9} {'hashgrid':>9} {'(dim)':>5} {'brute':>9} "
+    rows += [bench_scene(name, repeats, device) for name in scenes]
+    out(f"device {wp.get_device(device)}, one thread each, median of {repeats} warm runs (build + query + pairs) [ms]; "
+        f"uniform: radius {RADIUS} m, ~{NEIGHBOURS:g} neighbours")
+    out(f"{'case':>24} {'A':>8} {'B':>8} {'pairs':>9} {'voxel':>9} {'hashgrid':>9} {'(dim)':>5} {'brute':>9} "
         f"{'hash/vox':>8} {'brute/vox':>9} {'same':>5}")
     for r in rows:
         brute = f"{r['brute']:9.2f}" if "brute" in r else f"{'-':>9}"
         ratio_b = f"{r['brute'] / r['voxel']:9.1f}" if "brute" in r else f"{'-':>9}"
-        out(f"{r['n']:>9} {r['pairs']:>9} {r['voxel']:9.2f} {r['voxel_nocopy']:9.2f} {r['hashgrid']:9.2f} "
+        out(f"{r['case']:>24} {r['n_a']:>8} {r['n_b']:>8} {r['pairs']:>9} {r['voxel']:9.2f} {r['hashgrid']:9.2f} "
             f"{r['hash_dim']:>5} {brute} {r['hashgrid'] / r['voxel']:8.2f} {ratio_b} {str(r['identical']):>5}")
     return rows
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--sizes", type=int, nargs="+", default=[10_000, 100_000, 1_000_000])
+    ap.add_argument("--sizes", type=int, nargs="*", default=[10_000, 100_000, 1_000_000])
+    ap.add_argument("--scenes", nargs="*", default=["cylinder_press"])
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--device", default="cpu")
     args = ap.parse_args(argv)
-    wp.config.quiet = True
-    run(tuple(args.sizes), args.repeats, args.device)
+    run(tuple(args.sizes), args.repeats, args.device, scenes=tuple(args.scenes))
 
 
 if __name__ == "__main__":

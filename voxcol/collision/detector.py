@@ -137,11 +137,11 @@ class VoxelDetector:
                   outputs=[self._order_b, self._sorted_positions_b])
         if self.mode == "radius":
             c = self.contacts
-            wp.launch(query_kernels.query_radius, dim=self.num_b, device=d,
-                      inputs=[data.grid, data.bounds, data.counts, data.offsets, data.sorted_index,
-                              data.sorted_positions, 1 if data.copy_positions else 0, positions_a, self._order_b,
-                              self._sorted_positions_b, self.vertices_b, self.radius, c.pairs, c.distance, c.count,
-                              c.needed, c.nearest, c.nearest_distance])
+            wp.launch(query_kernels.query_radius, dim=data.num_voxels + 1, device=d,
+                      inputs=[data.grid, data.counts, data.offsets, data.sorted_index, data.sorted_positions,
+                              1 if data.copy_positions else 0, positions_a, self._counts_b, self._offsets_b,
+                              self._order_b, self._sorted_positions_b, self.vertices_b, self.radius, c.pairs,
+                              c.distance, c.count, c.needed, c.nearest, c.nearest_distance])
         else:
             wp.launch(query_kernels.query_voxel, dim=self.num_b, device=d,
                       inputs=[data.grid, data.bounds, data.sorted, positions_a, self._order_b,
