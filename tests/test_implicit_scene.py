@@ -89,3 +89,30 @@ def test_unconverged_frames_are_named_in_the_summary(mini, tmp_path):
 def test_integrator_keys_are_checked(mini, key, value, problem):
     with pytest.raises(SceneError, match=problem):
         load_scene(mini, [f"simulation.{key}={value}"])
+
+
+def test_contact_meter_samples_the_end_of_each_implicit_step(mini):
+    """Backward Euler applies the end-of-step force over a step: the frame's meter
+    mean is the mean of the contact forces at the end of its steps, and after a step
+    the collision holds the contacts of the end state."""
+    from voxcol.metrics import ContactForceMeter
+
+    world = load_scene(mini, ["simulation.integrator=implicit", "simulation.substeps=5"]).build()
+    sim = world.simulator
+    col = next(iter(world.collisions.values()))
+    meter = ContactForceMeter(col)
+    sim.force_terms.append(meter)
+    for _ in range(12):  # until the pusher touches
+        sim.step(5)
+        meter.mean()
+    ends = []
+    for _ in range(3):
+        sim.step(1)
+        ends.append(col.total_contact_force()[0])
+        positions = col.body_b.positions.numpy().copy()
+        col.apply()  # detection at the end state again: the same contacts, the same force
+        np.testing.assert_allclose(col.total_contact_force()[0], ends[-1], rtol=1e-6, atol=1e-12)
+        np.testing.assert_array_equal(col.body_b.positions.numpy(), positions)
+    assert meter.substeps == 3
+    assert abs(ends[-1][2]) > 0
+    np.testing.assert_allclose(meter.mean(), np.mean(ends, axis=0), rtol=1e-5)

@@ -59,6 +59,7 @@ def press_run(integrator="explicit", substeps=None, frames=18, *, progress=None,
         sim.step(n_sub)
         col.check_overflow()
         wall += time.perf_counter() - t0
+        col.apply()  # the contact force at the frame's end state, the same instant for both integrators
         fa, _ = col.total_contact_force()
         _, _, deepest = probe.measure()
         row = {"frame": frame, "time_s": sim.time, "depth_m": -float(drv.path.displacement(sim.time)[2]),

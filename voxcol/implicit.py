@@ -269,6 +269,21 @@ class ImplicitSimulator(Simulator):
         for col in self.collisions:
             col.apply()
         for term in self.force_terms:
+            if not getattr(term, "after_step", False):
+                term.apply_forces()
+
+    def _sample_end_of_step(self):
+        """Contacts at the end state, then the force terms that measure them
+        (``after_step``): the force backward Euler applied over the step is the
+        end-of-step force, so a frame's mean of these is the applied mean and the
+        collisions' contacts and contact forces read after a frame are those of its
+        end state. One more detection per step, a small part of a CG solve."""
+        sampled = [term for term in self.force_terms if getattr(term, "after_step", False)]
+        if not sampled:
+            return
+        for col in self.collisions:
+            col.apply()
+        for term in sampled:
             term.apply_forces()
 
     def _gather(self):
@@ -529,6 +544,7 @@ class ImplicitSimulator(Simulator):
         self.time = self.substeps_done * self.dt
         for drv in self.drivers:
             drv.apply(t0, self.time)
+        self._sample_end_of_step()
 
     def step(self, substeps: int = 1):
         """Advance ``substeps`` time steps; the frame counters restart here."""

@@ -68,7 +68,13 @@ class ContactForceMeter:
     A penalty contact rings at its own high frequency, so the force of one substep
     says little; this force term (run after the contacts each substep) sums the
     force on A over the frame's substeps, and ``mean()`` returns it averaged.
+
+    ``after_step``: an implicit integrator samples it after each step, at the end
+    state, because backward Euler applies the end-of-step force over the step (the
+    explicit step applies the start-of-step force, where force terms run anyway).
     """
+
+    after_step = True
 
     def __init__(self, collision):
         self.collision = collision
