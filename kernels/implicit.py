@@ -733,6 +733,13 @@ def mask_vector(a: wp.array(dtype=wp.vec3), mask: wp.array(dtype=float), keep_fr
 
 
 @wp.kernel
+def add_vectors(a: wp.array(dtype=wp.vec3), b: wp.array(dtype=wp.vec3)):
+    """a += b."""
+    i = wp.tid()
+    a[i] = a[i] + b[i]
+
+
+@wp.kernel
 def add_masked(a: wp.array(dtype=wp.vec3), b: wp.array(dtype=wp.vec3), mask: wp.array(dtype=float)):
     """a += S b."""
     i = wp.tid()

@@ -11,6 +11,7 @@ from voxcol.implicit import ImplicitSimulator
 from voxcol.runner import run_scene
 from voxcol.scene import load_scene
 from voxcol.schema import SceneError
+from voxcol.parallel import resolve_threads
 from voxcol.simulator import Simulator
 
 # The reliability tests' small scene, with tissue-like materials (nu = 0.45).
@@ -37,7 +38,7 @@ def test_implicit_scene_runs_converges_and_touches(mini, tmp_path):
         load_scene(mini, ["simulation.substeps=5"]).build()
     result = run_scene(scene, usd=tmp_path / "m.usda")
     sim = result.world.simulator
-    assert isinstance(sim, ImplicitSimulator) and sim.threads == 1
+    assert isinstance(sim, ImplicitSimulator) and sim.threads == resolve_threads(0)
     assert sim.dt > sim.stability_limit().dt_max
     assert sim.num_cells_total > 0  # poisson_ratio 0.45: both bodies carry the volume term
     assert result.status == "completed" and result.frames == 4 and result.exit_code == 0
@@ -56,7 +57,7 @@ def test_implicit_scene_runs_converges_and_touches(mini, tmp_path):
     assert np.isfinite(rows[-1]["block.max_displacement_m"])
     stage = Usd.Stage.Open(str(tmp_path / "m.usda"))
     meta = dict(stage.GetRootLayer().customLayerData)
-    assert meta["integrator"] == "implicit" and meta["threads"] == 1
+    assert meta["integrator"] == "implicit" and meta["threads"] == sim.threads
     text = result.summary()
     assert "implicit CG" in text and "converged in every frame" in text
 
@@ -116,3 +117,19 @@ def test_contact_meter_samples_the_end_of_each_implicit_step(mini):
     assert meter.substeps == 3
     assert abs(ends[-1][2]) > 0
     np.testing.assert_allclose(meter.mean(), np.mean(ends, axis=0), rtol=1e-5)
+
+
+def test_threaded_product_matches_one_thread(mini):
+    """The CG product split over 2 threads (private buffers, fixed-order sum) gives
+    the one-thread run within float rounding, and repeats bit for bit."""
+    def run(threads):
+        over = ["simulation.integrator=implicit", "simulation.substeps=5", f"simulation.threads={threads}"]
+        world = load_scene(mini, over).build()
+        assert world.simulator.threads == threads
+        for _ in range(14):
+            world.simulator.step(5)
+        return np.concatenate([b.positions.numpy() for b in world.bodies.values()])
+
+    one, two, again = run(1), run(2), run(2)
+    np.testing.assert_array_equal(two, again)
+    np.testing.assert_allclose(two, one, rtol=0, atol=1e-6)

@@ -69,6 +69,12 @@ def test_plane_wall_pushes_only_vertices_behind_it(block, device):
     assert not np.any(f[~behind])
     assert not np.any(f[:, :2])
     assert wall.force.numpy()[0][2] == pytest.approx(300.0 * 0.002 * behind.sum(), rel=1e-4)
+    # The metric is a mean over the calls since it was last read, not a running sum.
+    wall.apply_forces()
+    wall.apply_forces()
+    np.testing.assert_allclose(wall.mean_force(), [0.0, 0.0, 300.0 * 0.002 * behind.sum()], rtol=1e-4)
+    wall.apply_forces()
+    np.testing.assert_allclose(wall.mean_force(), [0.0, 0.0, 300.0 * 0.002 * behind.sum()], rtol=1e-4)
 
 
 def test_schedule_and_wall_reject_bad_input(block, device):

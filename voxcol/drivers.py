@@ -170,7 +170,15 @@ class PlaneWall:
         self.stiffness = _checks.positive(f"{name}: stiffness", stiffness)
         self.damping = _checks.non_negative(f"{name}: damping", damping)
         self.indices = body.surface_vertices
-        self.force = wp.zeros(1, dtype=wp.vec3, device=body.device)
+        self.force = wp.zeros(1, dtype=wp.vec3, device=body.device)  # summed over the calls since mean_force
+        self.samples = 0
+
+    def mean_force(self) -> np.ndarray:
+        """Mean force [N] the wall exerted per call since the last ``mean_force``, and reset."""
+        m = self.force.numpy()[0].astype(np.float64) / max(1, self.samples)
+        self.force.zero_()
+        self.samples = 0
+        return m
 
     def apply_forces(self):
         from .kernels import pressure as pressure_kernels
@@ -180,6 +188,7 @@ class PlaneWall:
                   inputs=[self.indices, b.positions, b.velocities, wp.vec3(*self.point), wp.vec3(*self.normal),
                           self.stiffness, self.damping],
                   outputs=[b.forces, self.force], device=b.device)
+        self.samples += 1
 
     def stability_stiffness(self) -> tuple[float, float]:
         return self.stiffness, 1.0

@@ -81,7 +81,9 @@ class ImplicitSimulator(Simulator):
     warm_start: start CG from the previous step's dv;
     solver: "pcg" (the kernels here: on-device scalars, block Jacobi) or "warp"
         (``warp.optim.linear.cg`` with a LinearOperator, the same operator and
-        preconditioner).
+        preconditioner);
+    threads: CPU threads for the CG product (None or 0: all cores; 1 on CUDA).
+        Results are bit-identical for a given thread count.
 
     After each step: ``last_iterations``, ``last_residual`` (relative), ``converged``
     (of the last step); per ``step()`` call (a frame in the runner):
@@ -108,18 +110,15 @@ class ImplicitSimulator(Simulator):
         psd: bool = True,
         warm_start: bool = True,
         solver: str = "pcg",
+        threads: int | None = None,
     ):
-        # threads=1: the implicit step is one launch per kernel on the calling thread.
-        # The parent's threaded plan (springs split into ranges, per-thread partial
-        # force buffers summed by the explicit integrator) does not carry over: here
-        # the spring pass writes forces *and* Jacobian data and block diagonal in the
-        # global numbering in one launch, and CG is a chain of small dependent
-        # launches (a product, then dot products) with nothing to overlap; splitting
-        # them would need per-thread partial products and a fixed-order reduction per
-        # iteration (Warp's CPU atomics are plain read-modify-writes, not safe across
-        # concurrent launches, which is why the parent uses private buffers too).
+        # Threads: only the CG product is split, the springs into contiguous ranges
+        # with a private result buffer per thread, summed in thread order (Warp's CPU
+        # atomics are plain read-modify-writes, not safe across concurrent launches);
+        # the product is about 90 % of a step. Everything else (assembly, the CG
+        # vector updates) is one launch per kernel on the calling thread.
         super().__init__(bodies, collisions, drivers, force_terms, dt=dt, gravity=gravity, damping=damping,
-                         check_stability=False, threads=1)
+                         check_stability=False, threads=threads)
         self.tolerance = _checks.positive("tolerance", tolerance)
         self.atol = _checks.non_negative("atol", atol)
         self.max_iterations = _checks.positive_int("max_iterations", max_iterations)
@@ -161,6 +160,7 @@ class ImplicitSimulator(Simulator):
         self.hist = wp.zeros(self.max_iterations + 1, dtype=float, device=d)
         self._norms = wp.zeros(2, dtype=float, device=d)
         self._no_forces = wp.zeros(n, dtype=wp.vec3, device=d)  # sink for spring forces not wanted
+        self._build_spring_ranges()
         self._slots = None
         self._slot_layout = None
         self._warp_cg = None
@@ -204,6 +204,20 @@ class ImplicitSimulator(Simulator):
         sj.kg = wp.zeros(ns, dtype=float, device=d)
         sj.c = sd.damping
         self.spring_jac = sj
+
+    def _build_spring_ranges(self):
+        """Per thread t > 0: its range of springs (array views, no copies) and a private
+        product buffer; thread 0 takes the first range, the mass, cells and contacts."""
+        ns, T = self.num_springs_total, self.threads
+        cuts = [round(ns * t / T) for t in range(T + 1)]
+        sd, sj = self.spring_data, self.spring_jac
+        self._spring_ranges = [(sd.pairs[a:b], sj.n[a:b], sj.ks[a:b], sj.kg[a:b], sj.c[a:b])
+                               for a, b in zip(cuts[:-1], cuts[1:])]
+        self._partials = [wp.zeros(self.num_dofs, dtype=wp.vec3, device=self.device) for _ in range(T - 1)]
+        if T > 1 and self._pool is None:
+            from .parallel import WorkerPool
+
+            self._pool = WorkerPool(T, name="voxcol-implicit")
 
     def _build_cells(self):
         """The cell volume terms of every body (``body.cells``) in the global numbering."""
@@ -356,14 +370,33 @@ class ImplicitSimulator(Simulator):
             base += slots
         wp.launch(ik.invert_diagonal, dim=self.num_dofs, inputs=[self.pdiag, self.mask, self.pinv], device=d)
 
+    def _spring_product(self, t: int, p: wp.array, ck: float, cc: float, y: wp.array):
+        pairs, n, ks, kg, c = self._spring_ranges[t]
+        if pairs.shape[0]:
+            wp.launch(ik.spring_product, dim=pairs.shape[0], inputs=[pairs, n, ks, kg, c, p, ck, cc, y],
+                      device=self.device)
+
     def product(self, p: wp.array, y: wp.array, cm: float, ck: float, cc: float):
         """y = cm M p + ck K p + cc C p (unfiltered), from the assembled data."""
         d = self.device
+        if self.threads > 1:
+            def part(t):
+                self._partials[t - 1].zero_()
+                self._spring_product(t, p, ck, cc, self._partials[t - 1])
+
+            jobs = [lambda: self._product_main(p, y, cm, ck, cc)] + [lambda t=t: part(t) for t in
+                                                                      range(1, self.threads)]
+            self._pool.run(jobs)
+            for partial in self._partials:
+                wp.launch(ik.add_vectors, dim=self.num_dofs, inputs=[y, partial], device=d)
+        else:
+            self._product_main(p, y, cm, ck, cc)
+
+    def _product_main(self, p, y, cm, ck, cc):
+        """Thread 0's part of the product: mass, its springs, cells, contacts."""
+        d = self.device
         wp.launch(ik.mass_product, dim=self.num_dofs, inputs=[self.mass, p, cm, y], device=d)
-        if self.num_springs_total:
-            sj = self.spring_jac
-            wp.launch(ik.spring_product, dim=self.num_springs_total,
-                      inputs=[self.spring_data.pairs, sj.n, sj.ks, sj.kg, sj.c, p, ck, cc, y], device=d)
+        self._spring_product(0, p, ck, cc, y)
         if self.num_cells_total:
             wp.launch(ik.cell_product, dim=self.num_cells_total, device=d,
                       inputs=[self.cell_corners, self.cell_grad, self.cell_kv, self.cell_kp, self.x, p, ck, y])

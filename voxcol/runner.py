@@ -159,7 +159,7 @@ class _Frames:
                 row[f"{name}.target_ml"] = d.schedule.volume(sim_time) * 1e6
                 row[f"{name}.pressure_Pa"] = d.pressure
         for name, wall_term in w.walls.items():
-            row[f"{name}.force_z_N"] = float(wall_term.force.numpy()[0][2])
+            row[f"{name}.force_z_N"] = float(wall_term.mean_force()[2])  # averaged over the frame's substeps
         for name, b in w.bodies.items():
             row[f"{name}.max_displacement_m"] = max_displacement(b)
         sim = w.simulator
@@ -286,6 +286,8 @@ def run_scene(
                 sim.time, sim.substeps_done = clock
                 for meter in measure.meters.values():
                     meter.mean()  # drop the discarded frame's forces
+                for wall_term in world.walls.values():
+                    wall_term.mean_force()
                 for d in world.drivers.values():
                     if hasattr(d, "set_time"):
                         d.set_time(sim.time)
