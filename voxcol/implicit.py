@@ -60,6 +60,7 @@ from .simulator import Simulator
 log = logging.getLogger("voxcol.implicit")
 
 SOLVERS = ("pcg", "warp")
+CELL_COST_IN_SPRINGS = 4  # measured: 0.49 ms for 19 200 cells, 1.6 ms for 267 380 springs
 
 
 class ImplicitSimulator(Simulator):
@@ -83,7 +84,17 @@ class ImplicitSimulator(Simulator):
         (``warp.optim.linear.cg`` with a LinearOperator, the same operator and
         preconditioner);
     threads: CPU threads for the CG product (None or 0: all cores; 1 on CUDA).
-        Results are bit-identical for a given thread count.
+        Results are bit-identical for a given thread count;
+    coarse: edge of the aggregates of the two-level preconditioner, in lattice
+        spacings of each body (0: block Jacobi alone). Each aggregate's rigid
+        translation is a coarse unknown; the coarse matrix P^T A P is assembled and
+        inverted (dense) and its correction added to block Jacobi (additive
+        two-level), so the smooth modes, which block Jacobi resolves slowly, are
+        solved directly. The edge grows by half until there are at most
+        ``max_coarse_unknowns`` (3 per aggregate);
+    coarse_refresh: ``step()`` calls (frames, in the runner) between rebuilds of the
+        coarse matrix (its inverse is the costly part; a stale one is still a valid
+        preconditioner).
 
     After each step: ``last_iterations``, ``last_residual`` (relative), ``converged``
     (of the last step); per ``step()`` call (a frame in the runner):
@@ -111,6 +122,9 @@ class ImplicitSimulator(Simulator):
         warm_start: bool = True,
         solver: str = "pcg",
         threads: int | None = None,
+        coarse: float = 4.0,
+        coarse_refresh: int = 4,
+        max_coarse_unknowns: int = 1500,
     ):
         # Threads: only the CG product is split, the springs into contiguous ranges
         # with a private result buffer per thread, summed in thread order (Warp's CPU
@@ -126,6 +140,12 @@ class ImplicitSimulator(Simulator):
             raise ValueError(f"solver must be one of {SOLVERS}, got {solver!r}")
         self.solver = solver
         self.psd = bool(psd)
+        self.coarse = _checks.non_negative("coarse", coarse)
+        self._aggregate = None
+        self.coarse_refresh = _checks.positive_int("coarse_refresh", coarse_refresh)
+        self.max_coarse_unknowns = _checks.positive_int("max_coarse_unknowns", max_coarse_unknowns)
+        self._coarse_stale = True  # rebuild the coarse matrix at the next assembly
+        self._frames_since_coarse = 0
         self.warm_start = bool(warm_start)
         d = self.bodies[0].device
         for b in self.bodies:
@@ -209,7 +229,10 @@ class ImplicitSimulator(Simulator):
         """Per thread t > 0: its range of springs (array views, no copies) and a private
         product buffer; thread 0 takes the first range, the mass, cells and contacts."""
         ns, T = self.num_springs_total, self.threads
-        cuts = [round(ns * t / T) for t in range(T + 1)]
+        # Balance by cost: a cell's product (8 corners) costs about 4 springs'.
+        share = (ns + CELL_COST_IN_SPRINGS * self.num_cells_total) / T
+        first = min(ns, max(0, round(share - CELL_COST_IN_SPRINGS * self.num_cells_total)))
+        cuts = [0] + [first + round((ns - first) * t / max(1, T - 1)) for t in range(T)] if T > 1 else [0, ns]
         sd, sj = self.spring_data, self.spring_jac
         self._spring_ranges = [(sd.pairs[a:b], sj.n[a:b], sj.ks[a:b], sj.kg[a:b], sj.c[a:b])
                                for a, b in zip(cuts[:-1], cuts[1:])]
@@ -369,39 +392,136 @@ class ImplicitSimulator(Simulator):
                     raise ValueError(f"no implicit Jacobian for eliminator {kind!r}")
             base += slots
         wp.launch(ik.invert_diagonal, dim=self.num_dofs, inputs=[self.pdiag, self.mask, self.pinv], device=d)
+        if self.coarse and (self._coarse_stale or self._aggregate is None):
+            self._assemble_coarse(cm, ck, cc)
+            self._coarse_stale = False
 
-    def _spring_product(self, t: int, p: wp.array, ck: float, cc: float, y: wp.array):
+    # -- the coarse level ----------------------------------------------------------------
+    def _build_aggregates(self):
+        """Blocks of ``coarse`` x ``coarse`` x ``coarse`` lattice spacings of each body's
+        rest shape; constrained vertices (mask 0) belong to none."""
+        free = self.mask.numpy() > 0
+        edge = float(self.coarse)
+        while True:
+            aggregate = np.full(self.num_dofs, -1, np.int64)
+            count = 0
+            for b in self.bodies:
+                o, n = self.offsets[id(b)], b.num_vertices
+                xr = b.rest_positions.numpy().astype(np.float64)
+                key = np.floor((xr - xr.min(axis=0)) / (edge * float(b.spacing)) + 1e-9).astype(np.int64)
+                ids = np.unique(key, axis=0, return_inverse=True)[1].reshape(-1)
+                f = free[o:o + n]
+                used, ids_free = np.unique(ids[f], return_inverse=True)
+                aggregate[o:o + n][f] = count + ids_free
+                count += len(used)
+            if 3 * count <= self.max_coarse_unknowns:
+                break
+            edge *= 1.5
+        self.num_aggregates = count
+        self.aggregate_edge = edge  # in lattice spacings
+        d = self.device
+        self._aggregate = wp.array(aggregate.astype(np.int32), dtype=wp.int32, device=d)
+        self._aggregate_mask = free.copy()
+        m = 3 * max(count, 1)
+        self._coarse_matrix = wp.zeros((m, m), dtype=float, device=d)
+        self._coarse_inverse = wp.zeros((m, m), dtype=float, device=d)
+        self._rc = wp.zeros(m, dtype=float, device=d)
+        self._ec = wp.zeros(m, dtype=float, device=d)
+
+    def _assemble_coarse(self, cm, ck, cc):
+        """P^T A P from the assembled Jacobian data, inverted on the host."""
+        from .kernels import coarse as ck_kernels
+
+        if self._aggregate is None or not np.array_equal(self.mask.numpy() > 0, self._aggregate_mask):
+            self._build_aggregates()
+        d, agg, ac = self.device, self._aggregate, self._coarse_matrix
+        ac.zero_()
+        wp.launch(ck_kernels.coarse_mass, dim=self.num_dofs, inputs=[self.mass, agg, cm, ac], device=d)
+        if self.num_springs_total:
+            sd, sj = self.spring_data, self.spring_jac
+            wp.launch(ck_kernels.coarse_springs, dim=self.num_springs_total, device=d,
+                      inputs=[sd.pairs, sj.n, sj.ks, sj.kg, sj.c, agg, ck, cc, ac])
+        if self.num_cells_total:
+            wp.launch(ck_kernels.coarse_cells, dim=self.num_cells_total, device=d,
+                      inputs=[self.cell_corners, self.cell_grad, self.cell_kv, agg, ck, ac])
+        if self.num_slots:
+            wp.launch(ck_kernels.coarse_contacts, dim=self.num_slots, inputs=[self.contact_jac, agg, ck, cc, ac],
+                      device=d)
+        a = ac.numpy().astype(np.float64)
+        self._coarse_inverse.assign(np.linalg.inv(0.5 * (a + a.T)).astype(np.float32))
+
+    def _coarse_ops(self, r, z, record: bool, scale: float = 1.0, sc=None) -> list:
+        """z += scale P A_c^-1 P^T r, and its part of r.z into the CG scalars ``sc``
+        (default the solver's): run now, or returned as replays."""
+        from .kernels import coarse as ck_kernels
+
+        d, agg, rc, ec = self.device, self._aggregate, self._rc, self._ec
+        if d.is_cpu:  # zero-copy views; einsum's loop, not BLAS, whose spinning threads would take the second core
+            inverse, rc_np, ec_np = self._coarse_inverse.numpy(), rc.numpy(), ec.numpy()
+            solve = lambda: np.einsum("ij,j->i", inverse, rc_np, out=ec_np)  # noqa: E731
+        else:
+            solve = lambda: wp.launch(ck_kernels.coarse_solve, dim=rc.shape[0],  # noqa: E731
+                                      inputs=[self._coarse_inverse, rc, ec], device=d)
+        ops = [rc.zero_, lambda: self._op(ck_kernels.restrict, self.num_dofs, [r, agg, rc], record), solve,
+               lambda: self._op(ck_kernels.prolong_add, self.num_dofs,
+                                [ec, agg, r, z, scale, self.sc if sc is None else sc], record)]
+        if not record:
+            for op in ops:
+                op()
+            return []
+        return [ops[0], ops[1](), ops[2], ops[3]()]
+
+    # -- the product, as lists of launches -------------------------------------------------
+    def _op(self, kernel, dim: int, inputs: list, record: bool):
+        """A launch now (returns None) or recorded (returns its replay: 2-4 us instead
+        of the 15-20 us of packing the arguments of a CG kernel again)."""
+        if not record:
+            wp.launch(kernel, dim=dim, inputs=inputs, device=self.device)
+            return None
+        return wp.launch(kernel, dim=dim, inputs=inputs, device=self.device, record_cmd=True).launch
+
+    def _thread_ops(self, t: int, p, y, cm, ck, cc, record: bool) -> list:
+        """Thread t's part of y = A p: thread 0 the mass, its springs, cells and
+        contacts into y; thread t > 0 its springs into its private buffer."""
+        ops = []
+        if t:
+            y = self._partials[t - 1]
+            if record:
+                ops.append(y.zero_)
+            else:
+                y.zero_()
+        else:
+            ops.append(self._op(ik.mass_product, self.num_dofs, [self.mass, p, cm, y], record))
         pairs, n, ks, kg, c = self._spring_ranges[t]
         if pairs.shape[0]:
-            wp.launch(ik.spring_product, dim=pairs.shape[0], inputs=[pairs, n, ks, kg, c, p, ck, cc, y],
-                      device=self.device)
+            ops.append(self._op(ik.spring_product, pairs.shape[0], [pairs, n, ks, kg, c, p, ck, cc, y], record))
+        if not t and self.num_cells_total:
+            ops.append(self._op(ik.cell_product, self.num_cells_total,
+                                [self.cell_corners, self.cell_grad, self.cell_kv, self.cell_kp, self.x, p, ck, y],
+                                record))
+        if not t and self.num_slots:
+            ops.append(self._op(ik.contact_product, self.num_slots, [self.contact_jac, p, ck, cc, y], record))
+        return [op for op in ops if op is not None]
+
+    def _product_ops(self, p, y, cm, ck, cc, record: bool) -> list:
+        """The product y = cm M p + ck K p + cc C p (unfiltered): run now when not
+        ``record``, else returned as replays. Threads run their parts at once, then
+        the private buffers are added in thread order."""
+        if self.threads == 1:
+            return self._thread_ops(0, p, y, cm, ck, cc, record)
+        if not record:
+            self._pool.run([lambda t=t: self._thread_ops(t, p, y, cm, ck, cc, False) for t in range(self.threads)])
+            for partial in self._partials:
+                self._op(ik.add_vectors, self.num_dofs, [y, partial], False)
+            return []
+        parts = [self._thread_ops(t, p, y, cm, ck, cc, True) for t in range(self.threads)]
+        jobs = [lambda ops=ops: [op() for op in ops] for ops in parts]
+        return [lambda: self._pool.run(jobs)] + [self._op(ik.add_vectors, self.num_dofs, [y, partial], True)
+                                                  for partial in self._partials]
 
     def product(self, p: wp.array, y: wp.array, cm: float, ck: float, cc: float):
         """y = cm M p + ck K p + cc C p (unfiltered), from the assembled data."""
-        d = self.device
-        if self.threads > 1:
-            def part(t):
-                self._partials[t - 1].zero_()
-                self._spring_product(t, p, ck, cc, self._partials[t - 1])
-
-            jobs = [lambda: self._product_main(p, y, cm, ck, cc)] + [lambda t=t: part(t) for t in
-                                                                      range(1, self.threads)]
-            self._pool.run(jobs)
-            for partial in self._partials:
-                wp.launch(ik.add_vectors, dim=self.num_dofs, inputs=[y, partial], device=d)
-        else:
-            self._product_main(p, y, cm, ck, cc)
-
-    def _product_main(self, p, y, cm, ck, cc):
-        """Thread 0's part of the product: mass, its springs, cells, contacts."""
-        d = self.device
-        wp.launch(ik.mass_product, dim=self.num_dofs, inputs=[self.mass, p, cm, y], device=d)
-        self._spring_product(0, p, ck, cc, y)
-        if self.num_cells_total:
-            wp.launch(ik.cell_product, dim=self.num_cells_total, device=d,
-                      inputs=[self.cell_corners, self.cell_grad, self.cell_kv, self.cell_kp, self.x, p, ck, y])
-        if self.num_slots:
-            wp.launch(ik.contact_product, dim=self.num_slots, inputs=[self.contact_jac, p, ck, cc, y], device=d)
+        self._product_ops(p, y, cm, ck, cc, record=False)
 
     def jacobian_products(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(df/dx p, df/dv p) [N/m * m, N*s/m * m/s] at the current state, for a
@@ -425,10 +545,6 @@ class ImplicitSimulator(Simulator):
         return self.f.numpy().astype(np.float64)
 
     # -- conjugate gradients ------------------------------------------------------------
-    def _matvec_filtered(self, p, y, cm, ck, cc):
-        self.product(p, y, cm, ck, cc)
-        wp.launch(ik.filter_dot, dim=self.num_dofs, inputs=[y, p, self.mask, self.sc], device=self.device)
-
     def _solve_warp(self, cm, ck, cc, ref_sq):
         from warp.optim.linear import LinearOperator, cg
 
@@ -442,8 +558,12 @@ class ImplicitSimulator(Simulator):
             sim.product(sim.z, sim.ap, cm, ck, cc)
             wp.launch(ik.masked_axpby, dim=n, inputs=[sim.ap, yv, sim.mask, alpha, beta, zv], device=d)
 
+        scratch = wp.zeros(8, dtype=float, device=d)
+
         def precond(xv, yv, zv, alpha, beta):
             wp.launch(ik.block_axpby, dim=n, inputs=[sim.pinv, xv, yv, alpha, beta, zv], device=d)
+            if sim.coarse:
+                sim._coarse_ops(xv, zv, record=False, scale=alpha, sc=scratch)
 
         A = LinearOperator((n, n), wp.vec3, d, matvec)
         M = LinearOperator((n, n), wp.vec3, d, precond)
@@ -525,18 +645,27 @@ class ImplicitSimulator(Simulator):
             wp.launch(ik.zero_scalars, dim=1, inputs=[self.sc, self.count], device=d)
             wp.launch(ik.residual_start, dim=n, device=d,
                       inputs=[self.b, self.ap, self.mask, self.pinv, 0, self.r, self.z, self.p, self.sc])
+        if self.coarse:
+            self._coarse_ops(self.r, self.z, record=False)
+            wp.copy(self.p, self.z)
         tol_sq = max(self.tolerance ** 2 * ref_sq, self.atol ** 2)
         rr = float(self.sc.numpy()[3])
         if rr <= tol_sq:
             return 0, math.sqrt(rr / ref_sq), True
+        # One iteration's launches, recorded once per solve and replayed.
+        iteration = [self._op(ik.cg_roll, 1, [self.sc], True)]
+        iteration += self._product_ops(self.p, self.ap, cm, ck, cc, record=True)
+        iteration.append(self._op(ik.filter_dot, n, [self.ap, self.p, self.mask, self.sc], True))
+        iteration.append(self._op(ik.cg_update, n, [self.p, self.ap, self.pinv, self.sc, self.dv, self.r, self.z],
+                                  True))
+        if self.coarse:
+            iteration += self._coarse_ops(self.r, self.z, record=True)
+        iteration.append(self._op(ik.cg_direction, n, [self.z, self.sc, self.p], True))
+        iteration.append(self._op(ik.cg_record, 1, [self.sc, self.hist, self.count], True))
         it = 0
         while it < self.max_iterations:
-            wp.launch(ik.cg_roll, dim=1, inputs=[self.sc], device=d)
-            self._matvec_filtered(self.p, self.ap, cm, ck, cc)
-            wp.launch(ik.cg_update, dim=n, inputs=[self.p, self.ap, self.pinv, self.sc, self.dv, self.r, self.z],
-                      device=d)
-            wp.launch(ik.cg_direction, dim=n, inputs=[self.z, self.sc, self.p], device=d)
-            wp.launch(ik.cg_record, dim=1, inputs=[self.sc, self.hist, self.count], device=d)
+            for op in iteration:
+                op()
             it += 1
             if it % self.check_every == 0 or it == self.max_iterations:
                 rr = float(self.sc.numpy()[3])
@@ -580,8 +709,15 @@ class ImplicitSimulator(Simulator):
         self._sample_end_of_step()
 
     def step(self, substeps: int = 1):
-        """Advance ``substeps`` time steps; the frame counters restart here."""
+        """Advance ``substeps`` time steps; the frame counters restart here, and the
+        coarse matrix of the preconditioner is rebuilt at the first of them every
+        ``coarse_refresh`` calls (between rebuilds it is a fixed SPD matrix: a valid
+        preconditioner, if a staler one)."""
         self._reset_frame()
+        self._frames_since_coarse += 1
+        if self._frames_since_coarse >= self.coarse_refresh:
+            self._coarse_stale = True
+            self._frames_since_coarse = 0
         super().step(substeps)
         if self.failures_in_frame:
             log.warning("implicit step: CG did not reach relative residual %.3g in %d of %d steps "

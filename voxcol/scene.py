@@ -399,7 +399,8 @@ def build_world(scene: Scene, device: str | None = None) -> World:
         # No explicit dt check: a dt above the explicit limit is the point.
         sim = build("simulation", ImplicitSimulator, *parts, dt=scene.dt, gravity=sim_cfg["gravity"],
                     damping=sim_cfg["damping"], tolerance=sim_cfg["tolerance"],
-                    max_iterations=sim_cfg["max_iterations"], threads=sim_cfg["threads"])
+                    max_iterations=sim_cfg["max_iterations"], threads=sim_cfg["threads"],
+                    coarse=sim_cfg["coarse"], coarse_refresh=sim_cfg["coarse_refresh"])
     else:
         try:
             sim = Simulator(*parts, dt=scene.dt, gravity=sim_cfg["gravity"], damping=sim_cfg["damping"],

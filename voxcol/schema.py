@@ -96,11 +96,14 @@ SIMULATION = {
     "threads": Field("int", 0, "-", "CPU threads per substep: 0 = all cores, 1 = one launch per kernel (ignored on CUDA)", low=0),
     "integrator": Field("str", "explicit", "", "time stepping: explicit (symplectic Euler, dt checked against the "
                         "stability limit) or implicit (linearly implicit backward Euler, a CG solve per substep, "
-                        "no dt limit, one thread)",
+                        "no dt limit)",
                         choices=("explicit", "implicit")),
     "tolerance": Field("float", 1.0e-3, "-", "implicit: relative residual (norm of r over norm of b) at which CG stops", low=0.0,
                        low_open=True),
     "max_iterations": Field("int", 200, "-", "implicit: CG iterations at most per substep", low=1),
+    "coarse": Field("float", 4.0, "-", "implicit: edge of the two-level preconditioner's aggregates in lattice spacings "
+                    "(grown until its coarse unknowns fit the cap); 0 = block Jacobi alone", low=0),
+    "coarse_refresh": Field("int", 4, "-", "implicit: frames between rebuilds of the coarse matrix", low=1),
 }
 
 OUTPUT = {
