@@ -560,6 +560,62 @@ def cell_product(
             wp.atomic_sub(y, i0, b * (h1 + h2 + h3))
 
 
+# -- fill pressure ------------------------------------------------------------------------
+@wp.kernel
+def volume_gradient(
+    positions: wp.array(dtype=wp.vec3),
+    triangles: wp.array2d(dtype=wp.int32),
+    offset: int,
+    grad: wp.array(dtype=wp.vec3),
+):
+    """g = dV/dx of the enclosed volume V = sum a . (b x c) / 6 of outward triangles,
+    into the global numbering (vertex + ``offset``); ``grad`` must start at zero."""
+    t = wp.tid()
+    i = triangles[t, 0]
+    j = triangles[t, 1]
+    k = triangles[t, 2]
+    a = positions[i]
+    b = positions[j]
+    c = positions[k]
+    wp.atomic_add(grad, offset + i, wp.cross(b, c) / 6.0)
+    wp.atomic_add(grad, offset + j, wp.cross(c, a) / 6.0)
+    wp.atomic_add(grad, offset + k, wp.cross(a, b) / 6.0)
+
+
+@wp.kernel
+def pressure_stiffness(volume: wp.array(dtype=float), target_volume: float, bulk_modulus: float,
+                       coefficient: wp.array(dtype=float)):
+    """dp/dV = -K / V_target while the fluid pushes (V < V_target), else 0: the fill
+    force p g has the stiffness (K / V_target) g g^T (its p dg/dx part is dropped)."""
+    if volume[0] < target_volume:
+        coefficient[0] = bulk_modulus / target_volume
+    else:
+        coefficient[0] = 0.0
+
+
+@wp.kernel
+def pressure_diagonal(grad: wp.array(dtype=wp.vec3), coefficient: wp.array(dtype=float), ck: float, offset: int,
+                      pdiag: wp.array(dtype=wp.mat33)):
+    i = wp.tid()
+    g = grad[offset + i]
+    pdiag[offset + i] = pdiag[offset + i] + (ck * coefficient[0]) * wp.outer(g, g)
+
+
+@wp.kernel
+def volume_dot(grad: wp.array(dtype=wp.vec3), p: wp.array(dtype=wp.vec3), offset: int, s: wp.array(dtype=float)):
+    """s[0] += g . p over one body's vertices."""
+    i = wp.tid()
+    wp.atomic_add(s, 0, wp.dot(grad[offset + i], p[offset + i]))
+
+
+@wp.kernel
+def pressure_product(grad: wp.array(dtype=wp.vec3), s: wp.array(dtype=float), coefficient: wp.array(dtype=float),
+                     ck: float, offset: int, y: wp.array(dtype=wp.vec3)):
+    """y += ck (K / V_target) g (g . p), with g . p in s[0]."""
+    i = wp.tid()
+    y[offset + i] = y[offset + i] + (ck * coefficient[0] * s[0]) * grad[offset + i]
+
+
 # -- preconditioner ---------------------------------------------------------------------
 @wp.kernel
 def init_diagonal(mass: wp.array(dtype=float), cm: float, pdiag: wp.array(dtype=wp.mat33)):

@@ -364,3 +364,30 @@ def test_stable_at_100x_the_explicit_limit_with_volume_term(device):
     assert np.all(np.isfinite(body.positions.numpy()))
     assert np.all(np.diff(e) <= 1e-6 * e[0])
     assert e[-1] < 0.05 * e[0]
+
+
+def test_operator_matches_finite_differences_for_the_fill_pressure(device):
+    """The fill pressure's block (K / V_t) g g^T, g = dV/dx, against central
+    differences of the forces, just below the target (p small, so the dropped
+    p dg/dx part is negligible), and none above it (no suction)."""
+    from voxcol import lattice
+    from voxcol.drivers import FillSchedule, InflationDriver
+
+    body = lattice.ellipsoid((0.03, 0.03, 0.02), 0.005, Material(youngs_modulus=2e5, density=1100.0),
+                             shell_layers=1, shell_thickness=0.004, device=device)
+    v0 = lattice.cavity_volume(body)
+    drv = InflationDriver(body, lattice.cavity_triangles(body), FillSchedule([0.0], [v0 * (1 + 1e-4)]),
+                          bulk_modulus=2e6)
+    sim = ImplicitSimulator([body], drivers=[drv], dt=1e-3, psd=False)
+    rng = np.random.default_rng(11)
+    x = body.positions_np()
+    radial = (x - x.mean(axis=0)) / np.abs(x - x.mean(axis=0)).max()  # changes the volume: g . p large
+    for p in (rng.normal(size=(sim.num_dofs, 3)), radial + 0.3 * rng.normal(size=(sim.num_dofs, 3))):
+        _fd_check(sim, p, 1e-6, 3e-3)
+    lone = ImplicitSimulator([body], dt=1e-3, psd=False)
+    kx, _ = sim.jacobian_products(p)
+    kx_springs, _ = lone.jacobian_products(p)
+    assert np.abs(kx - kx_springs).max() > 0.5 * np.abs(kx).max()  # the rank-one block dominates here
+    over = InflationDriver(body, lattice.cavity_triangles(body), FillSchedule([0.0], [0.9 * v0]), bulk_modulus=2e6)
+    kx_over, _ = ImplicitSimulator([body], drivers=[over], dt=1e-3, psd=False).jacobian_products(p)
+    np.testing.assert_allclose(kx_over, kx_springs, rtol=0, atol=1e-6 * np.abs(kx_springs).max())

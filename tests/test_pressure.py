@@ -89,3 +89,24 @@ def test_schedule_and_wall_reject_bad_input(block, device):
         PlaneWall(body, (0, 0, 0), (0, 0, 1), stiffness=-1.0)
     with pytest.raises(ValueError, match="no cavity"):
         InflationDriver(body, np.zeros((0, 3), int), FillSchedule([0.0], [1e-4]), bulk_modulus=1.0)
+
+
+def test_inflation_tracks_its_schedule_with_implicit_steps_far_above_the_pressure_limit(device):
+    """The fill pressure is in the implicit system: with K = 2 MPa the cavity's
+    collective mode alone limits an explicit pressure to dt of about 1e-4 s; here
+    dt = 5 ms is stable and the cavity follows its schedule."""
+    from voxcol.implicit import ImplicitSimulator
+
+    body = shell(device)
+    v0 = lattice.cavity_volume(body)
+    sched = FillSchedule([0.0, 0.3], [v0, 1.5 * v0])
+    drv = InflationDriver(body, lattice.cavity_triangles(body), sched, bulk_modulus=2e6)
+    sim = ImplicitSimulator([body], drivers=[drv], dt=5e-3, gravity=(0, 0, 0), damping=20.0, max_iterations=500)
+    volumes = []
+    for _ in range(18):
+        sim.step(5)
+        volumes.append(lattice.cavity_volume(body))
+    assert sim.total_failures == 0
+    assert np.all(np.isfinite(body.positions_np()))
+    assert volumes[-1] == pytest.approx(1.5 * v0, rel=0.03)
+    assert volumes[5] == pytest.approx(sched.volume(sim.dt * 5 * 6), rel=0.05)

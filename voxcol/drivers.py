@@ -105,6 +105,12 @@ class InflationDriver:
     walls (``cavity_triangles``, facing out of the cavity). With K large against the
     tissue's load the cavity tracks its schedule to within p/K. Volume and pressure
     are computed on the device each substep; ``volume``/``pressure`` read them.
+
+    The explicit stability bound leaves it out: the coupling's stiffness is the dense
+    rank-one (K / V_target) g g^T (g = dV/dx), whose one mode has omega^2 about
+    K A_total A_vertex / (V_target m_vertex), 4e7 to 8e7 1/s^2 for implant_inflate
+    (450 to 180 ml): a limit of 2e-4 to 3e-4 s, four to seven times the springs'
+    5e-5 s. The implicit integrator puts it in its system (``voxcol.implicit``).
     """
 
     def __init__(self, body: Body, cavity_triangles, schedule: FillSchedule, *, bulk_modulus: float,
@@ -149,9 +155,6 @@ class InflationDriver:
         """Fill pressure [Pa] at the last force evaluation."""
         return float(self._pressure.numpy()[0])
 
-    def stiffness_bound(self) -> float:
-        """Not binding: the volume coupling's stiffness per vertex is K*A^2/V, tiny."""
-        return 0.0
 
 
 class PlaneWall:

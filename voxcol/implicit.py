@@ -29,7 +29,11 @@ solved matrix-free by block-Jacobi preconditioned conjugate gradients (kernels i
   K (V/V0 - 1) d2V/dx2 (dU/dx = K (V/V0 - 1) g), is indefinite and dropped when
   ``psd`` (it vanishes at V = V0 and is of relative size |V/V0 - 1|);
   ``psd=False`` keeps it;
-* the expander's fill pressure stays explicit (its stiffness K A^2 / V is small);
+* an expander's fill pressure p = K (V_t - V) / V_t on the cavity, f = p g with
+  g = dV/dx: (K / V_t) g g^T while the fluid pushes, a dense rank-one block applied
+  as g (g . p) (its pressure-times-dg/dx part is dropped). It must be implicit: the
+  cavity's collective mode has omega^2 = (K / V_t) |g|^2 / m, some 10^4 rad/s for
+  implant_inflate, far above 1/h;
 * global damping beta implicitly (M beta on the diagonal).
 
 Fixed and driven vertices are filtered: dv = 0 for a fixed vertex, and for a driven
@@ -180,6 +184,10 @@ class ImplicitSimulator(Simulator):
         self.hist = wp.zeros(self.max_iterations + 1, dtype=float, device=d)
         self._norms = wp.zeros(2, dtype=float, device=d)
         self._no_forces = wp.zeros(n, dtype=wp.vec3, device=d)  # sink for spring forces not wanted
+        self._fills = [t for t in self.force_terms if hasattr(t, "bulk_modulus") and hasattr(t, "triangles")]
+        self._fill_grad = wp.zeros(n if self._fills else 1, dtype=wp.vec3, device=d)
+        self._fill_coefficient = [wp.zeros(1, dtype=float, device=d) for _ in self._fills]
+        self._fill_dot = [wp.zeros(1, dtype=float, device=d) for _ in self._fills]
         self._build_spring_ranges()
         self._slots = None
         self._slot_layout = None
@@ -391,6 +399,16 @@ class ImplicitSimulator(Simulator):
                 else:
                     raise ValueError(f"no implicit Jacobian for eliminator {kind!r}")
             base += slots
+        if self._fills:
+            self._fill_grad.zero_()
+        for fill, coefficient in zip(self._fills, self._fill_coefficient):
+            o, b = self.offsets[id(fill.body)], fill.body
+            wp.launch(ik.volume_gradient, dim=fill.triangles.shape[0], inputs=[b.positions, fill.triangles, o,
+                                                                                self._fill_grad], device=d)
+            wp.launch(ik.pressure_stiffness, dim=1, device=d,
+                      inputs=[fill._volume, fill.schedule.volume(fill._time), fill.bulk_modulus, coefficient])
+            wp.launch(ik.pressure_diagonal, dim=b.num_vertices, inputs=[self._fill_grad, coefficient, ck, o,
+                                                                         self.pdiag], device=d)
         wp.launch(ik.invert_diagonal, dim=self.num_dofs, inputs=[self.pdiag, self.mask, self.pinv], device=d)
         if self.coarse and (self._coarse_stale or self._aggregate is None):
             self._assemble_coarse(cm, ck, cc)
@@ -448,6 +466,11 @@ class ImplicitSimulator(Simulator):
             wp.launch(ck_kernels.coarse_contacts, dim=self.num_slots, inputs=[self.contact_jac, agg, ck, cc, ac],
                       device=d)
         a = ac.numpy().astype(np.float64)
+        for coefficient in self._fill_coefficient:  # the rank-one fill pressure block, restricted: k (P^T g)(P^T g)^T
+            self._rc.zero_()
+            wp.launch(ck_kernels.restrict, dim=self.num_dofs, inputs=[self._fill_grad, agg, self._rc], device=d)
+            gc = self._rc.numpy().astype(np.float64)
+            a += (ck * float(coefficient.numpy()[0])) * np.outer(gc, gc)
         self._coarse_inverse.assign(np.linalg.inv(0.5 * (a + a.T)).astype(np.float32))
 
     def _coarse_ops(self, r, z, record: bool, scale: float = 1.0, sc=None) -> list:
@@ -501,6 +524,14 @@ class ImplicitSimulator(Simulator):
                                 record))
         if not t and self.num_slots:
             ops.append(self._op(ik.contact_product, self.num_slots, [self.contact_jac, p, ck, cc, y], record))
+        for fill, coefficient, dot in zip(self._fills if not t else (), self._fill_coefficient, self._fill_dot):
+            o, nv = self.offsets[id(fill.body)], fill.body.num_vertices
+            if record:
+                ops.append(dot.zero_)
+            else:
+                dot.zero_()
+            ops.append(self._op(ik.volume_dot, nv, [self._fill_grad, p, o, dot], record))
+            ops.append(self._op(ik.pressure_product, nv, [self._fill_grad, dot, coefficient, ck, o, y], record))
         return [op for op in ops if op is not None]
 
     def _product_ops(self, p, y, cm, ck, cc, record: bool) -> list:
