@@ -803,6 +803,20 @@ def add_masked(a: wp.array(dtype=wp.vec3), b: wp.array(dtype=wp.vec3), mask: wp.
 
 
 @wp.kernel
+def max_free_length(a: wp.array(dtype=wp.vec3), mask: wp.array(dtype=float), out: wp.array(dtype=float)):
+    """out[0] = max |a| over free vertices (out must start at zero)."""
+    i = wp.tid()
+    if mask[i] != 0.0:
+        wp.atomic_max(out, 0, wp.length(a[i]))
+
+
+@wp.kernel
+def scale_vectors(a: wp.array(dtype=wp.vec3), factor: float):
+    i = wp.tid()
+    a[i] = factor * a[i]
+
+
+@wp.kernel
 def free_force_norms(
     f: wp.array(dtype=wp.vec3),
     mass: wp.array(dtype=float),

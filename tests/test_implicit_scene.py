@@ -133,3 +133,32 @@ def test_threaded_product_matches_one_thread(mini):
     one, two, again = run(1), run(2), run(2)
     np.testing.assert_array_equal(two, again)
     np.testing.assert_allclose(two, one, rtol=0, atol=1e-6)
+
+
+def test_quasi_static_run_reports_each_load_step(mini, tmp_path):
+    """simulation.quasi_static: each frame is a load step solved to equilibrium; the
+    metrics carry its steps and final residual, and the pusher's reaction at each
+    depth matches the elastic balance (the net force on the free vertices is below
+    the tolerance)."""
+    over = ["simulation.integrator=implicit", "simulation.quasi_static=true", "simulation.frames=4",
+            "simulation.equilibrium_tolerance=1e-4"]
+    result = run_scene(load_scene(mini, over), usd=tmp_path / "q.usda")
+    assert result.status == "completed" and result.frames == 4
+    rows = result.metrics
+    for row in rows:
+        assert row["equilibrium_converged"] is True and row["equilibrium_residual_N"] <= 1e-4
+        assert row["equilibrium_steps"] >= 0 and row["cg_converged"] is True
+    sim = result.world.simulator
+    assert sim.residual_force()[0] <= 1e-4
+    for b in result.world.bodies.values():
+        assert not np.any(b.velocities.numpy())
+    assert rows[-1]["touch.force_on_a_z_N"] > 0
+    assert "equilibrium_residual_N" in result.metrics_path.read_text().splitlines()[0]
+    assert "load steps, quasi-static" in result.summary() and "equilibrium" in result.summary()
+    stage = Usd.Stage.Open(str(tmp_path / "q.usda"))
+    assert dict(stage.GetRootLayer().customLayerData)["quasi_static"] is True
+
+
+def test_quasi_static_needs_the_implicit_integrator(mini):
+    with pytest.raises(SceneError, match="simulation.quasi_static.*needs integrator"):
+        load_scene(mini, ["simulation.quasi_static=true"])

@@ -19,7 +19,7 @@ from voxcol.simulator import MIN_SPLIT_SPRINGS, Simulator
 SMALL_PRESS = ["bodies.tissue.spacing=0.005", "bodies.tissue.size=[0.06, 0.06, 0.03]",
                "bodies.tissue.layers=[{thickness = 0.005, material = \"skin\"}, {thickness = 0.025, material = \"fat\"}]",
                "bodies.indenter.spacing=0.005", "collisions.press.radius=0.005",
-               "bodies.indenter.center=[0.0, 0.0, 0.0135]", "simulation.substeps=600",
+               "bodies.indenter.center=[0.0, 0.0, 0.0135]", "simulation.integrator=explicit", "simulation.substeps=600",
                "drivers.press.times=[0.0, 0.05]", "drivers.press.displacements=[[0.0, 0.0, 0.0], [0.0, 0.0, -0.004]]"]
 SUBSTEPS = 40
 

@@ -21,11 +21,13 @@ ROOT = Path(__file__).resolve().parents[1]
 FAST_PRESS = ["bodies.tissue.spacing=0.005", "bodies.indenter.spacing=0.005", "bodies.tissue.size=[0.06, 0.06, 0.03]",
               "bodies.tissue.layers=[{thickness = 0.005, material = \"skin\"}, {thickness = 0.025, material = \"fat\"}]",
               "collisions.press.radius=0.005", "bodies.indenter.center=[0.0, 0.0, 0.0155]",
-              "simulation.substeps=600", "drivers.press.times=[0.0, 0.05, 0.15]",
+              "drivers.press.times=[0.0, 0.05, 0.15]",
               "drivers.press.displacements=[[0.0, 0.0, 0.0], [0.0, 0.0, -0.0005], [0.0, 0.0, -0.0035]]"]
 FAST_FILL = ["bodies.expander.spacing=0.006", "bodies.tissue.spacing=0.006", "collisions.pocket.radius=0.006",
-             "bodies.tissue.pocket_clearance=0.0065", "simulation.frames=6", "simulation.substeps=600",
+             "bodies.tissue.pocket_clearance=0.0065", "simulation.frames=6",
              "drivers.fill.times=[0.0, 0.3]", "drivers.fill.volumes_ml=[180.0, 250.0]"]
+# The scenes run implicit by default; the explicit path at the coarse test resolution.
+INTEGRATORS = {"implicit": [], "explicit": ["simulation.integrator=explicit", "simulation.substeps=600"]}
 
 
 def voxcol(*args, **kw):
@@ -36,10 +38,12 @@ def mesh_points(stage, name, frame):
     return np.array(UsdGeom.Mesh.Get(stage, f"/World/{name}").GetPointsAttr().Get(frame), dtype=np.float64)
 
 
-@pytest.fixture(scope="module")
-def press(tmp_path_factory):
+@pytest.fixture(scope="module", params=sorted(INTEGRATORS))
+def press(tmp_path_factory, request):
     out = tmp_path_factory.mktemp("press")
-    result = run_scene("cylinder_press", usd=out / "press.usda", frames=5, overrides=FAST_PRESS)
+    result = run_scene("cylinder_press", usd=out / "press.usda", frames=5,
+                       overrides=FAST_PRESS + INTEGRATORS[request.param])
+    assert result.world.scene.simulation["integrator"] == request.param
     return result, Usd.Stage.Open(str(out / "press.usda"))
 
 
@@ -89,8 +93,10 @@ def test_press_penetration_by_winding_number_stays_small(press):
         assert row["press.max_penetration_m"] <= 0.5 * h
 
 
-def test_implant_fills_on_schedule(tmp_path):
-    result = run_scene("implant_inflate", usd=tmp_path / "fill.usdc", overrides=FAST_FILL)
+@pytest.mark.parametrize("integrator", sorted(INTEGRATORS))
+def test_implant_fills_on_schedule(tmp_path, integrator):
+    result = run_scene("implant_inflate", usd=tmp_path / "fill.usdc", overrides=FAST_FILL + INTEGRATORS[integrator])
+    assert result.world.scene.simulation["integrator"] == integrator
     assert result.status == "completed"
     stage = Usd.Stage.Open(str(result.usd_path))
     body = result.world.bodies["expander"]

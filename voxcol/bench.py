@@ -48,9 +48,9 @@ def press_world(overrides=(), threads=None, device="cpu"):
     """The cylinder_press world with ``overrides``, in contact from the start."""
     from .scene import load_scene
 
-    # The finer tissue of the ~50k case binds the step below the scene's dt: the
-    # benchmark times a substep, so take a dt every size accepts.
-    ov = [*IN_CONTACT, "simulation.substeps=2000", *overrides]
+    # The explicit substep is what these benchmarks time. The finer tissue of the ~50k
+    # case binds the step below the scene's dt, so take a dt every size accepts.
+    ov = [*IN_CONTACT, "simulation.integrator=explicit", "simulation.substeps=2000", *overrides]
     if threads is not None:
         ov.append(f"simulation.threads={int(threads)}")
     return load_scene("cylinder_press", overrides=ov).build(device)

@@ -19,27 +19,31 @@ from pathlib import Path
 import numpy as np
 
 
+EXPLICIT_SUBSTEPS = 1500  # cylinder_press's explicit dt, 22 us (its limit is 24 us)
+
+
 def press_world(integrator: str = "explicit", substeps: int | None = None, *, scene="cylinder_press", device=None,
                 overrides=(), **implicit_options):
-    """The scene's World with its simulator replaced by an ImplicitSimulator for
-    ``integrator="implicit"`` (substeps per frame: ``substeps``)."""
+    """The scene's World with ``integrator`` at ``substeps`` per frame (default: 1500
+    for explicit, the scene's own for implicit); ``implicit_options`` replace the
+    scene's ImplicitSimulator arguments (tolerance, max_iterations, coarse, ...)."""
     import voxcol
     from voxcol.implicit import ImplicitSimulator
 
-    sc = voxcol.load_scene(scene, overrides=list(overrides))
+    if substeps is None and integrator == "explicit":
+        substeps = EXPLICIT_SUBSTEPS
+    ov = [*overrides, f"simulation.integrator={integrator}"] + ([f"simulation.substeps={substeps}"] if substeps else [])
+    sc = voxcol.load_scene(scene, overrides=ov)
     world = sc.build(device)
-    if integrator == "explicit":
-        if substeps is not None and substeps != sc.simulation["substeps"]:
-            sc = voxcol.load_scene(scene, overrides=list(overrides) + [f"simulation.substeps={substeps}"])
-            world = sc.build(device)
-        return world, sc.simulation["substeps"]
-    s0 = world.simulator
-    n_sub = substeps or sc.simulation["substeps"]
-    walls = list(world.walls.values())
-    world.simulator = ImplicitSimulator(s0.bodies, s0.collisions, s0.drivers, walls,
-                                        dt=1.0 / (sc.simulation["frame_rate"] * n_sub), gravity=s0.gravity,
-                                        damping=s0.damping, **implicit_options)
-    return world, n_sub
+    if integrator == "implicit" and implicit_options:
+        s0, cfg = world.simulator, sc.simulation
+        s0.close()
+        options = dict(tolerance=cfg["tolerance"], max_iterations=cfg["max_iterations"], threads=cfg["threads"],
+                       coarse=cfg["coarse"], coarse_refresh=cfg["coarse_refresh"])
+        options.update(implicit_options)
+        world.simulator = ImplicitSimulator(s0.bodies, s0.collisions, s0.drivers, list(world.walls.values()),
+                                            dt=s0.dt, gravity=s0.gravity, damping=s0.damping, **options)
+    return world, sc.simulation["substeps"]
 
 
 def press_run(integrator="explicit", substeps=None, frames=18, *, progress=None, **options) -> dict:

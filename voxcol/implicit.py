@@ -64,6 +64,8 @@ from .simulator import Simulator
 log = logging.getLogger("voxcol.implicit")
 
 SOLVERS = ("pcg", "warp")
+MAX_BACKTRACKS = 4  # quasi-static: halvings of a step whose net force grew ...
+BACKTRACK_GROWTH = 2.0  # ... by more than this factor (Newton on contacts is not monotone)
 CELL_COST_IN_SPRINGS = 4  # measured: 0.49 ms for 19 200 cells, 1.6 ms for 267 380 springs
 
 
@@ -646,10 +648,44 @@ class ImplicitSimulator(Simulator):
         if t0 is not None and t1 is not None:
             self._prescribe(t0, t1)
         it, res, ok = self._cg(cm, ck, cc, warm=self.warm_start and not quasi_static)
+        if quasi_static:
+            self._limit_step(h)
         wp.launch(ik.integrate, dim=n, inputs=[self.x, self.v, self.dv, self.mask, h], device=d)
         wp.copy(self.dv_prev, self.dv)
         self._scatter()
         return it, res, ok
+
+    def _retake_step(self, before, h: float, factor: float):
+        """Back to the positions ``before`` the step, then the step's dv times ``factor``."""
+        d, n = self.device, self.num_dofs
+        for b, x0 in zip(self.bodies, before):
+            wp.copy(b.positions, x0)
+            b.velocities.zero_()
+        self._gather()
+        wp.launch(ik.scale_vectors, dim=n, inputs=[self.dv, factor], device=d)
+        wp.launch(ik.integrate, dim=n, inputs=[self.x, self.v, self.dv, self.mask, h], device=d)
+        self._scatter()
+        for b in self.bodies:
+            b.velocities.zero_()
+
+    def quasi_static_step_limit(self) -> float:
+        """Largest vertex move [m] of one quasi-static step: half the smallest contact
+        radius (a vertex that moves farther in one linear step can pass its partner
+        before the next detection), else half the smallest lattice spacing."""
+        lengths = [c.radius for c in self.collisions] or [float(b.spacing) for b in self.bodies]
+        return 0.5 * min(lengths)
+
+    def _limit_step(self, h: float):
+        """Scale the free vertices' dv so that no vertex moves more than the step limit:
+        a Newton step on the elastic energy may overshoot far where the contact set
+        changes (one read of a device scalar)."""
+        d, n = self.device, self.num_dofs
+        self._norms.zero_()
+        wp.launch(ik.max_free_length, dim=n, inputs=[self.dv, self.mask, self._norms], device=d)
+        move = h * float(self._norms.numpy()[0])
+        limit = self.quasi_static_step_limit()
+        if move > limit:
+            wp.launch(ik.scale_vectors, dim=n, inputs=[self.dv, limit / move], device=d)
 
     def _cg(self, cm, ck, cc, warm: bool):
         """Reference norm from the prescribed part alone, then CG from the start value."""
@@ -713,6 +749,7 @@ class ImplicitSimulator(Simulator):
         self.total_iterations += it
         self.steps_done += 1
         self.iterations_in_frame += it
+        self.steps_in_frame += 1
         self.max_iterations_in_frame = max(self.max_iterations_in_frame, it)
         self.max_residual_in_frame = max(self.max_residual_in_frame, res)
         if not ok:
@@ -721,6 +758,7 @@ class ImplicitSimulator(Simulator):
             self.converged_in_frame = False
 
     def _reset_frame(self):
+        self.steps_in_frame = 0
         self.iterations_in_frame = 0
         self.max_iterations_in_frame = 0
         self.max_residual_in_frame = 0.0
@@ -786,23 +824,38 @@ class ImplicitSimulator(Simulator):
             for drv in self.drivers:
                 drv.apply(self.time, time)
             self.time = float(time)
+        self._reset_frame()
+        self._coarse_stale = True
         history = []
         iterations = 0
         cg_ok = True
-        res, _ = self.residual_force()
+        res, norm = self.residual_force()
         history.append(res)
         steps = 0
+        before = [wp.empty_like(b.positions) for b in self.bodies]
         while res > tol and steps < max_steps:
-            it, _, ok = self.implicit_step(h, quasi_static=True)
+            for b, x0 in zip(self.bodies, before):
+                wp.copy(x0, b.positions)
+            it, cg_res, ok = self.implicit_step(h, quasi_static=True)
+            self._record(it, cg_res, ok)
             iterations += it
             cg_ok = cg_ok and ok
             steps += 1
             for b in self.bodies:
                 b.velocities.zero_()
-            res, _ = self.residual_force()
+            new_res, new_norm = self.residual_force()
+            # Backtracking: where the contact set or the fill's push switches within a
+            # step, the linear step can overshoot; halve it while the net force grows.
+            for _ in range(MAX_BACKTRACKS):
+                if new_norm <= BACKTRACK_GROWTH * norm:
+                    break
+                self._retake_step(before, h, 0.5)
+                new_res, new_norm = self.residual_force()
+            res, norm = new_res, new_norm
             history.append(res)
         for b in self.bodies:
             b.velocities.zero_()
+        self._sample_end_of_step()
         self.last_iterations = iterations
         return {"steps": steps, "iterations": iterations, "residual_N": res, "residual_history_N": history,
                 "converged": res <= tol, "cg_converged": cg_ok}

@@ -73,8 +73,12 @@ class RunResult:
         result = self
         rows = result.metrics
         lines = [f"voxcol: {result.scene.name}: {result.status}" + (f" — {result.message}" if result.message else "")]
-        lines.append(f"  frames        {result.frames} ({result.simulated_time:.3f} s simulated, "
-                     f"dt = {result.world.simulator.dt:.3g} s)")
+        if result.scene.simulation["quasi_static"]:
+            lines.append(f"  frames        {result.frames} load steps, quasi-static ({result.simulated_time:.3f} s of "
+                         "schedule)")
+        else:
+            lines.append(f"  frames        {result.frames} ({result.simulated_time:.3f} s simulated, "
+                         f"dt = {result.world.simulator.dt:.3g} s)")
         lines.append(f"  wall time     {result.wall_time:.1f} s (real-time factor {result.real_time_factor:.3g})")
         if rows:
             last = rows[-1]
@@ -91,7 +95,7 @@ class RunResult:
         if rows and "cg_converged" in rows[0]:
             sim = result.world.simulator
             mean = sum(r["cg_iterations_mean"] for r in rows) / len(rows)
-            lines.append(f"  implicit CG   {mean:.1f} iterations per substep on average, at most "
+            lines.append(f"  implicit CG   {mean:.1f} iterations per step on average, at most "
                          f"{max(r['cg_iterations_max'] for r in rows)}, worst relative residual "
                          f"{max(r['cg_residual_max'] for r in rows):.3g} (tolerance {sim.tolerance:g})")
             failed = [r["frame"] for r in rows if not r["cg_converged"]]
@@ -101,6 +105,18 @@ class RunResult:
                              f"cap {sim.max_iterations} iterations): raise simulation.max_iterations or substeps")
             else:
                 lines.append("                converged in every frame")
+        if rows and "equilibrium_converged" in rows[0]:
+            tol = result.scene.simulation["equilibrium_tolerance"]
+            steps = [r["equilibrium_steps"] for r in rows]
+            lines.append(f"  equilibrium   {sum(steps) / len(steps):.1f} implicit steps per load step on average, "
+                         f"at most {max(steps)}; largest final residual force "
+                         f"{max(r['equilibrium_residual_N'] for r in rows):.3g} N (tolerance {tol:g} N)")
+            unsettled = [r["frame"] for r in rows if not r["equilibrium_converged"]]
+            if unsettled:
+                shown = ", ".join(map(str, unsettled[:10])) + (", ..." if len(unsettled) > 10 else "")
+                lines.append(f"  WARNING       no equilibrium within {result.scene.simulation['equilibrium_max_steps']} "
+                             f"steps in {len(unsettled)} of {len(rows)} load steps (frames {shown}): raise "
+                             "simulation.equilibrium_max_steps or equilibrium_tolerance")
         lines.append(f"  wrote         {result.usd_path}")
         lines.append(f"                {result.metrics_path}")
         return "\n".join(lines)
@@ -165,7 +181,7 @@ class _Frames:
         sim = w.simulator
         if hasattr(sim, "converged_in_frame"):  # ImplicitSimulator: the frame's CG solves
             row["cg_iterations_max"] = sim.max_iterations_in_frame
-            row["cg_iterations_mean"] = sim.iterations_in_frame / max(1, w.scene.simulation["substeps"])
+            row["cg_iterations_mean"] = sim.iterations_in_frame / max(1, sim.steps_in_frame)
             row["cg_residual_max"] = sim.max_residual_in_frame
             row["cg_converged"] = bool(sim.converged_in_frame)
         return row
@@ -237,13 +253,15 @@ def run_scene(
 
     world = scene.build(device)
     sim = world.simulator
-    substeps = scene.simulation["substeps"]
+    cfg = scene.simulation
+    substeps = cfg["substeps"]
+    quasi_static = cfg["quasi_static"]
     extent = max(float(np.linalg.norm(np.subtract(*b.bounds()))) for b in world.bodies.values())
     bound = 10.0 * extent + 1.0
     measure = _Frames(world)
     meta = {
         "voxcol_version": __version__, "warp_version": wp.config.version, "device": str(sim.bodies[0].device),
-        "threads": sim.threads, "integrator": scene.simulation["integrator"],
+        "threads": sim.threads, "integrator": cfg["integrator"], "quasi_static": quasi_static,
         "scene": scene.name, "scene_source": scene.source, "scene_sha256": scene.content_hash,
         "overrides": " ".join(scene.overrides), "dt_s": sim.dt, "substeps": substeps,
         "host": platform.node(),
@@ -277,7 +295,11 @@ def run_scene(
                 wp.copy(snap[name][1], b.velocities)
             clock = (sim.time, sim.substeps_done)
             while True:
-                sim.step(substeps)
+                if quasi_static:  # a load step: drivers and fill at the frame's time, then equilibrium
+                    equilibrium = sim.solve_equilibrium(cfg["equilibrium_tolerance"], cfg["equilibrium_max_steps"],
+                                                        h=cfg["equilibrium_step"], time=frame / cfg["frame_rate"])
+                else:
+                    sim.step(substeps)
                 if not any([c.check_overflow() for c in world.collisions.values()]):
                     break
                 for name, b in world.bodies.items():  # capacity grew: redo the frame from its start
@@ -294,6 +316,10 @@ def run_scene(
             _check_sane(world, frame, bound)
             wall = time.perf_counter() - t0
             row = measure.row(frame, sim.time, wall)
+            if quasi_static:
+                row.update({"equilibrium_steps": equilibrium["steps"],
+                            "equilibrium_residual_N": equilibrium["residual_N"],
+                            "equilibrium_converged": bool(equilibrium["converged"])})
             rows.append(row)
             writer.write_frame(frame, None, measure.contact_pressure())
             if on_frame:

@@ -245,6 +245,10 @@ def validate(raw: dict, source: str, default_name: str = "scene", overrides=()) 
             raise SceneError(source, f"{prefix}.normal", "must not be zero")
         cfg["walls"][name] = wall
 
+    if cfg["simulation"]["quasi_static"] and cfg["simulation"]["integrator"] != "implicit":
+        raise SceneError(source, "simulation.quasi_static",
+                         f"needs integrator = \"implicit\", got {cfg['simulation']['integrator']!r}")
+
     for key in ("usd", "metrics"):
         value = cfg["output"][key]
         if key == "usd" and value and Path(value).suffix not in (".usd", ".usda", ".usdc"):

@@ -104,6 +104,14 @@ SIMULATION = {
     "coarse": Field("float", 4.0, "-", "implicit: edge of the two-level preconditioner's aggregates in lattice spacings "
                     "(grown until its coarse unknowns fit the cap); 0 = block Jacobi alone", low=0),
     "coarse_refresh": Field("int", 4, "-", "implicit: frames between rebuilds of the coarse matrix", low=1),
+    "quasi_static": Field("bool", False, "", "implicit only: each frame is a load step (drivers and fill at the "
+                          "frame's time) solved to equilibrium, not time-stepped; substeps are not used"),
+    "equilibrium_tolerance": Field("float", 1.0e-4, "N", "quasi-static: largest net force on a free vertex at "
+                                   "equilibrium", low=0.0, low_open=True),
+    "equilibrium_max_steps": Field("int", 50, "-", "quasi-static: implicit steps per load step at most", low=1),
+    "equilibrium_step": Field("float", 1.0, "s", "quasi-static: the implicit step h; large: near Newton steps on "
+                              "the elastic energy, smaller: more mass regularisation (slower, steadier)",
+                              low=0.0, low_open=True),
 }
 
 OUTPUT = {
