@@ -10,7 +10,7 @@ block-Jacobi z. Kept in their own module: only runs that ask for it compile them
 
 import warp as wp
 
-from .implicit import ContactJac
+from .implicit import ContactJac, cg_direction_vertex, cg_update_vertex
 
 wp.set_module_options({"enable_backward": False})
 
@@ -161,3 +161,52 @@ def prolong_add(
     e = scale * wp.vec3(ec[3 * a], ec[3 * a + 1], ec[3 * a + 2])
     z[i] = z[i] + e
     wp.atomic_add(sc, 1, wp.dot(r[i], e))
+
+
+# -- the CG iteration with the coarse level, fused -------------------------------------
+@wp.kernel
+def cg_update_restrict(
+    p: wp.array(dtype=wp.vec3),
+    ap: wp.array(dtype=wp.vec3),
+    pinv: wp.array(dtype=wp.mat33),
+    sc: wp.array(dtype=float),
+    x: wp.array(dtype=wp.vec3),
+    r: wp.array(dtype=wp.vec3),
+    z: wp.array(dtype=wp.vec3),
+    aggregate: wp.array(dtype=wp.int32),
+    rc: wp.array(dtype=float),
+):
+    """The CG update (``cg_update``), and rc = P^T r of the new residual."""
+    i = wp.tid()
+    ri = cg_update_vertex(i, p, ap, pinv, sc, x, r, z)
+    a = aggregate[i]
+    if a >= 0:
+        for k in range(3):
+            wp.atomic_add(rc, 3 * a + k, ri[k])
+
+
+@wp.kernel
+def coarse_dot(rc: wp.array(dtype=float), ec: wp.array(dtype=float), sc: wp.array(dtype=float)):
+    """r . (P ec) = rc . ec into sc[1], before the new direction needs r.z."""
+    s = float(0.0)
+    for k in range(rc.shape[0]):
+        s += rc[k] * ec[k]
+    sc[1] = sc[1] + s
+
+
+@wp.kernel
+def cg_direction_prolong(
+    z: wp.array(dtype=wp.vec3),
+    ec: wp.array(dtype=float),
+    aggregate: wp.array(dtype=wp.int32),
+    sc: wp.array(dtype=float),
+    p: wp.array(dtype=wp.vec3),
+):
+    """z += P ec, then the new direction (``cg_direction``)."""
+    i = wp.tid()
+    zi = z[i]
+    a = aggregate[i]
+    if a >= 0:
+        zi = zi + wp.vec3(ec[3 * a], ec[3 * a + 1], ec[3 * a + 2])
+        z[i] = zi
+    cg_direction_vertex(i, zi, sc, p)

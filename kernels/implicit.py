@@ -718,8 +718,9 @@ def filter_dot(y: wp.array(dtype=wp.vec3), p: wp.array(dtype=wp.vec3), mask: wp.
     wp.atomic_add(sc, 2, wp.dot(p[i], yi))
 
 
-@wp.kernel
-def cg_update(
+@wp.func
+def cg_update_vertex(
+    i: int,
     p: wp.array(dtype=wp.vec3),
     ap: wp.array(dtype=wp.vec3),
     pinv: wp.array(dtype=wp.mat33),
@@ -727,9 +728,8 @@ def cg_update(
     x: wp.array(dtype=wp.vec3),
     r: wp.array(dtype=wp.vec3),
     z: wp.array(dtype=wp.vec3),
-):
-    """alpha = r.z / p.Ap; x += alpha p; r -= alpha Ap; z = P r; new r.z, r.r."""
-    i = wp.tid()
+) -> wp.vec3:
+    """alpha = r.z / p.Ap; x += alpha p; r -= alpha Ap; z = P r; new r.z, r.r; returns r_i."""
     pap = sc[2]
     alpha = float(0.0)
     if pap > 0.0:
@@ -741,16 +741,35 @@ def cg_update(
     z[i] = zi
     wp.atomic_add(sc, 1, wp.dot(ri, zi))
     wp.atomic_add(sc, 3, wp.dot(ri, ri))
+    return ri
+
+
+@wp.kernel
+def cg_update(
+    p: wp.array(dtype=wp.vec3),
+    ap: wp.array(dtype=wp.vec3),
+    pinv: wp.array(dtype=wp.mat33),
+    sc: wp.array(dtype=float),
+    x: wp.array(dtype=wp.vec3),
+    r: wp.array(dtype=wp.vec3),
+    z: wp.array(dtype=wp.vec3),
+):
+    cg_update_vertex(wp.tid(), p, ap, pinv, sc, x, r, z)
+
+
+@wp.func
+def cg_direction_vertex(i: int, zi: wp.vec3, sc: wp.array(dtype=float), p: wp.array(dtype=wp.vec3)):
+    """p = z + (r.z new / r.z old) p."""
+    beta = float(0.0)
+    if sc[0] > 0.0:
+        beta = sc[1] / sc[0]
+    p[i] = zi + beta * p[i]
 
 
 @wp.kernel
 def cg_direction(z: wp.array(dtype=wp.vec3), sc: wp.array(dtype=float), p: wp.array(dtype=wp.vec3)):
-    """p = z + (r.z new / r.z old) p."""
     i = wp.tid()
-    beta = float(0.0)
-    if sc[0] > 0.0:
-        beta = sc[1] / sc[0]
-    p[i] = z[i] + beta * p[i]
+    cg_direction_vertex(i, z[i], sc, p)
 
 
 @wp.kernel

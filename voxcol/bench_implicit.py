@@ -1,12 +1,20 @@
-"""Explicit vs implicit on cylinder_press: reaction force against depth, penetration,
-CG iterations and real-time factor.
+"""Explicit vs implicit on the bundled scenes, and the quasi-static mode.
 
-``run()`` prints the comparison table (``voxcol bench implicit`` or
-``python -m voxcol.bench_implicit``). The explicit path runs the scene's own dt;
-each implicit run takes ``substeps`` steps per frame (dt = 1/(frame_rate*substeps)).
-Both start from the same scene and run the same frames; the force error is taken
-over the frames where the explicit reaction is above 5% of its peak, relative to
-that peak and frame by frame.
+``run()`` prints the tables (``voxcol bench implicit`` or ``python -m
+voxcol.bench_implicit``), over each scene's whole run by default:
+
+* cylinder_press: reaction force against depth, explicit (dt = 22 us, 2 threads) vs
+  implicit at each of ``substeps`` per frame. The force is the contact force at
+  each frame's end state, the same instant for both; its error is taken over the
+  frames where the explicit reaction is above 5 % of its peak, frame by frame.
+* implant_inflate (``fill=True``): cavity volume against the fill schedule,
+  explicit (dt = 50 us) vs implicit at the scene's dt.
+* quasi-static (``quasi_static=True``): every frame of each scene as a load step
+  solved to equilibrium (``ImplicitSimulator.solve_equilibrium``): wall time to the
+  final equilibrium, steps per load step, the load steps left unsettled.
+
+Real-time factors are simulated seconds per wall second; each ratio compares runs
+of the same command on the same machine.
 """
 
 from __future__ import annotations
@@ -124,17 +132,66 @@ def force_table(results: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def run(frames: int = 18, substeps=(15, 5, 2, 1), explicit_substeps=None, tolerance: float = 1.0e-3,
-        max_iterations: int = 500, cache: str | None = None, timing_frames: int = 6,
-        verbose: bool = True) -> list[dict]:
-    """Explicit (the scene's dt) vs implicit at each of ``substeps`` per frame, over the
-    first ``frames`` frames (18 = approach and the full 10 mm press); prints the tables.
-    cache: a JSON file keeping the explicit reference's forces between calls; its
-    real-time factor is then measured again over the first ``timing_frames`` frames
-    (contact starts in frame 4), so that both are timed on the machine as it is now."""
-    import warp as wp
+def fill_run(integrator: str, substeps: int, frames: int | None = None) -> dict:
+    """implant_inflate with ``integrator``: per frame the cavity volume [m^3] from the
+    end-of-frame positions and its target; wall time of the steps."""
+    import voxcol
+    from voxcol.lattice import cavity_volume
 
-    wp.config.quiet = True
+    sc = voxcol.load_scene("implant_inflate", overrides=[f"simulation.integrator={integrator}",
+                                                         f"simulation.substeps={substeps}"])
+    world = sc.build()
+    sim, fill = world.simulator, world.drivers["fill"]
+    rows, wall = [], 0.0
+    for frame in range(1, (frames or sc.simulation["frames"]) + 1):
+        t0 = time.perf_counter()
+        sim.step(substeps)
+        for col in world.collisions.values():
+            col.check_overflow()
+        wall += time.perf_counter() - t0
+        rows.append({"frame": frame, "volume_m3": cavity_volume(fill.body), "target_m3": fill.schedule.volume(sim.time)})
+    sim.close()
+    return {"integrator": integrator, "substeps": substeps, "dt_s": sim.dt, "wall_s": wall,
+            "real_time_factor": sim.time / wall, "rows": rows}
+
+
+def quasi_static_run(scene: str, frames: int | None = None) -> dict:
+    """Every frame of ``scene`` as a quasi-static load step, with the scene's
+    equilibrium settings; wall time to the final equilibrium."""
+    import voxcol
+
+    sc = voxcol.load_scene(scene, overrides=["simulation.integrator=implicit"])
+    cfg = sc.simulation
+    sim = sc.build().simulator
+    steps, unsettled, worst = [], 0, 0.0
+    t0 = time.perf_counter()
+    for frame in range(1, (frames or cfg["frames"]) + 1):
+        info = sim.solve_equilibrium(cfg["equilibrium_tolerance"], cfg["equilibrium_max_steps"],
+                                     h=cfg["equilibrium_step"], time=frame / cfg["frame_rate"])
+        steps.append(info["steps"])
+        unsettled += not info["converged"]
+        worst = max(worst, info["residual_N"])
+    wall = time.perf_counter() - t0
+    sim.close()
+    return {"scene": scene, "load_steps": len(steps), "wall_s": wall, "steps_mean": float(np.mean(steps)),
+            "steps_max": max(steps), "unsettled": unsettled, "worst_residual_N": worst,
+            "tolerance_N": cfg["equilibrium_tolerance"], "final_residual_N": info["residual_N"]}
+
+
+def run(frames: int | None = None, substeps=(3, 2), explicit_substeps=None, tolerance: float = 1.0e-3,
+        max_iterations: int = 500, cache: str | None = None, timing_frames: int = 6, fill: bool = True,
+        quasi_static: bool = True, verbose: bool = True) -> dict:
+    """Prints the tables; returns {"press": [...], "fill": [...], "quasi_static": [...]}.
+
+    frames: cylinder_press frames (default its whole run, 40). cache: a JSON file
+    keeping the explicit press reference's forces between calls; its real-time
+    factor is then measured again over the first ``timing_frames`` frames, so that
+    both are timed on the machine as it is now."""
+    import warp as wp
+    import voxcol
+
+    wp.init()
+    frames = frames or voxcol.load_scene("cylinder_press").simulation["frames"]
 
     def show(kind, n, row):
         if verbose:
@@ -155,25 +212,55 @@ def run(frames: int = 18, substeps=(15, 5, 2, 1), explicit_substeps=None, tolera
         ref = press_run("explicit", explicit_substeps, frames, progress=show)
         if cache:
             Path(cache).write_text(json.dumps(ref))
-    results = [ref]
+    press = [ref]
     for n in substeps:
-        results.append(press_run("implicit", n, frames, progress=show, tolerance=tolerance,
-                                 max_iterations=max_iterations))
-    print(table(results))
+        press.append(press_run("implicit", n, frames, progress=show, tolerance=tolerance,
+                               max_iterations=max_iterations))
+    print(f"cylinder_press, {frames} frames:")
+    print(table(press))
     print()
-    print(force_table(results))
-    return results
+    print(force_table(press))
+    out = {"press": press, "fill": [], "quasi_static": []}
+    if fill:
+        explicit = fill_run("explicit", 1000)
+        implicit = fill_run("implicit", voxcol.load_scene("implant_inflate").simulation["substeps"])
+        out["fill"] = [explicit, implicit]
+        print()
+        print("implant_inflate, whole run: cavity volume against the fill schedule")
+        print("| integrator | dt [us] | largest volume difference to explicit | largest |V - target| / target | "
+              "wall [s] | RTF | RTF / explicit |")
+        print("|---|---|---|---|---|---|---|")
+        for r in out["fill"]:
+            diff = max(abs(a["volume_m3"] - b["volume_m3"]) / b["volume_m3"] for a, b in zip(r["rows"], explicit["rows"]))
+            track = max(abs(a["volume_m3"] - a["target_m3"]) / a["target_m3"] for a in r["rows"])
+            print(f"| {r['integrator']} | {r['dt_s'] * 1e6:.0f} | {100 * diff:.2f}% | {100 * track:.2f}% | "
+                  f"{r['wall_s']:.1f} | {r['real_time_factor']:.4f} | "
+                  f"{r['real_time_factor'] / explicit['real_time_factor']:.1f}x |")
+    if quasi_static:
+        out["quasi_static"] = [quasi_static_run(name) for name in ("cylinder_press", "implant_inflate")]
+        print()
+        print("quasi-static: every frame a load step, solved to equilibrium")
+        print("| scene | load steps | wall to the final equilibrium [s] | implicit steps per load step, mean (max) | "
+              "load steps unsettled | worst final residual [N] (tolerance) |")
+        print("|---|---|---|---|---|---|")
+        for q in out["quasi_static"]:
+            print(f"| {q['scene']} | {q['load_steps']} | {q['wall_s']:.1f} | {q['steps_mean']:.1f} ({q['steps_max']}) | "
+                  f"{q['unsettled']} | {q['worst_residual_N']:.2e} ({q['tolerance_N']:g}) |")
+    return out
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--frames", type=int, default=18)
-    ap.add_argument("--substeps", type=int, nargs="+", default=[15, 5, 2, 1])
+    ap.add_argument("--frames", type=int, default=None, help="cylinder_press frames (default: the whole run)")
+    ap.add_argument("--substeps", type=int, nargs="+", default=[3, 2])
     ap.add_argument("--tolerance", type=float, default=1.0e-3)
     ap.add_argument("--max-iterations", type=int, default=500)
-    ap.add_argument("--cache", default=None, help="JSON file to keep the explicit reference in")
+    ap.add_argument("--cache", default=None, help="JSON file to keep the explicit press reference in")
+    ap.add_argument("--no-fill", action="store_true", help="skip implant_inflate's explicit/implicit comparison")
+    ap.add_argument("--no-quasi-static", action="store_true", help="skip the quasi-static runs")
     a = ap.parse_args(argv)
-    run(a.frames, tuple(a.substeps), tolerance=a.tolerance, max_iterations=a.max_iterations, cache=a.cache)
+    run(a.frames, tuple(a.substeps), tolerance=a.tolerance, max_iterations=a.max_iterations, cache=a.cache,
+        fill=not a.no_fill, quasi_static=not a.no_quasi_static)
 
 
 if __name__ == "__main__":

@@ -34,10 +34,11 @@ def _parser() -> argparse.ArgumentParser:
                    help="collision: VoxelDetector vs HashGrid vs brute force; step: the full cylinder_press substep "
                         "per stage at ~20k and ~50k vertices, 1 thread and all cores; scaling: ~10k to ~300k "
                         "vertices (add 1000000 to --sizes); peer: the same press in Newton; implicit: explicit vs "
-                        "implicit on cylinder_press (reaction force, penetration, CG iterations, real-time factor; "
+                        "implicit on both scenes and the quasi-static mode (reaction force, fill volume, CG "
+                        "iterations, real-time factors; "
                         "--frames, --substeps)")
-    b.add_argument("--frames", type=int, default=18, help="implicit: frames to run (18 = the full 10 mm press)")
-    b.add_argument("--substeps", default="15,5,2,1",
+    b.add_argument("--frames", type=int, default=None, help="implicit: cylinder_press frames (default: its whole run)")
+    b.add_argument("--substeps", default="3,2",
                    help="implicit: comma separated implicit substeps per frame to compare with explicit")
     b.add_argument("--sizes", default=None,
                    help="comma separated: point counts (collision, default 10000,100000,1000000) or vertex "
@@ -45,6 +46,8 @@ def _parser() -> argparse.ArgumentParser:
     b.add_argument("--repeats", type=int, default=5, help="timed runs per case (the median is shown)")
     b.add_argument("--threads", type=int, default=0, help="threads of the threaded runs (step, scaling, peer); "
                                                           "0 = all cores")
+    b.add_argument("--no-fill", action="store_true", help="implicit: skip implant_inflate's comparison")
+    b.add_argument("--no-quasi-static", action="store_true", help="implicit: skip the quasi-static runs")
     b.add_argument("--device", default="cpu")
     return p
 
@@ -126,7 +129,7 @@ def cmd_bench(args) -> int:
     if args.what == "implicit":
         if args.device != "cpu":
             return _error(f"--device: bench implicit runs on the CPU only, got {args.device!r}")
-        if args.frames < 1:
+        if args.frames is not None and args.frames < 1:
             return _error(f"--frames: must be a positive integer, got {args.frames}")
         try:
             substeps = tuple(int(s) for s in args.substeps.split(","))
@@ -136,7 +139,8 @@ def cmd_bench(args) -> int:
             return _error(f"--substeps: each must be a positive integer, got {args.substeps!r}")
         from . import bench_implicit
 
-        bench_implicit.run(frames=args.frames, substeps=substeps)
+        bench_implicit.run(frames=args.frames, substeps=substeps, fill=not args.no_fill,
+                           quasi_static=not args.no_quasi_static)
         return 0
     if args.what == "collision":
         from . import bench_collision

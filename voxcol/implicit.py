@@ -129,7 +129,7 @@ class ImplicitSimulator(Simulator):
         solver: str = "pcg",
         threads: int | None = None,
         coarse: float = 4.0,
-        coarse_refresh: int = 4,
+        coarse_refresh: int = 8,
         max_coarse_unknowns: int = 1500,
     ):
         # Threads: only the CG product is split, the springs into contiguous ranges
@@ -475,18 +475,24 @@ class ImplicitSimulator(Simulator):
             a += (ck * float(coefficient.numpy()[0])) * np.outer(gc, gc)
         self._coarse_inverse.assign(np.linalg.inv(0.5 * (a + a.T)).astype(np.float32))
 
+    def _coarse_solve_op(self):
+        """ec = A_c^-1 rc, as a callable."""
+        from .kernels import coarse as ck_kernels
+
+        d, rc, ec = self.device, self._rc, self._ec
+        if d.is_cpu:  # zero-copy views; einsum's loop, not BLAS, whose spinning threads would take the second core
+            inverse, rc_np, ec_np = self._coarse_inverse.numpy(), rc.numpy(), ec.numpy()
+            return lambda: np.einsum("ij,j->i", inverse, rc_np, out=ec_np)
+        return lambda: wp.launch(ck_kernels.coarse_solve, dim=rc.shape[0], inputs=[self._coarse_inverse, rc, ec],
+                                 device=d)
+
     def _coarse_ops(self, r, z, record: bool, scale: float = 1.0, sc=None) -> list:
         """z += scale P A_c^-1 P^T r, and its part of r.z into the CG scalars ``sc``
         (default the solver's): run now, or returned as replays."""
         from .kernels import coarse as ck_kernels
 
-        d, agg, rc, ec = self.device, self._aggregate, self._rc, self._ec
-        if d.is_cpu:  # zero-copy views; einsum's loop, not BLAS, whose spinning threads would take the second core
-            inverse, rc_np, ec_np = self._coarse_inverse.numpy(), rc.numpy(), ec.numpy()
-            solve = lambda: np.einsum("ij,j->i", inverse, rc_np, out=ec_np)  # noqa: E731
-        else:
-            solve = lambda: wp.launch(ck_kernels.coarse_solve, dim=rc.shape[0],  # noqa: E731
-                                      inputs=[self._coarse_inverse, rc, ec], device=d)
+        agg, rc, ec = self._aggregate, self._rc, self._ec
+        solve = self._coarse_solve_op()
         ops = [rc.zero_, lambda: self._op(ck_kernels.restrict, self.num_dofs, [r, agg, rc], record), solve,
                lambda: self._op(ck_kernels.prolong_add, self.num_dofs,
                                 [ec, agg, r, z, scale, self.sc if sc is None else sc], record)]
@@ -723,11 +729,20 @@ class ImplicitSimulator(Simulator):
         iteration = [self._op(ik.cg_roll, 1, [self.sc], True)]
         iteration += self._product_ops(self.p, self.ap, cm, ck, cc, record=True)
         iteration.append(self._op(ik.filter_dot, n, [self.ap, self.p, self.mask, self.sc], True))
-        iteration.append(self._op(ik.cg_update, n, [self.p, self.ap, self.pinv, self.sc, self.dv, self.r, self.z],
-                                  True))
-        if self.coarse:
-            iteration += self._coarse_ops(self.r, self.z, record=True)
-        iteration.append(self._op(ik.cg_direction, n, [self.z, self.sc, self.p], True))
+        if self.coarse:  # the same steps as _coarse_ops, fused into the update and the direction
+            from .kernels import coarse as ck_kernels
+
+            agg, rc, ec = self._aggregate, self._rc, self._ec
+            iteration.append(rc.zero_)
+            iteration.append(self._op(ck_kernels.cg_update_restrict, n, [self.p, self.ap, self.pinv, self.sc, self.dv,
+                                                                         self.r, self.z, agg, rc], True))
+            iteration.append(self._coarse_solve_op())
+            iteration.append(self._op(ck_kernels.coarse_dot, 1, [rc, ec, self.sc], True))
+            iteration.append(self._op(ck_kernels.cg_direction_prolong, n, [self.z, ec, agg, self.sc, self.p], True))
+        else:
+            iteration.append(self._op(ik.cg_update, n, [self.p, self.ap, self.pinv, self.sc, self.dv, self.r,
+                                                        self.z], True))
+            iteration.append(self._op(ik.cg_direction, n, [self.z, self.sc, self.p], True))
         iteration.append(self._op(ik.cg_record, 1, [self.sc, self.hist, self.count], True))
         it = 0
         while it < self.max_iterations:

@@ -103,7 +103,7 @@ SIMULATION = {
     "max_iterations": Field("int", 200, "-", "implicit: CG iterations at most per substep", low=1),
     "coarse": Field("float", 4.0, "-", "implicit: edge of the two-level preconditioner's aggregates in lattice spacings "
                     "(grown until its coarse unknowns fit the cap); 0 = block Jacobi alone", low=0),
-    "coarse_refresh": Field("int", 4, "-", "implicit: frames between rebuilds of the coarse matrix", low=1),
+    "coarse_refresh": Field("int", 8, "-", "implicit: frames between rebuilds of the coarse matrix", low=1),
     "quasi_static": Field("bool", False, "", "implicit only: each frame is a load step (drivers and fill at the "
                           "frame's time) solved to equilibrium, not time-stepped; substeps are not used"),
     "equilibrium_tolerance": Field("float", 1.0e-4, "N", "quasi-static: largest net force on a free vertex at "

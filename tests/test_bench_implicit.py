@@ -1,0 +1,23 @@
+"""The implicit benchmark's pieces run and measure what they say (not their timings)."""
+
+import numpy as np
+import pytest
+
+from voxcol import bench_implicit
+
+
+def test_force_error_is_relative_to_each_frame_over_5_percent_of_the_peak():
+    ref = {"rows": [{"force_z_N": f} for f in (0.0, 0.01, 1.0, 2.0)]}
+    other = {"rows": [{"force_z_N": f} for f in (5.0, 0.5, 1.1, 1.9)]}
+    assert bench_implicit.force_error(ref, other) == pytest.approx(0.1)  # frames 0, 1 are below 5 % of 2 N
+
+
+def test_press_fill_and_quasi_static_runs_report_their_measures():
+    press = bench_implicit.press_run("implicit", 3, frames=2)
+    assert press["substeps"] == 3 and len(press["rows"]) == 2 and press["real_time_factor"] > 0
+    assert all(r["converged"] for r in press["rows"])
+    fill = bench_implicit.fill_run("implicit", 10, frames=1)
+    row = fill["rows"][0]
+    assert row["volume_m3"] == pytest.approx(row["target_m3"], rel=0.05)
+    qs = bench_implicit.quasi_static_run("cylinder_press", frames=1)
+    assert qs["load_steps"] == 1 and np.isfinite(qs["final_residual_N"]) and qs["wall_s"] > 0
