@@ -7,8 +7,9 @@ K = -df/dx and C = -df/dv (both positive semi-definite, see below):
     (M (1 + h beta) + h C + h^2 K) dv = h (f0 - beta M v0) - h^2 K v0,
     v1 = v0 + dv,   x1 = x0 + h v1,
 
-solved matrix-free by block-Jacobi preconditioned conjugate gradients (kernels in
-``voxcol.kernels.implicit``). What goes into K and C:
+solved matrix-free by conjugate gradients with a two-level preconditioner, block
+Jacobi plus a coarse solve over aggregates' translations (kernels in
+``voxcol.kernels.implicit`` and ``voxcol.kernels.coarse``). What goes into K and C:
 
 * springs of every law: K = k_t n n^T + (T/L)(I - n n^T), k_t = dT/dL of the law;
   T/L is clamped at 0 in compression (the geometric term of a compressed spring is
@@ -86,7 +87,7 @@ class ImplicitSimulator(Simulator):
         contacts' geometric terms, the cell volume terms' K (V/V0 - 1) d2V/dx2) so
         the matrix is SPD (False: the exact Jacobian, for tests; CG may then fail);
     warm_start: start CG from the previous step's dv;
-    solver: "pcg" (the kernels here: on-device scalars, block Jacobi) or "warp"
+    solver: "pcg" (the kernels here: on-device scalars, recorded launches) or "warp"
         (``warp.optim.linear.cg`` with a LinearOperator, the same operator and
         preconditioner);
     threads: CPU threads for the CG product (None or 0: all cores; 1 on CUDA).

@@ -100,8 +100,8 @@ class RunResult:
                          f"{max(r['cg_residual_max'] for r in rows):.3g} (tolerance {sim.tolerance:g})")
             failed = [r["frame"] for r in rows if not r["cg_converged"]]
             if failed:
-                shown = ", ".join(map(str, failed[:10])) + (", ..." if len(failed) > 10 else "")
-                lines.append(f"  WARNING       CG did not converge in {len(failed)} of {len(rows)} frames (frames {shown}; "
+                lines.append(f"  WARNING       CG did not converge in {len(failed)} of {len(rows)} frames "
+                             f"(frames {_frame_list(failed)}; "
                              f"cap {sim.max_iterations} iterations): raise simulation.max_iterations or substeps")
             else:
                 lines.append("                converged in every frame")
@@ -113,13 +113,16 @@ class RunResult:
                          f"{max(r['equilibrium_residual_N'] for r in rows):.3g} N (tolerance {tol:g} N)")
             unsettled = [r["frame"] for r in rows if not r["equilibrium_converged"]]
             if unsettled:
-                shown = ", ".join(map(str, unsettled[:10])) + (", ..." if len(unsettled) > 10 else "")
                 lines.append(f"  WARNING       no equilibrium within {result.scene.simulation['equilibrium_max_steps']} "
-                             f"steps in {len(unsettled)} of {len(rows)} load steps (frames {shown}): raise "
+                             f"steps in {len(unsettled)} of {len(rows)} load steps (frames {_frame_list(unsettled)}): raise "
                              "simulation.equilibrium_max_steps or equilibrium_tolerance")
         lines.append(f"  wrote         {result.usd_path}")
         lines.append(f"                {result.metrics_path}")
         return "\n".join(lines)
+
+
+def _frame_list(frames: list[int], most: int = 10) -> str:
+    return ", ".join(map(str, frames[:most])) + (", ..." if len(frames) > most else "")
 
 
 def check_writable(path: Path, what: str) -> None:
