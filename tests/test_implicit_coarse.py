@@ -72,16 +72,32 @@ def test_coarse_correction_adds_p_ainv_pt_r(tmp_path, device):
     r = wp.array(r_np, dtype=wp.vec3, device=sim.device)
     z = wp.array(z_np, dtype=wp.vec3, device=sim.device)
     sc = wp.zeros(8, dtype=float, device=sim.device)
-    sim._coarse_ops(r, z, record=False, sc=sc)
+    sim._coarse_correct(r, z, sc=sc)
     ac = sim._coarse_matrix.numpy().astype(np.float64)
     e = P @ np.linalg.solve(0.5 * (ac + ac.T), P.T @ r_np.reshape(-1))
     np.testing.assert_allclose(z.numpy().reshape(-1), z_np.reshape(-1) + e, rtol=1e-3, atol=1e-4 * np.abs(e).max())
     assert sc.numpy()[1] == pytest.approx(float(r_np.reshape(-1) @ e), rel=1e-3)
-    # recorded replays do the same
+    # the CG loop's fused kernels do the same: restrict in the update, prolong in the direction
+    from voxcol.kernels import coarse as ck_kernels
+
+    zero = wp.zeros_like(r)
     z2 = wp.array(z_np, dtype=wp.vec3, device=sim.device)
-    for op in sim._coarse_ops(r, z2, record=True, sc=sc):
-        op()
-    np.testing.assert_allclose(z2.numpy(), z.numpy(), rtol=1e-6, atol=1e-9)
+    r2 = wp.array(r_np, dtype=wp.vec3, device=sim.device)
+    sc2 = wp.zeros(8, dtype=float, device=sim.device)
+    sim._rc.zero_()
+    wp.launch(ck_kernels.cg_update_restrict, dim=sim.num_dofs, device=sim.device,  # sc2[2] = 0: alpha = 0
+              inputs=[zero, zero, sim.pinv, sc2, wp.zeros_like(r), r2, z2, sim._aggregate, sim._rc])
+    np.testing.assert_allclose(sim._rc.numpy(), P.T @ r_np.reshape(-1), rtol=1e-5, atol=1e-6)
+    sim._coarse_solve_op()()
+    wp.launch(ck_kernels.coarse_dot, dim=1, inputs=[sim._rc, sim._ec, sc2], device=sim.device)
+    p2 = wp.zeros_like(r)
+    wp.launch(ck_kernels.cg_direction_prolong, dim=sim.num_dofs, inputs=[z2, sim._ec, sim._aggregate, sc2, p2],
+              device=sim.device)
+    pinv = sim.pinv.numpy().astype(np.float64)
+    block = np.einsum("nij,nj->ni", pinv, r_np).reshape(-1)
+    np.testing.assert_allclose(z2.numpy().reshape(-1), block + e, rtol=1e-3, atol=1e-4 * np.abs(e).max())
+    np.testing.assert_allclose(p2.numpy(), z2.numpy(), rtol=1e-6, atol=1e-9)  # sc2[0] = 0: beta = 0
+    assert sc2.numpy()[1] == pytest.approx(float(r_np.reshape(-1) @ (block + e)), rel=1e-3)
 
 
 def test_cg_with_the_coarse_level_needs_fewer_iterations_for_the_same_step(tmp_path):
@@ -111,3 +127,16 @@ def test_coarse_aggregates_grow_to_fit_the_cap(tmp_path):
     capped = ImplicitSimulator(sim.bodies, sim.collisions, sim.drivers, dt=sim.dt, coarse=1, max_coarse_unknowns=60)
     capped.step(1)
     assert 3 * capped.num_aggregates <= 60 and capped.aggregate_edge > 1.0
+
+
+def test_coarse_solve_kernel_is_a_matrix_vector_product(device):
+    """The device path of the coarse solve (CUDA; the CPU uses numpy on the same arrays)."""
+    from voxcol.kernels import coarse as ck_kernels
+
+    rng = np.random.default_rng(5)
+    a = rng.normal(size=(30, 30)).astype(np.float32)
+    x = rng.normal(size=30).astype(np.float32)
+    y = wp.zeros(30, dtype=float, device=device)
+    wp.launch(ck_kernels.coarse_solve, dim=30, device=device,
+              inputs=[wp.array(a, dtype=float, device=device), wp.array(x, dtype=float, device=device), y])
+    np.testing.assert_allclose(y.numpy(), a @ x, rtol=1e-5, atol=1e-5)

@@ -487,21 +487,17 @@ class ImplicitSimulator(Simulator):
         return lambda: wp.launch(ck_kernels.coarse_solve, dim=rc.shape[0], inputs=[self._coarse_inverse, rc, ec],
                                  device=d)
 
-    def _coarse_ops(self, r, z, record: bool, scale: float = 1.0, sc=None) -> list:
+    def _coarse_correct(self, r, z, scale: float = 1.0, sc=None):
         """z += scale P A_c^-1 P^T r, and its part of r.z into the CG scalars ``sc``
-        (default the solver's): run now, or returned as replays."""
+        (default the solver's). The CG loop runs the same steps fused into its update
+        and direction kernels."""
         from .kernels import coarse as ck_kernels
 
         agg, rc, ec = self._aggregate, self._rc, self._ec
-        solve = self._coarse_solve_op()
-        ops = [rc.zero_, lambda: self._op(ck_kernels.restrict, self.num_dofs, [r, agg, rc], record), solve,
-               lambda: self._op(ck_kernels.prolong_add, self.num_dofs,
-                                [ec, agg, r, z, scale, self.sc if sc is None else sc], record)]
-        if not record:
-            for op in ops:
-                op()
-            return []
-        return [ops[0], ops[1](), ops[2], ops[3]()]
+        rc.zero_()
+        self._op(ck_kernels.restrict, self.num_dofs, [r, agg, rc], False)
+        self._coarse_solve_op()()
+        self._op(ck_kernels.prolong_add, self.num_dofs, [ec, agg, r, z, scale, self.sc if sc is None else sc], False)
 
     # -- the product, as lists of launches -------------------------------------------------
     def _op(self, kernel, dim: int, inputs: list, record: bool):
@@ -603,7 +599,7 @@ class ImplicitSimulator(Simulator):
         def precond(xv, yv, zv, alpha, beta):
             wp.launch(ik.block_axpby, dim=n, inputs=[sim.pinv, xv, yv, alpha, beta, zv], device=d)
             if sim.coarse:
-                sim._coarse_ops(xv, zv, record=False, scale=alpha, sc=scratch)
+                sim._coarse_correct(xv, zv, scale=alpha, sc=scratch)
 
         A = LinearOperator((n, n), wp.vec3, d, matvec)
         M = LinearOperator((n, n), wp.vec3, d, precond)
@@ -720,7 +716,7 @@ class ImplicitSimulator(Simulator):
             wp.launch(ik.residual_start, dim=n, device=d,
                       inputs=[self.b, self.ap, self.mask, self.pinv, 0, self.r, self.z, self.p, self.sc])
         if self.coarse:
-            self._coarse_ops(self.r, self.z, record=False)
+            self._coarse_correct(self.r, self.z)
             wp.copy(self.p, self.z)
         tol_sq = max(self.tolerance ** 2 * ref_sq, self.atol ** 2)
         rr = float(self.sc.numpy()[3])
@@ -730,7 +726,7 @@ class ImplicitSimulator(Simulator):
         iteration = [self._op(ik.cg_roll, 1, [self.sc], True)]
         iteration += self._product_ops(self.p, self.ap, cm, ck, cc, record=True)
         iteration.append(self._op(ik.filter_dot, n, [self.ap, self.p, self.mask, self.sc], True))
-        if self.coarse:  # the same steps as _coarse_ops, fused into the update and the direction
+        if self.coarse:  # the steps of _coarse_correct, fused into the update and the direction
             from .kernels import coarse as ck_kernels
 
             agg, rc, ec = self._aggregate, self._rc, self._ec
