@@ -391,3 +391,22 @@ def test_operator_matches_finite_differences_for_the_fill_pressure(device):
     over = InflationDriver(body, lattice.cavity_triangles(body), FillSchedule([0.0], [0.9 * v0]), bulk_modulus=2e6)
     kx_over, _ = ImplicitSimulator([body], drivers=[over], dt=1e-3, psd=False).jacobian_products(p)
     np.testing.assert_allclose(kx_over, kx_springs, rtol=0, atol=1e-6 * np.abs(kx_springs).max())
+
+
+def test_wall_metric_is_the_end_state_reaction_and_close_restarts(device):
+    """A block resting on a wall under gravity: a quasi-static load step measures the
+    wall's force once, at the final state, and it carries the block's weight; a
+    dynamic step measures once per step. After close() the threads start again."""
+    from voxcol.drivers import PlaneWall
+
+    body = slab((0.02, 0.02, 0.01), H, Material(youngs_modulus=3e3), fix_bottom=False, center=(0, 0, 0.0105),
+                device=device)
+    wall = PlaneWall(body, (0.0, 0.0, 0.0), (0.0, 0.0, 1.0), stiffness=200.0)
+    sim = ImplicitSimulator([body], [], [], [wall], dt=2e-3, threads=2)
+    info = sim.solve_equilibrium(1e-6, 100)
+    assert info["converged"] and wall.samples == 1
+    weight = float(body.masses_np.sum()) * 9.81
+    assert wall.mean_force()[2] == pytest.approx(weight, rel=1e-3)
+    sim.close()
+    sim.step(3)
+    assert wall.samples == 3 and np.all(np.isfinite(body.positions_np()))

@@ -192,6 +192,7 @@ def bench_scene(name: str, repeats: int, device, gap_fraction: float = 0.4) -> d
 
     device = wp.get_device(device)
     world = load_scene(name).build(device=str(device))
+    world.simulator.close()  # only the collision is timed
     col = next(iter(world.collisions.values()))
     a, b = col.body_a, col.body_b
     sa, sb = a.surface_vertices_np, b.surface_vertices_np

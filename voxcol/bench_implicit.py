@@ -58,6 +58,7 @@ def press_run(integrator="explicit", substeps=None, frames=18, *, progress=None,
     """Run ``frames`` frames; per frame: time, depth [m], reaction Fz on the indenter
     [N], deepest penetration [m], CG iterations (implicit). Returns a dict."""
     from voxcol.metrics import PenetrationProbe
+    from voxcol.runner import advance_frame, frame_snapshot
 
     world, n_sub = press_world(integrator, substeps, **options)
     sim = world.simulator
@@ -66,10 +67,10 @@ def press_run(integrator="explicit", substeps=None, frames=18, *, progress=None,
     probe = PenetrationProbe(col.body_a, col.body_b)
     rows = []
     wall = 0.0
+    snap = frame_snapshot(world)
     for frame in range(1, frames + 1):
         t0 = time.perf_counter()
-        sim.step(n_sub)
-        col.check_overflow()
+        advance_frame(world, lambda: sim.step(n_sub), snap)
         wall += time.perf_counter() - t0
         col.apply()  # the contact force at the frame's end state, the same instant for both integrators
         fa, _ = col.total_contact_force()
@@ -137,17 +138,17 @@ def fill_run(integrator: str, substeps: int, frames: int | None = None) -> dict:
     end-of-frame positions and its target; wall time of the steps."""
     import voxcol
     from voxcol.lattice import cavity_volume
+    from voxcol.runner import advance_frame, frame_snapshot
 
     sc = voxcol.load_scene("implant_inflate", overrides=[f"simulation.integrator={integrator}",
                                                          f"simulation.substeps={substeps}"])
     world = sc.build()
     sim, fill = world.simulator, world.drivers["fill"]
     rows, wall = [], 0.0
+    snap = frame_snapshot(world)
     for frame in range(1, (frames or sc.simulation["frames"]) + 1):
         t0 = time.perf_counter()
-        sim.step(substeps)
-        for col in world.collisions.values():
-            col.check_overflow()
+        advance_frame(world, lambda: sim.step(substeps), snap)
         wall += time.perf_counter() - t0
         rows.append({"frame": frame, "volume_m3": cavity_volume(fill.body), "target_m3": fill.schedule.volume(sim.time)})
     sim.close()
@@ -160,14 +161,20 @@ def quasi_static_run(scene: str, frames: int | None = None) -> dict:
     equilibrium settings; wall time to the final equilibrium."""
     import voxcol
 
+    from voxcol.runner import advance_frame, frame_snapshot
+
     sc = voxcol.load_scene(scene, overrides=["simulation.integrator=implicit"])
     cfg = sc.simulation
-    sim = sc.build().simulator
+    world = sc.build()
+    sim = world.simulator
+    snap = frame_snapshot(world)
     steps, unsettled, worst = [], 0, 0.0
+    info = {}
     t0 = time.perf_counter()
     for frame in range(1, (frames or cfg["frames"]) + 1):
-        info = sim.solve_equilibrium(cfg["equilibrium_tolerance"], cfg["equilibrium_max_steps"],
-                                     h=cfg["equilibrium_step"], time=frame / cfg["frame_rate"])
+        advance_frame(world, lambda: info.update(sim.solve_equilibrium(
+            cfg["equilibrium_tolerance"], cfg["equilibrium_max_steps"], h=cfg["equilibrium_step"],
+            time=frame / cfg["frame_rate"])), snap)
         steps.append(info["steps"])
         unsettled += not info["converged"]
         worst = max(worst, info["residual_N"])

@@ -156,7 +156,6 @@ class InflationDriver:
         return float(self._pressure.numpy()[0])
 
 
-
 class PlaneWall:
     """A fixed rigid plane that keeps a body's surface on its positive side (penalty).
 
@@ -175,6 +174,7 @@ class PlaneWall:
         self.indices = body.surface_vertices
         self.force = wp.zeros(1, dtype=wp.vec3, device=body.device)  # summed over the calls since mean_force
         self.samples = 0
+        self._unmeasured = wp.zeros(1, dtype=wp.vec3, device=body.device)
 
     def mean_force(self) -> np.ndarray:
         """Mean force [N] the wall exerted per call since the last ``mean_force``, and reset."""
@@ -183,15 +183,17 @@ class PlaneWall:
         self.samples = 0
         return m
 
-    def apply_forces(self):
+    def apply_forces(self, measure: bool = True):
+        """Adds the wall's force into the body's forces; with ``measure`` also into the
+        metric (``mean_force``): an implicit step measures at its end state only."""
         from .kernels import pressure as pressure_kernels
 
         b = self.body
         wp.launch(pressure_kernels.apply_plane_wall, dim=self.indices.shape[0],
                   inputs=[self.indices, b.positions, b.velocities, wp.vec3(*self.point), wp.vec3(*self.normal),
                           self.stiffness, self.damping],
-                  outputs=[b.forces, self.force], device=b.device)
-        self.samples += 1
+                  outputs=[b.forces, self.force if measure else self._unmeasured], device=b.device)
+        self.samples += 1 if measure else 0
 
     def stability_stiffness(self) -> tuple[float, float]:
         return self.stiffness, 1.0

@@ -152,6 +152,7 @@ class ImplicitSimulator(Simulator):
         self.coarse_refresh = _checks.positive_int("coarse_refresh", coarse_refresh)
         self.max_coarse_unknowns = _checks.positive_int("max_coarse_unknowns", max_coarse_unknowns)
         self._coarse_stale = True  # rebuild the coarse matrix at the next assembly
+        self._coarse_key = None  # the (cm, ck, cc) it was built for
         self._frames_since_coarse = 0
         self.warm_start = bool(warm_start)
         d = self.bodies[0].device
@@ -188,7 +189,7 @@ class ImplicitSimulator(Simulator):
         self._norms = wp.zeros(2, dtype=float, device=d)
         self._no_forces = wp.zeros(n, dtype=wp.vec3, device=d)  # sink for spring forces not wanted
         self._fills = [t for t in self.force_terms if hasattr(t, "bulk_modulus") and hasattr(t, "triangles")]
-        self._fill_grad = wp.zeros(n if self._fills else 1, dtype=wp.vec3, device=d)
+        self._fill_grad = [wp.zeros(n, dtype=wp.vec3, device=d) for _ in self._fills]  # g of each fill, global
         self._fill_coefficient = [wp.zeros(1, dtype=float, device=d) for _ in self._fills]
         self._fill_dot = [wp.zeros(1, dtype=float, device=d) for _ in self._fills]
         self._build_spring_ranges()
@@ -248,10 +249,6 @@ class ImplicitSimulator(Simulator):
         self._spring_ranges = [(sd.pairs[a:b], sj.n[a:b], sj.ks[a:b], sj.kg[a:b], sj.c[a:b])
                                for a, b in zip(cuts[:-1], cuts[1:])]
         self._partials = [wp.zeros(self.num_dofs, dtype=wp.vec3, device=self.device) for _ in range(T - 1)]
-        if T > 1 and self._pool is None:
-            from .parallel import WorkerPool
-
-            self._pool = WorkerPool(T, name="voxcol-implicit")
 
     def _build_cells(self):
         """The cell volume terms of every body (``body.cells``) in the global numbering."""
@@ -317,22 +314,28 @@ class ImplicitSimulator(Simulator):
         for col in self.collisions:
             col.apply()
         for term in self.force_terms:
-            if not getattr(term, "after_step", False):
+            if hasattr(term, "mean_force"):  # a wall: its force always, its metric at the end of a step
+                term.apply_forces(measure=False)
+            elif not getattr(term, "after_step", False):
                 term.apply_forces()
 
     def _sample_end_of_step(self):
         """Contacts at the end state, then the force terms that measure them
-        (``after_step``): the force backward Euler applied over the step is the
-        end-of-step force, so a frame's mean of these is the applied mean and the
-        collisions' contacts and contact forces read after a frame are those of its
-        end state. One more detection per step, a small part of a CG solve."""
+        (``after_step``) and the walls' metrics: the force backward Euler applied over
+        the step is the end-of-step force, so a frame's mean of these is the applied
+        mean, and (when anything is measured) the collisions' contacts and contact
+        forces read after a frame are those of its end state. One more detection per
+        step, a small part of a CG solve; ``body.forces`` is not used after it."""
         sampled = [term for term in self.force_terms if getattr(term, "after_step", False)]
-        if not sampled:
+        walls = [term for term in self.force_terms if hasattr(term, "mean_force")]
+        if not sampled and not walls:
             return
         for col in self.collisions:
             col.apply()
         for term in sampled:
             term.apply_forces()
+        for wall in walls:
+            wall.apply_forces(measure=True)
 
     def _gather(self):
         for b in self.bodies:
@@ -402,20 +405,23 @@ class ImplicitSimulator(Simulator):
                 else:
                     raise ValueError(f"no implicit Jacobian for eliminator {kind!r}")
             base += slots
-        if self._fills:
-            self._fill_grad.zero_()
-        for fill, coefficient in zip(self._fills, self._fill_coefficient):
+        for fill, grad, coefficient in zip(self._fills, self._fill_grad, self._fill_coefficient):
             o, b = self.offsets[id(fill.body)], fill.body
-            wp.launch(ik.volume_gradient, dim=fill.triangles.shape[0], inputs=[b.positions, fill.triangles, o,
-                                                                                self._fill_grad], device=d)
+            grad.zero_()
+            wp.launch(ik.volume_gradient, dim=fill.triangles.shape[0], inputs=[b.positions, fill.triangles, o, grad],
+                      device=d)
             wp.launch(ik.pressure_stiffness, dim=1, device=d,
                       inputs=[fill._volume, fill.schedule.volume(fill._time), fill.bulk_modulus, coefficient])
-            wp.launch(ik.pressure_diagonal, dim=b.num_vertices, inputs=[self._fill_grad, coefficient, ck, o,
-                                                                         self.pdiag], device=d)
+            wp.launch(ik.pressure_diagonal, dim=b.num_vertices, inputs=[grad, coefficient, ck, o, self.pdiag],
+                      device=d)
         wp.launch(ik.invert_diagonal, dim=self.num_dofs, inputs=[self.pdiag, self.mask, self.pinv], device=d)
-        if self.coarse and (self._coarse_stale or self._aggregate is None):
-            self._assemble_coarse(cm, ck, cc)
-            self._coarse_stale = False
+        if self.coarse:
+            if self._aggregate is None or not np.array_equal(self.mask.numpy() > 0, self._aggregate_mask):
+                self._build_aggregates()  # a vertex was freed or constrained: new aggregates
+                self._coarse_stale = True
+            if self._coarse_stale or self._coarse_key != (cm, ck, cc):
+                self._assemble_coarse(cm, ck, cc)
+                self._coarse_stale, self._coarse_key = False, (cm, ck, cc)
 
     # -- the coarse level ----------------------------------------------------------------
     def _build_aggregates(self):
@@ -453,8 +459,6 @@ class ImplicitSimulator(Simulator):
         """P^T A P from the assembled Jacobian data, inverted on the host."""
         from .kernels import coarse as ck_kernels
 
-        if self._aggregate is None or not np.array_equal(self.mask.numpy() > 0, self._aggregate_mask):
-            self._build_aggregates()
         d, agg, ac = self.device, self._aggregate, self._coarse_matrix
         ac.zero_()
         wp.launch(ck_kernels.coarse_mass, dim=self.num_dofs, inputs=[self.mass, agg, cm, ac], device=d)
@@ -468,10 +472,13 @@ class ImplicitSimulator(Simulator):
         if self.num_slots:
             wp.launch(ck_kernels.coarse_contacts, dim=self.num_slots, inputs=[self.contact_jac, agg, ck, cc, ac],
                       device=d)
+        if not self.num_aggregates:  # nothing free: every aggregate index is -1 and the correction adds nothing
+            self._coarse_inverse.zero_()
+            return
         a = ac.numpy().astype(np.float64)
-        for coefficient in self._fill_coefficient:  # the rank-one fill pressure block, restricted: k (P^T g)(P^T g)^T
+        for grad, coefficient in zip(self._fill_grad, self._fill_coefficient):  # k (P^T g)(P^T g)^T of each fill
             self._rc.zero_()
-            wp.launch(ck_kernels.restrict, dim=self.num_dofs, inputs=[self._fill_grad, agg, self._rc], device=d)
+            wp.launch(ck_kernels.restrict, dim=self.num_dofs, inputs=[grad, agg, self._rc], device=d)
             gc = self._rc.numpy().astype(np.float64)
             a += (ck * float(coefficient.numpy()[0])) * np.outer(gc, gc)
         self._coarse_inverse.assign(np.linalg.inv(0.5 * (a + a.T)).astype(np.float32))
@@ -529,14 +536,15 @@ class ImplicitSimulator(Simulator):
                                 record))
         if not t and self.num_slots:
             ops.append(self._op(ik.contact_product, self.num_slots, [self.contact_jac, p, ck, cc, y], record))
-        for fill, coefficient, dot in zip(self._fills if not t else (), self._fill_coefficient, self._fill_dot):
+        for fill, grad, coefficient, dot in zip(self._fills if not t else (), self._fill_grad, self._fill_coefficient,
+                                                self._fill_dot):
             o, nv = self.offsets[id(fill.body)], fill.body.num_vertices
             if record:
                 ops.append(dot.zero_)
             else:
                 dot.zero_()
-            ops.append(self._op(ik.volume_dot, nv, [self._fill_grad, p, o, dot], record))
-            ops.append(self._op(ik.pressure_product, nv, [self._fill_grad, dot, coefficient, ck, o, y], record))
+            ops.append(self._op(ik.volume_dot, nv, [grad, p, o, dot], record))
+            ops.append(self._op(ik.pressure_product, nv, [grad, dot, coefficient, ck, o, y], record))
         return [op for op in ops if op is not None]
 
     def _product_ops(self, p, y, cm, ck, cc, record: bool) -> list:
@@ -545,6 +553,10 @@ class ImplicitSimulator(Simulator):
         the private buffers are added in thread order."""
         if self.threads == 1:
             return self._thread_ops(0, p, y, cm, ck, cc, record)
+        if self._pool is None:  # started here, and again after close()
+            from .parallel import WorkerPool
+
+            self._pool = WorkerPool(self.threads, name="voxcol-implicit")
         if not record:
             self._pool.run([lambda t=t: self._thread_ops(t, p, y, cm, ck, cc, False) for t in range(self.threads)])
             for partial in self._partials:
@@ -838,6 +850,8 @@ class ImplicitSimulator(Simulator):
             self.time = float(time)
         self._reset_frame()
         self._coarse_stale = True
+        for b in self.bodies:  # from rest: the drivers' move leaves their velocities set
+            b.velocities.zero_()
         history = []
         iterations = 0
         cg_ok = True

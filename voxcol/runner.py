@@ -121,6 +121,38 @@ class RunResult:
         return "\n".join(lines)
 
 
+def frame_snapshot(world: World) -> dict:
+    """Arrays to hold each body's positions and velocities at a frame's start."""
+    return {name: (wp.empty_like(b.positions), wp.empty_like(b.velocities)) for name, b in world.bodies.items()}
+
+
+def advance_frame(world: World, advance, snap: dict, on_redo=None) -> int:
+    """Runs ``advance()`` (one frame of ``world``); when a collision's pair capacity
+    overflowed in it (the capacity has grown), puts the bodies, clock and drivers back
+    to the frame's start, calls ``on_redo`` and runs it again: no frame is kept with
+    contacts dropped. Returns the redo count."""
+    sim = world.simulator
+    for name, b in world.bodies.items():
+        wp.copy(snap[name][0], b.positions)
+        wp.copy(snap[name][1], b.velocities)
+    clock = (sim.time, sim.substeps_done)
+    redos = 0
+    while True:
+        advance()
+        if not any([c.check_overflow() for c in world.collisions.values()]):
+            return redos
+        redos += 1
+        for name, b in world.bodies.items():
+            wp.copy(b.positions, snap[name][0])
+            wp.copy(b.velocities, snap[name][1])
+        sim.time, sim.substeps_done = clock
+        for d in world.drivers.values():
+            if hasattr(d, "set_time"):
+                d.set_time(sim.time)
+        if on_redo is not None:
+            on_redo()
+
+
 def _frame_list(frames: list[int], most: int = 10) -> str:
     return ", ".join(map(str, frames[:most])) + (", ..." if len(frames) > most else "")
 
@@ -275,7 +307,7 @@ def run_scene(
                        max_displacement=out["displacement_color_max"])
     writer.write_frame(0, None, measure.contact_pressure())
 
-    snap = {name: (wp.empty_like(b.positions), wp.empty_like(b.velocities)) for name, b in world.bodies.items()}
+    snap = frame_snapshot(world)
     rows: list[dict] = []
     status, message, code = "completed", "", EXIT_OK
     start = time.perf_counter()
@@ -293,29 +325,23 @@ def run_scene(
         signal.signal(signal.SIGTERM, on_term)
         for frame in range(1, n_frames + 1):
             t0 = time.perf_counter()
-            for name, b in world.bodies.items():
-                wp.copy(snap[name][0], b.positions)
-                wp.copy(snap[name][1], b.velocities)
-            clock = (sim.time, sim.substeps_done)
-            while True:
+            equilibrium = {}
+
+            def advance():
                 if quasi_static:  # a load step: drivers and fill at the frame's time, then equilibrium
-                    equilibrium = sim.solve_equilibrium(cfg["equilibrium_tolerance"], cfg["equilibrium_max_steps"],
-                                                        h=cfg["equilibrium_step"], time=frame / cfg["frame_rate"])
+                    equilibrium.update(sim.solve_equilibrium(
+                        cfg["equilibrium_tolerance"], cfg["equilibrium_max_steps"], h=cfg["equilibrium_step"],
+                        time=frame / cfg["frame_rate"]))
                 else:
                     sim.step(substeps)
-                if not any([c.check_overflow() for c in world.collisions.values()]):
-                    break
-                for name, b in world.bodies.items():  # capacity grew: redo the frame from its start
-                    wp.copy(b.positions, snap[name][0])
-                    wp.copy(b.velocities, snap[name][1])
-                sim.time, sim.substeps_done = clock
+
+            def drop_measures():
                 for meter in measure.meters.values():
                     meter.mean()  # drop the discarded frame's forces
                 for wall_term in world.walls.values():
                     wall_term.mean_force()
-                for d in world.drivers.values():
-                    if hasattr(d, "set_time"):
-                        d.set_time(sim.time)
+
+            advance_frame(world, advance, snap, on_redo=drop_measures)
             _check_sane(world, frame, bound)
             wall = time.perf_counter() - t0
             row = measure.row(frame, sim.time, wall)
