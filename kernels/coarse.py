@@ -10,7 +10,7 @@ block-Jacobi z. Kept in their own module: only runs that ask for it compile them
 
 import warp as wp
 
-from .implicit import ContactJac, cg_direction_vertex, cg_update_vertex
+from .implicit import ContactJac, block, cg_direction_vertex, cg_update_vertex
 
 wp.set_module_options({"enable_backward": False})
 
@@ -20,13 +20,6 @@ def add_block(ac: wp.array2d(dtype=float), a: int, b: int, m: wp.mat33):
     for r in range(3):
         for c in range(3):
             wp.atomic_add(ac, 3 * a + r, 3 * b + c, m[r, c])
-
-
-@wp.func
-def spring_block(n: wp.vec3, along: float, across: float) -> wp.mat33:
-    """The matrix of ``apply_block``: along n n^T + across (I - n n^T)."""
-    nn = wp.outer(n, n)
-    return along * nn + across * (wp.identity(n=3, dtype=float) - nn)
 
 
 @wp.kernel
@@ -60,7 +53,7 @@ def coarse_springs(
     b = aggregate[ij[1]]
     if a == b:
         return
-    m = spring_block(n[t], ck * ks[t] + cc * c[t], ck * kg[t])
+    m = block(n[t], ck * ks[t] + cc * c[t], ck * kg[t])
     if a >= 0:
         add_block(ac, a, a, m)
     if b >= 0:
@@ -109,7 +102,7 @@ def coarse_contacts(jac: ContactJac, aggregate: wp.array(dtype=wp.int32), ck: fl
     if idx[0] < 0:
         return
     w = jac.w[t]
-    m = spring_block(jac.n[t], ck * jac.kn[t] + cc * jac.cn[t], ck * jac.kt[t] + cc * jac.cf[t])
+    m = block(jac.n[t], ck * jac.kn[t] + cc * jac.cn[t], ck * jac.kt[t] + cc * jac.cf[t])
     coef = wp.vec4(1.0, -w[0], -w[1], -w[2])
     for i in range(4):
         if idx[i] >= 0:
