@@ -515,16 +515,21 @@ class ImplicitSimulator(Simulator):
             return None
         return wp.launch(kernel, dim=dim, inputs=inputs, device=self.device, record_cmd=True).launch
 
+    @staticmethod
+    def _now_or_later(fn, record: bool):
+        """``fn`` itself when recording (run it with the replays), else run it now."""
+        if record:
+            return fn
+        fn()
+        return None
+
     def _thread_ops(self, t: int, p, y, cm, ck, cc, record: bool) -> list:
         """Thread t's part of y = A p: thread 0 the mass, its springs, cells and
         contacts into y; thread t > 0 its springs into its private buffer."""
         ops = []
         if t:
             y = self._partials[t - 1]
-            if record:
-                ops.append(y.zero_)
-            else:
-                y.zero_()
+            ops.append(self._now_or_later(y.zero_, record))
         else:
             ops.append(self._op(ik.mass_product, self.num_dofs, [self.mass, p, cm, y], record))
         pairs, n, ks, kg, c = self._spring_ranges[t]
@@ -539,10 +544,7 @@ class ImplicitSimulator(Simulator):
         for fill, grad, coefficient, dot in zip(self._fills if not t else (), self._fill_grad, self._fill_coefficient,
                                                 self._fill_dot):
             o, nv = self.offsets[id(fill.body)], fill.body.num_vertices
-            if record:
-                ops.append(dot.zero_)
-            else:
-                dot.zero_()
+            ops.append(self._now_or_later(dot.zero_, record))
             ops.append(self._op(ik.volume_dot, nv, [grad, p, o, dot], record))
             ops.append(self._op(ik.pressure_product, nv, [grad, dot, coefficient, ck, o, y], record))
         return [op for op in ops if op is not None]
