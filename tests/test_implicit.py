@@ -118,7 +118,7 @@ def _fd_check(sim, p, eps, rtol, what="x"):
     bodies = sim.bodies
     arrays = [b.positions if what == "x" else b.velocities for b in bodies]
     base = [a.numpy().astype(np.float64) for a in arrays]
-    offs = [sim.offsets[id(b)] for b in bodies]
+    offs = [b.offset for b in bodies]
 
     def force_at(sign):
         for a, x0, o in zip(arrays, base, offs):

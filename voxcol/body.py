@@ -158,6 +158,8 @@ class Body:
         self.num_volume_cells = 0
         self.cell_stiffness_bound_np = np.zeros(n)
         self.original_index = np.arange(n)
+        self.model = None  # the voxcol.model.Model whose arrays this body views, once in a simulation
+        self.offset = 0  # its first vertex in the model's global numbering
 
         d = self.device
         self.positions = wp.array(x, dtype=wp.vec3, device=d)
@@ -327,6 +329,8 @@ class Body:
         """
         from .kernels import cells as cell_kernels
 
+        if self.model is not None:
+            raise ValueError(f"{self.name}: cell volume terms must be set before the body joins a simulation")
         cells = np.asarray(cells, dtype=np.int64)
         v0 = np.asarray(rest_volumes, dtype=np.float64)
         k = np.asarray(moduli, dtype=np.float64)

@@ -155,31 +155,23 @@ class ImplicitSimulator(Simulator):
         self._coarse_key = None  # the (cm, ck, cc) it was built for
         self._frames_since_coarse = 0
         self.warm_start = bool(warm_start)
-        d = self.bodies[0].device
-        for b in self.bodies:
-            if b.device != d:
-                raise ValueError(f"all bodies must be on one device, got {d} and {b.device} ({b.name!r})")
-        self.device = d
+        model = self.model
+        d = self.device = model.device
         if check_every is None:
             check_every = 1 if d.is_cpu else 8
         self.check_every = _checks.positive_int("check_every", check_every)
 
-        # Global numbering: the bodies' vertices one after another.
-        self.offsets = {}
-        n = 0
-        for b in self.bodies:
-            self.offsets[id(b)] = n
-            n += b.num_vertices
-        self.num_dofs = n
-        self._build_springs()
-        self._build_cells()
+        # The model's arrays are the unknowns' state: no gather or scatter.
+        n = self.num_dofs = model.num_vertices
+        self.num_springs_total = model.num_springs
+        self.num_cells_total = model.num_cells
+        self._build_jacobian_data()
         f3 = lambda: wp.zeros(n, dtype=wp.vec3, device=d)  # noqa: E731
-        self.x, self.v, self.f = f3(), f3(), f3()
+        self.x, self.v, self.f = model.positions, model.velocities, model.forces
         self.b, self.dv, self.dv_prev = f3(), f3(), f3()
         self.r, self.z, self.p, self.ap = f3(), f3(), f3(), f3()
-        self.mass = wp.array(np.concatenate([b.masses_np for b in self.bodies]).astype(np.float32), dtype=float,
-                             device=d)
-        self.inv_mass = wp.zeros(n, dtype=float, device=d)
+        self.mass = model.masses
+        self.inv_mass = model.inv_masses
         self.mask = wp.zeros(n, dtype=float, device=d)
         self.pdiag = wp.zeros(n, dtype=wp.mat33, device=d)
         self.pinv = wp.zeros(n, dtype=wp.mat33, device=d)
@@ -206,36 +198,18 @@ class ImplicitSimulator(Simulator):
         self._reset_frame()
 
     # -- set-up ------------------------------------------------------------------------
-    def _build_springs(self):
-        parts = {k: [] for k in ("pairs", "rest", "k", "c", "law", "params")}
-        for b in self.bodies:
-            if not b.num_springs:
-                continue
-            s = b.springs
-            parts["pairs"].append(b.spring_pairs_np.astype(np.int64) + self.offsets[id(b)])
-            parts["rest"].append(s.rest_length.numpy())
-            parts["k"].append(s.stiffness.numpy())
-            parts["c"].append(s.damping.numpy())
-            parts["law"].append(s.law.numpy())
-            parts["params"].append(s.law_params.numpy())
-        d = self.bodies[0].device
-        ns = sum(len(p) for p in parts["pairs"])
-        self.num_springs_total = ns
-        sd = ik.SpringData()
-        cat = lambda key, shape: np.concatenate(parts[key]) if ns else np.zeros(shape)  # noqa: E731
-        sd.pairs = wp.array(cat("pairs", (0, 2)).astype(np.int32), dtype=wp.vec2i, device=d)
-        sd.rest_length = wp.array(cat("rest", 0).astype(np.float32), dtype=float, device=d)
-        sd.stiffness = wp.array(cat("k", 0).astype(np.float32), dtype=float, device=d)
-        sd.damping = wp.array(cat("c", 0).astype(np.float32), dtype=float, device=d)
-        sd.law = wp.array(cat("law", 0).astype(np.int32), dtype=wp.int32, device=d)
-        sd.law_params = wp.array(cat("params", (0, 2)).astype(np.float32), dtype=wp.vec2, device=d)
-        self.spring_data = sd
+    def _build_jacobian_data(self):
+        """Per-spring and per-cell Jacobian data, filled by ``assemble``."""
+        d, ns, nc = self.device, self.num_springs_total, self.num_cells_total
         sj = ik.SpringJac()
         sj.n = wp.zeros(ns, dtype=wp.vec3, device=d)
         sj.ks = wp.zeros(ns, dtype=float, device=d)
         sj.kg = wp.zeros(ns, dtype=float, device=d)
-        sj.c = sd.damping
+        sj.c = self.model.springs.damping
         self.spring_jac = sj
+        self.cell_grad = wp.zeros((nc, 8), dtype=wp.vec3, device=d)
+        self.cell_kv = wp.zeros(nc, dtype=float, device=d)
+        self.cell_kp = wp.zeros(nc, dtype=float, device=d)
 
     def _build_spring_ranges(self):
         """Per thread t > 0: its range of springs (array views, no copies) and a private
@@ -245,30 +219,10 @@ class ImplicitSimulator(Simulator):
         share = (ns + CELL_COST_IN_SPRINGS * self.num_cells_total) / T
         first = min(ns, max(0, round(share - CELL_COST_IN_SPRINGS * self.num_cells_total)))
         cuts = [0] + [first + round((ns - first) * t / max(1, T - 1)) for t in range(T)] if T > 1 else [0, ns]
-        sd, sj = self.spring_data, self.spring_jac
+        sd, sj = self.model.springs, self.spring_jac
         self._spring_ranges = [(sd.pairs[a:b], sj.n[a:b], sj.ks[a:b], sj.kg[a:b], sj.c[a:b])
                                for a, b in zip(cuts[:-1], cuts[1:])]
         self._partials = [wp.zeros(self.num_dofs, dtype=wp.vec3, device=self.device) for _ in range(T - 1)]
-
-    def _build_cells(self):
-        """The cell volume terms of every body (``body.cells``) in the global numbering."""
-        d = self.bodies[0].device
-        corners, rest, modulus = [], [], []
-        for b in self.bodies:
-            if b.cells is None or not b.num_volume_cells:
-                continue
-            corners.append(b.cells.corners.numpy().astype(np.int64) + self.offsets[id(b)])
-            rest.append(b.cells.rest_volume.numpy())
-            modulus.append(b.cells.modulus.numpy())
-        nc = sum(len(c) for c in corners)
-        self.num_cells_total = nc
-        cat = lambda parts, shape: np.concatenate(parts) if nc else np.zeros(shape)  # noqa: E731
-        self.cell_corners = wp.array(cat(corners, (0, 8)).astype(np.int32), dtype=wp.int32, device=d)
-        self.cell_rest_volume = wp.array(cat(rest, 0).astype(np.float32), dtype=float, device=d)
-        self.cell_modulus = wp.array(cat(modulus, 0).astype(np.float32), dtype=float, device=d)
-        self.cell_grad = wp.zeros((nc, 8), dtype=wp.vec3, device=d)
-        self.cell_kv = wp.zeros(nc, dtype=float, device=d)
-        self.cell_kp = wp.zeros(nc, dtype=float, device=d)
 
     def _contact_terms(self):
         """(kind, term, slots) of every contact-like term, in a fixed order."""
@@ -338,19 +292,9 @@ class ImplicitSimulator(Simulator):
             wall.apply_forces(measure=True)
 
     def _gather(self):
-        for b in self.bodies:
-            o, n = self.offsets[id(b)], b.num_vertices
-            wp.copy(self.x, b.positions, dest_offset=o, count=n)
-            wp.copy(self.v, b.velocities, dest_offset=o, count=n)
-            wp.copy(self.f, b.forces, dest_offset=o, count=n)
-            wp.copy(self.inv_mass, b.inv_masses, dest_offset=o, count=n)
+        """The free-vertex mask from the model's inverse masses (fixed and driven
+        vertices have 0)."""
         wp.launch(ik.set_mask, dim=self.num_dofs, inputs=[self.inv_mass, self.mask], device=self.device)
-
-    def _scatter(self):
-        for b in self.bodies:
-            o, n = self.offsets[id(b)], b.num_vertices
-            wp.copy(b.positions, self.x, src_offset=o, count=n)
-            wp.copy(b.velocities, self.v, src_offset=o, count=n)
 
     # -- the Jacobian -------------------------------------------------------------------
     def assemble(self, cm: float, ck: float, cc: float, spring_forces: bool = True):
@@ -360,14 +304,14 @@ class ImplicitSimulator(Simulator):
         d = self.device
         wp.launch(ik.init_diagonal, dim=self.num_dofs, inputs=[self.mass, cm, self.pdiag], device=d)
         if self.num_springs_total:
-            sd, sj = self.spring_data, self.spring_jac
+            sd, sj = self.model.springs, self.spring_jac
             wp.launch(ik.spring_jacobians, dim=self.num_springs_total, device=d,
                       inputs=[sd.pairs, sd.rest_length, sd.stiffness, sd.damping, sd.law, sd.law_params, self.x,
                               self.v, 1 if self.psd else 0, ck, cc, sj.n, sj.ks, sj.kg, self.pdiag,
                               self.f if spring_forces else self._no_forces])
         if self.num_cells_total:
             wp.launch(ik.cell_jacobians, dim=self.num_cells_total, device=d,
-                      inputs=[self.cell_corners, self.cell_rest_volume, self.cell_modulus, self.x,
+                      inputs=[self.model.cells.corners, self.model.cells.rest_volume, self.model.cells.modulus, self.x,
                               1 if self.psd else 0, ck, self.cell_grad, self.cell_kv, self.cell_kp, self.pdiag])
         terms = self._ensure_slots()
         base = 0
@@ -380,11 +324,11 @@ class ImplicitSimulator(Simulator):
                 wp.launch(ik.wall_jacobians, dim=slots, device=d,
                           inputs=[term.indices, b.positions, b.velocities, wp.vec3(*term.point),
                                   wp.vec3(*term.normal), float(term.stiffness), float(term.damping),
-                                  self.offsets[id(b)], base, ck, cc, cj, self.pdiag])
+                                  b.offset, base, ck, cc, cj, self.pdiag])
             else:
                 col = term
                 a, bb, det, el = col.body_a, col.body_b, col.detector, col.eliminator
-                oa, ob = self.offsets[id(a)], self.offsets[id(bb)]
+                oa, ob = a.offset, bb.offset
                 if kind == "line":
                     wp.launch(ik.line_contact_jacobians, dim=slots, device=d,
                               inputs=[det.contacts, a.positions, a.velocities, bb.positions, bb.velocities,
@@ -406,7 +350,7 @@ class ImplicitSimulator(Simulator):
                     raise ValueError(f"no implicit Jacobian for eliminator {kind!r}")
             base += slots
         for fill, grad, coefficient in zip(self._fills, self._fill_grad, self._fill_coefficient):
-            o, b = self.offsets[id(fill.body)], fill.body
+            o, b = fill.body.offset, fill.body
             grad.zero_()
             wp.launch(ik.volume_gradient, dim=fill.triangles.shape[0], inputs=[b.positions, fill.triangles, o, grad],
                       device=d)
@@ -433,7 +377,7 @@ class ImplicitSimulator(Simulator):
             aggregate = np.full(self.num_dofs, -1, np.int64)
             count = 0
             for b in self.bodies:
-                o, n = self.offsets[id(b)], b.num_vertices
+                o, n = b.offset, b.num_vertices
                 xr = b.rest_positions.numpy().astype(np.float64)
                 key = np.floor((xr - xr.min(axis=0)) / (edge * float(b.spacing)) + 1e-9).astype(np.int64)
                 ids = np.unique(key, axis=0, return_inverse=True)[1].reshape(-1)
@@ -463,12 +407,12 @@ class ImplicitSimulator(Simulator):
         ac.zero_()
         wp.launch(ck_kernels.coarse_mass, dim=self.num_dofs, inputs=[self.mass, agg, cm, ac], device=d)
         if self.num_springs_total:
-            sd, sj = self.spring_data, self.spring_jac
+            sd, sj = self.model.springs, self.spring_jac
             wp.launch(ck_kernels.coarse_springs, dim=self.num_springs_total, device=d,
                       inputs=[sd.pairs, sj.n, sj.ks, sj.kg, sj.c, agg, ck, cc, ac])
         if self.num_cells_total:
             wp.launch(ck_kernels.coarse_cells, dim=self.num_cells_total, device=d,
-                      inputs=[self.cell_corners, self.cell_grad, self.cell_kv, agg, ck, ac])
+                      inputs=[self.model.cells.corners, self.cell_grad, self.cell_kv, agg, ck, ac])
         if self.num_slots:
             wp.launch(ck_kernels.coarse_contacts, dim=self.num_slots, inputs=[self.contact_jac, agg, ck, cc, ac],
                       device=d)
@@ -537,13 +481,13 @@ class ImplicitSimulator(Simulator):
             ops.append(self._op(ik.spring_product, pairs.shape[0], [pairs, n, ks, kg, c, p, ck, cc, y], record))
         if not t and self.num_cells_total:
             ops.append(self._op(ik.cell_product, self.num_cells_total,
-                                [self.cell_corners, self.cell_grad, self.cell_kv, self.cell_kp, self.x, p, ck, y],
+                                [self.model.cells.corners, self.cell_grad, self.cell_kv, self.cell_kp, self.x, p, ck, y],
                                 record))
         if not t and self.num_slots:
             ops.append(self._op(ik.contact_product, self.num_slots, [self.contact_jac, p, ck, cc, y], record))
         for fill, grad, coefficient, dot in zip(self._fills if not t else (), self._fill_grad, self._fill_coefficient,
                                                 self._fill_dot):
-            o, nv = self.offsets[id(fill.body)], fill.body.num_vertices
+            o, nv = fill.body.offset, fill.body.num_vertices
             ops.append(self._now_or_later(dot.zero_, record))
             ops.append(self._op(ik.volume_dot, nv, [grad, p, o, dot], record))
             ops.append(self._op(ik.pressure_product, nv, [grad, dot, coefficient, ck, o, y], record))
@@ -637,7 +581,7 @@ class ImplicitSimulator(Simulator):
             if hasattr(drv, "path") and hasattr(drv, "indices") and h > 0:
                 vel = (drv.path.displacement(t1) - drv.path.displacement(t0)) / h
                 wp.launch(ik.prescribe_driven, dim=drv.indices.shape[0], device=self.device,
-                          inputs=[drv.indices, self.offsets[id(drv.body)], wp.vec3(*vel), self.v, self.dv])
+                          inputs=[drv.indices, drv.body.offset, wp.vec3(*vel), self.v, self.dv])
 
     def implicit_step(self, h: float, *, t0: float | None = None, t1: float | None = None,
                       quasi_static: bool = False) -> tuple[int, float, bool]:
@@ -669,7 +613,6 @@ class ImplicitSimulator(Simulator):
             self._limit_step(h)
         wp.launch(ik.integrate, dim=n, inputs=[self.x, self.v, self.dv, self.mask, h], device=d)
         wp.copy(self.dv_prev, self.dv)
-        self._scatter()
         return it, res, ok
 
     def _retake_step(self, before, h: float, factor: float):
@@ -681,7 +624,6 @@ class ImplicitSimulator(Simulator):
         self._gather()
         wp.launch(ik.scale_vectors, dim=n, inputs=[self.dv, factor], device=d)
         wp.launch(ik.integrate, dim=n, inputs=[self.x, self.v, self.dv, self.mask, h], device=d)
-        self._scatter()
         for b in self.bodies:
             b.velocities.zero_()
 

@@ -12,6 +12,7 @@ import warp as wp
 
 from . import _checks
 from .body import Body
+from .model import model_of
 from .kernels import cells as cell_kernels
 from .kernels import integrate as integrate_kernels
 from .kernels import springs as spring_kernels
@@ -124,12 +125,8 @@ class Simulator:
         check_stability: bool = True,
         threads: int | None = None,
     ):
-        self.bodies = list(bodies)
-        if not self.bodies:
-            raise ValueError("bodies must hold at least one Body, got none")
-        names = [b.name for b in self.bodies]
-        if len(set(names)) != len(names):
-            raise ValueError(f"body names must be unique, got {names}")
+        self.model = model_of(bodies)
+        self.bodies = self.model.bodies
         self.collisions = list(collisions)
         self.drivers = list(drivers)
         self.force_terms = ([CellVolumeTerm(b) for b in self.bodies if b.cells is not None] + list(force_terms)
