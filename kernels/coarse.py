@@ -10,7 +10,7 @@ block-Jacobi z. Kept in their own module: only runs that ask for it compile them
 
 import warp as wp
 
-from .implicit import ContactJac, block, cg_direction_vertex, cg_update_vertex
+from .implicit import RZ_NEW, ContactJac, block, cg_direction_vertex, cg_update_vertex
 
 wp.set_module_options({"enable_backward": False})
 
@@ -146,14 +146,14 @@ def prolong_add(
     scale: float,
     sc: wp.array(dtype=float),
 ):
-    """z += scale P ec, and r . (scale P ec) into sc[1] (the CG's r.z)."""
+    """z += scale P ec, and r . (scale P ec) into sc[RZ_NEW] (the CG's r.z)."""
     i = wp.tid()
     a = aggregate[i]
     if a < 0:
         return
     e = scale * wp.vec3(ec[3 * a], ec[3 * a + 1], ec[3 * a + 2])
     z[i] = z[i] + e
-    wp.atomic_add(sc, 1, wp.dot(r[i], e))
+    wp.atomic_add(sc, RZ_NEW, wp.dot(r[i], e))
 
 
 # -- the CG iteration with the coarse level, fused -------------------------------------
@@ -180,11 +180,11 @@ def cg_update_restrict(
 
 @wp.kernel
 def coarse_dot(rc: wp.array(dtype=float), ec: wp.array(dtype=float), sc: wp.array(dtype=float)):
-    """r . (P ec) = rc . ec into sc[1], before the new direction needs r.z."""
+    """r . (P ec) = rc . ec into sc[RZ_NEW], before the new direction needs r.z."""
     s = float(0.0)
     for k in range(rc.shape[0]):
         s += rc[k] * ec[k]
-    sc[1] = sc[1] + s
+    sc[RZ_NEW] = sc[RZ_NEW] + s
 
 
 @wp.kernel

@@ -32,6 +32,8 @@ free vertex and 0 for the others; the solver keeps the prescribed velocity chang
 a constrained vertex in x and works on the free ones only.
 """
 
+from enum import IntEnum
+
 import warp as wp
 
 from .cells import tet_corner
@@ -643,9 +645,25 @@ def invert_diagonal(pdiag: wp.array(dtype=wp.mat33), mask: wp.array(dtype=float)
 
 
 # -- conjugate gradients -----------------------------------------------------------------
-# Scalars live on the device, so an iteration never waits for the host:
-# sc[0] = r.z (previous), sc[1] = r.z (new), sc[2] = p.Ap, sc[3] = r.r, sc[4] = |b_f|^2,
-# hist[k] = r.r after iteration k, count[0] = iterations done.
+# Scalars live on the device, so an iteration never waits for the host: one float array
+# ``sc`` indexed by CGScalar (host) / the constants below (kernels); hist[k] = r.r after
+# iteration k, count[0] = iterations done.
+class CGScalar(IntEnum):
+    """Index of each CG scalar in ``sc``."""
+
+    RZ_OLD = 0  # r.z of the previous iteration
+    RZ_NEW = 1  # r.z of this one
+    PAP = 2  # p.Ap
+    RR = 3  # r.r
+    REFERENCE = 4  # |b_f|^2, the reference of the relative residual
+
+
+RZ_OLD = wp.constant(int(CGScalar.RZ_OLD))
+RZ_NEW = wp.constant(int(CGScalar.RZ_NEW))
+PAP = wp.constant(int(CGScalar.PAP))
+RR = wp.constant(int(CGScalar.RR))
+REFERENCE = wp.constant(int(CGScalar.REFERENCE))
+NUM_CG_SCALARS = 8
 
 
 @wp.kernel
@@ -677,24 +695,24 @@ def residual_start(
     p: wp.array(dtype=wp.vec3),
     sc: wp.array(dtype=float),
 ):
-    """r = S (b - A x), z = P r, p = z; r.z into sc[1], r.r into sc[3] (and into
-    sc[4], the reference |b_f|^2, when ``reference``)."""
+    """r = S (b - A x), z = P r, p = z; r.z into sc[RZ_NEW], r.r into sc[RR] (and into
+    sc[REFERENCE], the reference |b_f|^2, when ``reference``)."""
     i = wp.tid()
     ri = mask[i] * (b[i] - ax[i])
     zi = pinv[i] * ri
     r[i] = ri
     z[i] = zi
     p[i] = zi
-    wp.atomic_add(sc, 1, wp.dot(ri, zi))
+    wp.atomic_add(sc, RZ_NEW, wp.dot(ri, zi))
     rr = wp.dot(ri, ri)
-    wp.atomic_add(sc, 3, rr)
+    wp.atomic_add(sc, RR, rr)
     if reference != 0:
-        wp.atomic_add(sc, 4, rr)
+        wp.atomic_add(sc, REFERENCE, rr)
 
 
 @wp.kernel
 def zero_scalars(sc: wp.array(dtype=float), count: wp.array(dtype=wp.int32)):
-    for k in range(8):
+    for k in range(NUM_CG_SCALARS):
         sc[k] = 0.0
     count[0] = 0
 
@@ -702,20 +720,20 @@ def zero_scalars(sc: wp.array(dtype=float), count: wp.array(dtype=wp.int32)):
 @wp.kernel
 def cg_roll(sc: wp.array(dtype=float)):
     """Before an iteration: r.z(new) becomes r.z(old); clear the accumulators."""
-    sc[0] = sc[1]
-    sc[1] = 0.0
-    sc[2] = 0.0
-    sc[3] = 0.0
+    sc[RZ_OLD] = sc[RZ_NEW]
+    sc[RZ_NEW] = 0.0
+    sc[PAP] = 0.0
+    sc[RR] = 0.0
 
 
 @wp.kernel
 def filter_dot(y: wp.array(dtype=wp.vec3), p: wp.array(dtype=wp.vec3), mask: wp.array(dtype=float),
                sc: wp.array(dtype=float)):
-    """y = S y; p.y into sc[2]."""
+    """y = S y; p.y into sc[PAP]."""
     i = wp.tid()
     yi = mask[i] * y[i]
     y[i] = yi
-    wp.atomic_add(sc, 2, wp.dot(p[i], yi))
+    wp.atomic_add(sc, PAP, wp.dot(p[i], yi))
 
 
 @wp.func
@@ -730,17 +748,17 @@ def cg_update_vertex(
     z: wp.array(dtype=wp.vec3),
 ) -> wp.vec3:
     """alpha = r.z / p.Ap; x += alpha p; r -= alpha Ap; z = P r; new r.z, r.r; returns r_i."""
-    pap = sc[2]
+    pap = sc[PAP]
     alpha = float(0.0)
     if pap > 0.0:
-        alpha = sc[0] / pap
+        alpha = sc[RZ_OLD] / pap
     x[i] = x[i] + alpha * p[i]
     ri = r[i] - alpha * ap[i]
     r[i] = ri
     zi = pinv[i] * ri
     z[i] = zi
-    wp.atomic_add(sc, 1, wp.dot(ri, zi))
-    wp.atomic_add(sc, 3, wp.dot(ri, ri))
+    wp.atomic_add(sc, RZ_NEW, wp.dot(ri, zi))
+    wp.atomic_add(sc, RR, wp.dot(ri, ri))
     return ri
 
 
@@ -761,8 +779,8 @@ def cg_update(
 def cg_direction_vertex(i: int, zi: wp.vec3, sc: wp.array(dtype=float), p: wp.array(dtype=wp.vec3)):
     """p = z + (r.z new / r.z old) p."""
     beta = float(0.0)
-    if sc[0] > 0.0:
-        beta = sc[1] / sc[0]
+    if sc[RZ_OLD] > 0.0:
+        beta = sc[RZ_NEW] / sc[RZ_OLD]
     p[i] = zi + beta * p[i]
 
 
@@ -776,7 +794,7 @@ def cg_direction(z: wp.array(dtype=wp.vec3), sc: wp.array(dtype=float), p: wp.ar
 def cg_record(sc: wp.array(dtype=float), hist: wp.array(dtype=float), count: wp.array(dtype=wp.int32)):
     k = count[0]
     if k < hist.shape[0]:
-        hist[k] = sc[3]
+        hist[k] = sc[RR]
     count[0] = k + 1
 
 

@@ -192,7 +192,6 @@ def test_cg_solves_a_known_spd_system(solver, device):
     body.positions.assign((body.rest_positions.numpy() * 1.1).astype(np.float32))
     sim = ImplicitSimulator([body], dt=0.02, tolerance=1e-6, max_iterations=300, solver=solver, warm_start=False)
     sim.compute_forces(with_springs=False)
-    sim._gather()
     cm, ck, cc = 1.0, 0.02 ** 2, 0.02
     sim.assemble(cm, ck, cc)
     n = sim.num_dofs
@@ -218,7 +217,7 @@ def test_cg_solves_a_known_spd_system(solver, device):
     b = (A @ x_true.ravel()).reshape(n, 3)
     sim.b.assign(b.astype(np.float32))
     sim.dv.zero_()
-    it, res, ok = sim._cg(cm, ck, cc, warm=False)
+    it, res, ok = sim.pcg.solve(sim.b, sim.dv, cm, ck, cc, warm=False)
     assert ok and res <= 1e-6 and 0 < it <= 300
     x = sim.dv.numpy().astype(np.float64)
     np.testing.assert_allclose(x, x_true, atol=2e-4 * np.abs(x_true).max())
@@ -288,14 +287,13 @@ def test_operator_includes_the_cell_volume_term(device):
     xr = _rotation(x)
     body.positions.assign(xr.astype(np.float32))
     sim = ImplicitSimulator([body], dt=1e-3, psd=True)
-    assert sim.num_cells_total == body.num_volume_cells
+    assert sim.model.num_cells == body.num_volume_cells
     _fd_check(sim, p, 1e-6, 2e-3)
     # The cells are a large part of it: without their blocks the product is far off.
     kx, _ = sim.jacobian_products(p)
-    cells = sim.num_cells_total
-    sim.num_cells_total = 0
+    sim.operator.element_terms.remove(sim.cell_term)  # the operator without the cell volume term
     kx_springs, _ = sim.jacobian_products(p)
-    sim.num_cells_total = cells
+    sim.operator.element_terms.append(sim.cell_term)
     assert np.abs(kx - kx_springs).max() > 0.3 * np.abs(kx).max()
     # Next to V = V0 (|V/V0 - 1| ~ 1e-3) the dropped term stays below the tolerance.
     body.positions.assign((xr + rng.normal(scale=2e-4 * H, size=x.shape)).astype(np.float32))
@@ -324,7 +322,6 @@ def test_block_diagonal_includes_the_cell_volume_term(device):
     for psd in (True, False):
         sim = ImplicitSimulator([body], dt=1e-2, psd=psd)
         sim.compute_forces(with_springs=False)
-        sim._gather()
         cm, ck, cc = 1.0, 1e-4, 1e-2
         sim.assemble(cm, ck, cc)
         n = sim.num_dofs

@@ -31,8 +31,9 @@ def _in_contact(world):
 
 def _prolongation(sim) -> np.ndarray:
     """P as a dense (3 n, 3 N_c) matrix from the aggregate map."""
-    agg = sim._aggregate.numpy()
-    P = np.zeros((3 * sim.num_dofs, 3 * sim.num_aggregates))
+    level = sim.operator.coarse_level
+    agg = level.aggregate.numpy()
+    P = np.zeros((3 * sim.num_dofs, 3 * level.num_aggregates))
     for i in np.flatnonzero(agg >= 0):
         for d in range(3):
             P[3 * i + d, 3 * agg[i] + d] = 1.0
@@ -42,12 +43,12 @@ def _prolongation(sim) -> np.ndarray:
 def test_coarse_matrix_is_galerkin_product_of_the_operator(tmp_path, device):
     sim = _in_contact(_world(tmp_path, 2, device))
     cm, ck, cc = 1.3, 2.0e-5, 4.0e-3
-    sim._coarse_stale = True
+    level = sim.operator.coarse_level
+    level.stale = True
     sim.compute_forces(with_springs=False)
-    sim._gather()
     sim.assemble(cm, ck, cc)
-    assert sim.num_aggregates > 8 and sim.num_slots > 0 and sim.num_cells_total > 0
-    agg = sim._aggregate.numpy()
+    assert level.num_aggregates > 8 and sim.num_slots > 0 and sim.model.num_cells > 0
+    agg = level.aggregate.numpy()
     assert np.array_equal(agg >= 0, sim.mask.numpy() > 0)  # constrained vertices belong to none
     P = _prolongation(sim)
     # Reference: P^T S A S P, a column per coarse unknown, from the fine product.
@@ -57,7 +58,7 @@ def test_coarse_matrix_is_galerkin_product_of_the_operator(tmp_path, device):
         sim.product(wp.array(P[:, k].reshape(-1, 3).astype(np.float32), dtype=wp.vec3, device=sim.device), y,
                     cm, ck, cc)
         ref[:, k] = P.T @ y.numpy().reshape(-1).astype(np.float64)
-    got = sim._coarse_matrix.numpy().astype(np.float64)
+    got = level.matrix.numpy().astype(np.float64)
     np.testing.assert_allclose(got, ref, rtol=2e-4, atol=2e-4 * np.abs(ref).max())
     np.testing.assert_allclose(got, got.T, rtol=0, atol=1e-5 * np.abs(ref).max())
     assert np.all(np.linalg.eigvalsh(0.5 * (got + got.T)) > 0)
@@ -72,8 +73,9 @@ def test_coarse_correction_adds_p_ainv_pt_r(tmp_path, device):
     r = wp.array(r_np, dtype=wp.vec3, device=sim.device)
     z = wp.array(z_np, dtype=wp.vec3, device=sim.device)
     sc = wp.zeros(8, dtype=float, device=sim.device)
-    sim._coarse_correct(r, z, sc=sc)
-    ac = sim._coarse_matrix.numpy().astype(np.float64)
+    level = sim.operator.coarse_level
+    level.correct(r, z, sc)
+    ac = level.matrix.numpy().astype(np.float64)
     e = P @ np.linalg.solve(0.5 * (ac + ac.T), P.T @ r_np.reshape(-1))
     np.testing.assert_allclose(z.numpy().reshape(-1), z_np.reshape(-1) + e, rtol=1e-3, atol=1e-4 * np.abs(e).max())
     assert sc.numpy()[1] == pytest.approx(float(r_np.reshape(-1) @ e), rel=1e-3)
@@ -84,14 +86,14 @@ def test_coarse_correction_adds_p_ainv_pt_r(tmp_path, device):
     z2 = wp.array(z_np, dtype=wp.vec3, device=sim.device)
     r2 = wp.array(r_np, dtype=wp.vec3, device=sim.device)
     sc2 = wp.zeros(8, dtype=float, device=sim.device)
-    sim._rc.zero_()
+    level.rc.zero_()
     wp.launch(ck_kernels.cg_update_restrict, dim=sim.num_dofs, device=sim.device,  # sc2[2] = 0: alpha = 0
-              inputs=[zero, zero, sim.pinv, sc2, wp.zeros_like(r), r2, z2, sim._aggregate, sim._rc])
-    np.testing.assert_allclose(sim._rc.numpy(), P.T @ r_np.reshape(-1), rtol=1e-5, atol=1e-6)
-    sim._coarse_solve_op()()
-    wp.launch(ck_kernels.coarse_dot, dim=1, inputs=[sim._rc, sim._ec, sc2], device=sim.device)
+              inputs=[zero, zero, sim.pinv, sc2, wp.zeros_like(r), r2, z2, level.aggregate, level.rc])
+    np.testing.assert_allclose(level.rc.numpy(), P.T @ r_np.reshape(-1), rtol=1e-5, atol=1e-6)
+    level.solve_op()()
+    wp.launch(ck_kernels.coarse_dot, dim=1, inputs=[level.rc, level.ec, sc2], device=sim.device)
     p2 = wp.zeros_like(r)
-    wp.launch(ck_kernels.cg_direction_prolong, dim=sim.num_dofs, inputs=[z2, sim._ec, sim._aggregate, sc2, p2],
+    wp.launch(ck_kernels.cg_direction_prolong, dim=sim.num_dofs, inputs=[z2, level.ec, level.aggregate, sc2, p2],
               device=sim.device)
     pinv = sim.pinv.numpy().astype(np.float64)
     block = np.einsum("nij,nj->ni", pinv, r_np).reshape(-1)
@@ -121,12 +123,13 @@ def test_cg_with_the_coarse_level_needs_fewer_iterations_for_the_same_step(tmp_p
 def test_coarse_aggregates_grow_to_fit_the_cap(tmp_path):
     sim = _in_contact(_world(tmp_path, 0.25))
     free = int((sim.mask.numpy() > 0).sum())
-    assert sim.num_aggregates == free  # one vertex each at an edge of a quarter spacing
+    assert sim.operator.coarse_level.num_aggregates == free  # one vertex each at an edge of a quarter spacing
     from voxcol.implicit import ImplicitSimulator
 
     capped = ImplicitSimulator(sim.bodies, sim.collisions, sim.drivers, dt=sim.dt, coarse=1, max_coarse_unknowns=60)
     capped.step(1)
-    assert 3 * capped.num_aggregates <= 60 and capped.aggregate_edge > 1.0
+    level = capped.operator.coarse_level
+    assert 3 * level.num_aggregates <= 60 and level.edge > 1.0
 
 
 def test_coarse_solve_kernel_is_a_matrix_vector_product(device):

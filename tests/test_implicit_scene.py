@@ -40,7 +40,7 @@ def test_implicit_scene_runs_converges_and_touches(mini, tmp_path):
     sim = result.world.simulator
     assert isinstance(sim, ImplicitSimulator) and sim.threads == resolve_threads(0)
     assert sim.dt > sim.stability_limit().dt_max
-    assert sim.num_cells_total > 0  # poisson_ratio 0.45: both bodies carry the volume term
+    assert sim.model.num_cells > 0  # poisson_ratio 0.45: both bodies carry the volume term
     assert result.status == "completed" and result.frames == 4 and result.exit_code == 0
     rows = result.metrics
     for row in rows:
@@ -102,7 +102,7 @@ def test_contact_meter_samples_the_end_of_each_implicit_step(mini):
     sim = world.simulator
     col = next(iter(world.collisions.values()))
     meter = ContactForceMeter(col)
-    sim.force_terms.append(meter)
+    sim.observers.append(meter)
     for _ in range(12):  # until the pusher touches
         sim.step(5)
         meter.mean()

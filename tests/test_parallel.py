@@ -34,7 +34,7 @@ def run_press(threads: int, substeps: int = SUBSTEPS):
         contacts = max(contacts, world.collisions["press"].num_contacts)
     state = {name: (b.positions.numpy().copy(), b.velocities.numpy().copy(), b.forces.numpy().copy())
              for name, b in world.bodies.items()}
-    world.plan = sim._plan
+    world.plan = sim.plan
     sim.close()
     return world, state, contacts
 
@@ -67,11 +67,8 @@ def test_one_and_n_threads_agree_to_float_rounding(threads):
         np.testing.assert_allclose(vn, v1, rtol=0, atol=1e-7 / dt)
         # Forces follow positions through the stiffness: 1e-7 m times the stiffest
         # vertex's row sum (springs, cells and its contacts).
-        from voxcol.simulator import body_stiffness_bounds
-
-        ks, _ = body_stiffness_bounds(world.bodies[name])
-        k_contact, partners = world.collisions["press"].stability_stiffness()
-        stiffest = ks.max() + 2 * k_contact * partners
+        ks, _ = world.simulator.stability_rows(world.bodies[name])  # springs, cells and contacts per vertex
+        stiffest = ks.max()
         np.testing.assert_allclose(fn, f1, rtol=0, atol=max(1e-4 * np.abs(f1).max(), 1e-7 * stiffest))
         assert not np.array_equal(xn, x1) or name == "indenter"  # a different (but fixed) sum order
 
@@ -89,7 +86,7 @@ def test_one_thread_is_the_single_launch_path():
     world = load_scene("cylinder_press", overrides=SMALL_PRESS + ["simulation.threads=1"]).build("cpu")
     sim = world.simulator
     sim.step(1)
-    plan = sim._plan
+    plan = sim.plan
     assert plan.serial and len(plan.springs) == 1 and len(plan.springs[0]) == 2 and len(plan.integrate[0]) == 2
     assert plan.partials == {}
 

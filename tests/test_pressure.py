@@ -21,7 +21,7 @@ def test_enclosed_volume_and_pressure_forces(device):
     target = 1.3 * lattice.cavity_volume(body)
     drv = InflationDriver(body, tris, FillSchedule([0.0], [target]), bulk_modulus=1e4)
     body.forces.zero_()
-    drv.apply_forces()
+    drv.add_forces()
     v = signed_volume(body.positions.numpy(), tris)
     assert drv.volume == pytest.approx(v, rel=1e-5)
     p = 1e4 * (target - v) / target
@@ -42,7 +42,7 @@ def test_overfull_cavity_has_no_suction(device):
     tris = lattice.cavity_triangles(body)
     drv = InflationDriver(body, tris, FillSchedule([0.0], [0.5 * lattice.cavity_volume(body)]), bulk_modulus=1e4)
     body.forces.zero_()
-    drv.apply_forces()
+    drv.add_forces()
     assert drv.pressure == 0.0
     assert not np.any(body.forces.numpy())
 
@@ -61,7 +61,7 @@ def test_plane_wall_pushes_only_vertices_behind_it(block, device):
     body = block((2, 2, 1), 0.01, Material(), device=device, origin=(0.0, 0.0, -0.002))
     wall = PlaneWall(body, (0, 0, 0), (0, 0, 2.0), stiffness=300.0)
     body.forces.zero_()
-    wall.apply_forces()
+    wall.add_forces()
     x = body.positions.numpy()
     f = body.forces.numpy()
     behind = x[:, 2] < 0
@@ -70,10 +70,10 @@ def test_plane_wall_pushes_only_vertices_behind_it(block, device):
     assert not np.any(f[:, :2])
     assert wall.force.numpy()[0][2] == pytest.approx(300.0 * 0.002 * behind.sum(), rel=1e-4)
     # The metric is a mean over the calls since it was last read, not a running sum.
-    wall.apply_forces()
-    wall.apply_forces()
+    wall.add_forces()
+    wall.add_forces()
     np.testing.assert_allclose(wall.mean_force(), [0.0, 0.0, 300.0 * 0.002 * behind.sum()], rtol=1e-4)
-    wall.apply_forces()
+    wall.add_forces()
     np.testing.assert_allclose(wall.mean_force(), [0.0, 0.0, 300.0 * 0.002 * behind.sum()], rtol=1e-4)
 
 

@@ -7,7 +7,11 @@ import warp as wp
 
 from . import _checks
 from .body import Body
+from .kernels import coarse as coarse_kernels
+from .kernels import implicit as ik
 from .kernels import integrate as integrate_kernels
+from .kernels import pressure as pressure_kernels
+from .terms import ForceTerm, JacobianKind
 
 
 class TranslationPath:
@@ -64,6 +68,26 @@ class KinematicDriver:
         self.indices = wp.array(idx.astype(np.int32), dtype=wp.int32, device=body.device)
         body.mark_driven(idx)
 
+    def force_terms(self) -> tuple:
+        """A path adds no force: it moves its vertices (none of them free)."""
+        return ()
+
+    def set_time(self, time: float) -> None:
+        """The path is a function of time alone: nothing to restore for a redone frame."""
+
+    def metrics(self, time: float) -> dict:
+        """Per-frame metrics row entries (keys without the driver's name)."""
+        disp = self.path.displacement(time)
+        return {"displacement_z_m": float(disp[2]), "displacement_m": float(np.linalg.norm(disp))}
+
+    def prescribe(self, dv: wp.array, time_before: float, time_after: float) -> None:
+        """The implicit step's velocity change of the driven vertices (global numbering
+        ``dv``): the mean velocity over [time_before, time_after] [s] less theirs."""
+        vel = (self.path.displacement(time_after) - self.path.displacement(time_before)) / (time_after - time_before)
+        b = self.body
+        wp.launch(ik.prescribe_driven, dim=self.indices.shape[0], device=b.device,
+                  inputs=[self.indices, b.offset, wp.vec3(*vel), b.model.velocities, dv])
+
     def apply(self, time_before: float, time_after: float):
         """Put the vertices at path(time_after) [s], moving since time_before [s]."""
         d1 = self.path.displacement(time_after)
@@ -97,8 +121,10 @@ class FillSchedule:
         return float(np.interp(time, self.times, self.volumes))
 
 
-class InflationDriver:
+class InflationDriver(ForceTerm):
     """Fills a closed shell by internal pressure that follows a target volume.
+
+    Both a driver (its clock follows the run) and the fill pressure's force term.
 
     The pressure is that of a fill fluid of bulk modulus ``bulk_modulus`` [Pa]:
     p = K * (V_target(t) - V) / V_target, never negative, acting on the cavity's
@@ -126,13 +152,27 @@ class InflationDriver:
         self._pressure = wp.zeros(1, dtype=float, device=d)
         self._time = 0.0
 
+    jacobian_kind = JacobianKind.RANK_ONE
+
+    def force_terms(self) -> tuple:
+        return (self,)
+
+    def prescribe(self, dv: wp.array, time_before: float, time_after: float) -> None:
+        """A fill moves no vertex kinematically: nothing to prescribe."""
+
+    def bodies(self) -> tuple:
+        return (self.body,)
+
     def set_time(self, time: float):
         self._time = time
 
-    def apply_forces(self):
-        """Adds the fill pressure into the body's forces (between springs and integration)."""
-        from .kernels import pressure as pressure_kernels
+    def metrics(self, time: float) -> dict:
+        """Per-frame metrics row entries: volume and target [ml], pressure [Pa]."""
+        return {"volume_ml": self.volume * 1e6, "target_ml": self.schedule.volume(time) * 1e6,
+                "pressure_Pa": self.pressure}
 
+    def add_forces(self, measure: bool = True):
+        """Adds the fill pressure into the body's forces (between springs and integration)."""
         b = self.body
         self._volume.zero_()
         n = self.triangles.shape[0]
@@ -155,9 +195,47 @@ class InflationDriver:
         """Fill pressure [Pa] at the last force evaluation."""
         return float(self._pressure.numpy()[0])
 
+    # -- implicit: (K / V_t) g g^T while the fluid pushes, g = dV/dx ------------------
+    def _implicit_arrays(self, op):
+        if getattr(self, "_grad", None) is None or self._grad.shape[0] != op.num_dofs:
+            d = op.device
+            self._grad = wp.zeros(op.num_dofs, dtype=wp.vec3, device=d)  # g in the global numbering
+            self._coefficient = wp.zeros(1, dtype=float, device=d)
+            self._dot = wp.zeros(1, dtype=float, device=d)
 
-class PlaneWall:
+    def assemble(self, op, base, cm, ck, cc, forces=None):
+        self._implicit_arrays(op)
+        b, o = self.body, self.body.offset
+        self._grad.zero_()
+        wp.launch(ik.volume_gradient, dim=self.triangles.shape[0], inputs=[b.positions, self.triangles, o, self._grad],
+                  device=op.device)
+        wp.launch(ik.pressure_stiffness, dim=1, device=op.device,
+                  inputs=[self._volume, self.schedule.volume(self._time), self.bulk_modulus, self._coefficient])
+        wp.launch(ik.pressure_diagonal, dim=b.num_vertices, inputs=[self._grad, self._coefficient, ck, o, op.pdiag],
+                  device=op.device)
+
+    def product_ops(self, op, thread, p, y, ck, cc, record):
+        if thread:
+            return []
+        o, nv = self.body.offset, self.body.num_vertices
+        return [op.now_or_later(self._dot.zero_, record),
+                op.op(ik.volume_dot, nv, [self._grad, p, o, self._dot], record),
+                op.op(ik.pressure_product, nv, [self._grad, self._dot, self._coefficient, ck, o, y], record)]
+
+    def coarse(self, op, cm, ck, cc):
+        """k (P^T g)(P^T g)^T, dense on the host: added to the coarse matrix there."""
+        level = op.coarse_level
+        level.rc.zero_()
+        wp.launch(coarse_kernels.restrict, dim=op.num_dofs, inputs=[self._grad, level.aggregate, level.rc],
+                  device=op.device)
+        gc = level.rc.numpy().astype(np.float64)
+        level.host_updates.append((ck * float(self._coefficient.numpy()[0])) * np.outer(gc, gc))
+
+
+class PlaneWall(ForceTerm):
     """A fixed rigid plane that keeps a body's surface on its positive side (penalty).
+
+    A force term: one contact slot per surface vertex in the implicit operator.
 
     point [m], normal (normalised here), stiffness [N/m] and damping [N*s/m] per vertex.
     """
@@ -183,11 +261,15 @@ class PlaneWall:
         self.samples = 0
         return m
 
-    def apply_forces(self, measure: bool = True):
+    jacobian_kind = JacobianKind.SLOTS
+    measures = True
+
+    def bodies(self) -> tuple:
+        return (self.body,)
+
+    def add_forces(self, measure: bool = True):
         """Adds the wall's force into the body's forces; with ``measure`` also into the
         metric (``mean_force``): an implicit step measures at its end state only."""
-        from .kernels import pressure as pressure_kernels
-
         b = self.body
         wp.launch(pressure_kernels.apply_plane_wall, dim=self.indices.shape[0],
                   inputs=[self.indices, b.positions, b.velocities, wp.vec3(*self.point), wp.vec3(*self.normal),
@@ -195,8 +277,21 @@ class PlaneWall:
                   outputs=[b.forces, self.force if measure else self._unmeasured], device=b.device)
         self.samples += 1 if measure else 0
 
-    def stability_stiffness(self) -> tuple[float, float]:
-        return self.stiffness, 1.0
+    def stability_rows(self, body):
+        """2 k and 2 c on the body's surface vertices (one wall contact each)."""
+        if body is not self.body:
+            return None
+        ks, cs = np.zeros(body.num_vertices), np.zeros(body.num_vertices)
+        ks[body.surface_vertices_np] = 2.0 * self.stiffness
+        cs[body.surface_vertices_np] = 2.0 * self.damping
+        return ks, cs
 
-    def stability_damping(self) -> tuple[float, float]:
-        return self.damping, 1.0
+    def slot_count(self) -> int:
+        return int(self.indices.shape[0])
+
+    def assemble(self, op, base, cm, ck, cc, forces=None):
+        b = self.body
+        wp.launch(ik.wall_jacobians, dim=self.slot_count(), device=op.device,
+                  inputs=[self.indices, b.positions, b.velocities, wp.vec3(*self.point), wp.vec3(*self.normal),
+                          float(self.stiffness), float(self.damping), b.offset, base, ck, cc, op.contact_jac,
+                          op.pdiag])

@@ -66,22 +66,19 @@ class ContactForceMeter:
     """Frame-averaged total contact force [N] on body A of a collision.
 
     A penalty contact rings at its own high frequency, so the force of one substep
-    says little; this force term (run after the contacts each substep) sums the
-    force on A over the frame's substeps, and ``mean()`` returns it averaged.
-
-    ``after_step``: an implicit integrator samples it after each step, at the end
-    state, because backward Euler applies the end-of-step force over the step (the
-    explicit step applies the start-of-step force, where force terms run anyway).
+    says little; this observer (``Simulator.observers``: sampled after the contacts
+    each substep) sums the force on A over the frame's substeps, and ``mean()``
+    returns it averaged. An implicit integrator samples it after each step, at the
+    end state, because backward Euler applies the end-of-step force over the step
+    (the explicit step applies the start-of-step force, where its forces are found).
     """
-
-    after_step = True
 
     def __init__(self, collision):
         self.collision = collision
         self.total = wp.zeros(1, dtype=wp.vec3, device=collision.body_a.device)
         self.substeps = 0
 
-    def apply_forces(self):
+    def sample(self):
         f = self.collision.contact_force_a
         wp.launch(metric_kernels.accumulate_sum, dim=f.shape[0], inputs=[f], outputs=[self.total], device=f.device)
         self.substeps += 1

@@ -89,7 +89,7 @@ class RunResult:
                 lines.append(f"  penetration   {name}: deepest {worst * 1e3:.3f} mm, at most {frac:.2%} of "
                              f"{result.world.collisions[name].body_b.name}'s surface inside (winding number)")
             for name, d in result.world.drivers.items():
-                if not hasattr(d, "path"):
+                if f"{name}.volume_ml" in last:
                     lines.append(f"  volume        {name}: {last[name + '.volume_ml']:.1f} ml "
                                  f"(target {last[name + '.target_ml']:.1f} ml)")
         if rows and "cg_converged" in rows[0]:
@@ -147,8 +147,7 @@ def advance_frame(world: World, advance, snap: dict, on_redo=None) -> int:
             wp.copy(b.velocities, snap[name][1])
         sim.time, sim.substeps_done = clock
         for d in world.drivers.values():
-            if hasattr(d, "set_time"):
-                d.set_time(sim.time)
+            d.set_time(sim.time)
         if on_redo is not None:
             on_redo()
 
@@ -175,7 +174,7 @@ class _Frames:
         self.world = world
         self.probes = {name: PenetrationProbe(c.body_a, c.body_b) for name, c in world.collisions.items()}
         self.meters = {name: ContactForceMeter(c) for name, c in world.collisions.items()}
-        world.simulator.force_terms.extend(self.meters.values())
+        world.simulator.observers.extend(self.meters.values())
         self.areas = {name: vertex_areas(b.rest_positions.numpy().astype(np.float64), b.surface_triangles_np,
                                          b.num_vertices) for name, b in world.bodies.items()}
 
@@ -201,24 +200,12 @@ class _Frames:
             row[f"{name}.max_penetration_m"] = deepest
             row[f"{name}.force_on_a_x_N"], row[f"{name}.force_on_a_y_N"], row[f"{name}.force_on_a_z_N"] = map(float, fa)
         for name, d in w.drivers.items():
-            if hasattr(d, "path"):
-                disp = d.path.displacement(sim_time)
-                row[f"{name}.displacement_z_m"] = float(disp[2])
-                row[f"{name}.displacement_m"] = float(np.linalg.norm(disp))
-            else:
-                row[f"{name}.volume_ml"] = d.volume * 1e6
-                row[f"{name}.target_ml"] = d.schedule.volume(sim_time) * 1e6
-                row[f"{name}.pressure_Pa"] = d.pressure
+            row.update({f"{name}.{key}": value for key, value in d.metrics(sim_time).items()})
         for name, wall_term in w.walls.items():
             row[f"{name}.force_z_N"] = float(wall_term.mean_force()[2])  # averaged over the frame's substeps
         for name, b in w.bodies.items():
             row[f"{name}.max_displacement_m"] = max_displacement(b)
-        sim = w.simulator
-        if hasattr(sim, "converged_in_frame"):  # ImplicitSimulator: the frame's CG solves
-            row["cg_iterations_max"] = sim.max_iterations_in_frame
-            row["cg_iterations_mean"] = sim.iterations_in_frame / max(1, sim.steps_in_frame)
-            row["cg_residual_max"] = sim.max_residual_in_frame
-            row["cg_converged"] = bool(sim.converged_in_frame)
+        row.update(w.simulator.frame_metrics())  # the implicit integrator's CG figures
         return row
 
 

@@ -12,6 +12,7 @@ import math
 from dataclasses import dataclass, fields
 from typing import Any
 
+from .collision.eliminator import ELIMINATORS
 from .materials import LAWS, Material
 
 REQUIRED = object()
@@ -187,7 +188,7 @@ COLLISION = {
     "half": Field("bool", False, "", "grid covers only the half of A that faces B"),
     "growth": Field("float", 1.0, "-", "grid sized for A's bounding box times this (an inflating implant)", low=1.0),
     "mode": Field("str", "radius", "", "detector rule", choices=("radius", "voxel")),
-    "eliminator": Field("str", "line", "", "force rule", choices=("line", "plane3", "normal")),
+    "eliminator": Field("str", "line", "", "force rule", choices=ELIMINATORS),
 }
 
 WALL = {

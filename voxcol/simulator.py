@@ -13,10 +13,9 @@ import warp as wp
 from . import _checks
 from .body import Body
 from .model import model_of
-from .kernels import cells as cell_kernels
 from .kernels import integrate as integrate_kernels
-from .kernels import springs as spring_kernels
 from .parallel import WorkerPool, resolve_threads, split_range
+from .terms import CellVolumeTerm, SpringTerm
 
 # Below these sizes a body's springs (vertices) are not split over threads: each
 # piece would cost a launch (a few us) for less work than that saves.
@@ -42,34 +41,6 @@ class StabilityLimit:
     damping_rate: float  # Gershgorin bound on M^-1 C there [1/s]
 
 
-def body_stiffness_bounds(body: Body) -> tuple[np.ndarray, np.ndarray]:
-    """Per-vertex Gershgorin sums (sum of 2*k_t, sum of 2*c) over the springs at each vertex.
-
-    k_t is each spring's tangent stiffness at the largest strain its material allows
-    in the run (``Material.strain_limit``) [N/m]; c its damping [N*s/m]. A spring's
-    3x3 blocks k*n*n^T give a row sum of at most k in the diagonal and k off it, hence 2k.
-    """
-    pairs = body.spring_pairs_np
-    k = body.springs.stiffness.numpy().astype(np.float64) * body.spring_tangent_factor_np
-    c = body.springs.damping.numpy().astype(np.float64)
-    n = body.num_vertices
-    ks = np.bincount(pairs[:, 0], weights=2 * k, minlength=n) + np.bincount(pairs[:, 1], weights=2 * k, minlength=n)
-    cs = np.bincount(pairs[:, 0], weights=2 * c, minlength=n) + np.bincount(pairs[:, 1], weights=2 * c, minlength=n)
-    return ks + body.cell_stiffness_bound_np, cs
-
-
-class CellVolumeTerm:
-    """The cell volume stiffness of one body (``voxcol.kernels.cells``), as a force term."""
-
-    def __init__(self, body: Body):
-        self.body = body
-
-    def apply_forces(self):
-        b = self.body
-        wp.launch(cell_kernels.accumulate_cell_volume_forces, dim=b.num_volume_cells,
-                  inputs=[b.cells, b.positions], outputs=[b.forces], device=b.device)
-
-
 def stable_dt(omega_squared, damping_rate):
     """Largest dt [s] for which symplectic Euler keeps x'' = -w^2 x - b x' bounded.
 
@@ -88,11 +59,14 @@ def stable_dt(omega_squared, damping_rate):
 class Simulator:
     """Steps bodies, their collisions and drivers with semi-implicit Euler.
 
-    bodies: the Body objects; collisions: objects with ``apply()`` (adds contact
-    forces into the bodies' ``forces``) and optionally ``stability_stiffness()``;
-    drivers: objects with ``apply(t0, t1)`` called after each substep, and
-    optionally ``apply_forces()`` called in the force phase (fill pressure);
-    force_terms: other objects with ``apply_forces()`` (walls);
+    bodies: the Body objects (joined into one ``voxcol.model.Model``: their arrays
+    become views of its global arrays); collisions: ``voxcol.Collision`` pairs;
+    drivers: objects with ``apply(t0, t1)`` called after each substep, whose
+    ``force_terms()`` (a fill pressure) join the terms; force_terms: other
+    ``voxcol.terms.ForceTerm`` objects (walls). ``terms`` is the step's list: the
+    springs, the collisions, the cell volume terms, then the other terms;
+    ``observers``: objects whose ``sample()`` runs after each force evaluation
+    (explicit) or at the end of each step (implicit), e.g. a ContactForceMeter;
     dt: substep [s]; gravity [m/s^2];
     damping: global mass-proportional damping rate [1/s]. A dt above the explicit
     stability limit is refused unless ``check_stability`` is False.
@@ -129,8 +103,13 @@ class Simulator:
         self.bodies = self.model.bodies
         self.collisions = list(collisions)
         self.drivers = list(drivers)
-        self.force_terms = ([CellVolumeTerm(b) for b in self.bodies if b.cells is not None] + list(force_terms)
-                            + [d for d in self.drivers if hasattr(d, "apply_forces")])
+        self.spring_term = SpringTerm(self.model)
+        self.cell_term = CellVolumeTerm(self.model) if self.model.cells is not None else None
+        # Terms after the springs and collisions, in the order they add their forces.
+        self.force_terms = (([self.cell_term] if self.cell_term else []) + list(force_terms)
+                            + [t for d in self.drivers for t in d.force_terms()])
+        self.terms = [self.spring_term] + self.collisions + self.force_terms
+        self.observers: list = []
         self.dt = _checks.positive("dt", dt)
         self.gravity = _checks.vector3("gravity", gravity)
         self.damping = _checks.non_negative("damping", damping)
@@ -163,16 +142,7 @@ class Simulator:
         """
         best = None
         for body in self.bodies:
-            ks, cs = body_stiffness_bounds(body)
-            for term in self.collisions + self.force_terms:
-                touched = (getattr(term, "body_a", None), getattr(term, "body_b", None), getattr(term, "body", None))
-                if not hasattr(term, "stability_stiffness") or not any(body is t for t in touched):
-                    continue
-                k_contact, partners = term.stability_stiffness()
-                ks[body.surface_vertices_np] += 2.0 * k_contact * partners
-                if hasattr(term, "stability_damping"):
-                    c_contact, partners = term.stability_damping()
-                    cs[body.surface_vertices_np] += 2.0 * c_contact * partners
+            ks, cs = self.stability_rows(body)
             free = body.inv_masses.numpy() > 0.0
             if not np.any(free):
                 continue
@@ -185,6 +155,25 @@ class Simulator:
         if best is None:
             return StabilityLimit(math.inf, "", -1, 0.0, 0.0)
         return best
+
+    def stability_rows(self, body: Body) -> tuple[np.ndarray, np.ndarray]:
+        """Per vertex of ``body``: the Gershgorin row sums of every term, stiffness
+        [N/m] and damping [N*s/m] (``ForceTerm.stability_rows``)."""
+        ks, cs = np.zeros(body.num_vertices), np.zeros(body.num_vertices)
+        for term in self.terms:
+            rows = term.stability_rows(body)
+            if rows is not None:
+                ks += rows[0]
+                cs += rows[1]
+        return ks, cs
+
+    def energy(self) -> float:
+        """Potential energy [J] of every term at the current state, plus gravity's
+        -sum m g . x (kinetic energy left out)."""
+        m = self.model
+        x = m.positions.numpy().astype(np.float64)
+        gravity = -float(np.dot(m.masses.numpy().astype(np.float64) @ x, np.asarray(self.gravity)))
+        return gravity + sum(term.energy() for term in self.terms)
 
     # -- the substep ------------------------------------------------------------
     def _signature(self) -> tuple:
@@ -203,6 +192,11 @@ class Simulator:
                 self._pool = WorkerPool(self.threads)
             plan = self._plan = _Plan(self, sig)
         return plan
+
+    @property
+    def plan(self) -> "_Plan":
+        """The recorded launches of a substep per thread (built on first use)."""
+        return self._plan_now()
 
     def substep(self):
         """One time step dt: forces at the current state, then symplectic Euler."""
@@ -240,6 +234,11 @@ class Simulator:
             drv.apply(t0, self.time)
         if prof is not None:
             prof["drivers"] = prof.get("drivers", 0.0) + (_time.perf_counter() - t2)
+
+    def frame_metrics(self) -> dict:
+        """The integrator's own figures for the last ``step()`` call (a frame), as
+        metrics row entries: none for the explicit step."""
+        return {}
 
     def step(self, substeps: int = 1):
         """Advance ``substeps`` time steps."""
@@ -280,10 +279,7 @@ class _Plan:
         if self.serial:
             for b in sim.bodies:
                 if b.num_springs:
-                    springs[0].append(wp.launch(
-                        spring_kernels.accumulate_spring_forces, dim=b.num_springs,
-                        inputs=[b.springs, b.positions, b.velocities], outputs=[b.forces],
-                        device=b.device, record_cmd=True))
+                    springs[0].append(sim.spring_term.launch_forces(b, 0, b.num_springs, b.forces, record=True))
                 integrate[0].append(wp.launch(
                     integrate_kernels.integrate_semi_implicit_euler, dim=b.num_vertices,
                     inputs=[b.positions, b.velocities, b.forces, b.inv_masses, g, decay, dt],
@@ -293,10 +289,12 @@ class _Plan:
             # bodies whole to the least-loaded thread, large ones split to even out.
             load = np.zeros(T)
             for col in sim.collisions:
-                na = len(getattr(col.body_a, "surface_vertices_np", ()))
-                nb = len(getattr(col.body_b, "surface_vertices_np", ()))
+                na, nb = len(col.body_a.surface_vertices_np), len(col.body_b.surface_vertices_np)
                 load[0] += COLLISION_COST + COLLISION_COST_PER_SURFACE_VERTEX * (na + nb)
-            load[0] += FORCE_TERM_COST * len(sim.force_terms)
+            # One unit per body's cell volume term, wall, fill and observer.
+            cell_bodies = len(sim.cell_term.bodies()) if sim.cell_term is not None else 0
+            load[0] += FORCE_TERM_COST * (len(sim.force_terms) - (sim.cell_term is not None) + cell_bodies
+                                          + len(sim.observers))
             load[0] += sum(b.num_vertices for b in sim.bodies) / 8.0  # the copies
             order = sorted(range(len(sim.bodies)), key=lambda k: sim.bodies[k].num_springs)
             for k in order:
@@ -329,18 +327,12 @@ class _Plan:
                     if hi <= lo:
                         continue
                     out = b.forces if t == 0 else partials[rows.index(t)]
-                    springs[t].append(wp.launch(
-                        spring_kernels.accumulate_spring_forces, dim=hi - lo,
-                        inputs=[_spring_slice(b.springs, lo, hi), b.positions, b.velocities], outputs=[out],
-                        device=b.device, record_cmd=True))
+                    springs[t].append(sim.spring_term.launch_forces(b, lo, hi, out, record=True))
                 for t, (lo, hi) in enumerate(cell_ranges):
                     if hi <= lo:
                         continue
                     out = b.forces if t == 0 else partials[rows.index(t)]
-                    springs[t].append(wp.launch(
-                        cell_kernels.accumulate_cell_volume_forces, dim=hi - lo,
-                        inputs=[_cell_slice(b.cells, lo, hi), b.positions], outputs=[out],
-                        device=b.device, record_cmd=True))
+                    springs[t].append(sim.cell_term.launch_forces(b, lo, hi, out, record=True))
             # Integration: large bodies split evenly by vertex range, small ones whole.
             iload = np.zeros(T)
             for b in sim.bodies:
@@ -368,9 +360,11 @@ class _Plan:
                                     b.inv_masses[lo:hi], g, decay, dt], device=b.device, record_cmd=True))
         self.springs = springs
         self.integrate = integrate
-        # Threaded, the cell volume terms ride with the springs (above), not as terms.
-        self.force_terms = [term for term in sim.force_terms
-                            if self.serial or not isinstance(term, CellVolumeTerm) or term.body.name not in share]
+        # Threaded, the cell volume terms of split bodies ride with the springs (above).
+        self.terms = sim.terms[1:]  # the springs are the launches above
+        self.unsplit_cell_bodies = None
+        if not self.serial and sim.cell_term is not None:
+            self.unsplit_cell_bodies = [b for b in sim.cell_term.bodies() if b.name not in share]
         self.forces_jobs = [lambda t=t: self.forces_job(t) for t in range(T)]
         self.integrate_jobs = [lambda t=t: self.integrate_job(t) for t in range(T)]
 
@@ -391,10 +385,14 @@ class _Plan:
         timed = sim.profile is not None
         if timed:
             c0 = _time.perf_counter()
-        for col in sim.collisions:
-            col.apply()
-        for term in self.force_terms:
-            term.apply_forces()
+        for term in self.terms:
+            if term is sim.cell_term and self.unsplit_cell_bodies is not None:
+                for b in self.unsplit_cell_bodies:
+                    term.launch_forces(b, 0, b.num_volume_cells, b.forces)
+            else:
+                term.add_forces()
+        for observer in sim.observers:
+            observer.sample()
         if timed:
             self.collision_seconds = _time.perf_counter() - c0
         if not self.serial:
@@ -404,24 +402,3 @@ class _Plan:
     def integrate_job(self, t: int) -> None:
         for launch in self.integrate[t]:
             launch.launch()
-
-
-def _cell_slice(cells, lo: int, hi: int):
-    """A Cells struct viewing cells lo..hi-1 of ``cells``."""
-    c = cell_kernels.Cells()
-    c.corners = cells.corners[lo:hi]
-    c.rest_volume = cells.rest_volume[lo:hi]
-    c.modulus = cells.modulus[lo:hi]
-    return c
-
-
-def _spring_slice(springs, lo: int, hi: int):
-    """A Springs struct viewing springs lo..hi-1 of ``springs``."""
-    s = spring_kernels.Springs()
-    s.pairs = springs.pairs[lo:hi]
-    s.rest_length = springs.rest_length[lo:hi]
-    s.stiffness = springs.stiffness[lo:hi]
-    s.damping = springs.damping[lo:hi]
-    s.law = springs.law[lo:hi]
-    s.law_params = springs.law_params[lo:hi]
-    return s

@@ -8,13 +8,18 @@ import numpy as np
 import warp as wp
 
 from .. import _checks
+from ..body import Body
+from ..terms import ForceTerm, JacobianKind
 from .detector import VoxelDetector
 from .eliminator import ELIMINATORS, make_eliminator, partner_estimate
 from .initializer import DEFAULT_VOXEL_BUDGET, MODES, Initializer
 
 
-class Collision:
+class Collision(ForceTerm):
     """Contact between two bodies: A owns the voxel grid, B's vertices are tested.
+
+    A force term (``voxcol.terms``): its forces are the eliminator's, its implicit
+    Jacobian the eliminator's contact slots.
 
     body_a, body_b: ``voxcol.Body`` on the same device (A is usually the stiffer or
         the smaller body: its box sizes the grid);
@@ -37,7 +42,7 @@ class Collision:
                  eliminator: str = "line", growth=1.0, extent=None, voxel_budget=DEFAULT_VOXEL_BUDGET,
                  capacity=None, copy_positions: bool = True):
         for label, body in (("body_a", body_a), ("body_b", body_b)):
-            if not all(hasattr(body, a) for a in ("positions", "velocities", "forces", "surface_vertices")):
+            if not isinstance(body, Body):
                 raise ValueError(f"{label} must be a voxcol.Body, got {type(body).__name__}")
         if body_a is body_b:
             raise ValueError(f"body_a and body_b must be two different bodies, got {body_a.name!r} twice")
@@ -50,6 +55,7 @@ class Collision:
         if capacity is not None:
             capacity = _checks.positive_int("capacity", capacity)
         self.body_a, self.body_b = body_a, body_b
+        self.name = f"{body_a.name}-{body_b.name}"
         self.radius = _checks.positive("radius", radius)
         self.mode = mode
         self.initializer = Initializer(radius, voxel_size=voxel_size, power_of_two=power_of_two, half=half,
@@ -75,6 +81,33 @@ class Collision:
         self.contact_force_a.zero_()
         self.contact_force_b.zero_()
         self.eliminator.apply(self.detector, self.body_a, self.body_b, self.contact_force_a, self.contact_force_b)
+
+    # -- as a force term ------------------------------------------------------------
+    jacobian_kind = JacobianKind.SLOTS
+
+    def bodies(self) -> tuple:
+        return (self.body_a, self.body_b)
+
+    def add_forces(self, measure: bool = True) -> None:
+        self.apply()
+
+    def stability_rows(self, body):
+        """2 k P on every surface vertex of either body (and 2 c P of damping), P the
+        partners a vertex can have (``stability_stiffness``)."""
+        if body is not self.body_a and body is not self.body_b:
+            return None
+        k, partners = self.stability_stiffness()
+        c, _ = self.stability_damping()
+        ks, cs = np.zeros(body.num_vertices), np.zeros(body.num_vertices)
+        ks[body.surface_vertices_np] = 2.0 * k * partners
+        cs[body.surface_vertices_np] = 2.0 * c * partners
+        return ks, cs
+
+    def slot_count(self) -> int:
+        return self.eliminator.slot_count(self.detector)
+
+    def assemble(self, op, base, cm, ck, cc, forces=None):
+        self.eliminator.assemble(op, self, base, ck, cc)
 
     def check_overflow(self) -> bool:
         """Once per frame: True when the pair capacity overflowed in the frame; it has

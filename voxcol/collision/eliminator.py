@@ -51,9 +51,8 @@ import warp as wp
 
 from .. import _checks
 from ..kernels import geometry as geometry_kernels
+from ..kernels import implicit as implicit_kernels
 from ..kernels import penalty as penalty_kernels
-
-ELIMINATORS = ("line", "plane3", "normal")
 
 
 @runtime_checkable
@@ -62,11 +61,17 @@ class CollisionEliminator(Protocol):
 
     ``apply`` also adds the same forces into ``record_a``/``record_b`` (vec3 [N] per
     vertex) so that the contact force of each vertex can be read back.
+    For the implicit integrator it writes its Jacobian into ``slot_count(detector)``
+    rows of the operator's contact slot table (``assemble``).
     """
 
     name: str
 
     def apply(self, detector, body_a, body_b, record_a: wp.array, record_b: wp.array) -> None: ...
+
+    def slot_count(self, detector) -> int: ...
+
+    def assemble(self, op, collision, base: int, ck: float, cc: float) -> None: ...
 
 
 def penalty_parameters(stiffness, damping, friction, slip_speed, reach) -> penalty_kernels.Penalty:
@@ -114,6 +119,15 @@ class LineEliminator(_Penalty):
                           body_b.velocities, self.params],
                   outputs=[body_a.forces, body_b.forces, record_a, record_b])
 
+    def slot_count(self, detector) -> int:
+        return detector.capacity  # one slot per detected pair
+
+    def assemble(self, op, collision, base, ck, cc):
+        a, b, det = collision.body_a, collision.body_b, collision.detector
+        wp.launch(implicit_kernels.line_contact_jacobians, dim=self.slot_count(det), device=op.device,
+                  inputs=[det.contacts, a.positions, a.velocities, b.positions, b.velocities, self.params, a.offset,
+                          b.offset, base, 1 if op.psd else 0, ck, cc, op.contact_jac, op.pdiag])
+
 
 class NormalEliminator(_Penalty):
     """Along A's outward normal at the nearest A surface vertex, with signed depth.
@@ -132,6 +146,16 @@ class NormalEliminator(_Penalty):
                   inputs=[detector.contacts, body_a.positions, body_a.velocities, normals, body_b.positions,
                           body_b.velocities, detector.vertices_b, self.params],
                   outputs=[body_a.forces, body_b.forces, record_a, record_b])
+
+    def slot_count(self, detector) -> int:
+        return detector.num_b  # one slot per B surface vertex
+
+    def assemble(self, op, collision, base, ck, cc):
+        a, b, det = collision.body_a, collision.body_b, collision.detector
+        normals = self.outward_normals(a)
+        wp.launch(implicit_kernels.normal_contact_jacobians, dim=self.slot_count(det), device=op.device,
+                  inputs=[det.contacts, a.positions, a.velocities, normals, b.positions, b.velocities, det.vertices_b,
+                          self.params, a.offset, b.offset, base, ck, cc, op.contact_jac, op.pdiag])
 
 
 class Plane3Eliminator(_Penalty):
@@ -152,15 +176,30 @@ class Plane3Eliminator(_Penalty):
                           self.params],
                   outputs=[body_a.forces, body_b.forces, record_a, record_b])
 
+    def slot_count(self, detector) -> int:
+        return detector.num_b  # one slot per B surface vertex
 
-_CLASSES = {"line": LineEliminator, "plane3": Plane3Eliminator, "normal": NormalEliminator}
+    def assemble(self, op, collision, base, ck, cc):
+        a, b, det = collision.body_a, collision.body_b, collision.detector
+        normals = self.outward_normals(a)
+        data = det.data
+        wp.launch(implicit_kernels.plane3_contact_jacobians, dim=self.slot_count(det), device=op.device,
+                  inputs=[data.grid, data.bounds, data.sorted, det.contacts, a.positions, a.velocities, normals,
+                          b.positions, b.velocities, det.vertices_b, self.params, a.offset, b.offset, base, ck, cc,
+                          op.contact_jac, op.pdiag])
+
+
+# The registry: the scene schema and ``Collision`` learn the eliminators' names from it.
+# Adding a rule is one class above and one entry here.
+REGISTRY = {cls.name: cls for cls in (LineEliminator, Plane3Eliminator, NormalEliminator)}
+ELIMINATORS = tuple(REGISTRY)
 
 
 def make_eliminator(name: str, stiffness, *, damping=0.0, friction=0.0, slip_speed=1.0e-3, reach) -> _Penalty:
-    """The eliminator called ``name`` ("line", "plane3" or "normal")."""
-    if name not in _CLASSES:
+    """The eliminator called ``name`` (a key of ``REGISTRY``)."""
+    if name not in REGISTRY:
         raise ValueError(f"eliminator must be one of {ELIMINATORS}, got {name!r}")
-    return _CLASSES[name](stiffness, damping=damping, friction=friction, slip_speed=slip_speed, reach=reach)
+    return REGISTRY[name](stiffness, damping=damping, friction=friction, slip_speed=slip_speed, reach=reach)
 
 
 def partner_estimate(mode: str, eliminator: str, reach: float, spacing_a: float, spacing_b: float) -> int:
