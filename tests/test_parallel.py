@@ -11,7 +11,7 @@ import warp as wp
 from voxcol.kernels import integrate as ik
 from voxcol.parallel import WorkerPool, resolve_threads, split_range
 from voxcol.scene import load_scene
-from voxcol.simulator import MIN_SPLIT_SPRINGS, Simulator
+from voxcol.simulator import Simulator
 
 # A small press already in contact: the tissue's springs (~40k) are split over the
 # threads, the indenter's go whole to one thread, and the collision runs from the first
@@ -42,12 +42,10 @@ def run_press(threads: int, substeps: int = SUBSTEPS):
 def test_the_small_press_splits_the_tissue_springs_and_touches():
     world, _, contacts = run_press(3, substeps=5)
     plan = world.plan
-    assert world.bodies["tissue"].num_springs >= MIN_SPLIT_SPRINGS
-    ranges = plan.spring_ranges["tissue"]
-    # thread 0 also runs the collision, so in so small a scene it may take no springs
-    assert len(ranges) == 3 and all(hi > lo for lo, hi in ranges[1:])
-    assert ranges[0][0] == 0 and ranges[-1][1] == world.bodies["tissue"].num_springs
-    assert all(a[1] == b[0] for a, b in zip(ranges, ranges[1:]))
+    cuts = plan.spring_cuts
+    # thread 0 also runs the collision and the cells, so in so small a scene it may take no springs
+    assert len(cuts) == 4 and cuts[0] == 0 and cuts[-1] == sum(b.num_springs for b in world.bodies.values())
+    assert cuts[1] < cuts[2] < cuts[3] and cuts[0] <= cuts[1]
     assert contacts > 0
 
 
@@ -82,13 +80,13 @@ def test_n_threads_repeat_bit_for_bit():
 
 
 def test_one_thread_is_the_single_launch_path():
-    """threads=1 records one launch per kernel and body, in today's order."""
+    """threads=1 records one launch per kernel over the whole model."""
     world = load_scene("cylinder_press", overrides=SMALL_PRESS + ["simulation.threads=1"]).build("cpu")
     sim = world.simulator
     sim.step(1)
     plan = sim.plan
-    assert plan.serial and len(plan.springs) == 1 and len(plan.springs[0]) == 2 and len(plan.integrate[0]) == 2
-    assert plan.partials == {}
+    assert plan.serial and len(plan.springs) == 1 and len(plan.springs[0]) == 1 and len(plan.integrate[0]) == 1
+    assert plan.partials is None
 
 
 def random_vec3(rng, *shape):

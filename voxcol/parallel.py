@@ -50,6 +50,26 @@ def split_range(n: int, weights: Sequence[float]) -> list[tuple[int, int]]:
     return [(int(edges[i]), int(edges[i + 1])) for i in range(len(w))]
 
 
+# A cell volume term's force or product (8 corners, 6 tetrahedra) costs about 4
+# springs' (measured: 0.49 ms for 19 200 cells, 1.6 ms for 267 380 springs).
+CELL_COST_IN_SPRINGS = 4
+
+
+def spring_cuts(num_springs: int, threads: int, thread0_load: float) -> list[int]:
+    """Cuts c_0 = 0 <= c_1 <= ... <= c_T = num_springs: thread t takes springs
+    c_t .. c_{t+1}-1. Thread 0 also does ``thread0_load`` spring evaluations' worth of
+    other work, so it takes that many fewer springs (none if that is more than its
+    share); threads 1..T-1 split the rest evenly. Deterministic. Both integrators
+    split their springs so (the explicit force phase and the implicit product).
+    """
+    ns, T = int(num_springs), int(threads)
+    if T == 1:
+        return [0, ns]
+    share = (ns + thread0_load) / T
+    first = min(ns, max(0, round(share - thread0_load)))
+    return [0] + [first + round((ns - first) * t / (T - 1)) for t in range(T)]
+
+
 class _PoolState:
     """What the worker threads share with the pool (not the pool itself, so that a
     dropped pool is collected and its finaliser stops the threads)."""

@@ -14,12 +14,11 @@ from . import _checks
 from .body import Body
 from .model import model_of
 from .kernels import integrate as integrate_kernels
-from .parallel import WorkerPool, resolve_threads, split_range
+from .parallel import CELL_COST_IN_SPRINGS, WorkerPool, resolve_threads, spring_cuts, split_range
 from .terms import CellVolumeTerm, SpringTerm
 
-# Below these sizes a body's springs (vertices) are not split over threads: each
-# piece would cost a launch (a few us) for less work than that saves.
-MIN_SPLIT_SPRINGS = 4096
+# Below this size the integration is not split over threads: each piece would cost
+# a launch (a few us) for less work than that saves.
 MIN_SPLIT_VERTICES = 1024
 # The simulator's estimate of the serial work of thread 0 in the force phase, in
 # units of one spring evaluation (about 10 ns on one core): it decides how many
@@ -177,11 +176,9 @@ class Simulator:
 
     # -- the substep ------------------------------------------------------------
     def _signature(self) -> tuple:
-        sig = [self.dt, self.damping, self.gravity]
-        for b in self.bodies:
-            sig += (id(b.positions), id(b.velocities), id(b.forces), id(b.external_forces), id(b.inv_masses),
-                    id(b.springs))
-        return tuple(sig)
+        m = self.model
+        return (self.dt, self.damping, self.gravity, id(m.positions), id(m.velocities), id(m.forces),
+                id(m.external_forces), id(m.inv_masses), id(m.springs))
 
     def _plan_now(self) -> "_Plan":
         sig = self._signature()
@@ -256,117 +253,72 @@ class Simulator:
 class _Plan:
     """The recorded launches of one substep, per thread, for the simulator's state.
 
-    Built on the first substep and again whenever a body's arrays, dt, damping or
+    Built on the first substep and again whenever the model's arrays, dt, damping or
     gravity change (``Simulator._signature``). Recorded launches (``record_cmd``)
     skip the argument packing of ``wp.launch``: about 2-4 us each instead of 15-20.
+
+    Threaded, the model's springs are cut by ``voxcol.parallel.spring_cuts`` (the
+    split the implicit product uses too): thread 0 runs the serial terms (contacts,
+    cell volume terms, walls, fills, observers) and the first springs, threads
+    1..T-1 the rest into private rows; the integration sums them per vertex range.
     """
 
     def __init__(self, sim: Simulator, signature: tuple):
         self.signature = signature
         self.sim = sim
+        m = sim.model
         T = sim.threads
         self.serial = T == 1
         self.collision_seconds = 0.0
         g = wp.vec3(*sim.gravity)
-        decay, dt = sim._decay, sim.dt
-        self.copies = [(b.forces, b.external_forces) for b in sim.bodies]
+        decay, dt, n = sim._decay, sim.dt, m.num_vertices
+        self.copies = [(m.forces, m.external_forces)]
         springs: list[list] = [[] for _ in range(T)]
         integrate: list[list] = [[] for _ in range(T)]
-        self.partials = {}
-        self.spring_ranges = {}
-        share: dict[str, list[tuple[int, int]]] = {}  # springs per thread, by body (threaded)
-
         if self.serial:
-            for b in sim.bodies:
-                if b.num_springs:
-                    springs[0].append(sim.spring_term.launch_forces(b, 0, b.num_springs, b.forces, record=True))
-                integrate[0].append(wp.launch(
-                    integrate_kernels.integrate_semi_implicit_euler, dim=b.num_vertices,
-                    inputs=[b.positions, b.velocities, b.forces, b.inv_masses, g, decay, dt],
-                    device=b.device, record_cmd=True))
+            self.spring_cuts = [0, m.num_springs]
+            self.partials = None
         else:
-            # Force phase: thread 0's serial work first, then the springs, small
-            # bodies whole to the least-loaded thread, large ones split to even out.
-            load = np.zeros(T)
-            for col in sim.collisions:
-                na, nb = len(col.body_a.surface_vertices_np), len(col.body_b.surface_vertices_np)
-                load[0] += COLLISION_COST + COLLISION_COST_PER_SURFACE_VERTEX * (na + nb)
-            # One unit per body's cell volume term, wall, fill and observer.
-            cell_bodies = len(sim.cell_term.bodies()) if sim.cell_term is not None else 0
-            load[0] += FORCE_TERM_COST * (len(sim.force_terms) - (sim.cell_term is not None) + cell_bodies
-                                          + len(sim.observers))
-            load[0] += sum(b.num_vertices for b in sim.bodies) / 8.0  # the copies
-            order = sorted(range(len(sim.bodies)), key=lambda k: sim.bodies[k].num_springs)
-            for k in order:
-                b = sim.bodies[k]
-                ns = b.num_springs
-                if ns == 0:
-                    continue
-                if ns < MIN_SPLIT_SPRINGS:
-                    t = int(np.argmin(load))
-                    ranges = [(0, 0)] * T
-                    ranges[t] = (0, ns)
-                    load[t] += ns
-                else:
-                    target = (load.sum() + ns) / T
-                    w = np.maximum(target - load, 0.0)
-                    ranges = split_range(ns, w)
-                    load += [hi - lo for lo, hi in ranges]
-                share[b.name] = ranges
-            for b in sim.bodies:
-                ranges = share.get(b.name)
-                if ranges is None:
-                    continue
-                self.spring_ranges[b.name] = ranges
-                # Cell volume terms split evenly and write into the same private rows.
-                cell_ranges = split_range(b.num_volume_cells, [1.0] * T) if b.cells is not None else [(0, 0)] * T
-                rows = [t for t in range(1, T) if ranges[t][1] > ranges[t][0] or cell_ranges[t][1] > cell_ranges[t][0]]
-                partials = wp.zeros((len(rows), b.num_vertices), dtype=wp.vec3, device=b.device) if rows else None
-                self.partials[b.name] = partials
-                for t, (lo, hi) in enumerate(ranges):
-                    if hi <= lo:
-                        continue
-                    out = b.forces if t == 0 else partials[rows.index(t)]
-                    springs[t].append(sim.spring_term.launch_forces(b, lo, hi, out, record=True))
-                for t, (lo, hi) in enumerate(cell_ranges):
-                    if hi <= lo:
-                        continue
-                    out = b.forces if t == 0 else partials[rows.index(t)]
-                    springs[t].append(sim.cell_term.launch_forces(b, lo, hi, out, record=True))
-            # Integration: large bodies split evenly by vertex range, small ones whole.
-            iload = np.zeros(T)
-            for b in sim.bodies:
-                n = b.num_vertices
-                if n >= MIN_SPLIT_VERTICES:
-                    vranges = split_range(n, [1.0] * T)
-                else:
-                    t = int(np.argmin(iload))
-                    vranges = [(0, 0)] * T
-                    vranges[t] = (0, n)
-                iload += [hi - lo for lo, hi in vranges]
-                partials = self.partials.get(b.name)
-                for t, (lo, hi) in enumerate(vranges):
-                    if hi <= lo:
-                        continue
-                    if partials is None:
-                        integrate[t].append(wp.launch(
-                            integrate_kernels.integrate_semi_implicit_euler, dim=hi - lo,
-                            inputs=[b.positions[lo:hi], b.velocities[lo:hi], b.forces[lo:hi], b.inv_masses[lo:hi],
-                                    g, decay, dt], device=b.device, record_cmd=True))
-                    else:
-                        integrate[t].append(wp.launch(
-                            integrate_kernels.integrate_with_partials, dim=hi - lo,
-                            inputs=[b.positions[lo:hi], b.velocities[lo:hi], b.forces[lo:hi], partials[:, lo:hi],
-                                    b.inv_masses[lo:hi], g, decay, dt], device=b.device, record_cmd=True))
+            self.spring_cuts = spring_cuts(m.num_springs, T, self.thread0_load(sim))
+            self.partials = wp.zeros((T - 1, n), dtype=wp.vec3, device=m.device)
+        for t in range(T):
+            lo, hi = self.spring_cuts[t], self.spring_cuts[t + 1]
+            if hi > lo:
+                out = m.forces if t == 0 else self.partials[t - 1]
+                springs[t].append(sim.spring_term.launch_range(lo, hi, out, record=True))
+        vcuts = [0, n] if self.serial or n < MIN_SPLIT_VERTICES else [lo for lo, _ in split_range(n, [1.0] * T)] + [n]
+        for t in range(len(vcuts) - 1):
+            lo, hi = vcuts[t], vcuts[t + 1]
+            if hi <= lo:
+                continue
+            if self.partials is None:
+                integrate[t].append(wp.launch(
+                    integrate_kernels.integrate_semi_implicit_euler, dim=hi - lo,
+                    inputs=[m.positions[lo:hi], m.velocities[lo:hi], m.forces[lo:hi], m.inv_masses[lo:hi],
+                            g, decay, dt], device=m.device, record_cmd=True))
+            else:
+                integrate[t].append(wp.launch(
+                    integrate_kernels.integrate_with_partials, dim=hi - lo,
+                    inputs=[m.positions[lo:hi], m.velocities[lo:hi], m.forces[lo:hi], self.partials[:, lo:hi],
+                            m.inv_masses[lo:hi], g, decay, dt], device=m.device, record_cmd=True))
         self.springs = springs
         self.integrate = integrate
-        # Threaded, the cell volume terms of split bodies ride with the springs (above).
         self.terms = sim.terms[1:]  # the springs are the launches above
-        self.unsplit_cell_bodies = None
-        if not self.serial and sim.cell_term is not None:
-            self.unsplit_cell_bodies = [b for b in sim.cell_term.bodies() if b.name not in share]
         self.forces_jobs = [lambda t=t: self.forces_job(t) for t in range(T)]
         self.integrate_jobs = [lambda t=t: self.integrate_job(t) for t in range(T)]
+
+    @staticmethod
+    def thread0_load(sim: Simulator) -> float:
+        """Thread 0's serial work in units of one spring evaluation (about 10 ns on one
+        core): fixed numbers, never timings, so the split (and every sum) is the same
+        in every run."""
+        load = 0.0
+        for col in sim.collisions:
+            load += COLLISION_COST + COLLISION_COST_PER_SURFACE_VERTEX * (
+                len(col.body_a.surface_vertices_np) + len(col.body_b.surface_vertices_np))
+        load += CELL_COST_IN_SPRINGS * sim.model.num_cells
+        load += FORCE_TERM_COST * (len(sim.force_terms) + len(sim.observers))
+        return load + sim.model.num_vertices / 8.0  # the copy of the external loads
 
     def forces_job(self, t: int) -> None:
         """The force phase of thread t: thread 0 copies the external loads, runs the
@@ -386,11 +338,7 @@ class _Plan:
         if timed:
             c0 = _time.perf_counter()
         for term in self.terms:
-            if term is sim.cell_term and self.unsplit_cell_bodies is not None:
-                for b in self.unsplit_cell_bodies:
-                    term.launch_forces(b, 0, b.num_volume_cells, b.forces)
-            else:
-                term.add_forces()
+            term.add_forces()
         for observer in sim.observers:
             observer.sample()
         if timed:

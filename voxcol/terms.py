@@ -100,9 +100,9 @@ def _sum(kernel, dim: int, inputs: list, device) -> float:
 class SpringTerm(ForceTerm):
     """Every spring of a model (``voxcol.kernels.springs``): law, Kelvin-Voigt damping.
 
-    The explicit step launches it per body and per thread range (``launch_forces``);
-    the implicit operator over the model's global springs, split into thread ranges
-    (``Operator``), with Jacobian data n, k_t, T/L per spring (``kernels.implicit``).
+    Both integrators launch it over the model's global springs cut into thread
+    ranges (``voxcol.parallel.spring_cuts``); the implicit operator keeps Jacobian
+    data n, k_t, T/L per spring (``kernels.implicit``).
     """
 
     name = "springs"
@@ -114,18 +114,16 @@ class SpringTerm(ForceTerm):
     def bodies(self) -> tuple:
         return tuple(self.model.bodies)
 
-    def launch_forces(self, body, lo: int, hi: int, out, record: bool = False):
-        """Forces of ``body``'s springs lo..hi-1 into ``out`` (its forces or a private
-        row); the recorded launch when ``record``."""
-        s = body.springs if (lo, hi) == (0, body.num_springs) else spring_slice(body.springs, lo, hi)
-        return wp.launch(spring_kernels.accumulate_spring_forces, dim=hi - lo,
-                         inputs=[s, body.positions, body.velocities], outputs=[out], device=body.device,
-                         record_cmd=record)
+    def launch_range(self, lo: int, hi: int, out, record: bool = False):
+        """Forces of the model's springs lo..hi-1 (global numbering) into ``out``."""
+        m = self.model
+        s = m.springs if (lo, hi) == (0, m.num_springs) else spring_slice(m.springs, lo, hi)
+        return wp.launch(spring_kernels.accumulate_spring_forces, dim=hi - lo, inputs=[s, m.positions, m.velocities],
+                         outputs=[out], device=m.device, record_cmd=record)
 
     def add_forces(self, measure: bool = True) -> None:
-        for b in self.model.bodies:
-            if b.num_springs:
-                self.launch_forces(b, 0, b.num_springs, b.forces)
+        if self.model.num_springs:
+            self.launch_range(0, self.model.num_springs, self.model.forces)
 
     def energy(self) -> float:
         m = self.model
@@ -182,15 +180,10 @@ class CellVolumeTerm(ForceTerm):
     def bodies(self) -> tuple:
         return tuple(b for b in self.model.bodies if b.name in self.model.cell_ranges)
 
-    def launch_forces(self, body, lo: int, hi: int, out, record: bool = False):
-        """Forces of ``body``'s volume cells lo..hi-1 into ``out``."""
-        c = body.cells if (lo, hi) == (0, body.num_volume_cells) else cell_slice(body.cells, lo, hi)
-        return wp.launch(cell_kernels.accumulate_cell_volume_forces, dim=hi - lo, inputs=[c, body.positions],
-                         outputs=[out], device=body.device, record_cmd=record)
-
     def add_forces(self, measure: bool = True) -> None:
-        for b in self.bodies():
-            self.launch_forces(b, 0, b.num_volume_cells, b.forces)
+        m = self.model
+        wp.launch(cell_kernels.accumulate_cell_volume_forces, dim=m.num_cells, inputs=[m.cells, m.positions],
+                  outputs=[m.forces], device=m.device)
 
     def energy(self) -> float:
         m = self.model
@@ -221,15 +214,6 @@ class CellVolumeTerm(ForceTerm):
         wp.launch(coarse_kernels.coarse_cells, dim=m.num_cells, device=op.device,
                   inputs=[m.cells.corners, op.cell_grad, op.cell_kv, op.coarse_level.aggregate, ck,
                           op.coarse_level.matrix])
-
-
-def cell_slice(cells, lo: int, hi: int):
-    """A Cells struct viewing cells lo..hi-1 of ``cells``."""
-    c = cell_kernels.Cells()
-    c.corners = cells.corners[lo:hi]
-    c.rest_volume = cells.rest_volume[lo:hi]
-    c.modulus = cells.modulus[lo:hi]
-    return c
 
 
 def spring_slice(springs, lo: int, hi: int):

@@ -19,10 +19,8 @@ from __future__ import annotations
 import warp as wp
 
 from ..kernels import implicit as ik
-from ..parallel import WorkerPool
+from ..parallel import CELL_COST_IN_SPRINGS, WorkerPool, spring_cuts
 from ..terms import JacobianKind
-
-CELL_COST_IN_SPRINGS = 4  # measured: 0.49 ms for 19 200 cells, 1.6 ms for 267 380 springs
 
 
 class Operator:
@@ -72,15 +70,11 @@ class Operator:
     def _split_springs(self):
         """Per thread: its range of springs (array views, no copies); a private product
         buffer per thread t > 0. Thread 0 also takes the mass, cells and contacts."""
-        ns, nc, T = self.model.num_springs, self.model.num_cells, self.threads
-        # Balance by cost: a cell's product (8 corners) costs about 4 springs'.
-        share = (ns + CELL_COST_IN_SPRINGS * nc) / T
-        first = min(ns, max(0, round(share - CELL_COST_IN_SPRINGS * nc)))
-        cuts = [0] + [first + round((ns - first) * t / max(1, T - 1)) for t in range(T)] if T > 1 else [0, ns]
+        cuts = spring_cuts(self.model.num_springs, self.threads, CELL_COST_IN_SPRINGS * self.model.num_cells)
         sd, sj = self.model.springs, self.spring_jac
         self.spring_ranges = [(sd.pairs[a:b], sj.n[a:b], sj.ks[a:b], sj.kg[a:b], sj.c[a:b])
                               for a, b in zip(cuts[:-1], cuts[1:])]
-        self.partials = [wp.zeros(self.num_dofs, dtype=wp.vec3, device=self.device) for _ in range(T - 1)]
+        self.partials = [wp.zeros(self.num_dofs, dtype=wp.vec3, device=self.device) for _ in range(self.threads - 1)]
 
     def _ensure_slots(self) -> list[tuple]:
         """(term, slots) of every SLOTS term; the slot table resized when they change."""
