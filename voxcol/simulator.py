@@ -15,7 +15,7 @@ from .body import Body
 from .model import model_of
 from .kernels import integrate as integrate_kernels
 from .parallel import CELL_COST_IN_SPRINGS, WorkerPool, resolve_threads, spring_cuts, split_range
-from .terms import CellVolumeTerm, SpringTerm
+from .terms import CellVolumeTerm, ForceTerm, SpringTerm
 
 # Below this size the integration is not split over threads: each piece would cost
 # a launch (a few us) for less work than that saves.
@@ -97,18 +97,23 @@ class Simulator:
         damping: float = 0.0,
         check_stability: bool = True,
         threads: int | None = None,
+        observers: Sequence = (),
     ):
         self.model = model_of(bodies)
         self.bodies = self.model.bodies
         self.collisions = list(collisions)
         self.drivers = list(drivers)
+        for term in list(self.collisions) + list(force_terms):
+            if not isinstance(term, ForceTerm):
+                raise TypeError(f"collisions and force_terms must be voxcol.terms.ForceTerm objects, got "
+                                f"{type(term).__name__} (a measurement such as a ContactForceMeter goes in observers)")
         self.spring_term = SpringTerm(self.model)
         self.cell_term = CellVolumeTerm(self.model) if self.model.cells is not None else None
         # Terms after the springs and collisions, in the order they add their forces.
         self.force_terms = (([self.cell_term] if self.cell_term else []) + list(force_terms)
                             + [t for d in self.drivers for t in d.force_terms()])
         self.terms = [self.spring_term] + self.collisions + self.force_terms
-        self.observers: list = []
+        self.observers: list = list(observers)
         self.dt = _checks.positive("dt", dt)
         self.gravity = _checks.vector3("gravity", gravity)
         self.damping = _checks.non_negative("damping", damping)

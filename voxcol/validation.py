@@ -103,7 +103,7 @@ def indentation(spacing: float, depths=(0.0005, 0.001, 0.002), *, radius: float 
     probe = Simulator([slab, punch], [col], [driver], dt=1.0, gravity=(0, 0, 0), check_stability=False)
     dt = 0.8 * probe.stability_limit().dt_max
     meter = ContactForceMeter(col)  # the force on the punch, averaged over substeps
-    sim = Simulator([slab, punch], [col], [driver], [meter], dt=dt, gravity=(0, 0, 0), damping=60.0)
+    sim = Simulator([slab, punch], [col], [driver], observers=[meter], dt=dt, gravity=(0, 0, 0), damping=60.0)
 
     rest = slab.rest_positions.numpy().astype(np.float64)
     top = slab.vertex_sets["top"]

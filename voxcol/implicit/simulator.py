@@ -77,9 +77,10 @@ class ImplicitSimulator(QuasiStatic, Simulator):
         coarse: float = 4.0,
         coarse_refresh: int = 8,
         max_coarse_unknowns: int = 1500,
+        observers: Sequence = (),
     ):
         super().__init__(bodies, collisions, drivers, force_terms, dt=dt, gravity=gravity, damping=damping,
-                         check_stability=False, threads=threads)
+                         check_stability=False, threads=threads, observers=observers)
         self.tolerance = _checks.positive("tolerance", tolerance)
         self.atol = _checks.non_negative("atol", atol)
         self.max_iterations = _checks.positive_int("max_iterations", max_iterations)
