@@ -58,3 +58,45 @@ def test_stable_dt_formula():
     w2, b = 9.0, 1.5
     dt = stable_dt(w2, b)
     assert w2 * dt * dt + 2 * b * dt == pytest.approx(4.0)
+
+
+def _stiff_fill(device, bulk_modulus=5.0e7):
+    """A 2 cm shell expander filled by a stiff fluid (the reported case: K = 5e7 Pa)."""
+    from voxcol import lattice
+    from voxcol.drivers import FillSchedule, InflationDriver
+
+    shell = lattice.ellipsoid((0.02, 0.02, 0.012), 0.004, Material(youngs_modulus=2e5, density=1100.0,
+                                                                   viscosity=5.0),
+                              shell_layers=1, device=device)
+    v0 = shell.surface_volume()  # outer; the cavity is smaller, so a target of 1.05 x cavity pushes
+    cavity = lattice.cavity_triangles(shell)
+    from voxcol.body import signed_volume
+
+    vc = signed_volume(shell.rest_positions.numpy(), cavity)
+    assert 0 < vc < v0
+    fill = InflationDriver(shell, cavity, FillSchedule([0.0], [1.05 * vc]), bulk_modulus=bulk_modulus)
+    return shell, fill
+
+
+def test_the_fill_pressure_is_in_the_explicit_bound(device):
+    """A stiff fill's collective mode omega^2 = (K / V_t) sum |g|^2 / m sets the limit:
+    0.9 x the bound without it was accepted and went NaN (reported); it is refused
+    now, with the largest stable dt named, and 0.9 x the new bound stays finite."""
+    shell, fill = _stiff_fill(device)
+    springs_only = Simulator([shell], dt=1e-9, gravity=(0, 0, 0)).stability_limit().dt_max
+    with_fill = Simulator([shell], [], [fill], dt=1e-9, gravity=(0, 0, 0)).stability_limit().dt_max
+    assert with_fill < 0.5 * springs_only  # K = 5e7 dominates the springs' bound
+    with pytest.raises(ValueError, match=r"dt <= " + f"{with_fill:.4g}".replace(".", r"\.")):
+        Simulator([shell], [], [fill], dt=0.9 * springs_only, gravity=(0, 0, 0))
+    # Positive control: the dt the old bound allowed blows the fill up ...
+    sim = Simulator([shell], [], [fill], dt=0.9 * springs_only, gravity=(0, 0, 0), check_stability=False)
+    sim.step(2000)
+    x = shell.positions.numpy()
+    assert not np.all(np.isfinite(x)) or np.abs(x).max() > 1.0
+    sim.close()
+    # ... and 0.9 x the new bound does not.
+    shell, fill = _stiff_fill(device)
+    sim = Simulator([shell], [], [fill], dt=0.9 * with_fill, gravity=(0, 0, 0))
+    sim.step(2000)
+    x = shell.positions.numpy().astype(np.float64)
+    assert np.all(np.isfinite(x)) and np.abs(x - shell.rest_positions.numpy()).max() < 0.01

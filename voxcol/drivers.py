@@ -132,11 +132,10 @@ class InflationDriver(ForceTerm):
     tissue's load the cavity tracks its schedule to within p/K. Volume and pressure
     are computed on the device each substep; ``volume``/``pressure`` read them.
 
-    The explicit stability bound leaves it out: the coupling's stiffness is the dense
-    rank-one (K / V_target) g g^T (g = dV/dx), whose one mode has omega^2 about
-    K A_total A_vertex / (V_target m_vertex), 4e7 to 8e7 1/s^2 for implant_inflate
-    (450 to 180 ml): a limit of 2e-4 to 3e-4 s, four to seven times the springs'
-    5e-5 s. The implicit integrator puts it in its system (``voxcol.implicit``).
+    The coupling's stiffness is the dense rank-one (K / V_target) g g^T (g = dV/dx),
+    whose one mode has omega^2 = (K / V_target) sum |g_j|^2 / m_j: the explicit
+    stability bound adds it (``stability_rows``), and the implicit integrator puts
+    it in its system (``voxcol.implicit``).
     """
 
     def __init__(self, body: Body, cavity_triangles, schedule: FillSchedule, *, bulk_modulus: float,
@@ -159,6 +158,26 @@ class InflationDriver(ForceTerm):
 
     def prescribe(self, dv: wp.array, time_before: float, time_after: float) -> None:
         """A fill moves no vertex kinematically: nothing to prescribe."""
+
+    def stability_rows(self, body):
+        """The fill's collective mode in the explicit bound. Its stiffness is the dense
+        rank-one (K / V_t) g g^T (g = dV/dx), whose one eigenvalue of M^-1 K is
+        omega^2 = (K / V_t) sum_j |g_j|^2 / m_j; by Weyl's inequality adding omega^2 to
+        every vertex's bound of the other terms bounds the sum. Taken at the rest
+        shape and the schedule's smallest target (the stiffest K / V_t)."""
+        if body is not self.body:
+            return None
+        tris = self.triangles.numpy()
+        x = body.rest_positions.numpy().astype(np.float64)
+        x -= x.mean(axis=0)  # g is translation invariant: keep the cross products small
+        a, b, c = x[tris[:, 0]], x[tris[:, 1]], x[tris[:, 2]]
+        g = np.zeros_like(x)
+        np.add.at(g, tris[:, 0], np.cross(b, c) / 6.0)
+        np.add.at(g, tris[:, 1], np.cross(c, a) / 6.0)
+        np.add.at(g, tris[:, 2], np.cross(a, b) / 6.0)
+        omega_squared = self.bulk_modulus / float(self.schedule.volumes.min()) * float(
+            np.sum(np.einsum("ij,ij->i", g, g) / body.masses_np))
+        return omega_squared * body.masses_np, 0.0
 
     def bodies(self) -> tuple:
         return (self.body,)
