@@ -1,6 +1,6 @@
 """The collision benchmark's methods agree pair for pair (its timings are not tested)."""
 
-from voxcol import bench_collision
+from voxcol.bench import collision as bench_collision
 
 
 def test_uniform_points_all_methods_find_the_same_pairs(device):

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from voxcol import bench_implicit
+from voxcol.bench import implicit as bench_implicit
 
 
 def test_force_error_is_relative_to_each_frame_over_5_percent_of_the_peak():

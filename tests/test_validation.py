@@ -2,7 +2,7 @@
 
 import pytest
 
-from voxcol import validation
+from voxcol.bench import validation
 
 
 def test_hayes_kappa_interpolates_the_table():

@@ -137,13 +137,13 @@ def cmd_bench(args) -> int:
             return _error(f"--substeps: expected comma-separated integers, got {args.substeps!r}")
         if not substeps or min(substeps) < 1:
             return _error(f"--substeps: each must be a positive integer, got {args.substeps!r}")
-        from . import bench_implicit
+        from .bench import implicit as bench_implicit
 
         bench_implicit.run(frames=args.frames, substeps=substeps, fill=not args.no_fill,
                            quasi_static=not args.no_quasi_static)
         return 0
     if args.what == "collision":
-        from . import bench_collision
+        from .bench import collision as bench_collision
 
         bench_collision.run(sizes=sizes or (10_000, 100_000, 1_000_000), repeats=args.repeats, device=args.device)
         return 0
@@ -153,15 +153,24 @@ def cmd_bench(args) -> int:
         return _error(f"--repeats: must be at least 3, got {args.repeats}")
     if args.threads < 0:
         return _error(f"--threads: must be 0 (all cores) or positive, got {args.threads}")
-    from . import bench
+    if args.what == "step":
+        from .bench.step import bench_step
 
-    bench.run(args.what, sizes=sizes, repeats=args.repeats, threads=args.threads)
+        bench_step(repeats=args.repeats, threads=args.threads)
+    elif args.what == "scaling":
+        from .bench.scaling import bench_scaling
+
+        bench_scaling(sizes=sizes, repeats=args.repeats, threads=args.threads)
+    else:
+        from .bench.peer import bench_peer
+
+        bench_peer(repeats=args.repeats, threads=args.threads)
     return 0
 
 
 def cmd_validate(args) -> int:
     _quiet_warp()
-    from . import validation
+    from .bench import validation
 
     try:
         spacings = tuple(float(s) for s in args.spacings.split(","))

@@ -1,7 +1,7 @@
 """Explicit vs implicit on the bundled scenes, and the quasi-static mode.
 
 ``run()`` prints the tables (``voxcol bench implicit`` or ``python -m
-voxcol.bench_implicit``), over each scene's whole run by default:
+voxcol.bench.implicit``), over each scene's whole run by default:
 
 * cylinder_press: reaction force against depth, explicit (dt = 22 us, 2 threads) vs
   implicit at each of ``substeps`` per frame. The force is the contact force at
@@ -26,41 +26,24 @@ from pathlib import Path
 
 import numpy as np
 
+from .common import press_world
 
 EXPLICIT_SUBSTEPS = 1500  # cylinder_press's explicit dt, 22 us (its limit is 24 us)
 
 
-def press_world(integrator: str = "explicit", substeps: int | None = None, *, scene="cylinder_press", device=None,
-                overrides=(), **implicit_options):
-    """The scene's World with ``integrator`` at ``substeps`` per frame (default: 1500
-    for explicit, the scene's own for implicit); ``implicit_options`` replace the
-    scene's ImplicitSimulator arguments (tolerance, max_iterations, coarse, ...)."""
-    import voxcol
-    from voxcol.implicit import ImplicitSimulator
+def press_run(integrator="explicit", substeps=None, frames=18, *, progress=None, **options) -> dict:
+    """Run ``frames`` frames of cylinder_press with ``integrator`` at ``substeps`` per
+    frame (default: 1500 for explicit, the scene's own for implicit); ``options`` go to
+    ``common.press_world`` (overrides, scene, device, or simulation keys such as
+    tolerance, max_iterations, coarse). Per frame: time, depth [m], reaction Fz on the
+    indenter [N], deepest penetration [m], CG iterations (implicit). Returns a dict."""
+    from ..metrics import PenetrationProbe
+    from ..runner import advance_frame, frame_snapshot
 
     if substeps is None and integrator == "explicit":
         substeps = EXPLICIT_SUBSTEPS
-    ov = [*overrides, f"simulation.integrator={integrator}"] + ([f"simulation.substeps={substeps}"] if substeps else [])
-    sc = voxcol.load_scene(scene, overrides=ov)
-    world = sc.build(device)
-    if integrator == "implicit" and implicit_options:
-        s0, cfg = world.simulator, sc.simulation
-        s0.close()
-        options = dict(tolerance=cfg["tolerance"], max_iterations=cfg["max_iterations"], threads=cfg["threads"],
-                       coarse=cfg["coarse"], coarse_refresh=cfg["coarse_refresh"])
-        options.update(implicit_options)
-        world.simulator = ImplicitSimulator(s0.bodies, s0.collisions, s0.drivers, list(world.walls.values()),
-                                            dt=s0.dt, gravity=s0.gravity, damping=s0.damping, **options)
-    return world, sc.simulation["substeps"]
-
-
-def press_run(integrator="explicit", substeps=None, frames=18, *, progress=None, **options) -> dict:
-    """Run ``frames`` frames; per frame: time, depth [m], reaction Fz on the indenter
-    [N], deepest penetration [m], CG iterations (implicit). Returns a dict."""
-    from voxcol.metrics import PenetrationProbe
-    from voxcol.runner import advance_frame, frame_snapshot
-
-    world, n_sub = press_world(integrator, substeps, **options)
+    world = press_world(integrator=integrator, substeps=substeps, **options)
+    n_sub = world.scene.simulation["substeps"]
     sim = world.simulator
     col = world.collisions["press"]
     drv = world.drivers["press"]
@@ -136,17 +119,14 @@ def force_table(results: list[dict]) -> str:
 def fill_run(integrator: str, substeps: int, frames: int | None = None) -> dict:
     """implant_inflate with ``integrator``: per frame the cavity volume [m^3] from the
     end-of-frame positions and its target; wall time of the steps."""
-    import voxcol
-    from voxcol.lattice import cavity_volume
-    from voxcol.runner import advance_frame, frame_snapshot
+    from ..lattice import cavity_volume
+    from ..runner import advance_frame, frame_snapshot
 
-    sc = voxcol.load_scene("implant_inflate", overrides=[f"simulation.integrator={integrator}",
-                                                         f"simulation.substeps={substeps}"])
-    world = sc.build()
+    world = press_world(integrator=integrator, substeps=substeps, scene="implant_inflate")
     sim, fill = world.simulator, world.drivers["fill"]
     rows, wall = [], 0.0
     snap = frame_snapshot(world)
-    for frame in range(1, (frames or sc.simulation["frames"]) + 1):
+    for frame in range(1, (frames or world.scene.simulation["frames"]) + 1):
         t0 = time.perf_counter()
         advance_frame(world, lambda: sim.step(substeps), snap)
         wall += time.perf_counter() - t0
@@ -159,13 +139,10 @@ def fill_run(integrator: str, substeps: int, frames: int | None = None) -> dict:
 def quasi_static_run(scene: str, frames: int | None = None) -> dict:
     """Every frame of ``scene`` as a quasi-static load step, with the scene's
     equilibrium settings; wall time to the final equilibrium."""
-    import voxcol
+    from ..runner import advance_frame, frame_snapshot
 
-    from voxcol.runner import advance_frame, frame_snapshot
-
-    sc = voxcol.load_scene(scene, overrides=["simulation.integrator=implicit"])
-    cfg = sc.simulation
-    world = sc.build()
+    world = press_world(integrator="implicit", scene=scene)
+    cfg = world.scene.simulation
     sim = world.simulator
     snap = frame_snapshot(world)
     steps, unsettled, worst = [], 0, 0.0

@@ -26,7 +26,6 @@ of each hold (``voxcol.metrics.ContactForceMeter``, as in the scene metrics).
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -63,12 +62,12 @@ class IndentationPoint:
 def indentation(spacing: float, depths=(0.0005, 0.001, 0.002), *, radius: float = 0.01,
                 youngs_modulus: float = 1.0e4, device=None) -> list[IndentationPoint]:
     """Press the punch to each depth [m] in turn, hold, and measure force and depth."""
-    from . import lattice
-    from .collision import Collision
-    from .drivers import KinematicDriver, TranslationPath
-    from .materials import Material
-    from .metrics import ContactForceMeter
-    from .simulator import Simulator
+    from .. import lattice
+    from ..collision import Collision
+    from ..drivers import KinematicDriver, TranslationPath
+    from ..materials import Material
+    from ..metrics import ContactForceMeter
+    from ..simulator import Simulator
 
     thickness = radius / A_OVER_H
     width = 12.0 * radius

@@ -1,6 +1,6 @@
 """Benchmark: VoxelDetector against wp.HashGrid and brute force on the same points.
 
-    python -m voxcol.bench_collision [--sizes 10000 100000 1000000] [--scenes cylinder_press] [--repeats 5]
+    python -m voxcol.bench.collision [--sizes 10000 100000 1000000] [--scenes cylinder_press] [--repeats 5]
 
 Uniform cases: two point sets A and B of N points each fill a cube sized so that a B
 point has about 8 A points within the radius r (a power of two, so the voxel is
@@ -23,10 +23,10 @@ import time
 import numpy as np
 import warp as wp
 
-from .collision.detector import VoxelDetector
-from .collision.initializer import grid_shape
-from .collision.voxel_data import VoxelData
-from .kernels import contact_query as query_kernels
+from ..collision.detector import VoxelDetector
+from ..collision.initializer import grid_shape
+from ..collision.voxel_data import VoxelData
+from ..kernels import contact_query as query_kernels
 
 wp.set_module_options({"enable_backward": False})
 
@@ -188,7 +188,7 @@ def bench_scene(name: str, repeats: int, device, gap_fraction: float = 0.4) -> d
     the radius above B's highest: a full contact patch under A. wp.HashGrid and
     brute force get the two surfaces as compact arrays, gathered outside the timing
     (a cost the detector pays inside it)."""
-    from .scene import load_scene
+    from ..scene import load_scene
 
     device = wp.get_device(device)
     world = load_scene(name).build(device=str(device))
