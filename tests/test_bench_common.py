@@ -79,8 +79,8 @@ def test_recorded_launches_counts_what_a_one_thread_substep_replays(device, monk
     monkeypatch.setattr(launch_type, "launch", counted)
     sim.step(1)
     sim.close()
-    # Two bodies with springs: one spring and one integration launch each.
-    assert len(replayed) == recorded_launches(sim) == 4
+    # One spring launch over the model's springs and one integration over its vertices.
+    assert len(replayed) == recorded_launches(sim) == 2
 
 
 def test_no_core_module_imports_the_bench_package():

@@ -22,10 +22,11 @@ SPACING_50K = 0.0019  # 46656 + 729 vertices (finer still breaks the scene's dt)
 
 def recorded_launches(sim) -> int:
     """Kernel launches a one-thread substep of ``sim`` replays from records
-    (``record_cmd``) rather than through ``wp.launch``: each body's spring forces
-    (when it has springs) and its integration. The copies, collisions, force terms
-    and drivers launch the same way with or without records."""
-    return sum(1 + (b.num_springs > 0) for b in sim.bodies)
+    (``record_cmd``) rather than through ``wp.launch``: the model's spring forces and
+    its integration (``Simulator.plan``). The copies, collisions, force terms and
+    drivers launch the same way with or without records."""
+    plan = sim.plan
+    return sum(len(launches) for launches in plan.springs) + sum(len(launches) for launches in plan.integrate)
 
 
 def launch_overhead(repeats: int = 5) -> dict:
