@@ -37,7 +37,7 @@ import warp as wp
 from .cells import tet_corner
 from .contact_query import Contacts, SortedA
 from .penalty import Penalty, detection_taper, plane3_frame, unit_or_zero
-from .springs import law_shape, spring_force_on_first
+from .springs import spring_force, spring_rule
 from .voxel_grid import Grid
 
 wp.set_module_options({"enable_backward": False})
@@ -145,30 +145,16 @@ def spring_jacobians(
     ij = pairs[t]
     i = ij[0]
     j = ij[1]
-    d = x[j] - x[i]
-    length = wp.length(d)
-    n = wp.vec3(0.0)
-    ks = float(0.0)
-    kg = float(0.0)
-    if length > 0.0:
-        n = d / length
-        l0 = rest_length[t]
-        k = stiffness[t]
-        eps = (length - l0) / l0
-        g = law_shape(law[t], law_params[t], eps)
-        ks = k * g[1]
-        kg = k * l0 * g[0] / length
-        if psd != 0:
-            ks = wp.max(ks, 0.0)
-            kg = wp.max(kg, 0.0)
+    n, tension, ks, kg, energy = spring_rule(x[i], x[j], law[t], law_params[t], stiffness[t], rest_length[t])
+    if psd != 0:
+        ks = wp.max(ks, 0.0)
+        kg = wp.max(kg, 0.0)
     n_out[t] = n
     ks_out[t] = ks
     kg_out[t] = kg
-    if length > 0.0:
-        f = spring_force_on_first(x[i], x[j], v[i], v[j], law[t], law_params[t], stiffness[t], damping[t],
-                                  rest_length[t])
-        wp.atomic_add(forces, i, f)
-        wp.atomic_sub(forces, j, f)
+    f = spring_force(n, tension, damping[t], v[i], v[j])
+    wp.atomic_add(forces, i, f)
+    wp.atomic_sub(forces, j, f)
     b = block(n, ck * ks + cc * damping[t], ck * kg)
     wp.atomic_add(pdiag, i, b)
     wp.atomic_add(pdiag, j, b)

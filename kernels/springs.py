@@ -23,12 +23,9 @@ Law parameters live in a per-spring ``vec2`` (``p0``, ``p1``):
 
 import warp as wp
 
-wp.set_module_options({"enable_backward": False})
+from .types import SpringLaw
 
-LAW_LINEAR = wp.constant(0)
-LAW_CUBIC = wp.constant(1)
-LAW_EXPONENTIAL = wp.constant(2)
-LAW_BILINEAR = wp.constant(3)
+wp.set_module_options({"enable_backward": False})
 
 
 @wp.struct
@@ -39,23 +36,23 @@ class Springs:
     rest_length: wp.array(dtype=float)  # L0 [m]
     stiffness: wp.array(dtype=float)  # k, small-strain [N/m]
     damping: wp.array(dtype=float)  # c, along the spring [N*s/m]
-    law: wp.array(dtype=wp.int32)  # LAW_* id
+    law: wp.array(dtype=wp.int32)  # a SpringLaw id
     law_params: wp.array(dtype=wp.vec2)  # (p0, p1) of the law, dimensionless
 
 
 @wp.func
 def law_shape(law: int, p: wp.vec2, eps: float) -> wp.vec3:
     """(g, g', G) of a law at strain ``eps``: normalised tension, slope, energy."""
-    if law == LAW_CUBIC:
+    if law == SpringLaw.CUBIC:
         e2 = eps * eps
         return wp.vec3(eps + p[0] * e2 * eps, 1.0 + 3.0 * p[0] * e2, 0.5 * e2 + 0.25 * p[0] * e2 * e2)
-    if law == LAW_EXPONENTIAL:
+    if law == SpringLaw.EXPONENTIAL:
         if eps >= 0.0:
             b = p[0]
             ex = wp.exp(b * eps)
             return wp.vec3((ex - 1.0) / b, ex, ((ex - 1.0) / b - eps) / b)
         return wp.vec3(eps, 1.0, 0.5 * eps * eps)
-    if law == LAW_BILINEAR:
+    if law == SpringLaw.BILINEAR:
         knee = p[0]
         ratio = p[1]
         a = wp.abs(eps)
@@ -68,43 +65,41 @@ def law_shape(law: int, p: wp.vec2, eps: float) -> wp.vec3:
 
 
 @wp.func
-def spring_tension(law: int, p: wp.vec2, k: float, rest_length: float, length: float) -> float:
-    """Tension T [N] of a spring of length ``length`` [m] (positive when stretched)."""
+def spring_law(law: int, p: wp.vec2, k: float, rest_length: float, length: float):
+    """(T [N], dT/dL [N/m], U [J]) of a spring of length ``length`` [m]; T = dU/dL."""
     eps = (length - rest_length) / rest_length
-    return k * rest_length * law_shape(law, p, eps)[0]
+    g = law_shape(law, p, eps)
+    return k * rest_length * g[0], k * g[1], k * rest_length * rest_length * g[2]
 
 
 @wp.func
-def spring_tangent(law: int, p: wp.vec2, k: float, rest_length: float, length: float) -> float:
-    """Tangent stiffness dT/dL [N/m] at ``length`` [m]."""
-    eps = (length - rest_length) / rest_length
-    return k * law_shape(law, p, eps)[1]
+def spring_rule(xi: wp.vec3, xj: wp.vec3, law: int, p: wp.vec2, k: float, rest_length: float):
+    """The elastic rule of one spring between ``xi`` and ``xj`` [m], for the force,
+    the Jacobian and the energy alike: (n, T, kt, kg, U) with n the unit direction
+    i -> j, T the tension [N], kt = dT/dL and kg = T/L [N/m] (the along and across
+    stiffness of -df/dx, see ``voxcol.kernels.implicit``) and U the energy [J].
 
-
-@wp.func
-def spring_energy(law: int, p: wp.vec2, k: float, rest_length: float, length: float) -> float:
-    """Stored energy U [J] at ``length`` [m]; T = dU/dL."""
-    eps = (length - rest_length) / rest_length
-    return k * rest_length * rest_length * law_shape(law, p, eps)[2]
-
-
-@wp.func
-def spring_force_on_first(
-    xi: wp.vec3, xj: wp.vec3, vi: wp.vec3, vj: wp.vec3,
-    law: int, p: wp.vec2, k: float, c: float, rest_length: float,
-) -> wp.vec3:
-    """Force [N] of one spring on its first vertex; the second gets the opposite.
-
-    Elastic tension along the spring plus damping ``c * dL/dt`` of the rate of
-    change of its length, so damping never resists rigid motion.
+    The force on i is T n (``spring_force`` adds the damping). A spring of zero
+    length has no direction: n and kg are 0 there, and so is its force.
     """
     d = xj - xi
     length = wp.length(d)
-    if length <= 0.0:
-        return wp.vec3(0.0)
-    n = d / length
+    tension, kt, energy = spring_law(law, p, k, rest_length, length)
+    n = wp.vec3(0.0)
+    kg = float(0.0)
+    if length > 0.0:
+        n = d / length
+        kg = tension / length
+    return n, tension, kt, kg, energy
+
+
+@wp.func
+def spring_force(n: wp.vec3, tension: float, c: float, vi: wp.vec3, vj: wp.vec3) -> wp.vec3:
+    """Force [N] of a spring on its first vertex (the second gets the opposite):
+    tension along n plus damping ``c * dL/dt``, dL/dt = (vj - vi) . n, so damping
+    never resists rigid motion."""
     rate = wp.dot(vj - vi, n)
-    return (spring_tension(law, p, k, rest_length, length) + c * rate) * n
+    return (tension + c * rate) * n
 
 
 @wp.kernel
@@ -119,10 +114,9 @@ def accumulate_spring_forces(
     ij = springs.pairs[s]
     i = ij[0]
     j = ij[1]
-    f = spring_force_on_first(
-        positions[i], positions[j], velocities[i], velocities[j],
-        springs.law[s], springs.law_params[s], springs.stiffness[s], springs.damping[s], springs.rest_length[s],
-    )
+    n, tension, kt, kg, energy = spring_rule(positions[i], positions[j], springs.law[s], springs.law_params[s],
+                                             springs.stiffness[s], springs.rest_length[s])
+    f = spring_force(n, tension, springs.damping[s], velocities[i], velocities[j])
     wp.atomic_add(forces, i, f)
     wp.atomic_sub(forces, j, f)
 
@@ -140,10 +134,10 @@ def evaluate_spring_law(
 ):
     """Tension [N], tangent [N/m] and energy [J] of one law at many lengths [m]."""
     t = wp.tid()
-    length = lengths[t]
-    tension[t] = spring_tension(law, params, stiffness, rest_length, length)
-    tangent[t] = spring_tangent(law, params, stiffness, rest_length, length)
-    energy[t] = spring_energy(law, params, stiffness, rest_length, length)
+    tn, kt, u = spring_law(law, params, stiffness, rest_length, lengths[t])
+    tension[t] = tn
+    tangent[t] = kt
+    energy[t] = u
 
 
 @wp.kernel
@@ -155,5 +149,6 @@ def spring_energies(
     """Elastic energy [J] of every spring at the current positions."""
     s = wp.tid()
     ij = springs.pairs[s]
-    length = wp.length(positions[ij[1]] - positions[ij[0]])
-    energy[s] = spring_energy(springs.law[s], springs.law_params[s], springs.stiffness[s], springs.rest_length[s], length)
+    n, tension, kt, kg, u = spring_rule(positions[ij[0]], positions[ij[1]], springs.law[s], springs.law_params[s],
+                                        springs.stiffness[s], springs.rest_length[s])
+    energy[s] = u

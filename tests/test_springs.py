@@ -7,7 +7,8 @@ import warp as wp
 
 from voxcol import Body, Material
 from voxcol.kernels import springs as sk
-from voxcol.materials import LAW_IDS
+from voxcol.kernels.types import SpringLaw
+from voxcol.materials import LAWS as LAW_NAMES
 
 K = 120.0  # [N/m]
 L0 = 0.004  # [m]
@@ -32,9 +33,12 @@ def evaluate(material, lengths, device):
     return [a.numpy().astype(np.float64) for a in out]
 
 
-def test_law_ids_match_kernels():
-    assert LAW_IDS == {"linear": sk.LAW_LINEAR, "cubic": sk.LAW_CUBIC,
-                       "exponential": sk.LAW_EXPONENTIAL, "bilinear": sk.LAW_BILINEAR}
+def test_law_keys_and_ids():
+    # The ids are stored in device arrays and saved scenes name the keys: both stay put.
+    assert LAW_NAMES == ("linear", "cubic", "exponential", "bilinear")
+    assert [Material(law=name).law_id for name in LAW_NAMES] == [SpringLaw.LINEAR, SpringLaw.CUBIC,
+                                                                 SpringLaw.EXPONENTIAL, SpringLaw.BILINEAR]
+    assert [int(law) for law in SpringLaw] == [0, 1, 2, 3]
 
 
 @pytest.mark.parametrize("law", LAWS)

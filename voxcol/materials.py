@@ -56,6 +56,7 @@ import math
 from dataclasses import dataclass
 
 from . import _checks
+from .kernels.types import SpringLaw
 
 # Per-cell share of the bulk stiffness, by link class (1 edge, 2 face diag, 3 body diag).
 CELL_COEFFICIENTS = {
@@ -65,8 +66,7 @@ CELL_COEFFICIENTS = {
 DEFAULT_NEIGHBOURHOOD = 26
 EFFECTIVE_POISSON_RATIO = 0.25
 
-LAWS = ("linear", "cubic", "exponential", "bilinear")
-LAW_IDS = {name: i for i, name in enumerate(LAWS)}  # must match kernels/springs.py LAW_*
+LAWS = tuple(law.name.lower() for law in SpringLaw)  # the ``law`` keys, in id order
 
 
 @dataclass(frozen=True)
@@ -130,8 +130,9 @@ class Material:
         return max(0.0, k)
 
     @property
-    def law_id(self) -> int:
-        return LAW_IDS[self.law]
+    def law_id(self) -> SpringLaw:
+        """The kernels' id of ``law``."""
+        return SpringLaw[self.law.upper()]
 
     @property
     def law_params(self) -> tuple[float, float]:
