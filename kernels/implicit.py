@@ -37,6 +37,7 @@ import warp as wp
 from .cells import tet_corner
 from .contact_query import Contacts, SortedA
 from .penalty import Penalty, detection_taper, plane3_frame, unit_or_zero
+from .pressure import fill_rule, triangle_volume
 from .springs import spring_force, spring_rule
 from .voxel_grid import Grid
 
@@ -554,29 +555,27 @@ def volume_gradient(
     offset: int,
     grad: wp.array(dtype=wp.vec3),
 ):
-    """g = dV/dx of the enclosed volume V = sum a . (b x c) / 6 of outward triangles,
+    """g = dV/dx of the enclosed volume of outward triangles (``pressure.triangle_volume``),
     into the global numbering (vertex + ``offset``); ``grad`` must start at zero."""
     t = wp.tid()
     i = triangles[t, 0]
     j = triangles[t, 1]
     k = triangles[t, 2]
-    a = positions[i]
-    b = positions[j]
-    c = positions[k]
-    wp.atomic_add(grad, offset + i, wp.cross(b, c) / 6.0)
-    wp.atomic_add(grad, offset + j, wp.cross(c, a) / 6.0)
-    wp.atomic_add(grad, offset + k, wp.cross(a, b) / 6.0)
+    v, w = triangle_volume(positions[i], positions[j], positions[k])
+    g = w / 6.0
+    wp.atomic_add(grad, offset + i, g)
+    wp.atomic_add(grad, offset + j, g)
+    wp.atomic_add(grad, offset + k, g)
 
 
 @wp.kernel
 def pressure_stiffness(volume: wp.array(dtype=float), target_volume: float, bulk_modulus: float,
                        coefficient: wp.array(dtype=float)):
-    """dp/dV = -K / V_target while the fluid pushes (V < V_target), else 0: the fill
-    force p g has the stiffness (K / V_target) g g^T (its p dg/dx part is dropped)."""
-    if volume[0] < target_volume:
-        coefficient[0] = bulk_modulus / target_volume
-    else:
-        coefficient[0] = 0.0
+    """-dp/dV = K / V_target while the fluid pushes (V < V_target), else 0
+    (``pressure.fill_rule``): the fill force p g has the stiffness (K / V_target) g g^T
+    (its p dg/dx part is dropped)."""
+    p, kp, energy = fill_rule(volume[0], target_volume, bulk_modulus)
+    coefficient[0] = kp
 
 
 @wp.kernel

@@ -5,6 +5,38 @@ import warp as wp
 wp.set_module_options({"enable_backward": False})
 
 
+@wp.func
+def triangle_volume(a: wp.vec3, b: wp.vec3, c: wp.vec3):
+    """(v, w) of an outward triangle (a, b, c) [m] of a closed surface: its share
+    v = a . (b x c) / 6 [m^3] of the enclosed volume V (divergence theorem) and
+    w = (b - a) x (c - a) [m^2], twice its area along its outward normal.
+
+    dV/dx of a vertex is the sum of w / 6 over its triangles: the exact gradient of
+    the sum of the v (each a x b / 6 term cancels around a closed vertex fan), and,
+    unlike that form, independent of where the origin lies.
+    """
+    return wp.dot(a, wp.cross(b, c)) / 6.0, wp.cross(b - a, c - a)
+
+
+@wp.func
+def fill_rule(volume: float, target_volume: float, bulk_modulus: float):
+    """The fill fluid at cavity volume ``volume`` [m^3], for the force, the Jacobian
+    and the energy alike: (p, kp, U) with the pressure p = K (V_t - V) / V_t [Pa],
+    never negative (a slack expander does not suck), its stiffness kp = -dp/dV =
+    K / V_t [Pa/m^3] while it pushes (0 otherwise) and the fluid's energy
+    U = K (V_t - V)^2 / (2 V_t) [J] below the target (0 above), so that the force on
+    the walls, p dV/dx, is -dU/dx.
+    """
+    p = wp.max(bulk_modulus * (target_volume - volume) / target_volume, 0.0)
+    kp = float(0.0)
+    energy = float(0.0)
+    if volume < target_volume:
+        kp = bulk_modulus / target_volume
+        short = target_volume - volume
+        energy = 0.5 * bulk_modulus * short * short / target_volume
+    return p, kp, energy
+
+
 @wp.kernel
 def accumulate_enclosed_volume(
     positions: wp.array(dtype=wp.vec3),
@@ -16,10 +48,8 @@ def accumulate_enclosed_volume(
     ``triangles`` face out of the enclosed region; ``volume`` must start at zero.
     """
     t = wp.tid()
-    a = positions[triangles[t, 0]]
-    b = positions[triangles[t, 1]]
-    c = positions[triangles[t, 2]]
-    wp.atomic_add(volume, 0, wp.dot(a, wp.cross(b, c)) / 6.0)
+    v, w = triangle_volume(positions[triangles[t, 0]], positions[triangles[t, 1]], positions[triangles[t, 2]])
+    wp.atomic_add(volume, 0, v)
 
 
 @wp.kernel
@@ -32,25 +62,30 @@ def apply_fill_pressure(
     forces: wp.array(dtype=wp.vec3),
     pressure: wp.array(dtype=float),
 ):
-    """Pushes the cavity walls out with p = K * (V_target - V) / V_target [Pa], p >= 0.
-
-    The fluid follows its fill: a pressure that rises as the cavity falls behind the
-    target volume, and none when it is ahead (a slack expander does not suck). Each
-    triangle's force p * area * normal [N] goes in thirds to its corners.
-    """
+    """Pushes the cavity walls out with p = K * (V_target - V) / V_target [Pa], p >= 0
+    (``fill_rule``): each triangle's p * area * normal [N] goes in thirds to its
+    corners, which is p dV/dx summed over the surface."""
     t = wp.tid()
-    p = wp.max(bulk_modulus * (target_volume - volume[0]) / target_volume, 0.0)
+    p, kp, energy = fill_rule(volume[0], target_volume, bulk_modulus)
     if t == 0:
         pressure[0] = p
     i = triangles[t, 0]
     j = triangles[t, 1]
     k = triangles[t, 2]
-    a = positions[i]
-    # cross(b - a, c - a) is twice the area along the outward normal.
-    f = (p / 6.0) * wp.cross(positions[j] - a, positions[k] - a)
+    v, w = triangle_volume(positions[i], positions[j], positions[k])
+    f = (p / 6.0) * w
     wp.atomic_add(forces, i, f)
     wp.atomic_add(forces, j, f)
     wp.atomic_add(forces, k, f)
+
+
+@wp.kernel
+def fill_energy(volume: wp.array(dtype=float), target_volume: float, bulk_modulus: float,
+                energy: wp.array(dtype=float)):
+    """energy[0] = the fill fluid's energy [J] at the cavity volume ``volume[0]`` [m^3]
+    (``accumulate_enclosed_volume``)."""
+    p, kp, u = fill_rule(volume[0], target_volume, bulk_modulus)
+    energy[0] = u
 
 
 @wp.kernel
