@@ -7,12 +7,21 @@ A cell of rest volume V0 and volumetric modulus K [Pa] stores
     U = K * V0 * (V/V0 - 1)^2 / 2,    f_i = -K * (V/V0 - 1) * dV/dx_i,
 
 with V the sum of the 6 tetrahedra of the cell's Kuhn split along its diagonal 0-7
-(bit-ordered corners), exact for any cell with planar faces.
+(bit-ordered corners), exact for any cell with planar faces. ``cell_rule`` gives the
+force, the implicit integrator's Jacobian data and the energy from one evaluation of
+``cell_volume_gradient``; ``cell_volume_hessian_product`` is that gradient's derivative.
 """
 
 import warp as wp
 
 wp.set_module_options({"enable_backward": False})
+
+# The 6 positively oriented tetrahedra of the split, as local corners (host code reads
+# this tuple, kernels the constant).
+KUHN_TETS = ((0, 1, 3, 7), (0, 1, 7, 5), (0, 2, 7, 3), (0, 2, 6, 7), (0, 4, 5, 7), (0, 4, 7, 6))
+KUHN = wp.constant(wp.types.matrix(shape=(6, 4), dtype=wp.int32)(*[k for tet in KUHN_TETS for k in tet]))
+
+mat83 = wp.types.matrix(shape=(8, 3), dtype=float)  # one vec3 row per corner
 
 
 @wp.struct
@@ -25,46 +34,12 @@ class Cells:
 
 
 @wp.func
-def tet_corner(t: int, k: int) -> int:
-    """Local corner k of Kuhn tetrahedron t (all positively oriented)."""
-    # [0,1,3,7], [0,1,7,5], [0,2,7,3], [0,2,6,7], [0,4,5,7], [0,4,7,6]
-    if k == 0:
-        return 0
-    if k == 3:
-        if t == 0 or t == 3 or t == 4:
-            return 7
-        if t == 1:
-            return 5
-        if t == 2:
-            return 3
-        return 6
-    if k == 1:
-        if t < 2:
-            return 1
-        if t < 4:
-            return 2
-        return 4
-    # k == 2
-    if t == 0:
-        return 3
-    if t == 1 or t == 2 or t == 5:
-        return 7
-    if t == 3:
-        return 6
-    return 5
-
-
-@wp.func
-def cell_volume(cells: Cells, c: int, positions: wp.array(dtype=wp.vec3)) -> float:
-    """Current volume [m^3] of cell c."""
-    v = float(0.0)
-    for t in range(6):
-        p0 = positions[cells.corners[c, tet_corner(t, 0)]]
-        p1 = positions[cells.corners[c, tet_corner(t, 1)]]
-        p2 = positions[cells.corners[c, tet_corner(t, 2)]]
-        p3 = positions[cells.corners[c, tet_corner(t, 3)]]
-        v += wp.dot(p1 - p0, wp.cross(p2 - p0, p3 - p0)) / 6.0
-    return v
+def cell_positions(corners: wp.array2d(dtype=wp.int32), c: int, x: wp.array(dtype=wp.vec3)) -> mat83:
+    """The 8 corner rows of ``x`` [m] of cell c, loaded once."""
+    p = mat83()
+    for i in range(8):
+        p[i] = x[corners[c, i]]
+    return p
 
 
 @wp.func
@@ -76,87 +51,87 @@ def add_tet(a: wp.vec3, b: wp.vec3, c: wp.vec3, d: wp.vec3):
     return wp.cross(ec, ed), wp.cross(ed, eb), wp.cross(eb, ec)
 
 
+@wp.func
+def cell_volume_gradient(p: mat83):
+    """(V, G) of a cell with corners ``p`` [m]: its volume V [m^3] and G, row i
+    = 6 dV/dx_i [m^2] (the tetrahedra's 1/6 is left to the caller, to fold into its
+    own factor). The rows sum to zero: a translation keeps the volume."""
+    g = mat83()
+    for t in range(6):
+        b = KUHN[t, 1]
+        c = KUHN[t, 2]
+        d = KUHN[t, 3]
+        gb, gc, gd = add_tet(p[0], p[b], p[c], p[d])
+        g[b] = g[b] + gb
+        g[c] = g[c] + gc
+        g[d] = g[d] + gd
+    # A tet's volume is linear in each corner: 6 V = sum over b, c, d of g . (x - p0).
+    v6 = wp.dot(g[1], p[1] - p[0]) + wp.dot(g[2], p[2] - p[0]) + wp.dot(g[3], p[3] - p[0]) + wp.dot(g[4], p[4] - p[0])
+    v6 += wp.dot(g[5], p[5] - p[0]) + wp.dot(g[6], p[6] - p[0]) + wp.dot(g[7], p[7] - p[0])
+    g[0] = -(g[1] + g[2] + g[3] + g[4] + g[5] + g[6] + g[7])
+    # Each tet's 6V counts once per corner (3 of them) in that sum.
+    return v6 / 18.0, g
+
+
+@wp.func
+def cell_rule(p: mat83, rest_volume: float, modulus: float):
+    """The volume term of a cell with corners ``p`` [m], for the force, the Jacobian
+    and the energy alike: (G, P, U) with G = 6 dV/dx (``cell_volume_gradient``), the
+    term's pressure P = K (V/V0 - 1) [Pa] and its energy U = K V0 (V/V0 - 1)^2 / 2 [J].
+
+    The force on corner i is -P dV/dx_i = -P G_i / 6; the Hessian of U is
+    (K/V0) g g^T + P d2V/dx2 with g = dV/dx (``voxcol.kernels.implicit``).
+    """
+    volume, g = cell_volume_gradient(p)
+    r = volume / rest_volume - 1.0
+    return g, modulus * r, 0.5 * modulus * rest_volume * r * r
+
+
+@wp.func
+def cell_volume_hessian_product(p: mat83, q: mat83) -> mat83:
+    """6 (d2V/dx2) q of a cell with corners ``p`` [m] along ``q`` (one row per
+    corner): the derivative of ``cell_volume_gradient``'s G at p along q."""
+    h = mat83()
+    for t in range(6):
+        a = KUHN[t, 0]
+        b = KUHN[t, 1]
+        c = KUHN[t, 2]
+        d = KUHN[t, 3]
+        e1 = p[b] - p[a]
+        e2 = p[c] - p[a]
+        e3 = p[d] - p[a]
+        q1 = q[b] - q[a]
+        q2 = q[c] - q[a]
+        q3 = q[d] - q[a]
+        h1 = wp.cross(q2, e3) + wp.cross(e2, q3)
+        h2 = wp.cross(q3, e1) + wp.cross(e3, q1)
+        h3 = wp.cross(q1, e2) + wp.cross(e1, q2)
+        h[b] = h[b] + h1
+        h[c] = h[c] + h2
+        h[d] = h[d] + h3
+        h[a] = h[a] - (h1 + h2 + h3)
+    return h
+
+
 @wp.kernel
 def accumulate_cell_volume_forces(
     cells: Cells,
     positions: wp.array(dtype=wp.vec3),
     forces: wp.array(dtype=wp.vec3),
 ):
-    """Adds each cell's volume-restoring force [N] into its corners.
-
-    The 6 Kuhn tetrahedra are unrolled over the 8 corner positions, loaded once, and
-    the gradient is gathered per corner so each cell makes 8 atomic adds, not 24.
-    """
+    """Adds each cell's volume-restoring force [N] into its corners (8 atomic adds a
+    cell: the gradient is gathered per corner, not per tetrahedron)."""
     c = wp.tid()
-    i0 = cells.corners[c, 0]
-    i1 = cells.corners[c, 1]
-    i2 = cells.corners[c, 2]
-    i3 = cells.corners[c, 3]
-    i4 = cells.corners[c, 4]
-    i5 = cells.corners[c, 5]
-    i6 = cells.corners[c, 6]
-    i7 = cells.corners[c, 7]
-    p0 = positions[i0]
-    p1 = positions[i1]
-    p2 = positions[i2]
-    p3 = positions[i3]
-    p4 = positions[i4]
-    p5 = positions[i5]
-    p6 = positions[i6]
-    p7 = positions[i7]
-    g1 = wp.vec3(0.0)
-    g2 = wp.vec3(0.0)
-    g3 = wp.vec3(0.0)
-    g4 = wp.vec3(0.0)
-    g5 = wp.vec3(0.0)
-    g6 = wp.vec3(0.0)
-    g7 = wp.vec3(0.0)
-    # (0,1,3,7) (0,1,7,5) (0,2,7,3) (0,2,6,7) (0,4,5,7) (0,4,7,6)
-    gb, gc, gd = add_tet(p0, p1, p3, p7)
-    g1 += gb
-    g3 += gc
-    g7 += gd
-    gb, gc, gd = add_tet(p0, p1, p7, p5)
-    g1 += gb
-    g7 += gc
-    g5 += gd
-    gb, gc, gd = add_tet(p0, p2, p7, p3)
-    g2 += gb
-    g7 += gc
-    g3 += gd
-    gb, gc, gd = add_tet(p0, p2, p6, p7)
-    g2 += gb
-    g6 += gc
-    g7 += gd
-    gb, gc, gd = add_tet(p0, p4, p5, p7)
-    g4 += gb
-    g5 += gc
-    g7 += gd
-    gb, gc, gd = add_tet(p0, p4, p7, p6)
-    g4 += gb
-    g7 += gc
-    g6 += gd
-    # A tet's volume is linear in each corner: 6 V = sum over b, c, d of g . (x - p0).
-    v6 = wp.dot(g1, p1 - p0) + wp.dot(g2, p2 - p0) + wp.dot(g3, p3 - p0) + wp.dot(g4, p4 - p0)
-    v6 += wp.dot(g5, p5 - p0) + wp.dot(g6, p6 - p0) + wp.dot(g7, p7 - p0)
-    v0 = cells.rest_volume[c]
-    # Each tet's 6V counts once per corner (3 of them) in that sum.
-    volume = v6 / 18.0
-    s = -cells.modulus[c] * (volume / v0 - 1.0) / 6.0
-    g0 = -(g1 + g2 + g3 + g4 + g5 + g6 + g7)
-    wp.atomic_add(forces, i0, s * g0)
-    wp.atomic_add(forces, i1, s * g1)
-    wp.atomic_add(forces, i2, s * g2)
-    wp.atomic_add(forces, i3, s * g3)
-    wp.atomic_add(forces, i4, s * g4)
-    wp.atomic_add(forces, i5, s * g5)
-    wp.atomic_add(forces, i6, s * g6)
-    wp.atomic_add(forces, i7, s * g7)
+    g, pressure, energy = cell_rule(cell_positions(cells.corners, c, positions), cells.rest_volume[c],
+                                    cells.modulus[c])
+    s = -pressure / 6.0
+    for i in range(8):
+        wp.atomic_add(forces, cells.corners[c, i], s * g[i])
 
 
 @wp.kernel
 def cell_energies(cells: Cells, positions: wp.array(dtype=wp.vec3), energy: wp.array(dtype=float)):
     """Volume energy [J] of every cell."""
     c = wp.tid()
-    r = cell_volume(cells, c, positions) / cells.rest_volume[c] - 1.0
-    energy[c] = 0.5 * cells.modulus[c] * cells.rest_volume[c] * r * r
+    g, pressure, u = cell_rule(cell_positions(cells.corners, c, positions), cells.rest_volume[c], cells.modulus[c])
+    energy[c] = u

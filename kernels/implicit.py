@@ -34,7 +34,7 @@ a constrained vertex in x and works on the free ones only.
 
 import warp as wp
 
-from .cells import tet_corner
+from .cells import cell_positions, cell_rule, cell_volume_hessian_product
 from .contact_query import Contacts, SortedA
 from .penalty import Penalty, detection_taper, plane3_frame, unit_or_zero
 from .pressure import fill_rule, triangle_volume
@@ -403,42 +403,24 @@ def cell_jacobians(
     kp: wp.array(dtype=float),
     pdiag: wp.array(dtype=wp.mat33),
 ):
-    """A cell volume term's Jacobian data at x (global numbering in ``corners``):
-    g_i = dV/dx_i over the 8 corners (the Kuhn tetrahedra's volume gradients, as in
-    ``accumulate_cell_volume_forces``), kv = K/V0 [Pa/m^3] and kp = K (V/V0 - 1) [Pa]
+    """A cell volume term's Jacobian data at x (global numbering in ``corners``), from
+    ``cells.cell_rule`` as the force: g_i = dV/dx_i over the 8 corners, kv = K/V0
+    [Pa/m^3] and kp = K (V/V0 - 1) [Pa]
     (the indefinite term's factor, 0 when ``psd``); adds ck (K/V0) g_i g_i^T to the
     block diagonal. The force itself is computed by the force term, not here."""
     c = wp.tid()
-    for i in range(8):
-        grad[c, i] = wp.vec3(0.0)
-    vol = float(0.0)
-    for t in range(6):
-        l0 = tet_corner(t, 0)
-        l1 = tet_corner(t, 1)
-        l2 = tet_corner(t, 2)
-        l3 = tet_corner(t, 3)
-        p0 = x[corners[c, l0]]
-        e1 = x[corners[c, l1]] - p0
-        e2 = x[corners[c, l2]] - p0
-        e3 = x[corners[c, l3]] - p0
-        g1 = wp.cross(e2, e3) / 6.0
-        g2 = wp.cross(e3, e1) / 6.0
-        g3 = wp.cross(e1, e2) / 6.0
-        vol += wp.dot(e1, g1)
-        grad[c, l1] = grad[c, l1] + g1
-        grad[c, l2] = grad[c, l2] + g2
-        grad[c, l3] = grad[c, l3] + g3
-        grad[c, l0] = grad[c, l0] - (g1 + g2 + g3)
     v0 = rest_volume[c]
     km = modulus[c]
+    g6, pressure, energy = cell_rule(cell_positions(corners, c, x), v0, km)
     kv[c] = km / v0
     if psd != 0:
         kp[c] = 0.0
     else:
-        kp[c] = km * (vol / v0 - 1.0)
+        kp[c] = pressure
     s = ck * km / v0
     for j in range(8):
-        g = grad[c, j]
+        g = g6[j] / 6.0
+        grad[c, j] = g
         wp.atomic_add(pdiag, corners[c, j], s * wp.outer(g, g))
 
 
@@ -515,7 +497,8 @@ def cell_product(
 ):
     """Cell volume terms' part of the product: s = sum_i g_i . p_i,
     y_i += ck (K/V0) s g_i; where kp != 0 (``psd`` off) also ck kp (d2V/dx2 p)_i,
-    the directional derivative of the tetrahedra's volume gradients at x."""
+    the directional derivative of the volume gradient at x
+    (``cells.cell_volume_hessian_product``)."""
     c = wp.tid()
     s = float(0.0)
     for i in range(8):
@@ -525,26 +508,9 @@ def cell_product(
         wp.atomic_add(y, corners[c, i], a * grad[c, i])
     b = ck * kp[c] / 6.0
     if b != 0.0:
-        for t in range(6):
-            i0 = corners[c, tet_corner(t, 0)]
-            i1 = corners[c, tet_corner(t, 1)]
-            i2 = corners[c, tet_corner(t, 2)]
-            i3 = corners[c, tet_corner(t, 3)]
-            x0 = x[i0]
-            e1 = x[i1] - x0
-            e2 = x[i2] - x0
-            e3 = x[i3] - x0
-            q0 = p[i0]
-            q1 = p[i1] - q0
-            q2 = p[i2] - q0
-            q3 = p[i3] - q0
-            h1 = wp.cross(q2, e3) + wp.cross(e2, q3)
-            h2 = wp.cross(q3, e1) + wp.cross(e3, q1)
-            h3 = wp.cross(q1, e2) + wp.cross(e1, q2)
-            wp.atomic_add(y, i1, b * h1)
-            wp.atomic_add(y, i2, b * h2)
-            wp.atomic_add(y, i3, b * h3)
-            wp.atomic_sub(y, i0, b * (h1 + h2 + h3))
+        h = cell_volume_hessian_product(cell_positions(corners, c, x), cell_positions(corners, c, p))
+        for i in range(8):
+            wp.atomic_add(y, corners[c, i], b * h[i])
 
 
 # -- fill pressure ------------------------------------------------------------------------

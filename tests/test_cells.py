@@ -47,8 +47,11 @@ def test_kuhn_volume_is_exact_under_affine_maps(block, device):
     a = np.array([[1.1, 0.2, 0.0], [-0.1, 0.9, 0.3], [0.05, 0.0, 1.2]])
     x = rest @ a.T
     np.testing.assert_allclose(kuhn_volumes(x, corners), np.linalg.det(a) * hex_volumes(rest, corners), rtol=1e-9)
-    # The kernel's volume is the same Kuhn sum: its energy vanishes where V = V0.
-    assert energies(body, rest, device) == 0.0
+    # The kernel's volume is the same Kuhn sum: its energy vanishes where V = V0, up to
+    # float32 rounding of V/V0 (measured 7.8e-16 J, |V/V0 - 1| ~ 1.2e-7 = 1 ulp; the
+    # bound allows 4 ulps in every cell).
+    k, v0 = body.cells.modulus.numpy().astype(np.float64), body.cells.rest_volume.numpy().astype(np.float64)
+    assert energies(body, rest, device) < (0.5 * k * v0 * (4 * 2.0**-23) ** 2).sum()
 
 
 def test_forces_are_minus_the_energy_gradient_and_balance(block, device):

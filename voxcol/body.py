@@ -10,6 +10,7 @@ import warp as wp
 
 from . import _checks
 from .kernels import springs as spring_kernels
+from .kernels.cells import KUHN_TETS
 from .materials import CELL_COEFFICIENTS, DEFAULT_NEIGHBOURHOOD, Material
 
 # Hexahedral cells list their 8 corners by bits: corner c sits at (c & 1, c >> 1 & 1,
@@ -34,9 +35,6 @@ def _hex_faces() -> np.ndarray:
 
 
 HEX_FACES = _hex_faces()
-# The Kuhn split of a bit-ordered cell into 6 positively oriented tetrahedra along its
-# diagonal 0-7 (the same list as ``voxcol.kernels.cells.tet_corner``).
-KUHN_TETS = ((0, 1, 3, 7), (0, 1, 7, 5), (0, 2, 7, 3), (0, 2, 6, 7), (0, 4, 5, 7), (0, 4, 7, 6))
 
 
 def signed_volume(points: np.ndarray, triangles: np.ndarray) -> float:
@@ -58,6 +56,20 @@ def hex_volumes(vertices: np.ndarray, cells: np.ndarray) -> np.ndarray:
         a, b, c = (quads[:, :, t] for t in tri)
         vol += np.einsum("cfi,cfi->c", a, np.cross(b, c)) / 6.0
     return vol
+
+
+def kuhn_volume_gradients(vertices: np.ndarray, cells: np.ndarray) -> np.ndarray:
+    """dV/dx [m^2] of each cell's Kuhn volume at its 8 corners, (C, 8, 3), the host's
+    float64 twin of ``voxcol.kernels.cells.cell_volume_gradient`` (same split)."""
+    grad = np.zeros((len(cells), 8, 3))
+    for tet in KUHN_TETS:
+        p = vertices[cells[:, tet]]
+        e1, e2, e3 = p[:, 1] - p[:, 0], p[:, 2] - p[:, 0], p[:, 3] - p[:, 0]
+        g1, g2, g3 = np.cross(e2, e3) / 6, np.cross(e3, e1) / 6, np.cross(e1, e2) / 6
+        for local, g in zip(tet[1:], (g1, g2, g3)):
+            grad[:, local] += g
+        grad[:, tet[0]] -= g1 + g2 + g3
+    return grad
 
 
 def _morton_keys(points: np.ndarray, cell: float) -> np.ndarray:
@@ -336,15 +348,7 @@ class Body:
         c.modulus = wp.array(k, dtype=float, device=self.device)
         self.cells = c
         self.num_volume_cells = len(cells)
-        x = self.rest_positions.numpy().astype(np.float64)
-        grad = np.zeros((len(cells), 8, 3))
-        for tet in KUHN_TETS:
-            p = x[cells[:, tet]]
-            e1, e2, e3 = p[:, 1] - p[:, 0], p[:, 2] - p[:, 0], p[:, 3] - p[:, 0]
-            g1, g2, g3 = np.cross(e2, e3) / 6, np.cross(e3, e1) / 6, np.cross(e1, e2) / 6
-            for local, g in zip(tet[1:], (g1, g2, g3)):
-                grad[:, local] += g
-            grad[:, tet[0]] -= g1 + g2 + g3
+        grad = kuhn_volume_gradients(self.rest_positions.numpy().astype(np.float64), cells)
         row = (k / v0)[:, None] * np.abs(grad).max(axis=2) * np.abs(grad).sum(axis=(1, 2))[:, None]
         self.cell_stiffness_bound_np = np.bincount(cells.ravel(), weights=row.ravel(), minlength=self.num_vertices)
 
