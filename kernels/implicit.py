@@ -803,13 +803,7 @@ def free_force_norms(
     wp.atomic_add(out, 1, wp.dot(g, g))
 
 
-# -- a plain matrix-free operator for the CG test -----------------------------------------
-@wp.kernel
-def block_diag_product(d: wp.array(dtype=wp.mat33), p: wp.array(dtype=wp.vec3), y: wp.array(dtype=wp.vec3)):
-    i = wp.tid()
-    y[i] = d[i] * p[i]
-
-
+# -- LinearOperator forms for warp.optim.linear.cg (the "warp" solver) ---------------------
 @wp.kernel
 def masked_axpby(ap: wp.array(dtype=wp.vec3), y: wp.array(dtype=wp.vec3), mask: wp.array(dtype=float),
                  alpha: float, beta: float, z: wp.array(dtype=wp.vec3)):
