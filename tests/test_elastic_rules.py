@@ -266,7 +266,7 @@ def fill_state(body, drv, x):
     """(forces [N], pressure [Pa], energy [J]) of the fill at positions x."""
     body.positions.assign(x.astype(np.float32))
     body.forces.zero_()
-    drv.apply_forces()
+    drv.add_forces()
     e = wp.zeros(1, dtype=float, device=body.device)
     wp.launch(pk.fill_energy, dim=1, inputs=[drv._volume, drv.schedule.volume(0.0), drv.bulk_modulus], outputs=[e],
               device=body.device)
