@@ -74,6 +74,29 @@ def accumulate_bounds(
     wp.atomic_max(bounds, 1, x)
 
 
+@wp.func
+def escaped(grid: Grid, anchor: wp.vec3, x: wp.vec3, half_axis: int, half_sign: int) -> bool:
+    """True when ``x`` (outside the grid) is not merely behind a half grid's near face.
+
+    A half grid covers only A's half that faces B (the ``half_sign`` side of the anchor
+    along ``half_axis``), so A's other half lies behind its near face by design; any
+    other way out (and a NaN, for which every comparison is false) means A outgrew it.
+    """
+    q = (x - anchor) * grid.inv_voxel
+    out = False
+    for a in range(3):
+        f = wp.floor(q[a]) + float(grid.shift[a])
+        behind = False
+        if a == half_axis:
+            if half_sign > 0:
+                behind = f < 0.0
+            else:
+                behind = f >= float(grid.dims[a])
+        if not (f >= 0.0 and f < float(grid.dims[a])) and not behind:
+            out = True
+    return out
+
+
 @wp.kernel
 def count_vertices(
     grid: Grid,
@@ -85,6 +108,11 @@ def count_vertices(
     rank: wp.array(dtype=wp.int32),
     outside: int,
     dropped: wp.array(dtype=wp.int32),
+    half_axis: int,
+    half_sign: int,
+    escapes: wp.array(dtype=wp.int32),
+    escapes_max: wp.array(dtype=wp.int32),
+    box_max: wp.array(dtype=wp.vec3),
 ):
     """Step 1 of the counting sort: each vertex's voxel and its rank within it.
 
@@ -92,14 +120,28 @@ def count_vertices(
     and, on one CPU thread, keeps the vertices of a voxel in list order. Vertices
     outside the grid are counted in ``dropped[0]``; they get cell -1 (dropped) when
     ``outside`` < 0, else they are all sorted into the extra cell ``outside``.
+
+    For body A (``outside`` < 0) the vertices that left the grid other than behind a
+    half grid's near face (``escaped``) are counted in ``escapes[0]`` (zeroed by the
+    caller before each launch) and ``escapes_max[0]`` keeps the largest such count of
+    any launch since it was zeroed: the last vertex to count sees the launch's total.
+    ``box_max[0]`` keeps the largest extent [m] per axis of the box ``bounds`` since
+    it was zeroed, so the host can size a grid that holds A again.
     """
     t = wp.tid()
-    c = voxel_coord(grid, grid_anchor(bounds), positions[vertices[t]])
+    anchor = grid_anchor(bounds)
+    x = positions[vertices[t]]
+    if outside < 0 and t == 0:
+        wp.atomic_max(box_max, 0, bounds[1] - bounds[0])
+    c = voxel_coord(grid, anchor, x)
     cell = int(outside)
     if c[0] < 0:
         wp.atomic_add(dropped, 0, 1)
         if outside < 0:
             cell_of[t] = -1
+            if escaped(grid, anchor, x, half_axis, half_sign):
+                n = wp.atomic_add(escapes, 0, 1)
+                wp.atomic_max(escapes_max, 0, n + 1)
             return
     else:
         cell = flat_index(grid, c)

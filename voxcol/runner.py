@@ -22,6 +22,7 @@ import numpy as np
 import warp as wp
 
 from . import __version__
+from .collision import GridOverflowError
 from .metrics import ContactForceMeter, PenetrationProbe, max_displacement, vertex_areas
 from .scene import Scene, SceneError, World, load_scene
 from .usd_writer import USD_EXTENSIONS, UsdWriter
@@ -88,6 +89,10 @@ class RunResult:
                 frac = max(r[f"{name}.inside_fraction"] for r in rows)
                 lines.append(f"  penetration   {name}: deepest {worst * 1e3:.3f} mm, at most {frac:.2%} of "
                              f"{result.world.collisions[name].body_b.name}'s surface inside (winding number)")
+            for name, c in result.world.collisions.items():
+                if c.grid_growths:
+                    lines.append(f"  voxel grid    {name}: body A left it, regrown {c.grid_growths} times (its frame "
+                                 f"recomputed each time) to {' x '.join(map(str, c.data.dims))} voxels")
             for name, d in result.world.drivers.items():
                 if not hasattr(d, "path"):
                     lines.append(f"  volume        {name}: {last[name + '.volume_ml']:.1f} ml "
@@ -128,9 +133,10 @@ def frame_snapshot(world: World) -> dict:
 
 def advance_frame(world: World, advance, snap: dict, on_redo=None) -> int:
     """Runs ``advance()`` (one frame of ``world``); when a collision's pair capacity
-    overflowed in it (the capacity has grown), puts the bodies, clock and drivers back
-    to the frame's start, calls ``on_redo`` and runs it again: no frame is kept with
-    contacts dropped. Returns the redo count."""
+    overflowed in it or a vertex of its body A left the voxel grid (the capacity or
+    the grid has grown), puts the bodies, clock and drivers back to the frame's
+    start, calls ``on_redo`` and runs it again: no frame is kept with contacts
+    dropped. Returns the redo count."""
     sim = world.simulator
     for name, b in world.bodies.items():
         wp.copy(snap[name][0], b.positions)
@@ -196,6 +202,7 @@ class _Frames:
             inside, fraction, deepest = self.probes[name].measure()
             fa = self.meters[name].mean()  # averaged over the frame's substeps
             row[f"{name}.contacts"] = c.num_contacts
+            row[f"{name}.a_outside_grid"] = c.a_outside_grid  # before the frame's regrowth, if any
             row[f"{name}.inside"] = inside
             row[f"{name}.inside_fraction"] = fraction
             row[f"{name}.max_penetration_m"] = deepest
@@ -362,6 +369,8 @@ def run_scene(
         status, code, message = "interrupted", e.exit_code, f"interrupted by {e}"
     except BlowUp as e:
         status, code, message = "blow-up", EXIT_BLOWUP, str(e)
+    except GridOverflowError as e:  # A outgrew any grid the budget allows: a body running away
+        status, code, message = "blow-up", EXIT_BLOWUP, f"at frame {frame}: {e}"
     finally:
         for s, h in previous.items():
             signal.signal(s, h)

@@ -1,13 +1,13 @@
 """Collision of body pairs: a region-of-interest voxel grid per pair, penalty forces.
 
 Architecture after the paper's figure 4: ``Collision`` is the facade over one pair;
-``Initializer`` builds its ``VoxelData`` (a dense grid fixed to body A); a
-``CollisionDetector`` (``VoxelDetector``) finds the contacts; a
+``Initializer`` builds its ``VoxelData`` (a dense grid fixed to body A, regrown when
+A leaves it); a ``CollisionDetector`` (``VoxelDetector``) finds the contacts; a
 ``CollisionEliminator`` ("line", "plane3", "normal") turns them into forces.
 ``find_contacts`` runs the same kernels on two bare point sets.
 """
 
-from .collision import Collision
+from .collision import Collision, GridOverflowError
 from .detector import CollisionDetector, VoxelDetector
 from .eliminator import (
     ELIMINATORS,
@@ -27,6 +27,7 @@ __all__ = [
     "CollisionEliminator",
     "DEFAULT_VOXEL_BUDGET",
     "ELIMINATORS",
+    "GridOverflowError",
     "Initializer",
     "LineEliminator",
     "MODES",

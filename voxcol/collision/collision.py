@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import math
 
 import numpy as np
@@ -11,6 +12,12 @@ from .. import _checks
 from .detector import VoxelDetector
 from .eliminator import ELIMINATORS, make_eliminator, partner_estimate
 from .initializer import DEFAULT_VOXEL_BUDGET, MODES, Initializer
+
+log = logging.getLogger("voxcol.collision")
+
+
+class GridOverflowError(RuntimeError):
+    """Body A left its voxel grid and a grid that holds it would pass the voxel budget."""
 
 
 class Collision:
@@ -29,7 +36,10 @@ class Collision:
         in voxel order for the query.
 
     Per substep the simulator calls ``apply()`` after the spring forces; once per
-    frame it calls ``check_overflow()`` and recomputes the frame when that is True.
+    frame it calls ``check_overflow()`` and recomputes the frame when that is True:
+    when the pair capacity overflowed, and when a vertex of A left the grid (the
+    grid is then regrown to hold A, see ``Initializer.regrow``), so that no frame is
+    kept with contacts missed. ``a_outside_grid`` is the count of the last frame.
     """
 
     def __init__(self, body_a, body_b, radius, *, stiffness, damping=0.0, friction=0.0, slip_speed=1.0e-3,
@@ -55,9 +65,12 @@ class Collision:
         self.initializer = Initializer(radius, voxel_size=voxel_size, power_of_two=power_of_two, half=half,
                                        growth=growth, extent=extent, voxel_budget=voxel_budget, mode=mode,
                                        copy_positions=copy_positions)
-        self.data = self.initializer.build(body_a, body_b)
-        self.detector = VoxelDetector(self.data, body_a.surface_vertices, body_b.surface_vertices, radius,
-                                      mode=mode, capacity=capacity)
+        self.detector = VoxelDetector(self.initializer.build(body_a, body_b), body_a.surface_vertices,
+                                      body_b.surface_vertices, radius, mode=mode, capacity=capacity)
+        self.detector.warn_outside = False  # check_overflow regrows the grid instead
+        self.grid_growths = 0
+        self.a_outside_grid = 0
+        self._outside_in_frame = 0
         # In "voxel" mode a pair only shares a voxel, so overlap is measured against
         # the farthest two points of one voxel can be: its diagonal.
         self.reach = self.radius if mode == "radius" else math.sqrt(3.0) * self.data.voxel_size
@@ -77,9 +90,44 @@ class Collision:
         self.eliminator.apply(self.detector, self.body_a, self.body_b, self.contact_force_a, self.contact_force_b)
 
     def check_overflow(self) -> bool:
-        """Once per frame: True when the pair capacity overflowed in the frame; it has
-        been doubled (logged), and the caller must restore and recompute the frame."""
-        return self.detector.check_overflow()
+        """Once per frame: True when the pair capacity overflowed in the frame (it has
+        been doubled) or a vertex of A left the grid (the grid has been regrown), each
+        logged; the caller must then restore and recompute the frame.
+
+        ``a_outside_grid`` becomes, once a frame is kept, the most A vertices outside
+        the grid in one substep of that frame as first computed, before any regrowth
+        (the frame as kept has none). A non-finite box of A is left alone: that is a
+        blow-up, for the caller's check. GridOverflowError when the grid that would
+        hold A passes the voxel budget."""
+        capacity = self.detector.check_overflow()
+        outside = self.detector.outside_a
+        self._outside_in_frame = max(self._outside_in_frame, outside)
+        regrown = outside > 0 and self._regrow()
+        if not (capacity or regrown):
+            self.a_outside_grid, self._outside_in_frame = self._outside_in_frame, 0
+        return capacity or regrown
+
+    def _regrow(self) -> bool:
+        box = self.detector.box_max
+        if not np.all(np.isfinite(box)):
+            return False
+        old = self.data
+        try:
+            new = self.initializer.regrow(old, box)
+        except ValueError as e:
+            raise GridOverflowError(f"body A {self.body_a.name!r} left its voxel grid and its box reached "
+                                    f"{np.round(box, 6).tolist()} m: {e}") from None
+        self.detector.set_data(new)
+        self.grid_growths += 1
+        log.info("%d vertices of body A %r left its voxel grid %s (its box reached %s m): grown to %s, "
+                 "recomputing the frame", self.detector.outside_a, self.body_a.name, old,
+                 np.round(box, 4).tolist(), new)
+        return True
+
+    @property
+    def data(self):
+        """The pair's VoxelData (replaced by a larger one when A outgrows it)."""
+        return self.detector.data
 
     # -- read access ---------------------------------------------------------------
     @property

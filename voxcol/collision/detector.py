@@ -62,20 +62,15 @@ class VoxelDetector:
                  mode: str = "radius", capacity=None, track_anchor: bool = True):
         if mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
-        self.data = data
         self.mode = mode
         self.radius = _checks.positive("radius", radius)
-        if mode == "radius" and data.voxel_size < self.radius:
-            raise ValueError(f"voxel size {data.voxel_size:.6g} m must be at least radius {self.radius:.6g} m "
-                             "in 'radius' mode")
         self.vertices_a = vertices_a
         self.vertices_b = vertices_b
         self.num_a = int(vertices_a.shape[0])
         self.num_b = int(vertices_b.shape[0])
-        if self.num_a > data.num_slots:
-            raise ValueError(f"vertices_a holds {self.num_a} vertices, the VoxelData only {data.num_slots} slots")
         self.track_anchor = bool(track_anchor)
         self.device = data.device
+        self.set_data(data)
         if capacity is None:
             capacity = max(self.num_b, 1) if mode == "voxel" else max(MIN_CAPACITY, 4 * self.num_b)
         self.capacity = _checks.positive_int("capacity", capacity)
@@ -87,8 +82,6 @@ class VoxelDetector:
         c.nearest_distance = wp.full(max(self.num_b, 1), -1.0, dtype=float, device=d)
         self.contacts = c
         nb = max(self.num_b, 1)
-        self._counts_b = wp.zeros(data.num_voxels + 1, dtype=wp.int32, device=d)
-        self._offsets_b = wp.zeros(data.num_voxels + 1, dtype=wp.int32, device=d)
         self._cell_of_b = wp.zeros(nb, dtype=wp.int32, device=d)
         self._rank_b = wp.zeros(nb, dtype=wp.int32, device=d)
         self._order_b = wp.zeros(nb, dtype=wp.int32, device=d)
@@ -96,7 +89,22 @@ class VoxelDetector:
         self._outside_b = wp.zeros(1, dtype=wp.int32, device=d)
         self._allocate_pairs(self.capacity)
         self.regrowths = 0
-        self._warned_dropped = False
+        self.outside_a = 0
+        self.box_max = np.zeros(3)
+        self.warn_outside = True
+        self._warned_outside = False
+
+    def set_data(self, data: VoxelData) -> None:
+        """Use ``data`` (a grid for the same A vertices, e.g. a larger one) from the
+        next ``detect`` on; B's counting sort is resized to its voxels."""
+        if self.num_a > data.num_slots:
+            raise ValueError(f"vertices_a holds {self.num_a} vertices, the VoxelData only {data.num_slots} slots")
+        if self.mode == "radius" and data.voxel_size < self.radius:
+            raise ValueError(f"voxel size {data.voxel_size:.6g} m must be at least radius {self.radius:.6g} m "
+                             "in 'radius' mode")
+        self.data = data
+        self._counts_b = wp.zeros(data.num_voxels + 1, dtype=wp.int32, device=self.device)
+        self._offsets_b = wp.zeros(data.num_voxels + 1, dtype=wp.int32, device=self.device)
 
     def _allocate_pairs(self, capacity: int):
         self.capacity = capacity
@@ -114,9 +122,11 @@ class VoxelDetector:
                 wp.launch(grid_kernels.accumulate_bounds, dim=self.num_a,
                           inputs=[positions_a, self.vertices_a, data.bounds], device=d)
             data.counts.zero_()
+            data.escapes.zero_()
             wp.launch(grid_kernels.count_vertices, dim=self.num_a, device=d,
                       inputs=[data.grid, data.bounds, positions_a, self.vertices_a, data.counts, data.cell_of,
-                              data.rank, -1, data.dropped])
+                              data.rank, -1, data.dropped, data.half_axis, data.half_sign, data.escapes,
+                              data.escapes_max, data.box_max])
             wp.utils.array_scan(data.counts, data.offsets, inclusive=False)
             wp.launch(grid_kernels.scatter_vertices, dim=self.num_a, device=d,
                       inputs=[positions_a, self.vertices_a, data.cell_of, data.rank, data.offsets,
@@ -130,7 +140,8 @@ class VoxelDetector:
         self._counts_b.zero_()
         wp.launch(grid_kernels.count_vertices, dim=self.num_b, device=d,
                   inputs=[data.grid, data.bounds, positions_b, self.vertices_b, self._counts_b, self._cell_of_b,
-                          self._rank_b, data.num_voxels, self._outside_b])
+                          self._rank_b, data.num_voxels, self._outside_b, -1, 0, data.escapes, data.escapes_max,
+                          data.box_max])
         wp.utils.array_scan(self._counts_b, self._offsets_b, inclusive=False)
         wp.launch(grid_kernels.scatter_order, dim=self.num_b, device=d,
                   inputs=[positions_b, self.vertices_b, self._cell_of_b, self._rank_b, self._offsets_b],
@@ -151,15 +162,23 @@ class VoxelDetector:
     def check_overflow(self) -> bool:
         """Read the overflow flag (one device read); on overflow double the capacity
         until it holds what was needed, clear the flag, log it, and return True:
-        the caller must recompute the frame. Also warns once when A vertices left
-        the grid (the grid is too small for A: raise growth or extent)."""
+        the caller must recompute the frame.
+
+        Also reads, and clears for the next frame, how many A vertices were outside
+        the grid since the last check (``outside_a``: the most in one ``detect``; a
+        half grid's far half does not count) and A's largest box since then
+        (``box_max`` [m] per axis). ``Collision`` grows the grid and redoes the frame
+        when ``outside_a`` > 0; a bare detector warns once (``warn_outside``)."""
         needed = int(self.contacts.needed.numpy()[0])
-        if self.data.half_axis < 0 and not self._warned_dropped:
-            dropped = int(self.data.dropped.numpy()[0])
-            if dropped:
-                self._warned_dropped = True
-                log.warning("%d vertex visits of body A fell outside its voxel grid %s: contacts there are "
-                            "missed; give a larger growth or extent", dropped, self.data)
+        data = self.data
+        self.outside_a = int(data.escapes_max.numpy()[0])
+        self.box_max = data.box_max.numpy()[0].astype(np.float64)
+        data.escapes_max.zero_()
+        data.box_max.zero_()
+        if self.outside_a and self.warn_outside and not self._warned_outside:
+            self._warned_outside = True
+            log.warning("%d vertices of body A left its voxel grid %s: contacts there are missed; give a "
+                        "larger growth or extent", self.outside_a, data)
         if needed <= self.capacity:
             return False
         old = self.capacity

@@ -10,6 +10,10 @@ from .. import _checks
 from .voxel_data import VoxelData
 
 DEFAULT_VOXEL_BUDGET = 1 << 24  # voxels; 2 int32 per voxel = 128 MiB at the limit
+# A grid regrown after A left it covers A's largest box in that frame times this: a
+# body that keeps growing (an overfilled expander) then regrows every few frames, each
+# regrowth one recomputed frame, and the voxels per axis grow by at least a quarter.
+GROW_SLACK = 1.25
 MODES = ("radius", "voxel")
 
 
@@ -131,9 +135,26 @@ class Initializer:
             if towards[axis] == 0.0:
                 raise ValueError("half=True needs body_b's box centre apart from body_a's, got the same centre")
             sign = 1 if towards[axis] > 0.0 else -1
+        return self._grid(extent, axis, sign, len(xa), body_a.device)
+
+    def regrow(self, data: VoxelData, box) -> VoxelData:
+        """A larger grid after A left ``data``: per axis the larger of the extent it was
+        sized for and ``GROW_SLACK`` times A's largest box ``box`` [m] (3,) seen since;
+        the same voxel size and half side. ValueError over the voxel budget."""
+        box = _checks.vector3("box", box)
+        extent = np.maximum(data.extent, GROW_SLACK * box)
+        dims, _ = grid_shape(extent, self.radius, self.voxel_size, data.half_axis, data.half_sign)
+        while dims == data.dims:
+            # A vertex out means A's box passed the extent by more than the margin, so
+            # the slack alone adds a voxel; this only guards that argument.
+            extent = extent * GROW_SLACK
+            dims, _ = grid_shape(extent, self.radius, self.voxel_size, data.half_axis, data.half_sign)
+        return self._grid(extent, data.half_axis, data.half_sign, data.num_slots, data.device)
+
+    def _grid(self, extent, axis: int, sign: int, num_slots: int, device) -> VoxelData:
         dims, shift = grid_shape(extent, self.radius, self.voxel_size, axis, sign)
         check_budget(dims, self.voxel_size, self.voxel_budget, extent)
-        data = VoxelData(dims, shift, self.voxel_size, len(xa), copy_positions=self.copy_positions,
-                         device=body_a.device)
+        data = VoxelData(dims, shift, self.voxel_size, num_slots, copy_positions=self.copy_positions, device=device)
         data.half_axis, data.half_sign = axis, sign
+        data.extent = np.asarray(extent, dtype=np.float64).copy()
         return data

@@ -22,7 +22,11 @@ class VoxelData:
     ``sorted_index`` (int32 per slot, the A vertex index in voxel order),
     ``sorted_positions`` (vec3 per slot [m], when ``copy_positions``), ``cell_of``
     and ``rank`` (int32 per A vertex), ``bounds`` (vec3 [2]: A's box, lower and
-    upper [m], whose centre is x0), ``dropped`` (int32 [1]: A vertices outside).
+    upper [m], whose centre is x0), ``dropped`` (int32 [1]: A vertex visits outside,
+    summed over the rebuilds), ``escapes`` (int32 [1]: A vertices that left the grid
+    in the last rebuild; a half grid's far half does not count), ``escapes_max``
+    (int32 [1]: the most of any rebuild since the detector's last check) and
+    ``box_max`` (vec3 [1]: the largest extent of A's box [m] per axis since then).
     """
 
     def __init__(self, dims, shift, voxel_size: float, num_slots: int, *, copy_positions: bool = True, device=None):
@@ -34,6 +38,9 @@ class VoxelData:
         self.copy_positions = bool(copy_positions)
         self.device = wp.get_device(device)
         self.half_axis, self.half_sign = -1, 0  # set by the Initializer for a "half" grid
+        # The box [m] (3,) the grid was sized for, what a regrowth starts from: the
+        # Initializer sets it; a grid made by hand counts its whole size.
+        self.extent = np.asarray(self.dims, dtype=np.float64) * self.voxel_size
         d = self.device
         g = grid_kernels.Grid()
         g.dims = wp.vec3i(*self.dims)
@@ -50,6 +57,9 @@ class VoxelData:
         self.rank = wp.zeros(n, dtype=wp.int32, device=d)
         self.bounds = wp.zeros(2, dtype=wp.vec3, device=d)
         self.dropped = wp.zeros(1, dtype=wp.int32, device=d)
+        self.escapes = wp.zeros(1, dtype=wp.int32, device=d)
+        self.escapes_max = wp.zeros(1, dtype=wp.int32, device=d)
+        self.box_max = wp.zeros(1, dtype=wp.vec3, device=d)
         s = query_kernels.SortedA()
         s.counts = self.counts
         s.offsets = self.offsets
