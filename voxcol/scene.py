@@ -245,6 +245,8 @@ def validate(raw: dict, source: str, default_name: str = "scene", overrides=()) 
             raise SceneError(source, f"{prefix}.normal", "must not be zero")
         cfg["walls"][name] = wall
 
+    _check_fill_reach(source, cfg)
+
     if cfg["simulation"]["quasi_static"] and cfg["simulation"]["integrator"] != "implicit":
         raise SceneError(source, "simulation.quasi_static",
                          f"needs integrator = \"implicit\", got {cfg['simulation']['integrator']!r}")
@@ -272,24 +274,86 @@ class World:
     expanders: dict = field(default_factory=dict)  # body name -> InflationDriver
 
 
-def expander_shape(body_cfg: dict) -> tuple[np.ndarray, float, float]:
-    """Semi-axes [m], shell thickness [m] and final-fill growth of an ordered expander.
+def expander_shape(body_cfg: dict, volume_ml: float | None = None) -> tuple[np.ndarray, float]:
+    """Semi-axes [m] and shell thickness [m] of an ordered expander holding ``volume_ml``
+    [ml] (default: its initial fill, the shape it is built at).
 
-    The shell is a flattened ellipsoid of base width W and, at full fill, projection P
-    (semi-axes W/2, W/2, P/2, resting on its base). It is built at the initial fill:
-    the projection that gives the cavity the initial volume with the base width kept.
+    The shell is a flattened ellipsoid of base width W (semi-axes W/2, W/2, c, resting
+    on its base) whose cavity, the semi-axes less the thickness t, holds the volume
+    with the base width kept: c = t + 3 V / (4 pi (W/2 - t)^2). That holds up to
+    c = W/2, a sphere (``expander_capacity_ml``). At its nominal fill the shell stands
+    at least its ordered projection P (c >= P/2).
     """
     a = 0.5 * body_cfg["base_width_mm"] * MM
     t = body_cfg["shell_layers"] * body_cfg["spacing"]
     if a <= 2.0 * t:
         raise SceneError("expander", "base_width_mm", f"too small for a shell {t * 1e3:g} mm thick")
+    v = body_cfg["initial_fill_ml"] if volume_ml is None else volume_ml
+    c = t + 3.0 * v * ML / (4.0 * math.pi * (a - t) ** 2)
+    if volume_ml is not None and volume_ml >= body_cfg["fill_volume_ml"]:
+        c = max(c, 0.5 * body_cfg["projection_mm"] * MM)
+    return np.array([a, a, c]), t
 
-    def half_projection(volume_m3):
-        return t + 3.0 * volume_m3 / (4.0 * math.pi * (a - t) ** 2)
 
-    c0 = half_projection(body_cfg["initial_fill_ml"] * ML)
-    c1 = max(half_projection(body_cfg["fill_volume_ml"] * ML), 0.5 * body_cfg["projection_mm"] * MM)
-    return np.array([a, a, c0]), t, c1 / c0
+def expander_capacity_ml(body_cfg: dict) -> float:
+    """The largest fill [ml] the shape model reaches: a cavity of the base width less
+    the shell, 4/3 pi (W/2 - t)^3, a sphere. More would have to stand taller than
+    wide on the kept base, which the model (a flattened ellipsoid) is not; a real
+    shell would widen its base, which the model keeps (inf when the base is too
+    small for the shell, which ``expander_shape`` refuses)."""
+    a = 0.5 * body_cfg["base_width_mm"] * MM
+    t = body_cfg["shell_layers"] * body_cfg["spacing"]
+    return 4.0 / 3.0 * math.pi * (a - t) ** 3 / ML if a > 2.0 * t else math.inf
+
+
+def _check_fill_reach(source: str, cfg: dict) -> None:
+    """SceneError for an expander's initial fill or fill schedule beyond the shape model."""
+    for name, b in cfg["bodies"].items():
+        if b["shape"] == "expander" and b["initial_fill_ml"] > expander_capacity_ml(b):
+            raise SceneError(source, f"bodies.{name}.initial_fill_ml", _beyond(name, b, [b["initial_fill_ml"]]))
+    for name, d in cfg["drivers"].items():
+        b = cfg["bodies"][d["body"]]
+        if d["type"] == "inflation" and max(d["volumes_ml"]) > expander_capacity_ml(b):
+            raise SceneError(source, f"drivers.{name}.volumes_ml", _beyond(d["body"], b, d["volumes_ml"]))
+
+
+def _beyond(name: str, b: dict, volumes) -> str:
+    t = b["shell_layers"] * b["spacing"]
+    return (f"{max(volumes):g} ml is more than expander {name!r} can reach: with its base width "
+            f"{b['base_width_mm']:g} mm kept and a {t * 1e3:g} mm shell it holds at most "
+            f"{expander_capacity_ml(b):.1f} ml, as a sphere (got {', '.join(f'{v:g}' for v in volumes)} ml)")
+
+
+def reach_extent(scene: Scene, name: str, body) -> np.ndarray | None:
+    """The largest box [m] (3,) body ``name`` reaches in the run, for its voxel grid,
+    or None when nothing drives it (its grid then covers its box as built).
+
+    Each inflation driver scales the height by the shape model's: from the initial
+    fill to the largest of the schedule and the initial fill (``expander_shape``);
+    the base width is kept (measured: implant_inflate's base narrows from 120 to
+    112 mm as it fills to 450 ml; near the capacity a shell widens by a few mm, which
+    the grid's margin of one radius holds). Each
+    path driver adds its displacements' range (the rest included) on every axis: the
+    box swept by the body, which also holds it when the driven set moves and the
+    rest stays.
+    """
+    drivers = [d for d in scene.config["drivers"].values() if d["body"] == name]
+    if not drivers:
+        return None
+    x = body.positions_np()[body.surface_vertices_np]
+    box = (x.max(axis=0) - x.min(axis=0)).astype(np.float64)
+    extent = box.copy()
+    b = scene.config["bodies"][name]
+    for d in drivers:
+        if d["type"] == "inflation":
+            c0 = expander_shape(b)[0][2]
+            c1 = expander_shape(b, max(max(d["volumes_ml"]), b["initial_fill_ml"]))[0][2]
+            extent[2] = max(extent[2], box[2] * c1 / c0)
+    for d in drivers:
+        if d["type"] == "path":
+            disp = np.vstack([np.zeros((1, 3)), np.asarray(d["displacements"], dtype=np.float64)])
+            extent += disp.max(axis=0) - disp.min(axis=0)
+    return extent
 
 
 def build_world(scene: Scene, device: str | None = None) -> World:
@@ -325,13 +389,13 @@ def build_world(scene: Scene, device: str | None = None) -> World:
             return None
         other = cfg["bodies"][b["pocket"]]
         if other["shape"] == "expander":
-            axes, _, _ = expander_shape(other)
+            axes, _ = expander_shape(other)
             center = np.asarray(other["center"]) + np.array([0.0, 0.0, axes[2]])
         else:
             axes, center = np.asarray(other["semi_axes"]), np.asarray(other["center"])
         return tuple(center), tuple(np.asarray(axes) + b["pocket_clearance"])
 
-    bodies, growth = {}, {}
+    bodies = {}
     for name, b in cfg["bodies"].items():
         common = dict(center=b["center"], name=name, device=device, neighbourhood=b["neighbourhood"])
         key = f"bodies.{name}"
@@ -347,7 +411,7 @@ def build_world(scene: Scene, device: str | None = None) -> World:
                          shell_layers=shell, shell_thickness=b["shell_thickness"] or None, **common)
         else:  # expander: centre is the middle of its base, on the chest wall
             try:
-                axes, thickness, growth[name] = expander_shape(b)
+                axes, thickness = expander_shape(b)
             except SceneError as e:
                 raise SceneError(src, f"{key}.{e.key}", e.problem) from None
             common["center"] = tuple(np.asarray(b["center"]) + np.array([0.0, 0.0, axes[2]]))
@@ -374,6 +438,8 @@ def build_world(scene: Scene, device: str | None = None) -> World:
 
     collisions = {}
     for name, c in cfg["collisions"].items():
+        extent = reach_extent(scene, c["body_a"], bodies[c["body_a"]])
+        grid = dict(growth=c["growth"]) if extent is None else dict(extent=extent * c["growth"])
         h_a = bodies[c["body_a"]].spacing
         if c["mode"] == "radius" and c["radius"] < h_a / math.sqrt(2.0):
             # Farther than h/sqrt(2) from every A vertex is the middle of a lattice face:
@@ -389,7 +455,7 @@ def build_world(scene: Scene, device: str | None = None) -> World:
             f"collisions.{name}", Collision, bodies[c["body_a"]], bodies[c["body_b"]], c["radius"],
             stiffness=c["stiffness"], damping=c["damping"], friction=c["friction"],
             voxel_size=c["voxel_size"] or None, power_of_two=c["power_of_two"], half=c["half"], mode=c["mode"],
-            eliminator=c["eliminator"], growth=max(c["growth"], growth.get(c["body_a"], 1.0)))
+            eliminator=c["eliminator"], **grid)
 
     walls = {name: build(f"walls.{name}", PlaneWall, bodies[w["body"]], w["point"], w["normal"],
                          stiffness=w["stiffness"], damping=w["damping"], name=name)

@@ -185,7 +185,7 @@ COLLISION = {
     "voxel_size": Field("float", 0.0, "m", "voxel edge (0: from the radius)", low=0.0),
     "power_of_two": Field("bool", True, "", "round the voxel size up to a power of two"),
     "half": Field("bool", False, "", "grid covers only the half of A that faces B"),
-    "growth": Field("float", 1.0, "-", "grid sized for A's bounding box times this (an inflating implant)", low=1.0),
+    "growth": Field("float", 1.0, "-", "grid sized for the largest box A reaches in the run (its drivers) times this", low=1.0),
     "mode": Field("str", "radius", "", "detector rule", choices=("radius", "voxel")),
     "eliminator": Field("str", "line", "", "force rule", choices=("line", "plane3", "normal")),
 }
