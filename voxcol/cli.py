@@ -96,6 +96,7 @@ def cmd_run(args) -> int:
     _quiet_warp()
     from .runner import run_scene
     from .schema import SceneError
+    from .usd_writer import OutputError
 
     if args.frames is not None and args.frames < 1:
         return _error(f"--frames: must be a positive integer, got {args.frames}")
@@ -107,7 +108,7 @@ def cmd_run(args) -> int:
     try:
         result = run_scene(args.scene, usd=args.output, metrics=args.metrics, frames=args.frames, device=args.device,
                            overrides=args.overrides, progress=not args.quiet and sys.stderr.isatty())
-    except SceneError as e:
+    except (SceneError, OutputError) as e:
         return _error(str(e))
     if args.plot and result.metrics:
         from .plot import plot_metrics

@@ -3,16 +3,19 @@
 ``run_scene`` is what ``voxcol run`` does, usable from Python. Output goes to
 temporary files renamed into place when the run ends — completed, interrupted
 (Ctrl-C, SIGTERM) or stopped by a numerical blow-up — so a reader never sees a
-half-written file and the frames done so far are always kept.
+half-written file and the frames done so far are always kept. An output that cannot
+be written (disk full, file too large) raises ``OutputError`` naming the path, with the
+temporary files removed and the previous files left as they were. Each output path
+is locked for the run (``<path>.lock``): a second run on it fails at once.
 """
 
 from __future__ import annotations
 
-import csv
 import math
 import os
 import platform
 import signal
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -24,7 +27,8 @@ import warp as wp
 from . import __version__
 from .metrics import ContactForceMeter, PenetrationProbe, max_displacement, vertex_areas
 from .scene import Scene, SceneError, World, load_scene
-from .usd_writer import USD_EXTENSIONS, UsdWriter
+from .output import MetricsFile, OutputLock
+from .usd_writer import USD_EXTENSIONS, OutputError, UsdWriter
 
 EXIT_OK, EXIT_USAGE, EXIT_BLOWUP, EXIT_SIGINT, EXIT_SIGTERM = 0, 2, 3, 130, 143
 
@@ -244,18 +248,6 @@ def _check_sane(world: World, frame: int, bound: float) -> None:
             raise BlowUp(name, frame, _likely_cause(world))
 
 
-def _write_metrics(path: Path, rows: list[dict]) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    with open(tmp, "w", newline="") as f:
-        if rows:
-            writer = csv.DictWriter(f, fieldnames=list(rows[0]))
-            writer.writeheader()
-            writer.writerows(rows)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
 def run_scene(
     scene: Scene | str | Path,
     *,
@@ -285,7 +277,11 @@ def run_scene(
     n_frames = scene.simulation["frames"] if frames is None else frames
     if isinstance(n_frames, bool) or not isinstance(n_frames, int) or n_frames < 1:
         raise SceneError(scene.source, "--frames", f"must be a positive integer, got {n_frames!r}")
+    with OutputLock({usd_path: "USD output", metrics_path: "metrics"}):
+        return _run(scene, usd_path, metrics_path, n_frames, device, on_frame, progress)
 
+
+def _run(scene: Scene, usd_path: Path, metrics_path: Path, n_frames: int, device, on_frame, progress) -> RunResult:
     world = scene.build(device)
     sim = world.simulator
     cfg = scene.simulation
@@ -305,7 +301,16 @@ def run_scene(
     writer = UsdWriter(usd_path, list(world.bodies.values()), frame_rate=scene.simulation["frame_rate"],
                        metadata=meta, max_pressure=out["pressure_color_max"],
                        max_displacement=out["displacement_color_max"])
-    writer.write_frame(0, None, measure.contact_pressure())
+    try:
+        metrics_out = MetricsFile(metrics_path)
+    except OutputError:
+        writer.abort()
+        raise
+    try:
+        writer.write_frame(0, None, measure.contact_pressure())
+    except OutputError:
+        metrics_out.abort()
+        raise
 
     snap = frame_snapshot(world)
     rows: list[dict] = []
@@ -349,7 +354,11 @@ def run_scene(
                 row.update({"equilibrium_steps": equilibrium["steps"],
                             "equilibrium_residual_N": equilibrium["residual_N"],
                             "equilibrium_converged": bool(equilibrium["converged"])})
+            # One shared copy of the column names, not one per row: a long run keeps
+            # every row (RunResult.metrics), at about half the memory this way.
+            row = {sys.intern(k): v for k, v in row.items()}
             rows.append(row)
+            metrics_out.write(row)
             writer.write_frame(frame, None, measure.contact_pressure())
             if on_frame:
                 on_frame(row)
@@ -362,14 +371,29 @@ def run_scene(
         status, code, message = "interrupted", e.exit_code, f"interrupted by {e}"
     except BlowUp as e:
         status, code, message = "blow-up", EXIT_BLOWUP, str(e)
+    except OutputError:
+        status = "failed"
+        raise
     finally:
         for s, h in previous.items():
             signal.signal(s, h)
         if bar is not None:
             bar.close()
         wall_time = time.perf_counter() - start
-        writer.update_metadata({"status": status, "frames_written": len(rows)})
-        writer.close()
-        _write_metrics(metrics_path, rows)
+        if status == "failed":  # nothing of this run is kept; the previous files stay
+            writer.abort()
+            metrics_out.abort()
+        else:
+            writer.update_metadata({"status": status, "frames_written": len(rows)})
+            try:
+                # Both files complete on disk before either is renamed into place, so
+                # a full disk leaves the previous pair, not a new USD with an old CSV.
+                metrics_out.finish()
+                writer.close()
+                metrics_out.commit()
+            except OutputError:
+                writer.abort()
+                metrics_out.abort()
+                raise
     return RunResult(scene, world, status, len(rows), wall_time, len(rows) / scene.simulation["frame_rate"],
                      usd_path, metrics_path, rows, message, code)

@@ -32,6 +32,7 @@ Lengths (points, extent, displacement) are in stage units, i.e. metres divided b
 from __future__ import annotations
 
 import os
+import re
 import warnings
 from typing import Iterable, Mapping
 
@@ -44,7 +45,7 @@ try:  # Kept optional at import so that ``import voxcol`` works without usd-core
 except ImportError:  # pragma: no cover - exercised only without usd-core
     Usd = None
 
-__all__ = ["UsdWriter", "validate_stage", "USD_EXTENSIONS"]
+__all__ = ["UsdWriter", "OutputError", "validate_stage", "USD_EXTENSIONS"]
 
 #: Accepted output extensions and the format the temporary file is written in: a
 #: ``.usd`` target is written as crate, the compact binary USD picks for ``.usd`` too.
@@ -61,6 +62,32 @@ _TINTS = (
 # value looks alike on every body at the top of the scale.
 _PRESSURE_STOPS = ((0.5, (1.00, 0.80, 0.15)), (1.0, (0.80, 0.05, 0.05)))
 _DISPLACEMENT_STOPS = ((0.5, (0.30, 0.80, 0.95)), (1.0, (0.10, 0.15, 0.75)))
+
+
+#: Unsaved time-sample data [bytes] after which a crate stage is saved to its temporary
+#: file. A crate save hands the saved samples' values to the file (pxr keeps ~64 bytes
+#: of index a sample), so a long run holds about this much instead of the whole
+#: animation (a 10 000-frame run of a 5k-point surface would keep ~2 GB). Each save rewrites every time-sampled
+#: attribute's sample index (8 bytes per sample so far) without reclaiming the old one:
+#: saving less often wastes less file, more often holds less memory; at 16 MiB a
+#: 10 000-frame run of two small bodies (148 surface points) grew its file by 3.6 %.
+AUTOSAVE_BYTES = 16 * 2**20
+
+
+class OutputError(OSError):
+    """An output file could not be written (disk full, file too large, I/O error); the
+    message is one line naming the path. The temporary file is gone and a previous
+    file at the path is left as it was."""
+
+
+def _tf_reason(error) -> str:
+    """The first message of a pxr Tf error (its text lists every error site on its own
+    lines), for a one-line report."""
+    found = re.search(r" : '(.*?)'\s*(?:\n|$)", str(error))
+    if found:
+        return found.group(1).strip()
+    lines = [line.strip() for line in str(error).splitlines() if line.strip()]
+    return lines[0] if lines else type(error).__name__
 
 
 def _require_pxr():
@@ -139,13 +166,19 @@ class UsdWriter:
         changed later with ``set_color_limits``.
     colors: optional {body name: (r, g, b)} base tints in [0, 1]; others cycle a
         built-in palette.
+    autosave_bytes: crate output (.usd/.usdc) is saved to the temporary file whenever
+        this much time-sample data [bytes] is unsaved, which bounds the memory a long
+        run holds (see ``AUTOSAVE_BYTES``); None saves only on ``flush``/``close``.
+        Ignored for .usda, where every save rewrites the whole text and the layer
+        keeps all samples in memory anyway.
 
     The stage lives in a temporary file ``.<file name>.tmp-<pid><.usdc|.usda>`` next to
     the target until ``close()``, which saves it and renames it onto ``path`` with
     ``os.replace`` (atomic on one file system): readers see either the previous file
     or the whole new one. ``abort()`` deletes the temporary file and leaves ``path``
-    alone. As a context manager the writer closes on leaving the block, also on an
-    exception (KeyboardInterrupt included), keeping the frames written so far, unless
+    alone. A save that fails (disk full, file too large) does the same and raises
+    ``OutputError``; the writer is then closed. As a context manager the writer
+    closes on leaving the block, also on an exception (KeyboardInterrupt included), keeping the frames written so far, unless
     ``abort()`` was called or no frame was written yet (then an existing file at
     ``path`` is left as it was). A writer garbage-collected while open closes with a
     ResourceWarning if it holds frames, else aborts. Problems with the path
@@ -172,6 +205,7 @@ class UsdWriter:
         max_pressure: float | None = None,
         max_displacement: float | None = None,
         colors: Mapping | None = None,
+        autosave_bytes: int | None = AUTOSAVE_BYTES,
     ):
         _require_pxr()
         self.path = os.path.abspath(os.fspath(path))
@@ -204,12 +238,16 @@ class UsdWriter:
         self.temp_path = os.path.join(directory, f".{base}.tmp-{os.getpid()}{USD_EXTENSIONS[ext]}")
 
         self._frames: list[int] = []
+        self._autosave = None if ext == ".usda" or autosave_bytes is None else _checks.positive(
+            "autosave_bytes", autosave_bytes)
+        self._unsaved = 0  # [bytes] of time samples authored since the last save
         self._closed = False
         self._aborted = False
         try:
             self._stage = Usd.Stage.CreateNew(self.temp_path)
         except Tf.ErrorException as e:
-            raise OSError(f"cannot create USD output {self.path!r} (temporary file {self.temp_path!r}): {e}") from None
+            raise OutputError(f"cannot create USD output {self.path!r} (temporary file {self.temp_path!r}): "
+                              f"{_tf_reason(e)}") from None
         try:
             self._author_static(meta, doc, colors or {})
             # Saving now proves the directory takes files (os.access can be wrong, e.g.
@@ -375,6 +413,7 @@ class UsdWriter:
         scale_d = self.max_displacement if self.max_displacement is not None else (auto_d if auto_d > 0.0 else 1.0)
 
         t = Usd.TimeCode(frame_index)
+        nbytes = 0
         for name, m in self._meshes.items():
             x, d, dmag, p = frame[name]
             points = self._to_stage_units(x)
@@ -392,10 +431,18 @@ class UsdWriter:
             a["displayColor"].Set(Vt.Vec3fArray.FromNumpy(rgb), t)
             a["colorQuantity"].Set(quantity, t)
             a["colorScaleMax"].Set(float(scale), t)
+            # float32 per point: points, displacement, colour (3 each), magnitude and
+            # pressure (1 each); the extent's 6 and the colour scale's 1.
+            nbytes += 4 * (11 * len(points) + 7)
 
+        first = frame_index if not self._frames else min(frame_index, int(self._stage.GetStartTimeCode()))
+        last = frame_index if not self._frames else max(frame_index, int(self._stage.GetEndTimeCode()))
         self._frames.append(frame_index)
-        self._stage.SetStartTimeCode(float(min(self._frames)))
-        self._stage.SetEndTimeCode(float(max(self._frames)))
+        self._stage.SetStartTimeCode(float(first))  # not min(self._frames): O(frames) a frame
+        self._stage.SetEndTimeCode(float(last))
+        self._unsaved += nbytes
+        if self._autosave is not None and self._unsaved >= self._autosave:
+            self._save()
 
     def flush(self):
         """Save the frames so far to the temporary file (not to ``path``).
@@ -407,20 +454,27 @@ class UsdWriter:
         self._save()
 
     def close(self):
-        """Save and move the file into place at ``path``. A second call does nothing."""
+        """Save and move the file into place at ``path``. A second call does nothing.
+        OutputError if the file cannot be completed (the temporary file is removed and
+        ``path`` left as it was)."""
         if self._closed:
             return
         self._save()
         self._closed = True
         self._stage = None  # drops the layer, so no open handle keeps the temp name
-        # fsync before the rename: after a power cut the target is old or complete,
-        # never a renamed but empty file.
-        fd = os.open(self.temp_path, os.O_RDONLY)
         try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-        os.replace(self.temp_path, self.path)
+            # fsync before the rename: after a power cut the target is old or complete,
+            # never a renamed but empty file.
+            fd = os.open(self.temp_path, os.O_RDONLY)
+            try:
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+            os.replace(self.temp_path, self.path)
+        except OSError as e:
+            self._aborted = True
+            self._discard_temp()
+            raise OutputError(f"cannot write USD output {self.path!r}: {e.strerror or e}") from None
         try:
             dfd = os.open(os.path.dirname(self.path), os.O_RDONLY)
             try:
@@ -481,7 +535,11 @@ class UsdWriter:
         try:
             self._stage.GetRootLayer().Save()
         except Tf.ErrorException as e:
-            raise OSError(f"cannot save USD output {self.path!r} (temporary file {self.temp_path!r}): {e}") from None
+            # Nothing more can be written: drop the partial temporary file, keep ``path``.
+            self._closed = self._aborted = True
+            self._discard_temp()
+            raise OutputError(f"cannot write USD output {self.path!r}: {_tf_reason(e)}") from None
+        self._unsaved = 0
 
     def _discard_temp(self):
         self._stage = None
