@@ -30,14 +30,19 @@ def _parser() -> argparse.ArgumentParser:
     v.add_argument("--spacings", default="0.005,0.0033,0.0025", help="lattice spacings [m], comma separated")
 
     b = sub.add_parser("bench", help="benchmarks that print their numbers and ratios")
-    b.add_argument("what", choices=["collision", "step", "scaling", "peer", "implicit"],
+    b.add_argument("what", choices=["collision", "step", "scaling", "peer", "implicit", "soak"],
                    help="collision: VoxelDetector vs HashGrid vs brute force; step: the full cylinder_press substep "
                         "per stage at ~20k and ~50k vertices, 1 thread and all cores; scaling: ~10k to ~300k "
                         "vertices (add 1000000 to --sizes); peer: the same press in Newton; implicit: explicit vs "
                         "implicit on both scenes and the quasi-static mode (reaction force, fill volume, CG "
                         "iterations, real-time factors; "
-                        "--frames, --substeps)")
-    b.add_argument("--frames", type=int, default=None, help="implicit: cylinder_press frames (default: its whole run)")
+                        "--frames, --substeps); soak: a long run of a small scene, memory, handles and output "
+                        "size every --every frames, fails unless memory stays flat (--frames, --scene)")
+    b.add_argument("--frames", type=int, default=None, help="implicit: cylinder_press frames (default: its whole "
+                                                            "run); soak: frames to run (default 10000)")
+    b.add_argument("--scene", default=None, help="soak: a scene file or bundled name (default: a small press, "
+                                                 "3 mm down and up once a second)")
+    b.add_argument("--every", type=int, default=1000, help="soak: frames between reports")
     b.add_argument("--substeps", default="3,2",
                    help="implicit: comma separated implicit substeps per frame to compare with explicit")
     b.add_argument("--sizes", default=None,
@@ -143,6 +148,8 @@ def cmd_bench(args) -> int:
         bench_implicit.run(frames=args.frames, substeps=substeps, fill=not args.no_fill,
                            quasi_static=not args.no_quasi_static)
         return 0
+    if args.what == "soak":
+        return _bench_soak(args)
     if args.what == "collision":
         from . import bench_collision
 
@@ -158,6 +165,23 @@ def cmd_bench(args) -> int:
 
     bench.run(args.what, sizes=sizes, repeats=args.repeats, threads=args.threads)
     return 0
+
+
+def _bench_soak(args) -> int:
+    from .bench import soak
+    from .schema import SceneError
+    from .usd_writer import OutputError
+
+    frames = soak.DEFAULT_FRAMES if args.frames is None else args.frames
+    if frames < 2:
+        return _error(f"--frames: bench soak needs at least 2 frames, got {frames}")
+    if args.every < 1:
+        return _error(f"--every: must be a positive integer, got {args.every}")
+    try:
+        result = soak.soak(args.scene, frames=frames, every=args.every, device=args.device)
+    except (SceneError, OutputError) as e:
+        return _error(str(e))
+    return 0 if result.flat else 1
 
 
 def cmd_validate(args) -> int:

@@ -1,0 +1,1 @@
+"""Benchmarks behind ``voxcol bench``: they print their numbers; nothing here is imported by the simulator."""
