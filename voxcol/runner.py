@@ -3,16 +3,20 @@
 ``run_scene`` is what ``voxcol run`` does, usable from Python. Output goes to
 temporary files renamed into place when the run ends — completed, interrupted
 (Ctrl-C, SIGTERM) or stopped by a numerical blow-up — so a reader never sees a
-half-written file and the frames done so far are always kept.
+half-written file and the frames done so far are always kept. An output that cannot
+be written (disk full, file too large) raises ``OutputError`` naming the path, with the
+temporary files removed and the previous files left as they were. Each output path
+is locked for the run (``<path>.lock``): a second run on it fails at once.
 """
 
 from __future__ import annotations
 
-import csv
+import contextlib
 import math
 import os
 import platform
 import signal
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -25,7 +29,8 @@ from . import __version__
 from .collision import GridOverflowError
 from .metrics import ContactForceMeter, PenetrationProbe, max_displacement, vertex_areas
 from .scene import Scene, SceneError, World, load_scene
-from .usd_writer import USD_EXTENSIONS, UsdWriter
+from .output import MetricsFile, OutputLock
+from .usd_writer import USD_EXTENSIONS, OutputError, UsdWriter
 
 EXIT_OK, EXIT_USAGE, EXIT_BLOWUP, EXIT_SIGINT, EXIT_SIGTERM = 0, 2, 3, 130, 143
 
@@ -158,6 +163,26 @@ def advance_frame(world: World, advance, snap: dict, on_redo=None) -> int:
             on_redo()
 
 
+@contextlib.contextmanager
+def _signals_deferred(on_term):
+    """SIGINT and SIGTERM wait until the block is done, then act as they would have
+    (KeyboardInterrupt, or ``on_term``): a signal between a frame's metrics row and its
+    USD frame left the CSV one frame ahead of the USD."""
+    pending = []
+    keep = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    for s in keep:
+        signal.signal(s, lambda signum, _frame: pending.append(signum))
+    try:
+        yield
+    finally:
+        for s, handler in keep.items():
+            signal.signal(s, handler)
+    if pending:
+        if pending[0] == signal.SIGINT:
+            raise KeyboardInterrupt
+        on_term(pending[0], None)
+
+
 def _frame_list(frames: list[int], most: int = 10) -> str:
     return ", ".join(map(str, frames[:most])) + (", ..." if len(frames) > most else "")
 
@@ -238,18 +263,6 @@ def _check_sane(world: World, frame: int, bound: float) -> None:
             raise BlowUp(name, frame, _likely_cause(world))
 
 
-def _write_metrics(path: Path, rows: list[dict]) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    with open(tmp, "w", newline="") as f:
-        if rows:
-            writer = csv.DictWriter(f, fieldnames=list(rows[0]))
-            writer.writeheader()
-            writer.writerows(rows)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
 def run_scene(
     scene: Scene | str | Path,
     *,
@@ -279,7 +292,11 @@ def run_scene(
     n_frames = scene.simulation["frames"] if frames is None else frames
     if isinstance(n_frames, bool) or not isinstance(n_frames, int) or n_frames < 1:
         raise SceneError(scene.source, "--frames", f"must be a positive integer, got {n_frames!r}")
+    with OutputLock({usd_path: "USD output", metrics_path: "metrics"}):
+        return _run(scene, usd_path, metrics_path, n_frames, device, on_frame, progress)
 
+
+def _run(scene: Scene, usd_path: Path, metrics_path: Path, n_frames: int, device, on_frame, progress) -> RunResult:
     world = scene.build(device)
     sim = world.simulator
     cfg = scene.simulation
@@ -299,7 +316,16 @@ def run_scene(
     writer = UsdWriter(usd_path, list(world.bodies.values()), frame_rate=scene.simulation["frame_rate"],
                        metadata=meta, max_pressure=out["pressure_color_max"],
                        max_displacement=out["displacement_color_max"])
-    writer.write_frame(0, None, measure.contact_pressure())
+    try:
+        metrics_out = MetricsFile(metrics_path)
+    except OutputError:
+        writer.abort()
+        raise
+    try:
+        writer.write_frame(0, None, measure.contact_pressure())
+    except OutputError:
+        metrics_out.abort()
+        raise
 
     snap = frame_snapshot(world)
     rows: list[dict] = []
@@ -343,8 +369,14 @@ def run_scene(
                 row.update({"equilibrium_steps": equilibrium["steps"],
                             "equilibrium_residual_N": equilibrium["residual_N"],
                             "equilibrium_converged": bool(equilibrium["converged"])})
-            rows.append(row)
-            writer.write_frame(frame, None, measure.contact_pressure())
+            # One shared copy of the column names, not one per row: a long run keeps
+            # every row (RunResult.metrics), at about half the memory this way.
+            row = {sys.intern(k): v for k, v in row.items()}
+            pressure = measure.contact_pressure()
+            with _signals_deferred(on_term):  # the row and the USD frame are kept together or not at all
+                rows.append(row)
+                metrics_out.write(row)
+                writer.write_frame(frame, None, pressure)
             if on_frame:
                 on_frame(row)
             if bar is not None:
@@ -358,14 +390,29 @@ def run_scene(
         status, code, message = "blow-up", EXIT_BLOWUP, str(e)
     except GridOverflowError as e:  # A outgrew any grid the budget allows: a body running away
         status, code, message = "blow-up", EXIT_BLOWUP, f"at frame {frame}: {e}"
+    except OutputError:
+        status = "failed"
+        raise
     finally:
         for s, h in previous.items():
             signal.signal(s, h)
         if bar is not None:
             bar.close()
         wall_time = time.perf_counter() - start
-        writer.update_metadata({"status": status, "frames_written": len(rows)})
-        writer.close()
-        _write_metrics(metrics_path, rows)
+        if status == "failed":  # nothing of this run is kept; the previous files stay
+            writer.abort()
+            metrics_out.abort()
+        else:
+            writer.update_metadata({"status": status, "frames_written": len(rows)})
+            try:
+                # Both files complete on disk before either is renamed into place, so
+                # a full disk leaves the previous pair, not a new USD with an old CSV.
+                metrics_out.finish()
+                writer.close()
+                metrics_out.commit()
+            except OutputError:
+                writer.abort()
+                metrics_out.abort()
+                raise
     return RunResult(scene, world, status, len(rows), wall_time, len(rows) / scene.simulation["frame_rate"],
                      usd_path, metrics_path, rows, message, code)
