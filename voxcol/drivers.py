@@ -159,6 +159,18 @@ class InflationDriver(ForceTerm):
     def prescribe(self, dv: wp.array, time_before: float, time_after: float) -> None:
         """A fill moves no vertex kinematically: nothing to prescribe."""
 
+    def energy(self) -> float:
+        """The fill fluid's energy [J] at the current cavity volume and the target of
+        the driver's time (``pressure.fill_rule``: U = K (V_t - V)^2 / (2 V_t) below it)."""
+        b, d = self.body, self.body.device
+        volume = wp.zeros(1, dtype=float, device=d)
+        energy = wp.zeros(1, dtype=float, device=d)
+        wp.launch(pressure_kernels.accumulate_enclosed_volume, dim=self.triangles.shape[0],
+                  inputs=[b.positions, self.triangles], outputs=[volume], device=d)
+        wp.launch(pressure_kernels.fill_energy, dim=1, inputs=[volume, self.schedule.volume(self._time),
+                                                              self.bulk_modulus, energy], device=d)
+        return float(energy.numpy()[0])
+
     def stability_rows(self, body):
         """The fill's collective mode in the explicit bound. Its stiffness is the dense
         rank-one (K / V_t) g g^T (g = dV/dx), whose one eigenvalue of M^-1 K is
