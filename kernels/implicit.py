@@ -36,7 +36,8 @@ import warp as wp
 
 from .cells import tet_corner
 from .contact_query import Contacts, SortedA
-from .penalty import Penalty, detection_taper, plane3_frame, unit_or_zero
+from .penalty import ContactRule, Penalty, line_rule, normal_rule, plane3_rule
+from .pressure import wall_rule
 from .springs import law_shape, spring_force_on_first
 from .voxel_grid import Grid
 
@@ -202,24 +203,21 @@ def write_slot(
 
 
 @wp.func
-def penalty_terms(n: wp.vec3, overlap: float, v_rel: wp.vec3, p: Penalty, taper: float) -> wp.vec3:
-    """(kn, cn, cf) of ``contact_force``: normal stiffness, normal damping (on approach
-    only) and the regularised friction's transverse damping, all times the taper."""
-    if overlap <= 0.0 or taper <= 0.0:
-        return wp.vec3(0.0)
-    vn = wp.dot(v_rel, n)
-    kn = p.stiffness * taper
-    cn = float(0.0)
-    fn = p.stiffness * overlap
-    if vn < 0.0:
-        cn = p.damping * taper
-        fn = fn - p.damping * vn
-    fn = fn * taper
-    cf = float(0.0)
-    if p.friction > 0.0:
-        vt = v_rel - vn * n
-        cf = p.friction * fn / wp.sqrt(wp.length_sq(vt) + p.slip_speed * p.slip_speed)
-    return wp.vec3(kn, cn, cf)
+def write_rule(
+    jac: ContactJac, slot: int, r: ContactRule, offset_b: int, offset_a: int, kt: float, ck: float, cc: float,
+    pdiag: wp.array(dtype=wp.mat33),
+):
+    """Slot ``slot`` from a rule's contact (inactive where it has none), its vertices
+    moved into the global numbering; ``kt`` as the caller keeps it."""
+    idx = r.idx
+    if idx[0] < 0:
+        jac.idx[slot] = idx
+        return
+    for k in range(3):
+        if idx[k + 1] >= 0:
+            idx[k + 1] = idx[k + 1] + offset_a
+    idx[0] = idx[0] + offset_b
+    write_slot(jac, slot, idx, r.w, r.n, r.kn, kt, r.cn, r.cf, ck, cc, pdiag)
 
 
 @wp.kernel
@@ -239,32 +237,14 @@ def line_contact_jacobians(
     jac: ContactJac,
     pdiag: wp.array(dtype=wp.mat33),
 ):
-    """The line rule's Jacobian, one detector pair per slot (as ``line_forces``).
-
-    f_B = k (r - d) n: -df/dx_B = k n n^T - k (r - d)/d (I - n n^T). The transverse
-    part is negative (a compressed spring's geometric term); ``psd`` drops it.
-    """
+    """``penalty.line_rule``'s Jacobian, one detector pair per slot; ``psd`` drops its
+    negative transverse stiffness."""
     t = wp.tid()
-    slot = base + t
-    inactive = wp.vec4i(-1, -1, -1, -1)
-    if t >= wp.min(contacts.count[0], contacts.pairs.shape[0]):
-        jac.idx[slot] = inactive
-        return
-    ab = contacts.pairs[t]
-    ia = ab[0]
-    ib = ab[1]
-    d_vec = positions_b[ib] - positions_a[ia]
-    d = wp.length(d_vec)
-    if d <= 0.0 or d >= p.reach:
-        jac.idx[slot] = inactive
-        return
-    n = d_vec / d
-    kcf = penalty_terms(n, p.reach - d, velocities_b[ib] - velocities_a[ia], p, 1.0)
-    kt = float(0.0)
-    if psd == 0:
-        kt = -p.stiffness * (p.reach - d) / d
-    write_slot(jac, slot, wp.vec4i(ib + offset_b, ia + offset_a, -1, -1), wp.vec3(1.0, 0.0, 0.0), n,
-               kcf[0], kt, kcf[1], kcf[2], ck, cc, pdiag)
+    r = line_rule(contacts, t, positions_a, velocities_a, positions_b, velocities_b, p)
+    kt = r.kt
+    if psd != 0:
+        kt = 0.0
+    write_rule(jac, base + t, r, offset_b, offset_a, kt, ck, cc, pdiag)
 
 
 @wp.kernel
@@ -285,28 +265,11 @@ def normal_contact_jacobians(
     jac: ContactJac,
     pdiag: wp.array(dtype=wp.mat33),
 ):
-    """The normal rule's Jacobian (as ``normal_forces``): k * taper n n^T, with n and
-    the taper held fixed over the step."""
+    """``penalty.normal_rule``'s Jacobian: k * taper n n^T, with n and the taper held
+    fixed over the step."""
     t = wp.tid()
-    slot = base + t
-    jac.idx[slot] = wp.vec4i(-1, -1, -1, -1)
-    ia = contacts.nearest[t]
-    if ia < 0:
-        return
-    ib = vertices_b[t]
-    d_vec = positions_b[ib] - positions_a[ia]
-    n = unit_or_zero(normals_a[ia])
-    if wp.length_sq(n) == 0.0:
-        n = unit_or_zero(d_vec)
-        if wp.length_sq(n) == 0.0:
-            return
-    s = wp.dot(d_vec, n)
-    taper = detection_taper(wp.length(d_vec), p.reach)
-    kcf = penalty_terms(n, p.reach - s, velocities_b[ib] - velocities_a[ia], p, taper)
-    if kcf[0] <= 0.0:
-        return
-    write_slot(jac, slot, wp.vec4i(ib + offset_b, ia + offset_a, -1, -1), wp.vec3(1.0, 0.0, 0.0), n,
-               kcf[0], 0.0, kcf[1], kcf[2], ck, cc, pdiag)
+    r = normal_rule(contacts, t, positions_a, velocities_a, normals_a, positions_b, velocities_b, vertices_b, p)
+    write_rule(jac, base + t, r, offset_b, offset_a, 0.0, ck, cc, pdiag)
 
 
 @wp.kernel
@@ -330,40 +293,12 @@ def plane3_contact_jacobians(
     jac: ContactJac,
     pdiag: wp.array(dtype=wp.mat33),
 ):
-    """The plane3 rule's Jacobian: the same three A vertices, plane normal and
-    barycentric weights as ``plane3_forces`` (both call ``penalty.plane3_frame``), gap
-    g = n . (x_B - sum w_k x_k) with n and w held fixed: k * taper J^T n n^T J."""
+    """``penalty.plane3_rule``'s Jacobian: gap g = n . (x_B - sum w_k x_k) with n and
+    w held fixed, k * taper J^T n n^T J."""
     t = wp.tid()
-    slot = base + t
-    jac.idx[slot] = wp.vec4i(-1, -1, -1, -1)
-    if contacts.nearest[t] < 0:
-        return
-    ib = vertices_b[t]
-    x = positions_b[ib]
-    ids, wts, n = plane3_frame(grid, bounds, a, positions_a, normals_a, x)
-    if ids[0] < 0 or wp.length_sq(n) == 0.0:
-        return
-    b0 = ids[0]
-    b1 = ids[1]
-    b2 = ids[2]
-    w0 = wts[0]
-    w1 = wts[1]
-    w2 = wts[2]
-    p0 = positions_a[b0]
-    v_a = w0 * velocities_a[b0]
-    if b2 >= 0:
-        v_a = v_a + w1 * velocities_a[b1] + w2 * velocities_a[b2]
-    depth = wp.dot(x - p0, n)
-    taper = detection_taper(wp.length(x - positions_a[contacts.nearest[t]]), p.reach)
-    kcf = penalty_terms(n, p.reach - depth, velocities_b[ib] - v_a, p, taper)
-    if kcf[0] <= 0.0:
-        return
-    idx = wp.vec4i(ib + offset_b, b0 + offset_a, -1, -1)
-    w = wp.vec3(1.0, 0.0, 0.0)
-    if b2 >= 0:
-        idx = wp.vec4i(ib + offset_b, b0 + offset_a, b1 + offset_a, b2 + offset_a)
-        w = wp.vec3(w0, w1, w2)
-    write_slot(jac, slot, idx, w, n, kcf[0], 0.0, kcf[1], kcf[2], ck, cc, pdiag)
+    r = plane3_rule(grid, bounds, a, contacts, t, positions_a, velocities_a, normals_a, positions_b, velocities_b,
+                    vertices_b, p)
+    write_rule(jac, base + t, r, offset_b, offset_a, 0.0, ck, cc, pdiag)
 
 
 @wp.kernel
@@ -382,25 +317,11 @@ def wall_jacobians(
     jac: ContactJac,
     pdiag: wp.array(dtype=wp.mat33),
 ):
-    """A plane wall's Jacobian (as ``apply_plane_wall``): k n n^T behind the plane,
-    c n n^T while approaching; a slot with the vertex as b and no A vertex."""
+    """``pressure.wall_rule``'s Jacobian: k n n^T behind the plane, c n n^T while
+    approaching; a slot with the vertex as b and no A vertex."""
     t = wp.tid()
-    slot = base + t
-    jac.idx[slot] = wp.vec4i(-1, -1, -1, -1)
-    i = indices[t]
-    x = positions[i]
-    d = wp.dot(x - point, normal)
-    if d >= 0.0:
-        return
-    vn = wp.dot(velocities[i], normal)
-    fn = -stiffness * d - damping * wp.min(vn, 0.0)
-    if fn <= 0.0:
-        return
-    cn = float(0.0)
-    if vn < 0.0:
-        cn = damping
-    write_slot(jac, slot, wp.vec4i(i + offset, -1, -1, -1), wp.vec3(0.0), normal, stiffness, 0.0, cn, 0.0,
-               ck, cc, pdiag)
+    r = wall_rule(indices[t], positions, velocities, point, normal, stiffness, damping)
+    write_rule(jac, base + t, r, offset, 0, 0.0, ck, cc, pdiag)
 
 
 @wp.kernel
@@ -852,13 +773,7 @@ def free_force_norms(
     wp.atomic_add(out, 1, wp.dot(g, g))
 
 
-# -- a plain matrix-free operator for the CG test -----------------------------------------
-@wp.kernel
-def block_diag_product(d: wp.array(dtype=wp.mat33), p: wp.array(dtype=wp.vec3), y: wp.array(dtype=wp.vec3)):
-    i = wp.tid()
-    y[i] = d[i] * p[i]
-
-
+# -- LinearOperator forms for warp.optim.linear.cg ------------------------------------------
 @wp.kernel
 def masked_axpby(ap: wp.array(dtype=wp.vec3), y: wp.array(dtype=wp.vec3), mask: wp.array(dtype=float),
                  alpha: float, beta: float, z: wp.array(dtype=wp.vec3)):

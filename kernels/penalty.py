@@ -13,6 +13,16 @@ slip speed v_s so that it is a smooth function of the tangential slip v_t:
 
 Body A receives exactly -f (split over several vertices by weights that sum to one),
 so the contact forces of a pair always sum to zero (Newton's third law).
+
+Each rule is one ``wp.func`` (``line_rule``, ``normal_rule``, ``plane3_rule`` here,
+``pressure.wall_rule`` for a rigid wall) returning a ``ContactRule``: the vertices and weights, n, the force, the
+Jacobian data and the elastic energy of one contact. The force kernels here, the
+energy kernels and the implicit integrator's Jacobian kernels
+(``voxcol.kernels.implicit``) all call it, so they cannot drift apart.
+
+The energy is the elastic penalty E = k * taper * delta^2 / 2 [J] with n and the taper
+held fixed (damping and friction have none); what of -dE/dx the force is exactly is
+said per rule.
 """
 
 import warp as wp
@@ -34,24 +44,56 @@ class Penalty:
     reach: float  # overlap is measured against this distance [m]
 
 
+@wp.struct
+class ContactRule:
+    """One contact as a rule sees it: the force kernels scatter ``f``, the Jacobian
+    kernels store (n, kn, kt, cn, cf) in a slot, the energy kernels write ``energy``."""
+
+    idx: wp.vec4i  # (b, a0, a1, a2) in the bodies' own numbering; -1 unused; b = -1: no contact
+    w: wp.vec3  # weights of a0..a2 (they sum to one; all 0 for a wall): a_k gets -w_k f
+    n: wp.vec3  # unit direction out of A (the wall's normal)
+    f: wp.vec3  # force on b [N]: elastic, damping and friction
+    kn: float  # normal stiffness k * taper [N/m]
+    kt: float  # transverse stiffness [N/m]: the line rule's -k (r - d)/d, else 0
+    cn: float  # normal damping c * taper [N*s/m], on approach only
+    cf: float  # the regularised friction's transverse damping [N*s/m]
+    energy: float  # elastic penalty energy [J]
+
+
 @wp.func
-def contact_force(n: wp.vec3, overlap: float, v_rel: wp.vec3, p: Penalty, taper: float) -> wp.vec3:
-    """Force [N] on the B vertex for direction ``n`` (out of A), ``overlap`` [m],
-    relative velocity ``v_rel`` = v_B - v_A [m/s] and a weight ``taper`` in [0, 1]
-    on the normal force."""
+def no_contact() -> ContactRule:
+    r = ContactRule()
+    r.idx = wp.vec4i(-1, -1, -1, -1)
+    return r
+
+
+@wp.func
+def penalty_response(n: wp.vec3, overlap: float, v_rel: wp.vec3, p: Penalty, taper: float) -> ContactRule:
+    """The penalty law for direction ``n`` (out of A), ``overlap`` [m], relative
+    velocity ``v_rel`` = v_B - v_A [m/s] and a weight ``taper`` in [0, 1] on the
+    normal force: the force ``f`` [N] on the B vertex, (kn, cn, cf) of its Jacobian
+    with n and the taper held fixed, and the elastic energy k * taper * overlap^2 / 2
+    [J]. No vertices yet (``idx`` all -1): the rule sets them where kn > 0."""
+    r = no_contact()
+    r.n = n
     if overlap <= 0.0 or taper <= 0.0:
-        return wp.vec3(0.0)
+        return r
     vn = wp.dot(v_rel, n)
+    r.kn = p.stiffness * taper
     fn = p.stiffness * overlap
     if vn < 0.0:
+        r.cn = p.damping * taper
         fn = fn - p.damping * vn
     fn = fn * taper
     f = fn * n
     if p.friction > 0.0:
         vt = v_rel - vn * n
         s2 = wp.length_sq(vt)
-        f = f - (p.friction * fn / wp.sqrt(s2 + p.slip_speed * p.slip_speed)) * vt
-    return f
+        r.cf = p.friction * fn / wp.sqrt(s2 + p.slip_speed * p.slip_speed)
+        f = f - r.cf * vt
+    r.f = f
+    r.energy = 0.5 * r.kn * overlap * overlap
+    return r
 
 
 TAPER_BAND = wp.constant(0.25)
@@ -71,14 +113,63 @@ def detection_taper(d: float, reach: float) -> float:
 
 
 @wp.func
-def add_force(
-    forces: wp.array(dtype=wp.vec3),
-    record: wp.array(dtype=wp.vec3),
-    i: int,
-    f: wp.vec3,
+def apply_rule(
+    r: ContactRule,
+    forces_a: wp.array(dtype=wp.vec3),
+    forces_b: wp.array(dtype=wp.vec3),
+    record_a: wp.array(dtype=wp.vec3),
+    record_b: wp.array(dtype=wp.vec3),
 ):
-    wp.atomic_add(forces, i, f)
-    wp.atomic_add(record, i, f)
+    """``f`` to the B vertex and -w_k f to each A vertex a_k, into the bodies' forces
+    and the records."""
+    b = r.idx[0]
+    if b < 0:
+        return
+    wp.atomic_add(forces_b, b, r.f)
+    wp.atomic_add(record_b, b, r.f)
+    for k in range(3):
+        a = r.idx[k + 1]
+        if a >= 0:
+            fa = -r.w[k] * r.f
+            wp.atomic_add(forces_a, a, fa)
+            wp.atomic_add(record_a, a, fa)
+
+
+@wp.func
+def line_rule(
+    contacts: Contacts,
+    t: int,
+    positions_a: wp.array(dtype=wp.vec3),
+    velocities_a: wp.array(dtype=wp.vec3),
+    positions_b: wp.array(dtype=wp.vec3),
+    velocities_b: wp.array(dtype=wp.vec3),
+    p: Penalty,
+) -> ContactRule:
+    """The paper's rule for detector pair ``t``: along the line joining the two points,
+    n = (x_B - x_A)/d, overlap r - d.
+
+    Energy k (r - d)^2 / 2, a function of the two positions alone: the elastic force
+    is exactly -dE/dx on both vertices, and (kn, kt) = (k, -k (r - d)/d) is exactly
+    -df_B/dx_B = k n n^T - k (r - d)/d (I - n n^T) (the transverse part is negative,
+    a compressed spring's geometric term). A pair at distance 0 has no line and no
+    contact (the neighbours' pairs still act).
+    """
+    if t >= wp.min(contacts.count[0], contacts.pairs.shape[0]):
+        return no_contact()
+    ab = contacts.pairs[t]
+    ia = ab[0]
+    ib = ab[1]
+    d_vec = positions_b[ib] - positions_a[ia]
+    d = wp.length(d_vec)
+    if d <= 0.0:
+        return no_contact()
+    n = d_vec / d
+    r = penalty_response(n, p.reach - d, velocities_b[ib] - velocities_a[ia], p, 1.0)
+    if r.kn > 0.0:
+        r.idx = wp.vec4i(ib, ia, -1, -1)
+        r.w = wp.vec3(1.0, 0.0, 0.0)
+        r.kt = -p.stiffness * (p.reach - d) / d
+    return r
 
 
 @wp.kernel
@@ -94,25 +185,25 @@ def line_forces(
     record_a: wp.array(dtype=wp.vec3),
     record_b: wp.array(dtype=wp.vec3),
 ):
-    """The paper's rule, one pair per thread: along the line joining the two points.
+    """``line_rule``, one pair per thread, launched over the capacity (threads past
+    the pair count have no contact)."""
+    r = line_rule(contacts, wp.tid(), positions_a, velocities_a, positions_b, velocities_b, p)
+    apply_rule(r, forces_a, forces_b, record_a, record_b)
 
-    Launched over the capacity; threads past the pair count return at once. A pair
-    at distance 0 has no line and gets no force (the neighbours' pairs still act).
-    """
+
+@wp.kernel
+def line_energy(
+    contacts: Contacts,
+    positions_a: wp.array(dtype=wp.vec3),
+    velocities_a: wp.array(dtype=wp.vec3),
+    positions_b: wp.array(dtype=wp.vec3),
+    velocities_b: wp.array(dtype=wp.vec3),
+    p: Penalty,
+    energy: wp.array(dtype=float),
+):
+    """Each pair's elastic energy [J] into ``energy`` (one entry a thread, 0 where none)."""
     t = wp.tid()
-    if t >= wp.min(contacts.count[0], contacts.pairs.shape[0]):
-        return
-    ab = contacts.pairs[t]
-    ia = ab[0]
-    ib = ab[1]
-    d_vec = positions_b[ib] - positions_a[ia]
-    d = wp.length(d_vec)
-    if d <= 0.0:
-        return
-    n = d_vec / d
-    f = contact_force(n, p.reach - d, velocities_b[ib] - velocities_a[ia], p, 1.0)
-    add_force(forces_b, record_b, ib, f)
-    add_force(forces_a, record_a, ia, -f)
+    energy[t] = line_rule(contacts, t, positions_a, velocities_a, positions_b, velocities_b, p).energy
 
 
 @wp.func
@@ -121,6 +212,54 @@ def unit_or_zero(v: wp.vec3) -> wp.vec3:
     if n > 0.0:
         return v / n
     return wp.vec3(0.0)
+
+
+
+@wp.func
+def normal_rule(
+    contacts: Contacts,
+    t: int,
+    positions_a: wp.array(dtype=wp.vec3),
+    velocities_a: wp.array(dtype=wp.vec3),
+    normals_a: wp.array(dtype=wp.vec3),
+    positions_b: wp.array(dtype=wp.vec3),
+    velocities_b: wp.array(dtype=wp.vec3),
+    vertices_b: wp.array(dtype=wp.int32),
+    p: Penalty,
+) -> ContactRule:
+    """Along A's outward surface normal at the nearest A surface vertex, signed depth,
+    for the B vertex ``vertices_b[t]``.
+
+    The nearest surface point is approximated by the nearest surface vertex and its
+    area-weighted normal. The depth s = (x_B - x_A) . n is signed: a B vertex that
+    went past its partner (s < 0) gets a larger overlap r - s and is pushed back out
+    along n, where the line rule would push it further in. The force is weighted by
+    ``detection_taper`` of the partner's distance, so it is continuous in time.
+
+    Energy k * taper * (r - s)^2 / 2 with n and the taper held fixed. Exact: the
+    elastic force on B is -dE/dx_B where the taper is 1 (the partner nearer than
+    0.75 r), and so is kn n n^T = -df_B/dx_B; with the ``normals_a`` input held fixed
+    A's force is -dE/dx_A too. Not exact: n is A's vertex normal, which moves with A's
+    vertices, and in the taper band the taper's gradient is left out; the Jacobian on
+    A's rows (n fixed) misses the turning of n.
+    """
+    ia = contacts.nearest[t]
+    if ia < 0:
+        return no_contact()
+    ib = vertices_b[t]
+    d_vec = positions_b[ib] - positions_a[ia]
+    n = unit_or_zero(normals_a[ia])
+    if wp.length_sq(n) == 0.0:
+        n = unit_or_zero(d_vec)
+        if wp.length_sq(n) == 0.0:
+            return no_contact()
+    s = wp.dot(d_vec, n)
+    taper = detection_taper(wp.length(d_vec), p.reach)
+    r = penalty_response(n, p.reach - s, velocities_b[ib] - velocities_a[ia], p, taper)
+    if r.kn > 0.0:
+        r.idx = wp.vec4i(ib, ia, -1, -1)
+        r.w = wp.vec3(1.0, 0.0, 0.0)
+    return r
 
 
 @wp.kernel
@@ -138,30 +277,28 @@ def normal_forces(
     record_a: wp.array(dtype=wp.vec3),
     record_b: wp.array(dtype=wp.vec3),
 ):
-    """Along A's outward surface normal at the nearest A surface vertex, signed depth.
+    """``normal_rule``, one B surface vertex per thread."""
+    r = normal_rule(contacts, wp.tid(), positions_a, velocities_a, normals_a, positions_b, velocities_b, vertices_b,
+                    p)
+    apply_rule(r, forces_a, forces_b, record_a, record_b)
 
-    The nearest surface point is approximated by the nearest surface vertex and its
-    area-weighted normal. The depth s = (x_B - x_A) . n is signed: a B vertex that
-    went past its partner (s < 0) gets a larger overlap r - s and is pushed back out
-    along n, where the line rule would push it further in. The force is weighted by
-    ``detection_taper`` of the partner's distance, so it is continuous in time.
-    """
+
+@wp.kernel
+def normal_energy(
+    contacts: Contacts,
+    positions_a: wp.array(dtype=wp.vec3),
+    velocities_a: wp.array(dtype=wp.vec3),
+    normals_a: wp.array(dtype=wp.vec3),
+    positions_b: wp.array(dtype=wp.vec3),
+    velocities_b: wp.array(dtype=wp.vec3),
+    vertices_b: wp.array(dtype=wp.int32),
+    p: Penalty,
+    energy: wp.array(dtype=float),
+):
+    """Each B surface vertex's elastic energy [J] into ``energy`` (0 where none)."""
     t = wp.tid()
-    ia = contacts.nearest[t]
-    if ia < 0:
-        return
-    ib = vertices_b[t]
-    d_vec = positions_b[ib] - positions_a[ia]
-    n = unit_or_zero(normals_a[ia])
-    if wp.length_sq(n) == 0.0:
-        n = unit_or_zero(d_vec)
-        if wp.length_sq(n) == 0.0:
-            return
-    s = wp.dot(d_vec, n)
-    taper = detection_taper(wp.length(d_vec), p.reach)
-    f = contact_force(n, p.reach - s, velocities_b[ib] - velocities_a[ia], p, taper)
-    add_force(forces_b, record_b, ib, f)
-    add_force(forces_a, record_a, ia, -f)
+    energy[t] = normal_rule(contacts, t, positions_a, velocities_a, normals_a, positions_b, velocities_b,
+                            vertices_b, p).energy
 
 
 @wp.func
@@ -275,6 +412,67 @@ def plane3_frame(
     return wp.vec3i(b0, b1, b2), wp.vec3(w0, w1, w2), n
 
 
+@wp.func
+def plane3_rule(
+    grid: Grid,
+    bounds: wp.array(dtype=wp.vec3),
+    a: SortedA,
+    contacts: Contacts,
+    t: int,
+    positions_a: wp.array(dtype=wp.vec3),
+    velocities_a: wp.array(dtype=wp.vec3),
+    normals_a: wp.array(dtype=wp.vec3),
+    positions_b: wp.array(dtype=wp.vec3),
+    velocities_b: wp.array(dtype=wp.vec3),
+    vertices_b: wp.array(dtype=wp.int32),
+    p: Penalty,
+) -> ContactRule:
+    """The paper's rule for the inflating implant, for the B vertex ``vertices_b[t]``.
+
+    Direction: the normal of the plane through the three A vertices nearest to the B
+    vertex in its voxel and the 26 around it (``plane3_frame``), turned to agree with
+    the sum of their outward vertex normals (a triangle's winding says nothing about
+    which side is out). Signed depth along it and the taper, as in ``normal_rule``.
+    Fewer than three A vertices there, or a degenerate triangle, fall back to that
+    normal sum as the direction. The reaction goes to the three by the barycentric
+    weights of B's projection.
+
+    Energy k * taper * g^2 / 2 of the gap g = r - n . (x_B - x_a0), with n, the
+    weights and the taper held fixed (on the plane, n . x_a0 = n . sum w_k x_ak).
+    Exact: B's elastic force is -dE/dx_B where the taper is 1 (n does not depend on
+    x_B), and so is kn n n^T = -df_B/dx_B; A's forces sum to exactly -f_B, as the
+    translation invariance of E asks. Not exact: A's forces one by one, and A's
+    rows of the Jacobian, since the plane's normal turns with A's vertices.
+    """
+    if contacts.nearest[t] < 0:
+        return no_contact()
+    ib = vertices_b[t]
+    x = positions_b[ib]
+    ids, w, n = plane3_frame(grid, bounds, a, positions_a, normals_a, x)
+    if ids[0] < 0 or wp.length_sq(n) == 0.0:
+        return no_contact()
+    b0 = ids[0]
+    b1 = ids[1]
+    b2 = ids[2]
+    w0 = w[0]
+    w1 = w[1]
+    w2 = w[2]
+    p0 = positions_a[b0]
+    v_a = w0 * velocities_a[b0]
+    if b2 >= 0:
+        v_a = v_a + w1 * velocities_a[b1] + w2 * velocities_a[b2]
+    depth = wp.dot(x - p0, n)
+    taper = detection_taper(wp.length(x - positions_a[contacts.nearest[t]]), p.reach)
+    r = penalty_response(n, p.reach - depth, velocities_b[ib] - v_a, p, taper)
+    if r.kn > 0.0:
+        r.idx = wp.vec4i(ib, b0, -1, -1)
+        r.w = wp.vec3(1.0, 0.0, 0.0)
+        if b2 >= 0:
+            r.idx = wp.vec4i(ib, b0, b1, b2)
+            r.w = wp.vec3(w0, w1, w2)
+    return r
+
+
 @wp.kernel
 def plane3_forces(
     grid: Grid,
@@ -293,37 +491,29 @@ def plane3_forces(
     record_a: wp.array(dtype=wp.vec3),
     record_b: wp.array(dtype=wp.vec3),
 ):
-    """The paper's rule for the inflating implant, one colliding B vertex per thread.
+    """``plane3_rule``, one B surface vertex per thread."""
+    r = plane3_rule(grid, bounds, a, contacts, wp.tid(), positions_a, velocities_a, normals_a, positions_b,
+                    velocities_b, vertices_b, p)
+    apply_rule(r, forces_a, forces_b, record_a, record_b)
 
-    Direction: the normal of the plane through the three A vertices nearest to the B
-    vertex in its voxel and the 26 around it, turned to agree with the sum of their
-    outward vertex normals (a triangle's winding says nothing about which side is
-    out). Signed depth along it and the taper, as in ``normal_forces``. Fewer than three A vertices
-    there, or a degenerate triangle, fall back to that normal sum as the direction.
-    """
+
+@wp.kernel
+def plane3_energy(
+    grid: Grid,
+    bounds: wp.array(dtype=wp.vec3),
+    a: SortedA,
+    contacts: Contacts,
+    positions_a: wp.array(dtype=wp.vec3),
+    velocities_a: wp.array(dtype=wp.vec3),
+    normals_a: wp.array(dtype=wp.vec3),
+    positions_b: wp.array(dtype=wp.vec3),
+    velocities_b: wp.array(dtype=wp.vec3),
+    vertices_b: wp.array(dtype=wp.int32),
+    p: Penalty,
+    energy: wp.array(dtype=float),
+):
+    """Each B surface vertex's elastic energy [J] into ``energy`` (0 where none)."""
     t = wp.tid()
-    if contacts.nearest[t] < 0:
-        return
-    ib = vertices_b[t]
-    x = positions_b[ib]
-    ids, w, n = plane3_frame(grid, bounds, a, positions_a, normals_a, x)
-    if ids[0] < 0 or wp.length_sq(n) == 0.0:
-        return
-    b0 = ids[0]
-    b1 = ids[1]
-    b2 = ids[2]
-    w0 = w[0]
-    w1 = w[1]
-    w2 = w[2]
-    p0 = positions_a[b0]
-    v_a = w0 * velocities_a[b0]
-    if b2 >= 0:
-        v_a = v_a + w1 * velocities_a[b1] + w2 * velocities_a[b2]
-    depth = wp.dot(x - p0, n)
-    taper = detection_taper(wp.length(x - positions_a[contacts.nearest[t]]), p.reach)
-    f = contact_force(n, p.reach - depth, velocities_b[ib] - v_a, p, taper)
-    add_force(forces_b, record_b, ib, f)
-    add_force(forces_a, record_a, b0, -w0 * f)
-    if b2 >= 0:
-        add_force(forces_a, record_a, b1, -w1 * f)
-        add_force(forces_a, record_a, b2, -w2 * f)
+    energy[t] = plane3_rule(grid, bounds, a, contacts, t, positions_a, velocities_a, normals_a, positions_b,
+                            velocities_b, vertices_b, p).energy
+

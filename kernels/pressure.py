@@ -2,6 +2,8 @@
 
 import warp as wp
 
+from .penalty import ContactRule, Penalty, penalty_response
+
 wp.set_module_options({"enable_backward": False})
 
 
@@ -53,6 +55,37 @@ def apply_fill_pressure(
     wp.atomic_add(forces, k, f)
 
 
+@wp.func
+def wall_rule(
+    i: int,
+    positions: wp.array(dtype=wp.vec3),
+    velocities: wp.array(dtype=wp.vec3),
+    point: wp.vec3,
+    normal: wp.vec3,
+    stiffness: float,
+    damping: float,
+) -> ContactRule:
+    """A fixed plane through ``point`` [m] with unit ``normal`` (towards the allowed
+    side) on vertex ``i``: the penalty law with overlap -d, d = (x - point) . normal,
+    taper 1 and no friction, so k * (-d) plus damping of approach.
+
+    Energy k d^2 / 2 behind the plane: the elastic force is exactly -dE/dx, and
+    kn n n^T exactly -df/dx. The slot has the vertex as b and no A vertex.
+    """
+    law = Penalty()
+    law.stiffness = stiffness
+    law.damping = damping
+    law.friction = 0.0
+    law.slip_speed = 0.0
+    law.reach = 0.0
+    d = wp.dot(positions[i] - point, normal)
+    r = penalty_response(normal, -d, velocities[i], law, 1.0)
+    if r.kn > 0.0:
+        r.idx = wp.vec4i(i, -1, -1, -1)
+        r.w = wp.vec3(0.0)
+    return r
+
+
 @wp.kernel
 def apply_plane_wall(
     indices: wp.array(dtype=wp.int32),
@@ -65,19 +98,26 @@ def apply_plane_wall(
     forces: wp.array(dtype=wp.vec3),
     wall_force: wp.array(dtype=wp.vec3),
 ):
-    """Penalty of a fixed plane on vertices behind it: k * depth + damping of approach.
-
-    ``normal`` is unit and points to the allowed side. ``wall_force`` accumulates the
-    total force [N] the wall exerts (for the metrics).
-    """
-    t = wp.tid()
-    i = indices[t]
-    x = positions[i]
-    d = wp.dot(x - point, normal)
-    if d >= 0.0:
+    """``wall_rule`` on each vertex of ``indices``. ``wall_force`` accumulates the
+    total force [N] the wall exerts (for the metrics)."""
+    r = wall_rule(indices[wp.tid()], positions, velocities, point, normal, stiffness, damping)
+    if r.idx[0] < 0:
         return
-    vn = wp.dot(velocities[i], normal)
-    fn = -stiffness * d - damping * wp.min(vn, 0.0)
-    f = wp.max(fn, 0.0) * normal
-    wp.atomic_add(forces, i, f)
-    wp.atomic_add(wall_force, 0, f)
+    wp.atomic_add(forces, r.idx[0], r.f)
+    wp.atomic_add(wall_force, 0, r.f)
+
+
+@wp.kernel
+def wall_energy(
+    indices: wp.array(dtype=wp.int32),
+    positions: wp.array(dtype=wp.vec3),
+    velocities: wp.array(dtype=wp.vec3),
+    point: wp.vec3,
+    normal: wp.vec3,
+    stiffness: float,
+    damping: float,
+    energy: wp.array(dtype=float),
+):
+    """Each vertex's elastic energy [J] behind the wall into ``energy`` (0 in front)."""
+    t = wp.tid()
+    energy[t] = wall_rule(indices[t], positions, velocities, point, normal, stiffness, damping).energy
