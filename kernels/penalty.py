@@ -15,14 +15,14 @@ Body A receives exactly -f (split over several vertices by weights that sum to o
 so the contact forces of a pair always sum to zero (Newton's third law).
 
 Each rule is one ``wp.func`` (``line_rule``, ``normal_rule``, ``plane3_rule`` here,
-``pressure.wall_rule`` for a rigid wall) returning a ``ContactRule``: the vertices and weights, n, the force, the
-Jacobian data and the elastic energy of one contact. The force kernels here, the
-energy kernels and the implicit integrator's Jacobian kernels
+``pressure.wall_rule`` for a rigid wall) returning a ``ContactRule``: the vertices and
+weights, n, the force, the Jacobian data and the elastic energy of one contact. The
+force kernels, the energy kernels and the implicit integrator's Jacobian kernels
 (``voxcol.kernels.implicit``) all call it, so they cannot drift apart.
 
-The energy is the elastic penalty E = k * taper * delta^2 / 2 [J] with n and the taper
-held fixed (damping and friction have none); what of -dE/dx the force is exactly is
-said per rule.
+The energy is the elastic penalty E = k * taper * delta^2 / 2 [J] at the current n and
+taper (damping and friction have none). The elastic force is its gradient with n and
+the taper held fixed; where that is the true -dE/dx is said per rule.
 """
 
 import warp as wp
@@ -236,12 +236,13 @@ def normal_rule(
     along n, where the line rule would push it further in. The force is weighted by
     ``detection_taper`` of the partner's distance, so it is continuous in time.
 
-    Energy k * taper * (r - s)^2 / 2 with n and the taper held fixed. Exact: the
-    elastic force on B is -dE/dx_B where the taper is 1 (the partner nearer than
-    0.75 r), and so is kn n n^T = -df_B/dx_B; with the ``normals_a`` input held fixed
-    A's force is -dE/dx_A too. Not exact: n is A's vertex normal, which moves with A's
-    vertices, and in the taper band the taper's gradient is left out; the Jacobian on
-    A's rows (n fixed) misses the turning of n.
+    Energy k * taper * (r - s)^2 / 2 with n and the taper held fixed. Exact where the
+    taper is 1 (the partner nearer than 0.75 r): the elastic force on B is -dE/dx_B
+    and kn n n^T is -df_B/dx_B; the force on the A vertex is -dE/dx_A, even with the
+    normals recomputed, since an area-weighted vertex normal is the vector area of its
+    closed 1-ring and does not move with the vertex itself. Not exact: n moves with
+    the ring's vertices, which get no force; the Jacobian on A's rows (n fixed) misses
+    that turning; in the taper band the taper's gradient is left out.
     """
     ia = contacts.nearest[t]
     if ia < 0:
@@ -437,12 +438,13 @@ def plane3_rule(
     normal sum as the direction. The reaction goes to the three by the barycentric
     weights of B's projection.
 
-    Energy k * taper * g^2 / 2 of the gap g = r - n . (x_B - x_a0), with n, the
-    weights and the taper held fixed (on the plane, n . x_a0 = n . sum w_k x_ak).
-    Exact: B's elastic force is -dE/dx_B where the taper is 1 (n does not depend on
-    x_B), and so is kn n n^T = -df_B/dx_B; A's forces sum to exactly -f_B, as the
-    translation invariance of E asks. Not exact: A's forces one by one, and A's
-    rows of the Jacobian, since the plane's normal turns with A's vertices.
+    Energy k * taper * g^2 / 2 of the overlap g = r - n . (x_B - x_a0), n the plane's
+    normal at the current positions (on the plane, n . x_a0 = n . sum w_k x_ak).
+    Exact where the taper is 1: B's elastic force is -dE/dx_B (n does not depend on
+    x_B) and kn n n^T is -df_B/dx_B; where B projects inside the triangle (no weight
+    clamped) A's forces -w_k f are -dE/dx_ak as well, n turning with A included (the
+    distance to a plane has the gradient -w_k n in its vertices). Not exact: A's
+    forces where a weight is clamped, and A's rows of the Jacobian (n, w held fixed).
     """
     if contacts.nearest[t] < 0:
         return no_contact()
