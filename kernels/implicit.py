@@ -187,28 +187,13 @@ def add_slot_diag(pdiag: wp.array(dtype=wp.mat33), idx: wp.vec4i, w: wp.vec3, b:
 
 
 @wp.func
-def write_slot(
-    jac: ContactJac, t: int, idx: wp.vec4i, w: wp.vec3, n: wp.vec3,
-    kn: float, kt: float, cn: float, cf: float, ck: float, cc: float,
-    pdiag: wp.array(dtype=wp.mat33),
-):
-    jac.idx[t] = idx
-    jac.w[t] = w
-    jac.n[t] = n
-    jac.kn[t] = kn
-    jac.kt[t] = kt
-    jac.cn[t] = cn
-    jac.cf[t] = cf
-    add_slot_diag(pdiag, idx, w, block(n, ck * kn + cc * cn, ck * kt + cc * cf))
-
-
-@wp.func
 def write_rule(
     jac: ContactJac, slot: int, r: ContactRule, offset_b: int, offset_a: int, kt: float, ck: float, cc: float,
     pdiag: wp.array(dtype=wp.mat33),
 ):
     """Slot ``slot`` from a rule's contact (inactive where it has none), its vertices
-    moved into the global numbering; ``kt`` as the caller keeps it."""
+    moved into the global numbering, ``kt`` as the caller keeps it; adds its block
+    ck K + cc C into the block diagonal ``pdiag``."""
     idx = r.idx
     if idx[0] < 0:
         jac.idx[slot] = idx
@@ -217,7 +202,14 @@ def write_rule(
         if idx[k + 1] >= 0:
             idx[k + 1] = idx[k + 1] + offset_a
     idx[0] = idx[0] + offset_b
-    write_slot(jac, slot, idx, r.w, r.n, r.kn, kt, r.cn, r.cf, ck, cc, pdiag)
+    jac.idx[slot] = idx
+    jac.w[slot] = r.w
+    jac.n[slot] = r.n
+    jac.kn[slot] = r.kn
+    jac.kt[slot] = kt
+    jac.cn[slot] = r.cn
+    jac.cf[slot] = r.cf
+    add_slot_diag(pdiag, idx, r.w, block(r.n, ck * r.kn + cc * r.cn, ck * kt + cc * r.cf))
 
 
 @wp.kernel
