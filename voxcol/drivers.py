@@ -11,7 +11,7 @@ from .kernels import coarse as coarse_kernels
 from .kernels import implicit as ik
 from .kernels import integrate as integrate_kernels
 from .kernels import pressure as pressure_kernels
-from .terms import ForceTerm, JacobianKind
+from .terms import ForceTerm, JacobianKind, summed_energy
 
 
 class TranslationPath:
@@ -319,6 +319,13 @@ class PlaneWall(ForceTerm):
 
     def slot_count(self) -> int:
         return int(self.indices.shape[0])
+
+    def energy(self) -> float:
+        """k d^2 / 2 [J] over the surface vertices behind the plane (``wall_rule``)."""
+        b = self.body
+        return summed_energy(pressure_kernels.wall_energy, self.slot_count(),
+                             [self.indices, b.positions, b.velocities, wp.vec3(*self.point), wp.vec3(*self.normal),
+                              self.stiffness, self.damping], b.device)
 
     def assemble(self, op, base, cm, ck, cc, forces=None):
         b = self.body

@@ -89,11 +89,13 @@ class ForceTerm:
         terms, ``op.coarse_level.host_updates``."""
 
 
-def _sum(kernel, dim: int, inputs: list, device) -> float:
-    """Sum [J] of a kernel's per-element energies (float64 on the host)."""
+def summed_energy(kernel, dim: int, inputs: list, device) -> float:
+    """Sum [J] of a kernel's per-element energies (its last argument, one per thread),
+    added in float64 on the host."""
+    if dim == 0:
+        return 0.0
     out = wp.zeros(dim, dtype=float, device=device)
-    if dim:
-        wp.launch(kernel, dim=dim, inputs=inputs, outputs=[out], device=device)
+    wp.launch(kernel, dim=dim, inputs=inputs, outputs=[out], device=device)
     return float(out.numpy().astype(np.float64).sum())
 
 
@@ -127,7 +129,7 @@ class SpringTerm(ForceTerm):
 
     def energy(self) -> float:
         m = self.model
-        return _sum(spring_kernels.spring_energies, m.num_springs, [m.springs, m.positions], m.device)
+        return summed_energy(spring_kernels.spring_energies, m.num_springs, [m.springs, m.positions], m.device)
 
     def stability_rows(self, body):
         """Per vertex: sum of 2 k_t and 2 c over its springs, k_t each spring's tangent
@@ -187,7 +189,7 @@ class CellVolumeTerm(ForceTerm):
 
     def energy(self) -> float:
         m = self.model
-        return _sum(cell_kernels.cell_energies, m.num_cells, [m.cells, m.positions], m.device)
+        return summed_energy(cell_kernels.cell_energies, m.num_cells, [m.cells, m.positions], m.device)
 
     def stability_rows(self, body):
         """The Hessian's row bound at rest (``Body.cell_stiffness_bound_np``)."""

@@ -116,6 +116,12 @@ class Collision(ForceTerm):
         cs[body.surface_vertices_np] = 2.0 * c * partners
         return ks, cs
 
+    def energy(self) -> float:
+        """Penalty energy [J] of the contacts at the current positions (detected anew;
+        see each eliminator's rule for what its energy holds fixed)."""
+        self.detector.detect(self.body_a.positions, self.body_b.positions)
+        return self.eliminator.energy(self)
+
     def slot_count(self) -> int:
         return self.eliminator.slot_count(self.detector)
 

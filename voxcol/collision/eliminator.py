@@ -53,6 +53,7 @@ from .. import _checks
 from ..kernels import geometry as geometry_kernels
 from ..kernels import implicit as implicit_kernels
 from ..kernels import penalty as penalty_kernels
+from ..terms import summed_energy
 
 
 @runtime_checkable
@@ -72,6 +73,8 @@ class CollisionEliminator(Protocol):
     def slot_count(self, detector) -> int: ...
 
     def assemble(self, op, collision, base: int, ck: float, cc: float) -> None: ...
+
+    def energy(self, collision) -> float: ...
 
 
 def penalty_parameters(stiffness, damping, friction, slip_speed, reach) -> penalty_kernels.Penalty:
@@ -122,6 +125,11 @@ class LineEliminator(_Penalty):
     def slot_count(self, detector) -> int:
         return detector.capacity  # one slot per detected pair
 
+    def energy(self, collision) -> float:
+        a, b, det = collision.body_a, collision.body_b, collision.detector
+        return summed_energy(penalty_kernels.line_energy, det.capacity,
+                       [det.contacts, a.positions, a.velocities, b.positions, b.velocities, self.params], a.device)
+
     def assemble(self, op, collision, base, ck, cc):
         a, b, det = collision.body_a, collision.body_b, collision.detector
         wp.launch(implicit_kernels.line_contact_jacobians, dim=self.slot_count(det), device=op.device,
@@ -149,6 +157,12 @@ class NormalEliminator(_Penalty):
 
     def slot_count(self, detector) -> int:
         return detector.num_b  # one slot per B surface vertex
+
+    def energy(self, collision) -> float:
+        a, b, det = collision.body_a, collision.body_b, collision.detector
+        return summed_energy(penalty_kernels.normal_energy, det.num_b,
+                       [det.contacts, a.positions, a.velocities, self.outward_normals(a), b.positions, b.velocities,
+                        det.vertices_b, self.params], a.device)
 
     def assemble(self, op, collision, base, ck, cc):
         a, b, det = collision.body_a, collision.body_b, collision.detector
@@ -178,6 +192,13 @@ class Plane3Eliminator(_Penalty):
 
     def slot_count(self, detector) -> int:
         return detector.num_b  # one slot per B surface vertex
+
+    def energy(self, collision) -> float:
+        a, b, det = collision.body_a, collision.body_b, collision.detector
+        data = det.data
+        return summed_energy(penalty_kernels.plane3_energy, det.num_b,
+                       [data.grid, data.bounds, data.sorted, det.contacts, a.positions, a.velocities,
+                        self.outward_normals(a), b.positions, b.velocities, det.vertices_b, self.params], a.device)
 
     def assemble(self, op, collision, base, ck, cc):
         a, b, det = collision.body_a, collision.body_b, collision.detector
