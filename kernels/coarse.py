@@ -10,7 +10,8 @@ block-Jacobi z. Kept in their own module: only runs that ask for it compile them
 
 import warp as wp
 
-from .implicit import RZ_NEW, ContactJac, block, cg_direction_vertex, cg_update_vertex
+from .cg import RZ_NEW, cg_direction_vertex, cg_update_vertex
+from .implicit import ContactJac, block
 
 wp.set_module_options({"enable_backward": False})
 

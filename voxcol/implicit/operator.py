@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import warp as wp
 
+from ..kernels import cg as cgk
 from ..kernels import implicit as ik
 from ..parallel import CELL_COST_IN_SPRINGS, WorkerPool, spring_cuts
 from ..terms import JacobianKind
@@ -164,11 +165,11 @@ class Operator:
         if not record:
             self.pool.run([lambda t=t: self._thread_ops(t, p, y, cm, ck, cc, False) for t in range(self.threads)])
             for partial in self.partials:
-                self.op(ik.add_vectors, self.num_dofs, [y, partial], False)
+                self.op(cgk.add_vectors, self.num_dofs, [y, partial], False)
             return []
         parts = [self._thread_ops(t, p, y, cm, ck, cc, True) for t in range(self.threads)]
         jobs = [lambda ops=ops: [op() for op in ops] for ops in parts]
-        return [lambda: self.pool.run(jobs)] + [self.op(ik.add_vectors, self.num_dofs, [y, partial], True)
+        return [lambda: self.pool.run(jobs)] + [self.op(cgk.add_vectors, self.num_dofs, [y, partial], True)
                                                  for partial in self.partials]
 
     def product(self, p: wp.array, y: wp.array, cm: float, ck: float, cc: float):

@@ -13,8 +13,8 @@ import math
 import numpy as np
 import warp as wp
 
-from ..kernels import implicit as ik
-from ..kernels.implicit import CGScalar
+from ..kernels import cg as cgk
+from ..kernels.cg import CGScalar
 
 SOLVERS = ("pcg", "warp")
 
@@ -27,7 +27,7 @@ class Workspace:
     def __init__(self, n: int, max_iterations: int, device):
         f3 = lambda: wp.zeros(n, dtype=wp.vec3, device=device)  # noqa: E731
         self.r, self.z, self.p, self.ap = f3(), f3(), f3(), f3()
-        self.sc = wp.zeros(ik.NUM_CG_SCALARS, dtype=float, device=device)
+        self.sc = wp.zeros(cgk.NUM_CG_SCALARS, dtype=float, device=device)
         self.count = wp.zeros(1, dtype=wp.int32, device=device)
         self.hist = wp.zeros(max_iterations + 1, dtype=float, device=device)
 
@@ -59,7 +59,7 @@ class PCG:
         op, ws = self.op, self.ws
         if x is not None:
             op.product(x, ws.ap, cm, ck, cc)
-        wp.launch(ik.residual_start, dim=op.num_dofs, device=op.device,
+        wp.launch(cgk.residual_start, dim=op.num_dofs, device=op.device,
                   inputs=[b, ws.ap, op.mask, op.pinv, reference, ws.r, ws.z, ws.p, ws.sc])
 
     def solve(self, b, dv, cm: float, ck: float, cc: float, warm: bool) -> tuple[int, float, bool]:
@@ -71,16 +71,16 @@ class PCG:
         d, n = op.device, op.num_dofs
         # |S (b - A z_p)|^2, z_p = the constrained part of dv.
         wp.copy(ws.z, dv)
-        wp.launch(ik.mask_vector, dim=n, inputs=[ws.z, op.mask, 0], device=d)
-        wp.launch(ik.zero_scalars, dim=1, inputs=[ws.sc, ws.count], device=d)
+        wp.launch(cgk.mask_vector, dim=n, inputs=[ws.z, op.mask, 0], device=d)
+        wp.launch(cgk.zero_scalars, dim=1, inputs=[ws.sc, ws.count], device=d)
         self._start(b, ws.z, 1, cm, ck, cc)
         ref_sq = ws.scalar(CGScalar.REFERENCE)
         if not ref_sq > self.atol ** 2:
-            wp.launch(ik.mask_vector, dim=n, inputs=[dv, op.mask, 0], device=d)
+            wp.launch(cgk.mask_vector, dim=n, inputs=[dv, op.mask, 0], device=d)
             return 0, 0.0, True
         if self.solver == "warp":
             return self._solve_warp(b, dv, cm, ck, cc, ref_sq)
-        wp.launch(ik.zero_scalars, dim=1, inputs=[ws.sc, ws.count], device=d)
+        wp.launch(cgk.zero_scalars, dim=1, inputs=[ws.sc, ws.count], device=d)
         self._start(b, dv if warm else None, 0, cm, ck, cc)
         level = op.coarse_level
         if level is not None:
@@ -91,15 +91,15 @@ class PCG:
         if rr <= tol_sq:
             return 0, math.sqrt(rr / ref_sq), True
         # One iteration's launches, recorded once per solve and replayed.
-        iteration = [op.op(ik.cg_roll, 1, [ws.sc], True)]
+        iteration = [op.op(cgk.cg_roll, 1, [ws.sc], True)]
         iteration += op.product_ops(ws.p, ws.ap, cm, ck, cc, record=True)
-        iteration.append(op.op(ik.filter_dot, n, [ws.ap, ws.p, op.mask, ws.sc], True))
+        iteration.append(op.op(cgk.filter_dot, n, [ws.ap, ws.p, op.mask, ws.sc], True))
         if level is not None:
             iteration += level.iteration_ops(ws, dv)
         else:
-            iteration.append(op.op(ik.cg_update, n, [ws.p, ws.ap, op.pinv, ws.sc, dv, ws.r, ws.z], True))
-            iteration.append(op.op(ik.cg_direction, n, [ws.z, ws.sc, ws.p], True))
-        iteration.append(op.op(ik.cg_record, 1, [ws.sc, ws.hist, ws.count], True))
+            iteration.append(op.op(cgk.cg_update, n, [ws.p, ws.ap, op.pinv, ws.sc, dv, ws.r, ws.z], True))
+            iteration.append(op.op(cgk.cg_direction, n, [ws.z, ws.sc, ws.p], True))
+        iteration.append(op.op(cgk.cg_record, 1, [ws.sc, ws.hist, ws.count], True))
         it = 0
         while it < self.max_iterations:
             for step in iteration:
@@ -123,14 +123,14 @@ class PCG:
         def matvec(xv, yv, zv, alpha, beta):
             # z = alpha S A S x + beta y
             wp.copy(ws.z, xv)
-            wp.launch(ik.mask_vector, dim=n, inputs=[ws.z, op.mask, 1], device=d)
+            wp.launch(cgk.mask_vector, dim=n, inputs=[ws.z, op.mask, 1], device=d)
             op.product(ws.z, ws.ap, cm, ck, cc)
-            wp.launch(ik.masked_axpby, dim=n, inputs=[ws.ap, yv, op.mask, alpha, beta, zv], device=d)
+            wp.launch(cgk.masked_axpby, dim=n, inputs=[ws.ap, yv, op.mask, alpha, beta, zv], device=d)
 
-        scratch = wp.zeros(ik.NUM_CG_SCALARS, dtype=float, device=d)
+        scratch = wp.zeros(cgk.NUM_CG_SCALARS, dtype=float, device=d)
 
         def precond(xv, yv, zv, alpha, beta):
-            wp.launch(ik.block_axpby, dim=n, inputs=[op.pinv, xv, yv, alpha, beta, zv], device=d)
+            wp.launch(cgk.block_axpby, dim=n, inputs=[op.pinv, xv, yv, alpha, beta, zv], device=d)
             if op.coarse_level is not None:
                 op.coarse_level.correct(xv, zv, scratch, scale=alpha)
 
@@ -142,6 +142,6 @@ class PCG:
         atol = max(self.tolerance * math.sqrt(ref_sq), self.atol)
         it, res, _ = cg(A, ws.r, y, tol=None, atol=atol, maxiter=self.max_iterations,
                         M=M, check_every=self.check_every, use_cuda_graph=False)
-        wp.launch(ik.add_masked, dim=n, inputs=[dv, y, op.mask], device=d)
+        wp.launch(cgk.add_masked, dim=n, inputs=[dv, y, op.mask], device=d)
         rel = float(res) / math.sqrt(ref_sq)
         return int(it), rel, float(res) <= atol * (1.0 + 1e-6)

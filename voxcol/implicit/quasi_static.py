@@ -7,7 +7,7 @@ import math
 import warp as wp
 
 from .. import _checks
-from ..kernels import implicit as ik
+from ..kernels import cg as cgk
 
 MAX_BACKTRACKS = 4  # halvings of a step whose net force grew ...
 BACKTRACK_GROWTH = 2.0  # ... by more than this factor (Newton on contacts is not monotone)
@@ -25,8 +25,8 @@ class QuasiStatic:
             wp.copy(b.positions, x0)
         m.velocities.zero_()
         self.operator.update_mask()
-        wp.launch(ik.scale_vectors, dim=n, inputs=[self.dv, factor], device=d)
-        wp.launch(ik.integrate, dim=n, inputs=[m.positions, m.velocities, self.dv, self.mask, h], device=d)
+        wp.launch(cgk.scale_vectors, dim=n, inputs=[self.dv, factor], device=d)
+        wp.launch(cgk.integrate, dim=n, inputs=[m.positions, m.velocities, self.dv, self.mask, h], device=d)
         m.velocities.zero_()
 
     def quasi_static_step_limit(self) -> float:
@@ -42,11 +42,11 @@ class QuasiStatic:
         changes (one read of a device scalar)."""
         d, n = self.device, self.num_dofs
         self._norms.zero_()
-        wp.launch(ik.max_free_length, dim=n, inputs=[self.dv, self.mask, self._norms], device=d)
+        wp.launch(cgk.max_free_length, dim=n, inputs=[self.dv, self.mask, self._norms], device=d)
         move = h * float(self._norms.numpy()[0])
         limit = self.quasi_static_step_limit()
         if move > limit:
-            wp.launch(ik.scale_vectors, dim=n, inputs=[self.dv, limit / move], device=d)
+            wp.launch(cgk.scale_vectors, dim=n, inputs=[self.dv, limit / move], device=d)
 
     # -- quasi-static -------------------------------------------------------------------
     def residual_force(self) -> tuple[float, float]:
@@ -54,7 +54,7 @@ class QuasiStatic:
         at the current state."""
         self.compute_forces()
         self._norms.zero_()
-        wp.launch(ik.free_force_norms, dim=self.num_dofs, device=self.device,
+        wp.launch(cgk.free_force_norms, dim=self.num_dofs, device=self.device,
                   inputs=[self.model.forces, self.model.masses, wp.vec3(*self.gravity), self.mask, self._norms])
         m, s = self._norms.numpy()
         return float(m), math.sqrt(float(s))

@@ -10,7 +10,7 @@ import warp as wp
 
 from .. import _checks
 from ..body import Body
-from ..kernels import implicit as ik
+from ..kernels import cg as cgk
 from ..simulator import Simulator
 from .coarse import TwoLevel
 from .operator import Operator
@@ -198,12 +198,12 @@ class ImplicitSimulator(QuasiStatic, Simulator):
         self.assemble(cm, ck, cc)  # adds the spring forces into f
         ws = self.pcg.ws  # K v0 for the right-hand side, in the CG's product vector
         self.product(m.velocities, ws.ap, 0.0, 1.0, 0.0)
-        wp.launch(ik.rhs, dim=n, device=d,
+        wp.launch(cgk.rhs, dim=n, device=d,
                   inputs=[m.forces, m.masses, m.velocities, ws.ap, wp.vec3(*self.gravity), beta, h, self.b])
         # Start values: prescribed dv on constrained vertices, previous dv on free ones.
         if self.warm_start and not quasi_static:
             wp.copy(self.dv, self.dv_prev)
-            wp.launch(ik.mask_vector, dim=n, inputs=[self.dv, op.mask, 1], device=d)
+            wp.launch(cgk.mask_vector, dim=n, inputs=[self.dv, op.mask, 1], device=d)
         else:
             self.dv.zero_()
         if t0 is not None and t1 is not None and t1 > t0:
@@ -212,7 +212,7 @@ class ImplicitSimulator(QuasiStatic, Simulator):
         it, res, ok = self.pcg.solve(self.b, self.dv, cm, ck, cc, warm=self.warm_start and not quasi_static)
         if quasi_static:
             self._limit_step(h)
-        wp.launch(ik.integrate, dim=n, inputs=[m.positions, m.velocities, self.dv, op.mask, h], device=d)
+        wp.launch(cgk.integrate, dim=n, inputs=[m.positions, m.velocities, self.dv, op.mask, h], device=d)
         wp.copy(self.dv_prev, self.dv)
         return it, res, ok
 

@@ -1,0 +1,256 @@
+"""Kernels of the implicit integrator's conjugate-gradient solve and step update.
+
+The system's products and Jacobian data are in ``voxcol.kernels.implicit``; these are
+the vector operations of PCG on the free degrees of freedom (``mask`` 1 on a free
+vertex, 0 on a constrained one), the right-hand side of backward Euler and the
+integration of its velocity change.
+"""
+
+from enum import IntEnum
+
+import warp as wp
+
+wp.set_module_options({"enable_backward": False})
+
+
+# -- conjugate gradients -----------------------------------------------------------------
+# Scalars live on the device, so an iteration never waits for the host: one float array
+# ``sc`` indexed by CGScalar (host) / the constants below (kernels); hist[k] = r.r after
+# iteration k, count[0] = iterations done.
+class CGScalar(IntEnum):
+    """Index of each CG scalar in ``sc``."""
+
+    RZ_OLD = 0  # r.z of the previous iteration
+    RZ_NEW = 1  # r.z of this one
+    PAP = 2  # p.Ap
+    RR = 3  # r.r
+    REFERENCE = 4  # |b_f|^2, the reference of the relative residual
+
+
+RZ_OLD = wp.constant(int(CGScalar.RZ_OLD))
+RZ_NEW = wp.constant(int(CGScalar.RZ_NEW))
+PAP = wp.constant(int(CGScalar.PAP))
+RR = wp.constant(int(CGScalar.RR))
+REFERENCE = wp.constant(int(CGScalar.REFERENCE))
+NUM_CG_SCALARS = 8
+
+
+@wp.kernel
+def rhs(
+    f: wp.array(dtype=wp.vec3),
+    mass: wp.array(dtype=float),
+    v: wp.array(dtype=wp.vec3),
+    kv: wp.array(dtype=wp.vec3),
+    gravity: wp.vec3,
+    beta: float,
+    h: float,
+    b: wp.array(dtype=wp.vec3),
+):
+    """b = h (f + m g - beta m v) - h^2 K v (K v in ``kv``)."""
+    i = wp.tid()
+    m = mass[i]
+    b[i] = h * (f[i] + m * gravity - (beta * m) * v[i]) - (h * h) * kv[i]
+
+
+@wp.kernel
+def residual_start(
+    b: wp.array(dtype=wp.vec3),
+    ax: wp.array(dtype=wp.vec3),
+    mask: wp.array(dtype=float),
+    pinv: wp.array(dtype=wp.mat33),
+    reference: int,
+    r: wp.array(dtype=wp.vec3),
+    z: wp.array(dtype=wp.vec3),
+    p: wp.array(dtype=wp.vec3),
+    sc: wp.array(dtype=float),
+):
+    """r = S (b - A x), z = P r, p = z; r.z into sc[RZ_NEW], r.r into sc[RR] (and into
+    sc[REFERENCE], the reference |b_f|^2, when ``reference``)."""
+    i = wp.tid()
+    ri = mask[i] * (b[i] - ax[i])
+    zi = pinv[i] * ri
+    r[i] = ri
+    z[i] = zi
+    p[i] = zi
+    wp.atomic_add(sc, RZ_NEW, wp.dot(ri, zi))
+    rr = wp.dot(ri, ri)
+    wp.atomic_add(sc, RR, rr)
+    if reference != 0:
+        wp.atomic_add(sc, REFERENCE, rr)
+
+
+@wp.kernel
+def zero_scalars(sc: wp.array(dtype=float), count: wp.array(dtype=wp.int32)):
+    for k in range(NUM_CG_SCALARS):
+        sc[k] = 0.0
+    count[0] = 0
+
+
+@wp.kernel
+def cg_roll(sc: wp.array(dtype=float)):
+    """Before an iteration: r.z(new) becomes r.z(old); clear the accumulators."""
+    sc[RZ_OLD] = sc[RZ_NEW]
+    sc[RZ_NEW] = 0.0
+    sc[PAP] = 0.0
+    sc[RR] = 0.0
+
+
+@wp.kernel
+def filter_dot(y: wp.array(dtype=wp.vec3), p: wp.array(dtype=wp.vec3), mask: wp.array(dtype=float),
+               sc: wp.array(dtype=float)):
+    """y = S y; p.y into sc[PAP]."""
+    i = wp.tid()
+    yi = mask[i] * y[i]
+    y[i] = yi
+    wp.atomic_add(sc, PAP, wp.dot(p[i], yi))
+
+
+@wp.func
+def cg_update_vertex(
+    i: int,
+    p: wp.array(dtype=wp.vec3),
+    ap: wp.array(dtype=wp.vec3),
+    pinv: wp.array(dtype=wp.mat33),
+    sc: wp.array(dtype=float),
+    x: wp.array(dtype=wp.vec3),
+    r: wp.array(dtype=wp.vec3),
+    z: wp.array(dtype=wp.vec3),
+) -> wp.vec3:
+    """alpha = r.z / p.Ap; x += alpha p; r -= alpha Ap; z = P r; new r.z, r.r; returns r_i."""
+    pap = sc[PAP]
+    alpha = float(0.0)
+    if pap > 0.0:
+        alpha = sc[RZ_OLD] / pap
+    x[i] = x[i] + alpha * p[i]
+    ri = r[i] - alpha * ap[i]
+    r[i] = ri
+    zi = pinv[i] * ri
+    z[i] = zi
+    wp.atomic_add(sc, RZ_NEW, wp.dot(ri, zi))
+    wp.atomic_add(sc, RR, wp.dot(ri, ri))
+    return ri
+
+
+@wp.kernel
+def cg_update(
+    p: wp.array(dtype=wp.vec3),
+    ap: wp.array(dtype=wp.vec3),
+    pinv: wp.array(dtype=wp.mat33),
+    sc: wp.array(dtype=float),
+    x: wp.array(dtype=wp.vec3),
+    r: wp.array(dtype=wp.vec3),
+    z: wp.array(dtype=wp.vec3),
+):
+    cg_update_vertex(wp.tid(), p, ap, pinv, sc, x, r, z)
+
+
+@wp.func
+def cg_direction_vertex(i: int, zi: wp.vec3, sc: wp.array(dtype=float), p: wp.array(dtype=wp.vec3)):
+    """p = z + (r.z new / r.z old) p."""
+    beta = float(0.0)
+    if sc[RZ_OLD] > 0.0:
+        beta = sc[RZ_NEW] / sc[RZ_OLD]
+    p[i] = zi + beta * p[i]
+
+
+@wp.kernel
+def cg_direction(z: wp.array(dtype=wp.vec3), sc: wp.array(dtype=float), p: wp.array(dtype=wp.vec3)):
+    i = wp.tid()
+    cg_direction_vertex(i, z[i], sc, p)
+
+
+@wp.kernel
+def cg_record(sc: wp.array(dtype=float), hist: wp.array(dtype=float), count: wp.array(dtype=wp.int32)):
+    k = count[0]
+    if k < hist.shape[0]:
+        hist[k] = sc[RR]
+    count[0] = k + 1
+
+
+# -- integration and vector helpers ----------------------------------------------------
+@wp.kernel
+def integrate(
+    x: wp.array(dtype=wp.vec3),
+    v: wp.array(dtype=wp.vec3),
+    dv: wp.array(dtype=wp.vec3),
+    mask: wp.array(dtype=float),
+    h: float,
+):
+    """Free vertices: v += dv, x += h v (constrained ones are left to their drivers)."""
+    i = wp.tid()
+    if mask[i] == 0.0:
+        return
+    vi = v[i] + dv[i]
+    v[i] = vi
+    x[i] = x[i] + h * vi
+
+
+@wp.kernel
+def mask_vector(a: wp.array(dtype=wp.vec3), mask: wp.array(dtype=float), keep_free: int):
+    """Zero the constrained entries (keep_free=1) or the free ones (keep_free=0)."""
+    i = wp.tid()
+    free = mask[i] != 0.0
+    if (keep_free != 0) != free:
+        a[i] = wp.vec3(0.0)
+
+
+@wp.kernel
+def add_vectors(a: wp.array(dtype=wp.vec3), b: wp.array(dtype=wp.vec3)):
+    """a += b."""
+    i = wp.tid()
+    a[i] = a[i] + b[i]
+
+
+@wp.kernel
+def add_masked(a: wp.array(dtype=wp.vec3), b: wp.array(dtype=wp.vec3), mask: wp.array(dtype=float)):
+    """a += S b."""
+    i = wp.tid()
+    a[i] = a[i] + mask[i] * b[i]
+
+
+@wp.kernel
+def max_free_length(a: wp.array(dtype=wp.vec3), mask: wp.array(dtype=float), out: wp.array(dtype=float)):
+    """out[0] = max |a| over free vertices (out must start at zero)."""
+    i = wp.tid()
+    if mask[i] != 0.0:
+        wp.atomic_max(out, 0, wp.length(a[i]))
+
+
+@wp.kernel
+def scale_vectors(a: wp.array(dtype=wp.vec3), factor: float):
+    i = wp.tid()
+    a[i] = factor * a[i]
+
+
+@wp.kernel
+def free_force_norms(
+    f: wp.array(dtype=wp.vec3),
+    mass: wp.array(dtype=float),
+    gravity: wp.vec3,
+    mask: wp.array(dtype=float),
+    out: wp.array(dtype=float),
+):
+    """out[0] = max |f + m g| and out[1] = sum |f + m g|^2 over free vertices."""
+    i = wp.tid()
+    if mask[i] == 0.0:
+        return
+    g = f[i] + mass[i] * gravity
+    wp.atomic_max(out, 0, wp.length(g))
+    wp.atomic_add(out, 1, wp.dot(g, g))
+
+
+# -- LinearOperator forms for warp.optim.linear.cg (the "warp" solver) ---------------------
+@wp.kernel
+def masked_axpby(ap: wp.array(dtype=wp.vec3), y: wp.array(dtype=wp.vec3), mask: wp.array(dtype=float),
+                 alpha: float, beta: float, z: wp.array(dtype=wp.vec3)):
+    """z = alpha S ap + beta y (the LinearOperator form for warp.optim.linear.cg)."""
+    i = wp.tid()
+    z[i] = alpha * mask[i] * ap[i] + beta * y[i]
+
+
+@wp.kernel
+def block_axpby(m: wp.array(dtype=wp.mat33), x: wp.array(dtype=wp.vec3), y: wp.array(dtype=wp.vec3),
+                alpha: float, beta: float, z: wp.array(dtype=wp.vec3)):
+    """z = alpha P x + beta y (block-Jacobi preconditioner as a LinearOperator)."""
+    i = wp.tid()
+    z[i] = alpha * (m[i] * x[i]) + beta * y[i]
