@@ -27,7 +27,9 @@ FAST_FILL = ["bodies.expander.spacing=0.006", "bodies.tissue.spacing=0.006", "co
              "bodies.tissue.pocket_clearance=0.0065", "simulation.frames=6",
              "drivers.fill.times=[0.0, 0.3]", "drivers.fill.volumes_ml=[180.0, 250.0]"]
 # The scenes run implicit by default; the explicit path at the coarse test resolution.
-INTEGRATORS = {"implicit": [], "explicit": ["simulation.integrator=explicit", "simulation.substeps=600"]}
+# 620 substeps: the fill pressure's collective mode is in the explicit bound (8.29e-5 s at
+# FAST_FILL; 600 substeps, 8.33e-5 s, is refused).
+INTEGRATORS = {"implicit": [], "explicit": ["simulation.integrator=explicit", "simulation.substeps=620"]}
 
 
 def voxcol(*args, **kw):
