@@ -268,7 +268,7 @@ def fill_state(body, drv, x):
     body.forces.zero_()
     drv.add_forces()
     e = wp.zeros(1, dtype=float, device=body.device)
-    wp.launch(pk.fill_energy, dim=1, inputs=[drv._volume, drv.schedule.volume(0.0), drv.bulk_modulus], outputs=[e],
+    wp.launch(pk.fill_energy, dim=1, inputs=[drv.volume_array, drv.schedule.volume(0.0), drv.bulk_modulus], outputs=[e],
               device=body.device)
     return body.forces.numpy().astype(np.float64), drv.pressure, float(e.numpy()[0])
 
@@ -335,7 +335,7 @@ def test_fill_jacobian_is_the_force_derivative(device):
     np.testing.assert_allclose(f, p * g, atol=1e-6 * np.abs(f).max())
     d = body.device
     coefficient = wp.zeros(1, dtype=float, device=d)
-    wp.launch(ik.pressure_stiffness, dim=1, inputs=[drv._volume, target, FILL_K, coefficient], device=d)
+    wp.launch(ik.pressure_stiffness, dim=1, inputs=[drv.volume_array, target, FILL_K, coefficient], device=d)
     assert coefficient.numpy()[0] == pytest.approx(FILL_K / target, rel=1e-6)
     rng = np.random.default_rng(5)
     q = rng.normal(size=x.shape)

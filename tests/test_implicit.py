@@ -77,8 +77,7 @@ def test_equilibrium_under_gravity_matches_explicit(device):
     mat = Material(youngs_modulus=2e3, law="cubic", cubic_coefficient=5.0)
     explicit_body, implicit_body = _sagging_block(device, mat), _sagging_block(device, mat)
     ex = Simulator([explicit_body], dt=1.0, damping=60.0, check_stability=False)
-    ex.dt = 0.5 * ex.stability_limit().dt_max
-    ex._decay = np.exp(-ex.damping * ex.dt)
+    ex.dt = 0.5 * ex.stability_limit().dt_max  # the step's decay follows dt (the plan is rebuilt)
     ex.step(int(1.0 / ex.dt))
     im = ImplicitSimulator([implicit_body], dt=0.01, tolerance=1e-5)
     out = im.solve_equilibrium(tol=1e-7, max_steps=30)

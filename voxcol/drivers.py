@@ -150,6 +150,7 @@ class InflationDriver(ForceTerm):
         self._volume = wp.zeros(1, dtype=float, device=d)
         self._pressure = wp.zeros(1, dtype=float, device=d)
         self._time = 0.0
+        self._grad = None  # dV/dx in the implicit operator's global numbering, once assembled
 
     jacobian_kind = JacobianKind.RANK_ONE
 
@@ -217,6 +218,12 @@ class InflationDriver(ForceTerm):
         self._time = time_after
 
     @property
+    def volume_array(self) -> wp.array:
+        """The device array (1,) holding the cavity volume [m^3] of the last force
+        evaluation, for kernels that take it without a host read."""
+        return self._volume
+
+    @property
     def volume(self) -> float:
         """Cavity volume [m^3] at the last force evaluation."""
         return float(self._volume.numpy()[0])
@@ -228,7 +235,7 @@ class InflationDriver(ForceTerm):
 
     # -- implicit: (K / V_t) g g^T while the fluid pushes, g = dV/dx ------------------
     def _implicit_arrays(self, op):
-        if getattr(self, "_grad", None) is None or self._grad.shape[0] != op.num_dofs:
+        if self._grad is None or self._grad.shape[0] != op.num_dofs:
             d = op.device
             self._grad = wp.zeros(op.num_dofs, dtype=wp.vec3, device=d)  # g in the global numbering
             self._coefficient = wp.zeros(1, dtype=float, device=d)

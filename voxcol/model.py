@@ -50,7 +50,7 @@ class Model:
         for b in self.bodies:
             if b.device != d:
                 raise ValueError(f"all bodies must be on one device, got {d} and {b.device} ({b.name!r})")
-            if getattr(b, "model", None) is not None:
+            if b.model is not None:
                 raise ValueError(f"body {b.name!r} already belongs to a model with bodies "
                                  f"{[o.name for o in b.model.bodies]}; build new bodies for another simulation")
         self.device = d
@@ -151,7 +151,7 @@ class Model:
 def model_of(bodies: Sequence[Body]) -> Model:
     """The model of exactly these bodies: the one they already share, else a new one."""
     bodies = list(bodies)
-    model = getattr(bodies[0], "model", None) if bodies else None
+    model = bodies[0].model if bodies else None
     if model is not None and len(model.bodies) == len(bodies) and all(a is b for a, b in zip(model.bodies, bodies)):
         return model
     return Model(bodies)

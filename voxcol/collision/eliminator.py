@@ -53,6 +53,7 @@ from .. import _checks
 from ..kernels import geometry as geometry_kernels
 from ..kernels import implicit as implicit_kernels
 from ..kernels import penalty as penalty_kernels
+from ..kernels.types import Eliminator
 from ..terms import summed_energy
 
 
@@ -114,6 +115,7 @@ class _Penalty:
 class LineEliminator(_Penalty):
     """The paper's rule: along the line joining the two points of every pair."""
 
+    kind = Eliminator.LINE
     name = "line"
 
     def apply(self, detector, body_a, body_b, record_a, record_b):
@@ -144,6 +146,7 @@ class NormalEliminator(_Penalty):
     detector) and its area-weighted normal stand for the nearest surface point.
     """
 
+    kind = Eliminator.NORMAL
     name = "normal"
 
     def apply(self, detector, body_a, body_b, record_a, record_b):
@@ -177,6 +180,7 @@ class Plane3Eliminator(_Penalty):
     vertices (in the B vertex's voxel and its neighbours), oriented out of A by A's
     vertex normals; the reaction is split over the three by barycentric weights."""
 
+    kind = Eliminator.PLANE3
     name = "plane3"
 
     def apply(self, detector, body_a, body_b, record_a, record_b):
@@ -210,9 +214,12 @@ class Plane3Eliminator(_Penalty):
                           op.contact_jac, op.pdiag])
 
 
-# The registry: the scene schema and ``Collision`` learn the eliminators' names from it.
-# Adding a rule is one class above and one entry here.
-REGISTRY = {cls.name: cls for cls in (LineEliminator, Plane3Eliminator, NormalEliminator)}
+# The registry, in the order of ``kernels.types.Eliminator``: the scene schema and
+# ``Collision`` learn the eliminators' names from it. Adding a rule is an enum member,
+# one class above and its entry here.
+REGISTRY = {cls.name: cls for cls in sorted((LineEliminator, Plane3Eliminator, NormalEliminator),
+                                            key=lambda c: c.kind)}
+assert all(cls.name == cls.kind.name.lower() for cls in REGISTRY.values())
 ELIMINATORS = tuple(REGISTRY)
 
 
