@@ -6,27 +6,36 @@ wp.set_module_options({"enable_backward": False})
 
 
 @wp.kernel
-def penetration_by_winding_number(
+def surface_probe(
     mesh: wp.uint64,
     indices: wp.array(dtype=wp.int32),
     positions: wp.array(dtype=wp.vec3),
+    forces: wp.array(dtype=wp.vec3),
     max_distance: float,
     depth: wp.array(dtype=float),
+    gap: wp.array(dtype=float),
 ):
-    """Depth [m] of each listed vertex inside the closed mesh (0 outside).
+    """Per listed vertex: depth [m] inside the closed mesh (0 outside) and, where the
+    vertex carries a nonzero force, its distance [m] to the mesh (-1 elsewhere).
 
-    Inside/outside by the generalised winding number of the mesh (robust for any
-    closed, consistently oriented surface); depth = distance to the nearest point
-    of the mesh.
+    One closest-point query serves both: the winding-number query walks the BVH to
+    the exact closest point on the closest triangle (as the unsigned query does) and
+    adds the generalised winding number for inside/outside.
     """
     t = wp.tid()
-    x = positions[indices[t]]
+    i = indices[t]
+    x = positions[i]
     q = wp.mesh_query_point_sign_winding_number(mesh, x, max_distance)
     d = float(0.0)
-    if q.result and q.sign < 0.0:
-        p = wp.mesh_eval_position(mesh, q.face, q.u, q.v)
-        d = wp.length(x - p)
+    g = float(-1.0)
+    if q.result:
+        dist = wp.length(x - wp.mesh_eval_position(mesh, q.face, q.u, q.v))
+        if q.sign < 0.0:
+            d = dist
+        if wp.length_sq(forces[i]) > 0.0:
+            g = dist
     depth[t] = d
+    gap[t] = g
 
 
 @wp.kernel

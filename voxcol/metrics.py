@@ -1,11 +1,15 @@
 """Per-frame measurements of a run: contacts, penetration, forces, volume, displacement.
 
-Penetration is judged independently of the voxel grid: a B-vertex is inside A when
-A's closed surface winds around it (generalised winding number, ``wp.Mesh``), and
-its depth is its distance to that surface.
+Penetration is judged independently of the voxel grid and of the contact rule: a
+vertex of one body is inside the other when that body's closed outer surface winds
+around it (generalised winding number, ``wp.Mesh``), and its depth is its distance to
+that surface; both directions are measured (``PairProbe``). The contact gap is the
+exact distance from each vertex carrying contact force to the other body's surface.
 """
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 import warp as wp
@@ -33,7 +37,14 @@ def vertex_areas(points: np.ndarray, triangles: np.ndarray, n: int) -> np.ndarra
 
 
 class PenetrationProbe:
-    """B's surface vertices inside A's closed surface, by winding number."""
+    """B's surface vertices against A's closed outer surface: inside by winding number
+    (depth = distance to the surface) and, for the vertices that carry contact force,
+    their distance to the surface (the contact gap).
+
+    The distance is the exact point-triangle distance to the closest of A's outer
+    triangles (``wp.Mesh`` closest-point query), unsigned: a contacting vertex inside A
+    counts its depth.
+    """
 
     def __init__(self, body_a: Body, body_b: Body):
         self.body_a, self.body_b = body_a, body_b
@@ -41,19 +52,65 @@ class PenetrationProbe:
         self.mesh = wp.Mesh(points=body_a.positions, indices=wp.array(tris.ravel(), dtype=wp.int32,
                             device=body_a.device), support_winding_number=True)
         self.indices = body_b.surface_vertices
-        self.depth = wp.zeros(self.indices.shape[0], dtype=float, device=body_b.device)
+        n = self.indices.shape[0]
+        self.depth = wp.zeros(n, dtype=float, device=body_b.device)  # [m] per B surface vertex, 0 outside
+        self.gap = wp.zeros(n, dtype=float, device=body_b.device)  # [m] per B surface vertex, -1 without force
+        self._no_force = None
         lo, hi = body_a.bounds()
         self.max_distance = float(4.0 * np.linalg.norm(hi - lo) + 1.0)
 
+    def probe(self, forces_b=None) -> tuple[np.ndarray, np.ndarray]:
+        """(depths (S,) [m], gaps (K,) [m]): the depth of each of B's S surface vertices
+        inside A (0 outside), and the distance to A's surface of the K of them whose
+        ``forces_b`` (a (N,) vec3 array over all of B's vertices [N]) is nonzero (none
+        when ``forces_b`` is None)."""
+        if forces_b is None:
+            if self._no_force is None:
+                self._no_force = wp.zeros(self.body_b.num_vertices, dtype=wp.vec3, device=self.body_b.device)
+            forces_b = self._no_force
+        self.mesh.refit()
+        wp.launch(metric_kernels.surface_probe, dim=self.indices.shape[0],
+                  inputs=[self.mesh.id, self.indices, self.body_b.positions, forces_b, self.max_distance],
+                  outputs=[self.depth, self.gap], device=self.body_b.device)
+        g = self.gap.numpy()
+        return self.depth.numpy(), g[g >= 0.0].astype(np.float64)
+
     def measure(self) -> tuple[int, float, float]:
         """(vertices inside, their fraction of B's surface, deepest [m])."""
-        self.mesh.refit()
-        wp.launch(metric_kernels.penetration_by_winding_number, dim=self.indices.shape[0],
-                  inputs=[self.mesh.id, self.indices, self.body_b.positions, self.max_distance],
-                  outputs=[self.depth], device=self.body_b.device)
-        d = self.depth.numpy()
-        inside = int(np.count_nonzero(d > 0.0))
-        return inside, inside / max(1, len(d)), float(d.max()) if len(d) else 0.0
+        return _inside(self.probe()[0])
+
+
+def _inside(d: np.ndarray) -> tuple[int, float, float]:
+    inside = int(np.count_nonzero(d > 0.0))
+    return inside, inside / max(1, len(d)), float(d.max()) if len(d) else 0.0
+
+
+class PairProbe:
+    """Both directions of one collision pair, once a frame: B's vertices inside A, A's
+    inside B, and the contact gap of the vertices of either body that carry contact
+    force. ``measure`` returns the metric columns (see ``COLUMNS``)."""
+
+    COLUMNS = ("inside", "inside_fraction", "max_penetration_m", "a_inside", "a_inside_fraction",
+               "a_max_penetration_m", "contacting_vertices", "gap_median_m", "gap_p95_m")
+
+    def __init__(self, body_a: Body, body_b: Body):
+        self.b_in_a = PenetrationProbe(body_a, body_b)
+        self.a_in_b = PenetrationProbe(body_b, body_a)
+
+    def measure(self, force_a=None, force_b=None) -> dict:
+        """{column: value} at the current positions. force_a, force_b: (N,) vec3 contact
+        forces [N] on all of A's and B's vertices (e.g. ``Collision.contact_force_a``);
+        a surface vertex is contacting when its force is nonzero. Without contacting
+        vertices the gap columns are NaN ("no contact"), ``contacting_vertices`` 0."""
+        depth_b, gaps_b = self.b_in_a.probe(force_b)
+        depth_a, gaps_a = self.a_in_b.probe(force_a)
+        gaps = np.concatenate([gaps_b, gaps_a])
+        row = dict(zip(self.COLUMNS[:3], _inside(depth_b)))
+        row.update(zip(self.COLUMNS[3:6], _inside(depth_a)))
+        row["contacting_vertices"] = len(gaps)
+        row["gap_median_m"] = float(np.median(gaps)) if len(gaps) else math.nan
+        row["gap_p95_m"] = float(np.percentile(gaps, 95.0)) if len(gaps) else math.nan
+        return row
 
 
 def max_displacement(body: Body) -> float:

@@ -22,7 +22,7 @@ import numpy as np
 import warp as wp
 
 from . import __version__
-from .metrics import ContactForceMeter, PenetrationProbe, max_displacement, vertex_areas
+from .metrics import ContactForceMeter, PairProbe, max_displacement, vertex_areas
 from .scene import Scene, SceneError, World, load_scene
 from .usd_writer import USD_EXTENSIONS, UsdWriter
 
@@ -67,9 +67,21 @@ class RunResult:
         """Simulated seconds per wall second."""
         return self.simulated_time / self.wall_time if self.wall_time > 0 else math.inf
 
+    @staticmethod
+    def _gap_line(name: str, rows: list[dict]) -> str:
+        """The contact gap over the frames in contact: the median of the frames' medians and
+        of their 95th percentiles, and the worst frame's 95th percentile."""
+        touching = [r for r in rows if r[f"{name}.contacting_vertices"] > 0]
+        if not touching:
+            return f"  contact gap   {name}: no contact in any frame"
+        med = float(np.median([r[f"{name}.gap_median_m"] for r in touching]))
+        p95 = [r[f"{name}.gap_p95_m"] for r in touching]
+        return (f"  contact gap   {name}: median {med * 1e3:.3f} mm, p95 {float(np.median(p95)) * 1e3:.3f} mm "
+                f"(medians over the {len(touching)} frames in contact; worst frame p95 {max(p95) * 1e3:.3f} mm)")
+
     def summary(self) -> str:
         """The end-of-run report the CLI prints: frames, wall time, real-time factor,
-        contacts, penetration, fill, CG convergence, output paths."""
+        contacts, penetration both ways, contact gap, fill, CG convergence, output paths."""
         result = self
         rows = result.metrics
         lines = [f"voxcol: {result.scene.name}: {result.status}" + (f" — {result.message}" if result.message else "")]
@@ -83,11 +95,13 @@ class RunResult:
         if rows:
             last = rows[-1]
             lines.append(f"  contacts      {last['contacts']} at the last frame, max {max(r['contacts'] for r in rows)}")
-            for name in result.world.collisions:
-                worst = max(r[f"{name}.max_penetration_m"] for r in rows)
-                frac = max(r[f"{name}.inside_fraction"] for r in rows)
-                lines.append(f"  penetration   {name}: deepest {worst * 1e3:.3f} mm, at most {frac:.2%} of "
-                             f"{result.world.collisions[name].body_b.name}'s surface inside (winding number)")
+            for name, c in result.world.collisions.items():
+                for side, body in (("", c.body_b), ("a_", c.body_a)):  # B inside A, then A inside B
+                    worst = max(r[f"{name}.{side}max_penetration_m"] for r in rows)
+                    frac = max(r[f"{name}.{side}inside_fraction"] for r in rows)
+                    lines.append(f"  penetration   {name}: deepest {worst * 1e3:.3f} mm, at most {frac:.2%} of "
+                                 f"{body.name}'s surface inside (winding number)")
+                lines.append(self._gap_line(name, rows))
             for name, d in result.world.drivers.items():
                 if f"{name}.volume_ml" in last:
                     lines.append(f"  volume        {name}: {last[name + '.volume_ml']:.1f} ml "
@@ -172,7 +186,7 @@ class _Frames:
 
     def __init__(self, world: World):
         self.world = world
-        self.probes = {name: PenetrationProbe(c.body_a, c.body_b) for name, c in world.collisions.items()}
+        self.probes = {name: PairProbe(c.body_a, c.body_b) for name, c in world.collisions.items()}
         self.meters = {name: ContactForceMeter(c) for name, c in world.collisions.items()}
         world.simulator.observers.extend(self.meters.values())
         self.areas = {name: vertex_areas(b.rest_positions.numpy().astype(np.float64), b.surface_triangles_np,
@@ -192,12 +206,12 @@ class _Frames:
         row = {"frame": frame, "time_s": sim_time, "wall_time_s": wall,
                "contacts": sum(c.num_contacts for c in w.collisions.values())}
         for name, c in w.collisions.items():
-            inside, fraction, deepest = self.probes[name].measure()
             fa = self.meters[name].mean()  # averaged over the frame's substeps
             row[f"{name}.contacts"] = c.num_contacts
-            row[f"{name}.inside"] = inside
-            row[f"{name}.inside_fraction"] = fraction
-            row[f"{name}.max_penetration_m"] = deepest
+            # Contacting = nonzero force in the frame's last substep: the vertices the
+            # USD shows with contact pressure.
+            probe = self.probes[name].measure(c.contact_force_a, c.contact_force_b)
+            row.update({f"{name}.{key}": value for key, value in probe.items()})
             row[f"{name}.force_on_a_x_N"], row[f"{name}.force_on_a_y_N"], row[f"{name}.force_on_a_z_N"] = map(float, fa)
         for name, d in w.drivers.items():
             row.update({f"{name}.{key}": value for key, value in d.metrics(sim_time).items()})
