@@ -176,6 +176,8 @@ def test_gap_to_a_flat_surface(block, device):
     assert row["contacting_vertices"] == 13
     assert row["gap_median_m"] == pytest.approx(np.median(expect), abs=1e-7)
     assert row["gap_p95_m"] == pytest.approx(np.percentile(expect, 95.0), abs=1e-7)
+    assert row["b_gap_median_m"] == pytest.approx(np.median(expect[:9]), abs=1e-7)  # B's 9 bottom vertices
+    assert row["a_gap_p95_m"] == pytest.approx(np.percentile(expect[9:], 95.0), abs=1e-7)
     assert (row["inside"], row["a_inside"]) == (0, 0)
 
 
@@ -239,7 +241,7 @@ def test_no_contact_reports_nan_gap(block, device):
     a, b, _, _ = rotated_block_above(block, device, gap=0.001, angle=0.0)
     row = PairProbe(a, b).measure(forces_on(a, []), forces_on(b, []))
     assert row["contacting_vertices"] == 0
-    assert math.isnan(row["gap_median_m"]) and math.isnan(row["gap_p95_m"])
+    assert all(math.isnan(row[k]) for k in ("gap_median_m", "gap_p95_m", "b_gap_median_m", "a_gap_p95_m"))
     assert PairProbe(a, b).measure() == pytest.approx(row, nan_ok=True)  # no forces given: the same
 
 
@@ -250,7 +252,8 @@ def press(tmp_path_factory):
     return result, Usd.Stage.Open(str(out / "press.usda"))
 
 
-NEW_KEYS = ("a_inside", "a_inside_fraction", "a_max_penetration_m", "contacting_vertices", "gap_median_m", "gap_p95_m")
+NEW_KEYS = ("a_inside", "a_inside_fraction", "a_max_penetration_m", "contacting_vertices", "gap_median_m", "gap_p95_m",
+            "b_gap_median_m", "b_gap_p95_m", "a_gap_median_m", "a_gap_p95_m")
 
 
 def test_scene_rows_and_csv_carry_both_sides_and_the_gap(press):
@@ -266,7 +269,8 @@ def test_scene_rows_and_csv_carry_both_sides_and_the_gap(press):
     assert parsed[-1]["press.contacting_vertices"] > 0 and parsed[-1]["press.gap_median_m"] > 0.0
     text = result.summary()
     assert "of tissue's surface inside" in text and "of indenter's surface inside" in text
-    assert "contact gap   press: median" in text
+    assert "contact gap   press: over the 4 frames in contact" in text  # frames 2..5
+    assert "tissue's vertices: median" in text and "indenter's vertices: median" in text
 
 
 def test_scene_pressure_on_both_bodies_and_gap_from_the_usd(press):
@@ -288,13 +292,13 @@ def test_scene_pressure_on_both_bodies_and_gap_from_the_usd(press):
             continue
         touching += 1
         assert on["indenter"].any() and on["tissue"].any(), t  # both bodies keep their pressure
-        gaps = np.concatenate([
-            point_triangle_distance(pts["tissue"][on["tissue"]], pts["indenter"][tris["indenter"]]),
-            point_triangle_distance(pts["indenter"][on["indenter"]], pts["tissue"][tris["tissue"]])])
-        # Same float32 points on both sides: measured worst difference 2.8e-10 m; 1e-7 m
-        # is 0.002 % of the 5 mm gaps.
-        assert row["press.gap_median_m"] == pytest.approx(np.median(gaps), abs=1e-7), t
-        assert row["press.gap_p95_m"] == pytest.approx(np.percentile(gaps, 95.0), abs=1e-7), t
+        gaps_b = point_triangle_distance(pts["tissue"][on["tissue"]], pts["indenter"][tris["indenter"]])
+        gaps_a = point_triangle_distance(pts["indenter"][on["indenter"]], pts["tissue"][tris["tissue"]])
+        for side, gaps in (("", np.concatenate([gaps_b, gaps_a])), ("b_", gaps_b), ("a_", gaps_a)):
+            # Same float32 points on both sides: measured worst difference 2.8e-10 m;
+            # 1e-7 m is 0.002 % of the 5 mm gaps.
+            assert row[f"press.{side}gap_median_m"] == pytest.approx(np.median(gaps), abs=1e-7), (t, side)
+            assert row[f"press.{side}gap_p95_m"] == pytest.approx(np.percentile(gaps, 95.0), abs=1e-7), (t, side)
     assert touching >= 3  # frames 2..5 press (measured: 4)
 
 

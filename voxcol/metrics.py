@@ -91,7 +91,8 @@ class PairProbe:
     force. ``measure`` returns the metric columns (see ``COLUMNS``)."""
 
     COLUMNS = ("inside", "inside_fraction", "max_penetration_m", "a_inside", "a_inside_fraction",
-               "a_max_penetration_m", "contacting_vertices", "gap_median_m", "gap_p95_m")
+               "a_max_penetration_m", "contacting_vertices", "gap_median_m", "gap_p95_m", "b_gap_median_m",
+               "b_gap_p95_m", "a_gap_median_m", "a_gap_p95_m")
 
     def __init__(self, body_a: Body, body_b: Body):
         self.b_in_a = PenetrationProbe(body_a, body_b)
@@ -100,17 +101,21 @@ class PairProbe:
     def measure(self, force_a=None, force_b=None) -> dict:
         """{column: value} at the current positions. force_a, force_b: (N,) vec3 contact
         forces [N] on all of A's and B's vertices (e.g. ``Collision.contact_force_a``);
-        a surface vertex is contacting when its force is nonzero. Without contacting
-        vertices the gap columns are NaN ("no contact"), ``contacting_vertices`` 0."""
+        a surface vertex is contacting when its force is nonzero. The gap [m] of both
+        bodies' contacting vertices pooled, then of B's and of A's alone (``b_gap_*``,
+        ``a_gap_*``); without contacting vertices a gap is NaN ("no contact")."""
         depth_b, gaps_b = self.b_in_a.probe(force_b)
         depth_a, gaps_a = self.a_in_b.probe(force_a)
         gaps = np.concatenate([gaps_b, gaps_a])
-        row = dict(zip(self.COLUMNS[:3], _inside(depth_b)))
-        row.update(zip(self.COLUMNS[3:6], _inside(depth_a)))
-        row["contacting_vertices"] = len(gaps)
-        row["gap_median_m"] = float(np.median(gaps)) if len(gaps) else math.nan
-        row["gap_p95_m"] = float(np.percentile(gaps, 95.0)) if len(gaps) else math.nan
-        return row
+        values = (*_inside(depth_b), *_inside(depth_a), len(gaps), *_spread(gaps), *_spread(gaps_b), *_spread(gaps_a))
+        return dict(zip(self.COLUMNS, values))
+
+
+def _spread(gaps: np.ndarray) -> tuple[float, float]:
+    """(median, 95th percentile) [m], NaN for none."""
+    if len(gaps) == 0:
+        return math.nan, math.nan
+    return float(np.median(gaps)), float(np.percentile(gaps, 95.0))
 
 
 def max_displacement(body: Body) -> float:

@@ -67,17 +67,24 @@ class RunResult:
         """Simulated seconds per wall second."""
         return self.simulated_time / self.wall_time if self.wall_time > 0 else math.inf
 
-    @staticmethod
-    def _gap_line(name: str, rows: list[dict]) -> str:
+    def _gap_lines(self, name: str) -> list[str]:
         """The contact gap over the frames in contact: the median of the frames' medians and
-        of their 95th percentiles, and the worst frame's 95th percentile."""
-        touching = [r for r in rows if r[f"{name}.contacting_vertices"] > 0]
+        of their 95th percentiles, and the worst frame's 95th percentile; then each body's
+        contacting vertices alone."""
+        touching = [r for r in self.metrics if r[f"{name}.contacting_vertices"] > 0]
         if not touching:
-            return f"  contact gap   {name}: no contact in any frame"
-        med = float(np.median([r[f"{name}.gap_median_m"] for r in touching]))
-        p95 = [r[f"{name}.gap_p95_m"] for r in touching]
-        return (f"  contact gap   {name}: median {med * 1e3:.3f} mm, p95 {float(np.median(p95)) * 1e3:.3f} mm "
-                f"(medians over the {len(touching)} frames in contact; worst frame p95 {max(p95) * 1e3:.3f} mm)")
+            return [f"  contact gap   {name}: no contact in any frame"]
+        c = self.world.collisions[name]
+        lines = [f"  contact gap   {name}: over the {len(touching)} frames in contact (medians of the frames' figures)"]
+        for side, who in (("", "both bodies"), ("b_", f"{c.body_b.name}'s vertices"),
+                          ("a_", f"{c.body_a.name}'s vertices")):
+            frames = [r for r in touching if not math.isnan(r[f"{name}.{side}gap_median_m"])]
+            if frames:
+                med = float(np.median([r[f"{name}.{side}gap_median_m"] for r in frames]))
+                p95 = [r[f"{name}.{side}gap_p95_m"] for r in frames]
+                lines.append(f"                {who}: median {med * 1e3:.3f} mm, p95 {float(np.median(p95)) * 1e3:.3f} "
+                             f"mm (worst frame p95 {max(p95) * 1e3:.3f} mm)")
+        return lines
 
     def summary(self) -> str:
         """The end-of-run report the CLI prints: frames, wall time, real-time factor,
@@ -101,7 +108,7 @@ class RunResult:
                     frac = max(r[f"{name}.{side}inside_fraction"] for r in rows)
                     lines.append(f"  penetration   {name}: deepest {worst * 1e3:.3f} mm, at most {frac:.2%} of "
                                  f"{body.name}'s surface inside (winding number)")
-                lines.append(self._gap_line(name, rows))
+                lines.extend(self._gap_lines(name))
             for name, d in result.world.drivers.items():
                 if f"{name}.volume_ml" in last:
                     lines.append(f"  volume        {name}: {last[name + '.volume_ml']:.1f} ml "
