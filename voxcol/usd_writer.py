@@ -31,25 +31,22 @@ Lengths (points, extent, displacement) are in stage units, i.e. metres divided b
 
 from __future__ import annotations
 
-import os
-import re
-import warnings
 from typing import Iterable, Mapping
 
 import numpy as np
 
 from . import _checks
+from .usd_file import AUTOSAVE_BYTES, USD_EXTENSIONS, OutputError, UsdFile, _require_pxr
+from .usd_validate import validate_stage
 
 try:  # Kept optional at import so that ``import voxcol`` works without usd-core.
     from pxr import Sdf, Tf, Usd, UsdGeom, Vt
 except ImportError:  # pragma: no cover - exercised only without usd-core
     Usd = None
 
+# The file lifecycle lives in voxcol.usd_file and validation in voxcol.usd_validate;
+# their public names (and AUTOSAVE_BYTES) stay importable from here, where callers find them.
 __all__ = ["UsdWriter", "OutputError", "validate_stage", "USD_EXTENSIONS"]
-
-#: Accepted output extensions and the format the temporary file is written in: a
-#: ``.usd`` target is written as crate, the compact binary USD picks for ``.usd`` too.
-USD_EXTENSIONS = {".usd": ".usdc", ".usda": ".usda", ".usdc": ".usdc"}
 
 # Base tints cycle over bodies: soft pinkish tissue first, then grey-blue, sand, green.
 _TINTS = (
@@ -62,37 +59,6 @@ _TINTS = (
 # value looks alike on every body at the top of the scale.
 _PRESSURE_STOPS = ((0.5, (1.00, 0.80, 0.15)), (1.0, (0.80, 0.05, 0.05)))
 _DISPLACEMENT_STOPS = ((0.5, (0.30, 0.80, 0.95)), (1.0, (0.10, 0.15, 0.75)))
-
-
-#: Unsaved time-sample data [bytes] after which a crate stage is saved to its temporary
-#: file. A crate save hands the saved samples' values to the file (pxr keeps ~64 bytes
-#: of index a sample), so a long run holds about this much instead of the whole
-#: animation (a 10 000-frame run of a 5k-point surface would keep ~2 GB). Each save rewrites every time-sampled
-#: attribute's sample index (8 bytes per sample so far) without reclaiming the old one:
-#: saving less often wastes less file, more often holds less memory; at 16 MiB a
-#: 10 000-frame run of two small bodies (148 surface points) grew its file by 3.6 %.
-AUTOSAVE_BYTES = 16 * 2**20
-
-
-class OutputError(OSError):
-    """An output file could not be written (disk full, file too large, I/O error); the
-    message is one line naming the path. The temporary file is gone and a previous
-    file at the path is left as it was."""
-
-
-def _tf_reason(error) -> str:
-    """The first message of a pxr Tf error (its text lists every error site on its own
-    lines), for a one-line report."""
-    found = re.search(r" : '(.*?)'\s*(?:\n|$)", str(error))
-    if found:
-        return found.group(1).strip()
-    lines = [line.strip() for line in str(error).splitlines() if line.strip()]
-    return lines[0] if lines else type(error).__name__
-
-
-def _require_pxr():
-    if Usd is None:
-        raise ImportError("voxcol.usd_writer needs usd-core (pip install usd-core)")
 
 
 def _metadata_value(key: str, value):
@@ -144,7 +110,7 @@ class _MeshOut:
         self.attrs: dict = {}
 
 
-class UsdWriter:
+class UsdWriter(UsdFile):
     """Writes the frames of one run to a USD stage, safely against crashes and Ctrl-C.
 
     path: the output file, ending in .usd or .usdc (binary crate) or .usda (text).
@@ -172,18 +138,11 @@ class UsdWriter:
         Ignored for .usda, where every save rewrites the whole text and the layer
         keeps all samples in memory anyway.
 
-    The stage lives in a temporary file ``.<file name>.tmp-<pid><.usdc|.usda>`` next to
-    the target until ``close()``, which saves it and renames it onto ``path`` with
-    ``os.replace`` (atomic on one file system): readers see either the previous file
-    or the whole new one. ``abort()`` deletes the temporary file and leaves ``path``
-    alone. A save that fails (disk full, file too large) does the same and raises
-    ``OutputError``; the writer is then closed. As a context manager the writer
-    closes on leaving the block, also on an exception (KeyboardInterrupt included), keeping the frames written so far, unless
-    ``abort()`` was called or no frame was written yet (then an existing file at
-    ``path`` is left as it was). A writer garbage-collected while open closes with a
-    ResourceWarning if it holds frames, else aborts. Problems with the path
-    (extension, missing or read-only directory) raise at construction, before any
-    simulation work.
+    The file is written safely as ``voxcol.usd_file.UsdFile`` describes: in a
+    temporary file renamed onto ``path`` by ``close()``, removed by ``abort()`` or a
+    failed save (``OutputError``), closed on leaving a ``with`` block. Problems with
+    the path (extension, missing or read-only directory) raise at construction,
+    before any simulation work.
 
     Colours (``displayColor``, vertex interpolation): per body and frame, if any of
     its surface points has contact pressure > 0 the colours map pressure (tint ->
@@ -208,10 +167,7 @@ class UsdWriter:
         autosave_bytes: int | None = AUTOSAVE_BYTES,
     ):
         _require_pxr()
-        self.path = os.path.abspath(os.fspath(path))
-        ext = os.path.splitext(self.path)[1].lower()
-        if ext not in USD_EXTENSIONS:
-            raise ValueError(f"USD output {self.path!r} must end in .usd, .usda or .usdc, got {ext or 'no extension'!r}")
+        ext = self._set_path(path)
         self.frame_rate = _checks.positive("frame_rate", frame_rate)
         self.meters_per_unit = _checks.positive("meters_per_unit", meters_per_unit)
         axis = str(up_axis).upper()
@@ -227,36 +183,7 @@ class UsdWriter:
         self.set_color_limits(max_pressure=max_pressure, max_displacement=max_displacement)
         meta = {str(k): _metadata_value(str(k), v) for k, v in (metadata or {}).items()}
 
-        directory = os.path.dirname(self.path)
-        if not os.path.isdir(directory):
-            raise OSError(f"cannot write USD output {self.path!r}: directory {directory!r} does not exist")
-        if not os.access(directory, os.W_OK | os.X_OK):
-            raise OSError(f"cannot write USD output {self.path!r}: directory {directory!r} is not writable")
-        if os.path.isdir(self.path):
-            raise OSError(f"cannot write USD output {self.path!r}: it is a directory")
-        base = os.path.basename(self.path)
-        self.temp_path = os.path.join(directory, f".{base}.tmp-{os.getpid()}{USD_EXTENSIONS[ext]}")
-
-        self._frames: list[int] = []
-        self._autosave = None if ext == ".usda" or autosave_bytes is None else _checks.positive(
-            "autosave_bytes", autosave_bytes)
-        self._unsaved = 0  # [bytes] of time samples authored since the last save
-        self._closed = False
-        self._aborted = False
-        try:
-            self._stage = Usd.Stage.CreateNew(self.temp_path)
-        except Tf.ErrorException as e:
-            raise OutputError(f"cannot create USD output {self.path!r} (temporary file {self.temp_path!r}): "
-                              f"{_tf_reason(e)}") from None
-        try:
-            self._author_static(meta, doc, colors or {})
-            # Saving now proves the directory takes files (os.access can be wrong, e.g.
-            # for root or on network mounts) before the run spends any time.
-            self._save()
-        except BaseException:
-            self._closed = True
-            self._discard_temp()
-            raise
+        self._create_stage(ext, autosave_bytes, lambda: self._author_static(meta, doc, colors or {}))
 
     # -- set-up -------------------------------------------------------------------
     def _author_static(self, meta: dict, doc: str | None, colors: Mapping):
@@ -339,11 +266,6 @@ class UsdWriter:
     def prim_paths(self) -> dict[str, str]:
         """{body name: mesh prim path}."""
         return {name: m.path for name, m in self._meshes.items()}
-
-    @property
-    def frames(self) -> list[int]:
-        """Frame indices written so far, in the order written."""
-        return list(self._frames)
 
     def set_color_limits(self, *, max_pressure: float | None = None, max_displacement: float | None = None):
         """Fix the colour scale: pressure [Pa] and displacement magnitude [m] at the hot end.
@@ -440,206 +362,8 @@ class UsdWriter:
         self._frames.append(frame_index)
         self._stage.SetStartTimeCode(float(first))  # not min(self._frames): O(frames) a frame
         self._stage.SetEndTimeCode(float(last))
-        self._unsaved += nbytes
-        if self._autosave is not None and self._unsaved >= self._autosave:
-            self._save()
-
-    def flush(self):
-        """Save the frames so far to the temporary file (not to ``path``).
-
-        Crate (.usd/.usdc) saves append what changed, about 1 ms a frame of 5k points;
-        a .usda save rewrites the whole text, so flush those rarely.
-        """
-        self._check_open()
-        self._save()
-
-    def close(self):
-        """Save and move the file into place at ``path``. A second call does nothing.
-        OutputError if the file cannot be completed (the temporary file is removed and
-        ``path`` left as it was)."""
-        if self._closed:
-            return
-        self._save()
-        self._closed = True
-        self._stage = None  # drops the layer, so no open handle keeps the temp name
-        try:
-            # fsync before the rename: after a power cut the target is old or complete,
-            # never a renamed but empty file.
-            fd = os.open(self.temp_path, os.O_RDONLY)
-            try:
-                os.fsync(fd)
-            finally:
-                os.close(fd)
-            os.replace(self.temp_path, self.path)
-        except OSError as e:
-            self._aborted = True
-            self._discard_temp()
-            raise OutputError(f"cannot write USD output {self.path!r}: {e.strerror or e}") from None
-        try:
-            dfd = os.open(os.path.dirname(self.path), os.O_RDONLY)
-            try:
-                os.fsync(dfd)
-            finally:
-                os.close(dfd)
-        except OSError:  # pragma: no cover - directories cannot be opened on some systems
-            pass
-        # A layer of the old file still open in this process would otherwise keep
-        # showing the old content to Usd.Stage.Open(path).
-        old = Sdf.Layer.Find(self.path)
-        if old:
-            old.Reload(force=True)
-
-    def abort(self):
-        """Drop everything written: remove the temporary file, leave ``path`` untouched."""
-        if self._closed:
-            return
-        self._closed = True
-        self._aborted = True
-        self._stage = None
-        self._discard_temp()
-
-    def __enter__(self) -> "UsdWriter":
-        return self
-
-    def __exit__(self, exc_type, exc, tb):
-        # Closing also on an exception is deliberate: an interrupted run keeps a
-        # valid file with the frames it finished. A run that fails before its first
-        # frame has nothing to keep and must not replace the previous file.
-        if exc_type is not None and not self._frames:
-            self.abort()
-        else:
-            self.close()
-        return False
-
-    def __del__(self):
-        # Dropped without close()/abort(): keep finished frames rather than lose them,
-        # but say so, since the caller probably meant to close explicitly.
-        try:
-            if getattr(self, "_closed", True):
-                return
-            if self._frames:
-                warnings.warn(f"UsdWriter for {self.path!r} was not closed; closing it now", ResourceWarning,
-                              stacklevel=2)
-                self.close()
-            else:
-                self.abort()
-        except Exception:
-            pass
-
-    # -- internals ----------------------------------------------------------------
-    def _check_open(self):
-        if self._closed:
-            raise RuntimeError(f"UsdWriter for {self.path!r} is already {'aborted' if self._aborted else 'closed'}")
-
-    def _save(self):
-        try:
-            self._stage.GetRootLayer().Save()
-        except Tf.ErrorException as e:
-            # Nothing more can be written: drop the partial temporary file, keep ``path``.
-            self._closed = self._aborted = True
-            self._discard_temp()
-            raise OutputError(f"cannot write USD output {self.path!r}: {_tf_reason(e)}") from None
-        self._unsaved = 0
-
-    def _discard_temp(self):
-        self._stage = None
-        try:
-            os.remove(self.temp_path)
-        except FileNotFoundError:
-            pass
+        self._authored(nbytes)
 
     def __repr__(self) -> str:
         state = "aborted" if self._aborted else "closed" if self._closed else "open"
         return f"UsdWriter({self.path!r}, {len(self._meshes)} bodies, {len(self._frames)} frames, {state})"
-
-
-# -- validation ---------------------------------------------------------------------
-# Validators meant for .usdz packages only; they say nothing useful about a plain layer.
-_USDZ_ONLY = {
-    "usdUtilsValidators:PackageEncapsulationValidator",
-    "usdUtilsValidators:RootPackageValidator",
-    "usdUtilsValidators:UsdzPackageValidator",
-}
-
-
-def _validation_module():
-    """The UsdValidation API: ``pxr.UsdValidation`` (usd-core >= 25.02) or, before it
-    moved, the same classes in ``pxr.Usd`` (24.11)."""
-    try:
-        from pxr import UsdValidation  # noqa: PLC0415
-
-        return UsdValidation
-    except ImportError:
-        if hasattr(Usd, "ValidationRegistry") and hasattr(Usd, "ValidationContext"):
-            return Usd
-    raise RuntimeError(f"validate_stage needs usd-core >= 24.11 (UsdValidation); this pxr is {Usd.GetVersion()}")
-
-
-def _mesh_errors(stage) -> list[str]:
-    """Topology and vertex-primvar sizes of every Mesh, at its first and last point sample.
-
-    pxr's validators check stage metadata, types and composition but not whether a
-    mesh's indices and per-vertex data fit its points, which is what a writer gets wrong.
-    """
-    out = []
-    for prim in stage.Traverse():
-        if not prim.IsA(UsdGeom.Mesh):
-            continue
-        mesh = UsdGeom.Mesh(prim)
-        samples = mesh.GetPointsAttr().GetTimeSamples()
-        times = [Usd.TimeCode.Default()] + [Usd.TimeCode(t) for t in samples[:1] + samples[-1:]]
-        counts = mesh.GetFaceVertexCountsAttr().Get() or []
-        indices = mesh.GetFaceVertexIndicesAttr().Get() or []
-        for t in times:
-            points = mesh.GetPointsAttr().Get(t)
-            if points is None:
-                continue
-            ok, why = UsdGeom.Mesh.ValidateTopology(indices, counts, len(points))
-            if not ok:
-                out.append(f"voxcol:MeshCheck.Topology at {prim.GetPath()} (time {t}): {why}")
-            for pv in UsdGeom.PrimvarsAPI(prim).GetPrimvarsWithValues():
-                if pv.GetInterpolation() != UsdGeom.Tokens.vertex or pv.IsIndexed():
-                    continue
-                value = pv.Get(t)
-                if value is not None and len(value) != len(points):
-                    out.append(f"voxcol:MeshCheck.PrimvarSize at {pv.GetAttr().GetPath()} (time {t}): "
-                               f"{len(value)} values for {len(points)} points")
-    return out
-
-
-def validate_stage(path, *, include_warnings: bool = False, check_meshes: bool = True) -> list[str]:
-    """Run all of pxr's registered UsdValidation validators on the stage at ``path``.
-
-    Returns the messages of errors (and of warnings when ``include_warnings``), each
-    prefixed with the validator's error identifier and the sites it names; an empty
-    list means the stage is clean. The usdz-package validators are skipped. With
-    ``check_meshes`` each Mesh's topology and vertex-primvar sizes are checked too
-    (messages prefixed ``voxcol:MeshCheck``), which no pxr validator does.
-    """
-    _require_pxr()
-    V = _validation_module()
-    path = os.fspath(path)
-    if not os.path.isfile(path):
-        raise FileNotFoundError(f"no USD file at {path!r}")
-    stage = Usd.Stage.Open(path)
-    if stage is None:
-        return [f"{path}: could not be opened as a USD stage"]
-    registry = V.ValidationRegistry()
-    names = [m.name for m in registry.GetAllValidatorMetadata() if not m.isSuite and m.name not in _USDZ_ONLY]
-    context = V.ValidationContext(registry.GetOrLoadValidatorsByName(names))
-    wanted = {V.ValidationErrorType.Error} | ({V.ValidationErrorType.Warn} if include_warnings else set())
-    out = []
-    for err in context.Validate(stage):
-        if err.GetType() not in wanted:
-            continue
-        sites = []
-        for site in err.GetSites():
-            if site.IsProperty():
-                sites.append(str(site.GetProperty().GetPath()))
-            elif site.IsPrim():
-                sites.append(str(site.GetPrim().GetPath()))
-        where = f" at {', '.join(sites)}" if sites else ""
-        out.append(f"{err.GetIdentifier()}{where}: {err.GetMessage()}")
-    if check_meshes:
-        out.extend(_mesh_errors(stage))
-    return out
