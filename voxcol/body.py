@@ -2,39 +2,16 @@
 
 from __future__ import annotations
 
-import itertools
 from typing import Sequence
 
 import numpy as np
 import warp as wp
 
 from . import _checks
+from .hexmesh import boundary_triangles, cell_springs, hex_volumes, lumped_masses, vertex_order
 from .kernels import springs as spring_kernels
 from .kernels.cells import KUHN_TETS
 from .materials import CELL_COEFFICIENTS, DEFAULT_NEIGHBOURHOOD, Material
-
-# Hexahedral cells list their 8 corners by bits: corner c sits at (c & 1, c >> 1 & 1,
-# c >> 2 & 1) of the unit cube, so links of class n join corners differing in n bits.
-HEX_LINKS = {
-    n: np.array([(a, b) for a, b in itertools.combinations(range(8), 2) if bin(a ^ b).count("1") == n], dtype=np.int64)
-    for n in (1, 2, 3)
-}
-
-
-def _hex_faces() -> np.ndarray:
-    """The 6 faces of a bit-ordered hexahedron as corner quads, outward counter-clockwise."""
-    faces = []
-    for axis in range(3):
-        b, c = (axis + 1) % 3, (axis + 2) % 3
-        for side in (0, 1):
-            quad = []
-            for ub, uc in ((0, 0), (1, 0), (1, 1), (0, 1)):
-                quad.append((side << axis) | (ub << b) | (uc << c))
-            faces.append(quad if side == 1 else quad[::-1])
-    return np.array(faces, dtype=np.int64)
-
-
-HEX_FACES = _hex_faces()
 
 
 def signed_volume(points: np.ndarray, triangles: np.ndarray) -> float:
@@ -45,17 +22,6 @@ def signed_volume(points: np.ndarray, triangles: np.ndarray) -> float:
     """
     p = np.asarray(points, dtype=np.float64)[np.asarray(triangles)]
     return float(np.einsum("ij,ij->i", p[:, 0], np.cross(p[:, 1], p[:, 2])).sum() / 6.0)
-
-
-def hex_volumes(vertices: np.ndarray, cells: np.ndarray) -> np.ndarray:
-    """Volume [m^3] of each hexahedral cell, from its 12 boundary triangles."""
-    corners = vertices[cells]  # (C, 8, 3)
-    quads = corners[:, HEX_FACES]  # (C, 6, 4, 3)
-    vol = np.zeros(len(cells))
-    for tri in ((0, 1, 2), (0, 2, 3)):
-        a, b, c = (quads[:, :, t] for t in tri)
-        vol += np.einsum("cfi,cfi->c", a, np.cross(b, c)) / 6.0
-    return vol
 
 
 def kuhn_volume_gradients(vertices: np.ndarray, cells: np.ndarray) -> np.ndarray:
@@ -70,17 +36,6 @@ def kuhn_volume_gradients(vertices: np.ndarray, cells: np.ndarray) -> np.ndarray
             grad[:, local] += g
         grad[:, tet[0]] -= g1 + g2 + g3
     return grad
-
-
-def _morton_keys(points: np.ndarray, cell: float) -> np.ndarray:
-    """Z-order keys of points quantised to ``cell`` [m], 21 bits an axis."""
-    q = np.floor((points - points.min(axis=0)) / cell).astype(np.uint64)
-    q = np.minimum(q, (1 << 21) - 1)
-    key = np.zeros(len(points), dtype=np.uint64)
-    for bit in range(21):
-        for axis in range(3):
-            key |= ((q[:, axis] >> np.uint64(bit)) & np.uint64(1)) << np.uint64(3 * bit + axis)
-    return key
 
 
 class Body:
@@ -244,70 +199,15 @@ class Body:
             bad = int(np.argmax(vol <= 0.0))
             raise ValueError(f"{name}: cell {bad} is inverted or flat (volume {vol[bad]:.3g} m^3); check the corner order")
 
-        # Vertices that no cell uses carry no mass and are dropped.
-        used = np.unique(cells)
-        order = used
-        if spatial_order:
-            h = spacing if spacing is not None else np.cbrt(np.median(vol))
-            order = used[np.argsort(_morton_keys(x[used], h), kind="stable")]
-        new_index = np.full(len(x), -1, dtype=np.int64)
-        new_index[order] = np.arange(len(order))
+        # Renumber (dropping vertices no cell uses), then build in the new numbering.
+        h = (spacing if spacing is not None else np.cbrt(np.median(vol))) if spatial_order else None
+        order, new_index = vertex_order(x, cells, h)
         cells = new_index[cells]
         x = x[order]
-
-        youngs = np.array([m.spring_youngs_modulus for m in mats])[cm]
-        viscosity = np.array([m.viscosity for m in mats])[cm]
+        springs = cell_springs(x, cells, mats, cm, neighbourhood, name)
         density = np.array([m.density for m in mats])[cm]
-
-        pair_list, k_list, c_list, mat_list = [], [], [], []
-        for link_class, coefficient in CELL_COEFFICIENTS[neighbourhood].items():
-            local = HEX_LINKS[link_class]
-            p = cells[:, local].reshape(-1, 2)
-            length = np.linalg.norm(x[p[:, 1]] - x[p[:, 0]], axis=1)
-            h_eq = length / np.sqrt(link_class)
-            pair_list.append(np.sort(p, axis=1))
-            k_list.append(coefficient * np.repeat(youngs, len(local)) * h_eq)
-            c_list.append(coefficient * np.repeat(viscosity, len(local)) * h_eq)
-            mat_list.append(np.repeat(cm, len(local)))
-        all_pairs = np.concatenate(pair_list)
-        all_k = np.concatenate(k_list)
-        all_c = np.concatenate(c_list)
-        all_mat = np.concatenate(mat_list)
-        # One int64 key per pair: np.unique on rows is ~10x slower (warm start).
-        n_vertices = len(x)
-        keys, inverse = np.unique(all_pairs[:, 0] * n_vertices + all_pairs[:, 1], return_inverse=True)
-        pairs = np.stack([keys // n_vertices, keys % n_vertices], axis=1)
-        inverse = inverse.ravel()
-        k = np.bincount(inverse, weights=all_k, minlength=len(pairs))
-        c = np.bincount(inverse, weights=all_c, minlength=len(pairs))
-        # A link between materials takes the law of the cell that gives it most stiffness.
-        best = np.lexsort((-all_k, inverse))
-        first = np.ones(len(best), dtype=bool)
-        first[1:] = inverse[best][1:] != inverse[best][:-1]
-        link_material = np.empty(len(pairs), dtype=np.int64)
-        link_material[inverse[best][first]] = all_mat[best][first]
-        rest = np.linalg.norm(x[pairs[:, 1]] - x[pairs[:, 0]], axis=1)
-        if np.any(rest <= 0.0):
-            raise ValueError(f"{name}: two cell corners coincide (a zero-length link)")
-        laws = np.array([m.law_id for m in mats])[link_material]
-        law_params = np.array([m.law_params for m in mats], dtype=np.float64).reshape(-1, 2)[link_material]
-
-        masses = np.zeros(len(x))
-        np.add.at(masses, cells.ravel(), np.repeat(density * vol / 8.0, 8))
-
-        # Surface: the cell faces that belong to exactly one cell.
-        faces = cells[:, HEX_FACES].reshape(-1, 4)
-        # A face shared by two cells appears twice (as the same sorted corner set):
-        # sort the keys (lexsort, much faster than np.unique on rows) and keep singles.
-        key = np.sort(faces, axis=1)
-        face_order = np.lexsort(key.T[::-1])
-        sk = key[face_order]
-        differs = np.any(sk[1:] != sk[:-1], axis=1)
-        single = np.ones(len(sk), dtype=bool)
-        single[1:] &= differs
-        single[:-1] &= differs
-        boundary = faces[np.sort(face_order[single])]
-        tris = np.concatenate([boundary[:, [0, 1, 2]], boundary[:, [0, 2, 3]]])
+        masses = lumped_masses(len(x), cells, density * vol)
+        tris = boundary_triangles(cells)
 
         fixed_new = None
         if fixed is not None:
@@ -315,8 +215,8 @@ class Body:
             fixed_new = new_index[fi]
             fixed_new = fixed_new[fixed_new >= 0]
         body = cls(
-            x, masses, pairs, rest, k, c, tris,
-            laws=laws, law_params=law_params, fixed=fixed_new,
+            x, masses, springs.pairs, springs.rest, springs.stiffness, springs.damping, tris,
+            laws=springs.laws, law_params=springs.law_params, fixed=fixed_new,
             spacing=spacing if spacing is not None else float(np.cbrt(np.median(vol))),
             name=name, device=device,
         )
@@ -324,9 +224,9 @@ class Body:
         for set_name, indices in (vertex_sets or {}).items():
             mapped = new_index[cls._as_indices(f"{name}: vertex set {set_name!r}", indices, len(new_index))]
             body.vertex_sets[set_name] = np.sort(mapped[mapped >= 0]).astype(np.int32)
-        body.spring_material_np = link_material
+        body.spring_material_np = springs.material
         body.materials = mats
-        body.spring_tangent_factor_np = np.array([m.max_tangent_factor() for m in mats])[link_material]
+        body.spring_tangent_factor_np = np.array([m.max_tangent_factor() for m in mats])[springs.material]
         volume_modulus = np.array([m.volume_modulus for m in mats])[cm]
         if np.any(volume_modulus > 0.0):
             body.set_cell_volume_terms(cells[volume_modulus > 0.0], vol[volume_modulus > 0.0],
