@@ -11,12 +11,13 @@ actual spacing is within sqrt(2) of the target (never more than 1.5x away); a
 spacing larger than the body is refused rather than silently stretched.
 
 Curved bodies are not voxelised. The cylinder maps a square grid onto the disk and
-the ellipsoid maps a cube grid onto the ball, so their boundary vertices lie exactly
-on the analytic surface and the meshed volume converges as O(h^2) instead of the
-O(h) of a staircase. The default "concentric" maps keep every cell a sizeable
-fraction of a regular one; the smooth "elliptical" maps collapse the cells at the
-square's corners (cube's edges), which makes those vertices light and stiff and cuts
-the stable explicit time step (about 10x for a ball 16 cells across).
+the ellipsoid maps a cube grid onto the ball (``voxcol.shape_maps``), so their
+boundary vertices lie exactly on the analytic surface and the meshed volume
+converges as O(h^2) instead of the O(h) of a staircase. The default "concentric"
+maps keep every cell a sizeable fraction of a regular one; the smooth "elliptical"
+maps collapse the cells at the square's corners (cube's edges), which makes those
+vertices light and stiff and cuts the stable explicit time step (about 10x for a
+ball 16 cells across).
 
 Every returned Body also carries, in its own vertex numbering:
 
@@ -34,6 +35,7 @@ import numpy as np
 from . import _checks
 from .body import Body, signed_volume
 from .materials import CELL_COEFFICIENTS, DEFAULT_NEIGHBOURHOOD, Material
+from .shape_maps import MAPPINGS, _check_mapping, cube_to_ball, square_to_disk
 
 __all__ = ["slab", "cylinder", "ellipsoid", "cavity_triangles", "cavity_volume", "square_to_disk", "cube_to_ball"]
 
@@ -220,37 +222,6 @@ def slab(
 
 
 # -- cylinder ------------------------------------------------------------------------
-MAPPINGS = ("concentric", "elliptical")
-
-
-def _check_mapping(name: str, mapping) -> str:
-    if mapping not in MAPPINGS:
-        raise ValueError(f"{name}: mapping must be one of {', '.join(MAPPINGS)}, got {mapping!r}")
-    return mapping
-
-
-def square_to_disk(u: np.ndarray, v: np.ndarray, mapping: str = "concentric") -> tuple[np.ndarray, np.ndarray]:
-    """Map [-1, 1]^2 onto the unit disk, the square's edges onto the circle.
-
-    "concentric" (Shirley-Chiu): concentric squares go to concentric circles at equal
-    angle steps. It is equal-area, so every cell keeps the same area and the corner
-    cells stay full-sized; it is only C0 across the diagonals.
-    "elliptical": x = u sqrt(1 - v^2/2), y = v sqrt(1 - u^2/2). Smooth, but its
-    Jacobian vanishes at the square's corners, so the corner cells shrink like 1/n.
-    """
-    u = np.asarray(u, dtype=np.float64)
-    v = np.asarray(v, dtype=np.float64)
-    if mapping == "elliptical":
-        return u * np.sqrt(1.0 - 0.5 * v * v), v * np.sqrt(1.0 - 0.5 * u * u)
-    u_major = np.abs(u) >= np.abs(v)
-    major = np.where(u_major, u, v)
-    minor = np.where(u_major, v, u)
-    safe = np.where(major == 0.0, 1.0, major)
-    phi = 0.25 * np.pi * minor / safe
-    along, across = major * np.cos(phi), major * np.sin(phi)
-    return np.where(u_major, along, across), np.where(u_major, across, along)
-
-
 def cylinder(
     radius: float,
     height: float,
@@ -313,37 +284,6 @@ def cylinder(
 
 
 # -- ellipsoid ---------------------------------------------------------------------
-def _cube_surface_to_sphere(q: np.ndarray) -> np.ndarray:
-    """x' = x sqrt(1 - y^2/2 - z^2/2 + y^2 z^2/3) and cyclic: on the cube's surface, onto the sphere."""
-    q2 = q * q
-    out = np.empty_like(q)
-    for a in range(3):
-        b, c = (a + 1) % 3, (a + 2) % 3
-        out[:, a] = q[:, a] * np.sqrt(1.0 - 0.5 * q2[:, b] - 0.5 * q2[:, c] + q2[:, b] * q2[:, c] / 3.0)
-    return out
-
-
-def cube_to_ball(p: np.ndarray, mapping: str = "concentric") -> np.ndarray:
-    """Map points of [-1, 1]^3 (N, 3) onto the unit ball, the cube's faces onto the sphere.
-
-    "elliptical": the formula of ``_cube_surface_to_sphere`` applied everywhere.
-    Smooth, but its Jacobian vanishes along the cube's 12 edges and at its 8 corners,
-    so the cells there collapse (corner cells like 1/n^2 of a regular cell).
-    "concentric": each cube shell max|p_i| = r goes onto the sphere of radius r by that
-    formula, so the map is the shell construction carried to the centre. Only C0
-    across the cube's diagonal planes, but no cell collapses.
-    Both send the cube's surface to the same points.
-    """
-    p = np.asarray(p, dtype=np.float64)
-    if mapping == "elliptical":
-        return _cube_surface_to_sphere(p)
-    r = np.abs(p).max(axis=1, keepdims=True)
-    s = _cube_surface_to_sphere(p / np.where(r == 0.0, 1.0, r))
-    # The formula is exact on the cube's surface; normalising only removes rounding.
-    norm = np.linalg.norm(s, axis=1, keepdims=True)
-    return r * s / np.where(norm == 0.0, 1.0, norm)
-
-
 def ellipsoid(
     semi_axes,
     spacing: float,
