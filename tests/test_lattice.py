@@ -323,11 +323,11 @@ def test_ellipsoid_vertex_sets(device, shell_layers):
 # -- spacing -----------------------------------------------------------------------
 def test_actual_spacing_stays_close_to_the_target():
     for ratio in np.linspace(1.0, 40.0, 997):
-        n = lattice._cells_along(ratio, 1.0)
+        n = lattice.cells_along(ratio, 1.0)
         assert n >= 1 and 1 / 1.5 <= ratio / n / 1.0 <= 1.5
         others = [m for m in (n - 1, n + 1) if m >= 1]
         assert all(abs(math.log(ratio / n)) <= abs(math.log(ratio / m)) + 1e-12 for m in others)
-    assert lattice._cells_along(0.1, 0.01) == 10  # 0.1 / 0.01 is 9.999... in binary
+    assert lattice.cells_along(0.1, 0.01) == 10  # 0.1 / 0.01 is 9.999... in binary
 
 
 def test_body_spacing_is_the_one_used(device):

@@ -68,7 +68,7 @@ def _check_spacing(name: str, spacing, extents: dict[str, float]) -> float:
     return h
 
 
-def _cells_along(length: float, spacing: float) -> int:
+def cells_along(length: float, spacing: float) -> int:
     """Whole number of cells (>= 1) over ``length`` whose size is closest in ratio to ``spacing``."""
     x = length / spacing
     lo = max(1, math.floor(x))
@@ -155,7 +155,7 @@ def slab(
 
     if isinstance(layers, Material):
         thickness, mats = [lz], [layers]
-        counts = [_cells_along(lz, h)]
+        counts = [cells_along(lz, h)]
     else:
         if isinstance(layers, (str, bytes)) or not hasattr(layers, "__len__") or len(layers) == 0:
             raise ValueError(f"{name}: layers must be a Material or a non-empty list of "
@@ -171,9 +171,9 @@ def slab(
             raise ValueError(f"{name}: layers thicknesses must sum to size lz = {lz!r} m within half a cell "
                              f"({0.5 * h:.3g} m), got {total!r} m")
         thickness = [t * lz / total for t in thickness]
-        counts = [_cells_along(t, h) for t in thickness]
+        counts = [cells_along(t, h) for t in thickness]
 
-    nx, ny = _cells_along(lx, h), _cells_along(ly, h)
+    nx, ny = cells_along(lx, h), cells_along(ly, h)
     nz = sum(counts)
     x = c[0] - 0.5 * lx + lx * np.arange(nx + 1) / nx
     y = c[1] - 0.5 * ly + ly * np.arange(ny + 1) / ny
@@ -260,8 +260,8 @@ def cylinder(
     _check_mapping(name, mapping)
     h = _check_spacing(name, spacing, {"radius": r, "height": length})
 
-    n = _cells_along(r, h)
-    nz = _cells_along(length, h)
+    n = cells_along(r, h)
+    nz = cells_along(length, h)
     u = np.arange(-n, n + 1) / n
     vv, uu = np.meshgrid(u, u, indexing="ij")
     dx, dy = square_to_disk(uu.ravel(), vv.ravel(), mapping)
@@ -353,7 +353,7 @@ def ellipsoid(
             raise ValueError(f"{name}: {label} must be below the smallest semi-axis ({float(axes.min())!r} m) "
                              f"so the cavity keeps a positive size, got {t!r}")
 
-    counts = [_cells_along(float(v), h) for v in axes]
+    counts = [cells_along(float(v), h) for v in axes]
     na, nb, nc = counts
     shape = (2 * na, 2 * nb, 2 * nc)
     ids = _grid_ids(shape)
