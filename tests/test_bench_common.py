@@ -54,7 +54,9 @@ def test_timed_runs_report_every_stage_of_the_profile_and_the_contacts(device):
     world = _step_world(device)
     sim = world.simulator
     sim.step(50)  # into contact: the indenter starts at the contact radius, moving in
-    (m,) = timed_runs([sim], substeps=5, repeats=3)
+    # One repeat: medians of separately sorted samples need not add up, one run's do
+    # (each stage is timed inside the run's interval).
+    (m,) = timed_runs([sim], substeps=5, repeats=1)
     sim.close()
     # bench step prints these keys, a missing one as 0: each stage costs something.
     assert {"springs", "collision", "integrate", "drivers"} <= m.keys()
