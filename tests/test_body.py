@@ -5,18 +5,24 @@ import pytest
 
 from voxcol import Body, Material
 from voxcol.body import hex_volumes, signed_volume
-from voxcol.materials import CELL_COEFFICIENTS
+
+# Per-cell coefficients (k = c*E*h), typed in from the README's derivation, not read
+# from voxcol.materials; tests/test_materials.py derives their isotropy with numpy.
+K_EDGE, K_FACE, K_BODY = 11 / 70, 3 / 35, 6 / 35
 
 
-def test_single_cell_springs_follow_the_rule(block, device):
+@pytest.mark.parametrize("neighbourhood, coefficients", [(26, (K_EDGE, K_FACE, K_BODY)), (18, (0.1, 0.2, 0.0))])
+def test_single_cell_springs_follow_the_rule(block, device, neighbourhood, coefficients):
+    # 18-neighbourhood: isotropy asks k_edge = k_face = 0.4*E*h in bulk, so 1/10 and 1/5 per cell.
     e, h = 3000.0, 0.01
-    body = block((1, 1, 1), h, Material(youngs_modulus=e), device=device)
-    assert body.num_vertices == 8 and body.num_springs == 28
+    body = block((1, 1, 1), h, Material(youngs_modulus=e), device=device, neighbourhood=neighbourhood)
+    assert body.num_vertices == 8 and body.num_springs == {26: 28, 18: 24}[neighbourhood]
     k = body.springs.stiffness.numpy()
     lengths = body.springs.rest_length.numpy()
-    for cls, coefficient in CELL_COEFFICIENTS[26].items():
+    for cls, coefficient in enumerate(coefficients, start=1):
         sel = np.isclose(lengths, h * np.sqrt(cls))
-        np.testing.assert_allclose(k[sel], coefficient * e * h, rtol=1e-6)
+        assert sel.sum() == ((12, 12, 4)[cls - 1] if coefficient else 0)
+        np.testing.assert_allclose(k[sel], coefficient * e * h, rtol=1e-6)  # float32 stiffness
 
 
 def test_interior_links_sum_the_cells_that_share_them(block, device):
@@ -28,7 +34,7 @@ def test_interior_links_sum_the_cells_that_share_them(block, device):
     k = body.springs.stiffness.numpy()
     axis = [s for s, (i, j) in enumerate(pairs) if centre in (i, j) and np.isclose(np.linalg.norm(x[i] - x[j]), h)]
     assert len(axis) == 6
-    np.testing.assert_allclose(k[axis], 4 * CELL_COEFFICIENTS[26][1] * 1000.0 * h, rtol=1e-6)
+    np.testing.assert_allclose(k[axis], 4 * K_EDGE * 1000.0 * h, rtol=1e-6)
 
 
 def test_surface_is_closed_outward_and_encloses_the_block(block, device):

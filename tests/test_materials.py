@@ -4,7 +4,6 @@ import numpy as np
 import pytest
 
 from voxcol import Material
-from voxcol.materials import EFFECTIVE_POISSON_RATIO
 from voxcol.simulator import Simulator
 
 E, RHO, H = 1.0e4, 1000.0, 0.01  # [Pa], [kg/m^3], [m]
@@ -45,6 +44,48 @@ def measured_strains(body, x):
     return axial, lateral
 
 
+# Per-cell spring coefficients c (k = c*E*h per cell), typed in once from the
+# derivation in the README (and voxcol/materials.py): k_edge = 11/70, k_face = 3/35,
+# k_body = 6/35 for the 26-neighbourhood; 1/10 and 1/5 for the 18-neighbourhood.
+PUBLISHED_CELL_COEFFICIENTS = {26: (11 / 70, 3 / 35, 6 / 35), 18: (1 / 10, 1 / 5, 0.0)}
+CELLS_PER_LINK = (4, 2, 1)  # an interior edge is shared by 4 cells, a face diagonal by 2
+
+
+def lattice_elastic_constants(coefficients, e=1.0, h=1.0):
+    """(C11, C12, C44) [Pa] of the infinite cubic central-spring lattice, by summing
+    k |b|^2 n_i n_j n_k n_l / (2 V) over all 26 (or 18) neighbour vectors b of a vertex
+    (numpy, independent of voxcol)."""
+    c = np.zeros((3, 3, 3, 3))
+    for b in np.array(np.meshgrid([-1, 0, 1], [-1, 0, 1], [-1, 0, 1])).reshape(3, -1).T:
+        cls = int(np.abs(b).sum())
+        if cls == 0:
+            continue
+        k = coefficients[cls - 1] * CELLS_PER_LINK[cls - 1] * e * h  # c*E*h_eq, h_eq = |b|/sqrt(cls) = h
+        length = h * np.sqrt(cls)
+        n = b / np.linalg.norm(b)
+        c += 0.5 * k * length**2 * np.einsum("i,j,k,l->ijkl", n, n, n, n) / h**3
+    return c[0, 0, 0, 0], c[0, 0, 1, 1], c[0, 1, 0, 1]
+
+
+@pytest.mark.parametrize("neighbourhood", [26, 18])
+def test_published_coefficients_make_the_infinite_lattice_isotropic_with_the_input_modulus(neighbourhood):
+    c11, c12, c44 = lattice_elastic_constants(PUBLISHED_CELL_COEFFICIENTS[neighbourhood], e=E, h=H)
+    assert c11 - c12 == pytest.approx(2.0 * c44, rel=1e-12)  # isotropy
+    assert c12 == pytest.approx(c44, rel=1e-12)  # the Cauchy relation of central springs
+    e_lattice = (c11 - c12) * (c11 + 2 * c12) / (c11 + c12)
+    assert e_lattice == pytest.approx(E, rel=1e-12)
+    assert c12 / (c11 + c12) == pytest.approx(0.25, rel=1e-12)  # the Poisson ratio it pins
+
+
+# The stretch test's measured values (this 2-core CPU, 2 threads; one thread differs by
+# at most 4e-5, a fixed thread count repeats bit for bit). What is left from exactly
+# E and 1/4 comes from the finite 12x4x4 block (end and side effects), not the rule.
+# The tolerances leave 5e-4 on E_eff/E and on nu around them: over 10x the thread-count
+# spread, room for another device's float32 rounding of a 1e-3 strain, and far below
+# any error in the rule (a wrong coefficient moves E_eff by percent).
+STRETCH = {26: (1.00050, 0.25008), 18: (1.00079, 0.25000)}
+
+
 @pytest.mark.parametrize("neighbourhood", [26, 18])
 def test_stretch_gives_the_input_youngs_modulus_and_a_quarter_poisson_ratio(block, neighbourhood, device):
     stress = 1e-3 * E  # 0.1 % strain: the small-strain modulus
@@ -52,10 +93,11 @@ def test_stretch_gives_the_input_youngs_modulus_and_a_quarter_poisson_ratio(bloc
     axial, lateral = measured_strains(body, x)
     e_eff = stress / axial
     nu_eff = -lateral / axial
-    print(f"neighbourhood {neighbourhood}: E_eff/E = {e_eff / E:.4f}, nu = {nu_eff:.4f}")
-    assert e_eff == pytest.approx(E, rel=0.15)
-    assert e_eff == pytest.approx(E, rel=0.03)  # what the rule actually achieves
-    assert nu_eff == pytest.approx(EFFECTIVE_POISSON_RATIO, abs=0.03)
+    print(f"neighbourhood {neighbourhood}: E_eff/E = {e_eff / E:.6f}, nu = {nu_eff:.6f}")
+    e_measured, nu_measured = STRETCH[neighbourhood]
+    assert e_eff / E == pytest.approx(e_measured, abs=5e-4)  # README: 1.0005 (26), 1.0008 (18)
+    assert nu_eff == pytest.approx(nu_measured, abs=5e-4)  # README: 0.250; the Cauchy value 1/4
+    assert nu_eff == pytest.approx(0.25, abs=1e-3)
 
 
 def test_mass_is_density_times_volume(block, device):
@@ -82,6 +124,9 @@ def test_material_rejects_unknown_law():
         Material(law="hyperelastic")
 
 
+VOLUME_STRETCH = {0.35: (1.00021, 0.34999), 0.45: (0.99987, 0.44976)}
+
+
 @pytest.mark.parametrize("nu", [0.35, 0.45])
 def test_volume_term_raises_the_poisson_ratio_and_keeps_youngs_modulus(block, device, nu):
     stress = 1e-3 * E
@@ -99,9 +144,13 @@ def test_volume_term_raises_the_poisson_ratio_and_keeps_youngs_modulus(block, de
     sim = Simulator([body], dt=0.9 * limit.dt_max, gravity=(0, 0, 0), damping=150.0)
     sim.step(int(0.8 / sim.dt))
     axial, lateral = measured_strains(body, x)
-    print(f"nu {nu}: E_eff/E = {stress / axial / E:.4f}, nu_eff = {-lateral / axial:.4f}")
-    assert stress / axial == pytest.approx(E, rel=0.15)
-    assert -lateral / axial == pytest.approx(nu, abs=0.03)
+    print(f"nu {nu}: E_eff/E = {stress / axial / E:.6f}, nu_eff = {-lateral / axial:.6f}")
+    # Measured (2 threads; one thread within 4e-5): E_eff/E = 1.00021 and nu = 0.34999 at 0.35; 0.99987
+    # and 0.44976 at 0.45 (README: "nu = 0.3500 and 0.4498, E_eff/E = 1.000"). Tolerances as
+    # in the stretch test above: 5e-4 around each, above float32 rounding, below any rule error.
+    e_measured, nu_measured = VOLUME_STRETCH[nu]
+    assert stress / axial / E == pytest.approx(e_measured, abs=5e-4)
+    assert -lateral / axial == pytest.approx(nu_measured, abs=5e-4)
 
 
 def test_volume_modulus_rule():
