@@ -1,23 +1,73 @@
 """The lattice against a published solution: a flat punch on a bonded layer."""
 
+import os
+
 import pytest
 
 from voxcol import validation
 
+# Hayes, Keer, Herrmann & Mockros (1972), J. Biomech. 5:541, Table 1, flat punch on a
+# layer bonded to a rigid base, a/h = 0.2: kappa at nu = 0.30 and 0.35. Typed in here,
+# not read from voxcol.validation.
+HAYES_A_OVER_H_0_2 = {0.30: 1.207, 0.35: 1.218}
+
 
 def test_hayes_kappa_interpolates_the_table():
-    assert validation.hayes_kappa(0.30) == pytest.approx(1.207)
-    assert validation.hayes_kappa(0.35) == pytest.approx(1.218)
-    assert validation.hayes_kappa(0.25) == pytest.approx(1.196)
+    for nu, kappa in HAYES_A_OVER_H_0_2.items():
+        assert validation.hayes_kappa(nu) == pytest.approx(kappa, rel=1e-12)
+    # The lattice's nu = 1/4 lies outside the table: the straight line through its two
+    # entries, one step of 0.05 back from 0.30.
+    k30, k35 = HAYES_A_OVER_H_0_2[0.30], HAYES_A_OVER_H_0_2[0.35]
+    assert validation.hayes_kappa(0.25) == pytest.approx(k30 - (k35 - k30), rel=1e-12)
+    assert validation.hayes_kappa(0.25) == pytest.approx(1.196, rel=1e-12)  # as the README states
 
 
 def test_sneddon_force_is_linear_in_depth_and_modulus():
     f = validation.sneddon_hayes_force(0.01, 1e4, 0.001)
-    assert f == pytest.approx(2 * 0.01 * 1e4 * 0.001 / (1 - 0.25**2) * 1.196)
-    assert validation.sneddon_hayes_force(0.01, 2e4, 0.002) == pytest.approx(4 * f)
+    assert f == pytest.approx(2 * 0.01 * 1e4 * 0.001 / (1 - 0.25**2) * 1.196, rel=1e-12)
+    assert validation.sneddon_hayes_force(0.01, 2e4, 0.002) == pytest.approx(4 * f, rel=1e-12)
 
+
+# The runs below repeat bit for bit for a thread count on the CPU; one thread and two
+# differ by about 1e-5 in the ratio (measured: 1.082179 against 1.082166 at 1 mm). The
+# tolerances, 0.003 on the ratio and 1e-3 relative on the depth, leave over 100x that
+# for another device's float32 rounding, and are far inside the README's +-10 %.
 
 def test_flat_punch_reaction_matches_sneddon_with_the_layer_correction(device):
+    """The coarsest lattice (a/h = 2), one depth: the quick check."""
     (point,) = validation.indentation(0.005, depths=(0.001,), device=device)
-    assert point.depth == pytest.approx(0.001, rel=0.1)  # the surface under the punch sank as driven
-    assert point.ratio == pytest.approx(1.0, abs=0.2)
+    # The surface under the punch sank 0.9559 mm of the 1 mm driven: the penalty
+    # shell's own compression takes the rest.
+    assert point.depth == pytest.approx(0.9559e-3, rel=1e-3)
+    assert point.ratio == pytest.approx(1.0822, abs=0.003)
+
+
+# README, "Validation against a published solution": (spacing [m], depth [mm], ratio).
+README_TABLE = {
+    0.005: [(0.475, 0.990), (0.956, 1.082), (1.920, 1.098)],
+    0.0033: [(0.475, 0.948), (0.960, 0.993), (1.932, 1.041)],
+    0.0025: [(0.453, 1.030), (0.943, 1.052), (1.926, 1.034)],
+}
+
+
+def check_against_readme(spacing, points):
+    assert len(points) == 3
+    for point, (depth_mm, ratio) in zip(points, README_TABLE[spacing]):
+        print(f"spacing {spacing * 1e3:.2f} mm: depth {point.depth * 1e3:.4f} mm, ratio {point.ratio:.5f}")
+        assert point.depth * 1e3 == pytest.approx(depth_mm, abs=1e-3)  # the table's 3 decimals, rounded
+        assert point.ratio == pytest.approx(ratio, abs=0.003)
+        assert abs(point.ratio - 1.0) <= 0.10  # the README's claim: all within +-10 %
+
+
+@pytest.mark.slow
+def test_flat_punch_at_three_depths_reproduces_the_readme_table(device):
+    """The coarsest lattice at all three depths (about 20 s of CPU)."""
+    check_against_readme(0.005, validation.indentation(0.005, device=device))
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(os.environ.get("VOXCOL_FULL_VALIDATION") != "1",
+                    reason="the finer lattices take about 80 s and 200 s of CPU: set VOXCOL_FULL_VALIDATION=1")
+@pytest.mark.parametrize("spacing", [0.0033, 0.0025])
+def test_flat_punch_on_the_finer_lattices_reproduces_the_readme_table(device, spacing):
+    check_against_readme(spacing, validation.indentation(spacing, device=device))
