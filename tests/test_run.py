@@ -38,7 +38,7 @@ def mesh_points(stage, name, frame):
     return np.array(UsdGeom.Mesh.Get(stage, f"/World/{name}").GetPointsAttr().Get(frame), dtype=np.float64)
 
 
-@pytest.fixture(scope="module", params=sorted(INTEGRATORS))
+@pytest.fixture(scope="module", params=[pytest.param(name, marks=pytest.mark.slow) for name in sorted(INTEGRATORS)])
 def press(tmp_path_factory, request):
     out = tmp_path_factory.mktemp("press")
     result = run_scene("cylinder_press", usd=out / "press.usda", frames=5,
@@ -79,20 +79,26 @@ def test_cylinder_indents_the_tissue(press):
     far = top & (r > 0.025)
     sink_under = (rest[under, 2] - now[under, 2]).mean()
     sink_far = np.abs(rest[far, 2] - now[far, 2]).mean()
-    assert sink_under > 0.002  # the indenter went 3 mm past touching
-    assert sink_far < 0.2 * sink_under
-    assert result.metrics[-1]["press.force_on_a_z_N"] > 0.0  # the tissue pushes the indenter up
-    assert tissue.positions.numpy()[:, 2].max() < 0.005
+    # The indenter went 3.0 mm past touching; measured 2.963 mm (explicit) and 2.960 mm
+    # (implicit) under it: the penalty shell and the indenter's own give take the rest.
+    assert sink_under == pytest.approx(2.96e-3, abs=0.05e-3)
+    assert sink_far < 0.1 * sink_under  # measured 0.083-0.085: the dent is local
+    # Measured 0.636 N (explicit) and 0.660 N (implicit) at frame 5, the two paths'
+    # difference; the band holds both with 3 % to spare.
+    assert 0.615 < result.metrics[-1]["press.force_on_a_z_N"] < 0.68  # the tissue pushes the indenter up
+    assert tissue.positions.numpy()[:, 2].max() < 0.7e-3  # the bulge beside the indenter: measured 0.49-0.50 mm
 
 
-def test_press_penetration_by_winding_number_stays_small(press):
+def test_press_penetration_by_winding_number_is_zero(press):
+    # Measured: no tissue vertex inside the indenter in any frame, either integrator
+    # (tests/test_metrics.py shows the probe reports vertices that are inside).
     result, _ = press
-    h = result.world.bodies["tissue"].spacing
     for row in result.metrics:
-        assert row["press.inside_fraction"] <= 0.01
-        assert row["press.max_penetration_m"] <= 0.5 * h
+        assert row["press.inside"] == 0 and row["press.inside_fraction"] == 0.0
+        assert row["press.max_penetration_m"] == 0.0
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("integrator", sorted(INTEGRATORS))
 def test_implant_fills_on_schedule(tmp_path, integrator):
     result = run_scene("implant_inflate", usd=tmp_path / "fill.usdc", overrides=FAST_FILL + INTEGRATORS[integrator])
@@ -109,12 +115,16 @@ def test_implant_fills_on_schedule(tmp_path, integrator):
     for row in result.metrics:
         frame = row["frame"]
         v = signed_volume(mesh_points(stage, "expander", frame), cavity)
-        assert v * 1e6 == pytest.approx(row["fill.target_ml"], rel=0.05), frame
-        assert row["pocket.inside_fraction"] <= 0.01
-        assert row["pocket.max_penetration_m"] <= 0.5 * result.world.bodies["tissue"].spacing
+        # Measured |V - target| / target from the USD at most 0.093 % (explicit) and
+        # 0.33 % (implicit: backward Euler lags the fill); 0.5 % holds both with 50 % to
+        # spare. (The driver's own volume_ml is taken a step earlier, before the last move.)
+        assert v * 1e6 == pytest.approx(row["fill.target_ml"], rel=0.005), frame
+        # Measured: no tissue vertex inside the expander in any frame.
+        assert row["pocket.inside"] == 0 and row["pocket.max_penetration_m"] == 0.0
     assert result.metrics[-1]["fill.target_ml"] == pytest.approx(250.0, rel=1e-6)
 
 
+@pytest.mark.slow
 def test_readme_main_command_runs(tmp_path):
     readme = (ROOT / "README.md").read_text()
     assert "voxcol run cylinder_press" in readme
@@ -132,6 +142,7 @@ def test_scenes_lists_the_bundled_scenes():
     assert any(line.startswith("implant_inflate ") for line in lines)
 
 
+@pytest.mark.slow
 def test_plot_draws_the_metrics(tmp_path):
     pytest.importorskip("matplotlib")
     from voxcol.plot import plot_metrics
@@ -141,6 +152,7 @@ def test_plot_draws_the_metrics(tmp_path):
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+@pytest.mark.slow
 def test_readme_python_example_runs(tmp_path, monkeypatch):
     readme = (ROOT / "README.md").read_text()
     start = readme.index("```python\n") + len("```python\n")
