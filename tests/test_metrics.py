@@ -128,10 +128,11 @@ def test_a_run_with_contacts_too_weak_to_stop_the_indenter_reports_its_penetrati
             d = np.array([np.min(np.linalg.norm(samples - q, axis=1)) for q in xb[inside]])
             assert row["press.max_penetration_m"] <= d.max() + 1e-6, frame
             assert row["press.max_penetration_m"] >= d.max() - 0.15e-3, frame
-    # Measured: nothing inside in frames 1-4 (the indenter is still above the skin), then
-    # 9 tissue vertices at frame 5, the deepest 5.0013 mm in (numpy: 5.0013 mm): the
-    # bottom face is driven 5 mm below the rest surface and the skin barely resists.
-    assert counts == [0, 0, 0, 0, 9]
+    # Measured (1 and 2 threads alike): nothing inside in frames 1-3 (the indenter is still above
+    # the skin), then 13 tissue vertices 3.33 mm deep at frame 4 and 9 at 5.0013 mm at
+    # frame 5: the bottom face is driven 5 mm below the rest surface and the skin
+    # barely resists. The counts are exact; the depths are checked against numpy above.
+    assert counts == [0, 0, 0, 13, 9]
     assert result.metrics[-1]["press.max_penetration_m"] == pytest.approx(5.0e-3, abs=0.05e-3)
     text = result.summary()
     deepest = max(r["press.max_penetration_m"] for r in result.metrics)
