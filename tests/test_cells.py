@@ -75,3 +75,73 @@ def test_compressed_cell_pushes_out_and_rest_is_force_free(block, device):
     f = forces(body, device)
     top = x[:, 2] > 0.005
     assert np.all(f[top, 2] > 0) and np.all(f[~top, 2] < 0)
+
+
+# -- the README's claim: the volume term keeps a deep press from folding cells ----------
+def corner_jacobians(x, cells):
+    """Signed volume spanned by the three cell edges at each of the 8 corners (C, 8):
+    positive for a right-handed, unfolded corner (numpy, bit corner order)."""
+    c = x[cells]
+    dets = []
+    for b in range(8):
+        e = [c[:, b ^ bit] - c[:, b] for bit in (1, 2, 4)]
+        parity = (-1) ** ((b & 1) + (b >> 1 & 1) + (b >> 2 & 1))  # mirrored axes at odd corners
+        dets.append(parity * np.einsum("ci,ci->c", e[0], np.cross(e[1], e[2])))
+    return np.stack(dets, axis=1)
+
+
+def deep_press(nu, device):
+    """The bundled cylinder_press (10.5 mm into the 30 mm layer at 2.5 mm spacing, held,
+    lifted), scaled down to a 50 mm wide slab with linear fat, the tissue at Poisson
+    ratio ``nu``. Returns (cells with a folded corner, per frame; cells whose volume is
+    not positive at the end; largest sinking of the top at the end [m])."""
+    from voxcol.runner import advance_frame, frame_snapshot
+    from voxcol.scene import load_scene
+
+    scene = load_scene("cylinder_press", overrides=[
+        "bodies.tissue.size=[0.05, 0.05, 0.03]", "materials.fat.law=\"linear\"",
+        f"materials.skin.poisson_ratio={nu}", f"materials.fat.poisson_ratio={nu}"])
+    world = scene.build(device)
+    sim, tissue = world.simulator, world.bodies["tissue"]
+    substeps = scene.simulation["substeps"]
+    snap = frame_snapshot(world)
+    cells = tissue.cells_np
+    folded = []
+    for _ in range(scene.simulation["frames"]):
+        advance_frame(world, lambda: sim.step(substeps), snap)
+        x = tissue.positions.numpy().astype(np.float64)
+        folded.append(int(np.any(corner_jacobians(x, cells) <= 0.0, axis=1).sum()))
+    rest = tissue.rest_positions.numpy().astype(np.float64)
+    top = tissue.vertex_sets["top"]
+    return folded, int((hex_volumes(x, cells) <= 0.0).sum()), float((rest[top, 2] - x[top, 2]).max())
+
+
+def test_corner_jacobians_see_a_folded_cell():
+    h = 0.01
+    x = np.array([[(b & 1) * h, (b >> 1 & 1) * h, (b >> 2 & 1) * h] for b in range(8)])
+    cells = np.arange(8)[None]
+    np.testing.assert_allclose(corner_jacobians(x, cells), h**3, rtol=1e-12)  # a cube: h^3 at every corner
+    x[0] = (0.6 * h, 0.6 * h, 0.6 * h)  # corner 0 pushed through the cell's middle
+    j = corner_jacobians(x, cells)[0]
+    assert j[0] < 0.0 and np.all(np.delete(j, 0) > 0.0)  # only that corner folds
+
+
+@pytest.mark.slow
+def test_deep_press_folds_cells_with_springs_alone_and_none_with_the_volume_term(device):
+    """README, "Springs and the rule from E to k": the volume term keeps cells from
+    folding inside out (about 6 s of CPU each). Measured with springs alone (nu = 0.25):
+    cells fold from frame 21 on (the hold at 10.5 mm; 180 at most), and after the lift
+    114 cells have a non-positive volume, 173 a folded corner, and the top keeps a
+    5.02 mm dent (`voxcol run` of the same scene: 117 cells and 5.00 mm; one thread: 119
+    and 5.03 mm). At nu = 0.45 no cell folds in any frame and the dent recovers to
+    0.015 mm. (The full 100 mm slab: 132 cells and 4.9 mm with springs alone, none at
+    0.45.) Folding is a snap-through, so the counts move with the rounding (by 5 of 117
+    here): the bands hold several times that.
+    """
+    folded, inverted, dent = deep_press(0.25, device)
+    assert 95 <= inverted <= 140
+    assert 150 <= folded[-1] <= 200
+    assert dent == pytest.approx(5.0e-3, abs=0.3e-3)
+    folded, inverted, dent = deep_press(0.45, device)
+    assert max(folded) == 0 and inverted == 0
+    assert dent < 0.1e-3  # measured 0.015 mm: the press is undone
