@@ -69,12 +69,35 @@ def test_overflow_grows_capacity_and_recomputes_the_same(eliminator, device, cap
     np.testing.assert_allclose(fb, fb_ref, rtol=1e-5, atol=1e-9)
 
 
+def most_partners(col):
+    """The most contacts any one vertex takes part in, by brute force over the surfaces."""
+    a, b = col.body_a, col.body_b
+    xa, xb = a.positions_np()[a.surface_vertices_np], b.positions_np()[b.surface_vertices_np]
+    near = np.linalg.norm(xa[:, None] - xb[None], axis=2) < col.radius
+    return int(max(near.sum(axis=0).max(), near.sum(axis=1).max()))
+
+
 def test_stability_stiffness(device):
     a, b = _pair(device)
-    k, partners = Collision(a, b, 0.7 * H, stiffness=250.0).stability_stiffness()
-    assert k == 250.0 and partners >= 2
-    k2, p2 = Collision(a, b, 1.5 * H, stiffness=250.0).stability_stiffness()
-    assert p2 > partners
+    col = Collision(a, b, 0.7 * H, stiffness=250.0)
+    k, partners = col.stability_stiffness()
+    # "line" in radius mode: the finer lattice (h_B = 5 mm) holds about pi (r/h_B)^2 =
+    # 6.2 vertices within r = 7 mm of a point, so 7, and one more for where a surface
+    # folds: 8. The pair's surfaces overlap by 1.5 mm and the most partners any vertex
+    # has is 7 (an A vertex under B's bottom face).
+    assert k == 250.0 and partners == 8
+    assert most_partners(col) == 7 <= partners
+    wide = Collision(a, b, 1.5 * H, stiffness=250.0)
+    assert wide.stability_stiffness()[1] == 1 + 29  # pi * 3^2 = 28.3 -> 29, plus one
+
+
+@pytest.mark.xfail(strict=True, reason="found while tightening: at r = 3 h_B a vertex under B's edge sees B's bottom "
+                   "and side faces (40 partners; 37 with the bodies apart) but partner_estimate gives 30, so the "
+                   "stability bound is not conservative there")
+def test_partner_estimate_bounds_the_contacts_at_a_wide_radius(device):
+    a, b = _pair(device)
+    wide = Collision(a, b, 1.5 * H, stiffness=250.0)
+    assert most_partners(wide) <= wide.stability_stiffness()[1]
 
 
 @pytest.mark.parametrize("kwargs, word", [
@@ -120,14 +143,17 @@ def test_block_settles_on_slab_with_its_weight(eliminator, device):
         sim.step(1)
         totals.append(col.total_contact_force()[1])
     total = np.mean(totals, axis=0)
-    assert abs(total[2] - weight) < 0.02 * weight, (total, weight)
-    assert np.abs(total[:2]).max() < 0.02 * weight
-    # penetration: how far the block's bottom went below the slab's top, and how
-    # far into the contact shell of radius r the pairs are pressed
+    # Measured (line / plane3 / normal; 1 and 2 threads within 5e-6 of W): the contacts
+    # carry the weight to 2e-6 / 7e-4 / 5e-5 of W, sideways 1e-5 / 6.5e-4 / 1.5e-4 of W,
+    # with the block at rest to 9e-6 / 2.3e-4 / 6e-5 m/s. Tolerances: about 3x the worst.
+    assert abs(total[2] - weight) < 2e-3 * weight, (total, weight)
+    assert np.abs(total[:2]).max() < 2e-3 * weight
+    assert np.abs(block.velocities.numpy()).max() < 1e-3
+    # The block rests on the contact shell, nowhere below the slab's top: its lowest
+    # vertex measured 0.69 h (line) and 0.91 h (plane3, normal) above it; the pairs are
+    # pressed 0.003 h / 0.022 h / 0.021 h into the shell of radius r = h.
     xb = block.positions_np()
-    penetration = 0.0 - xb[:, 2].min()
-    assert penetration < 0.25 * H
+    assert xb[:, 2].min() > 0.5 * H
     _, dist = col.contacts()
     overlap = r - dist.min()
-    assert overlap < 0.25 * H, overlap
-    assert np.abs(block.velocities.numpy()).max() < 0.01
+    assert 0.0 < overlap < 0.04 * H, overlap
