@@ -103,12 +103,14 @@ def test_concentric_maps_keep_cells_full_sized_as_the_lattice_refines(device):
         vol = hex_volumes(rest(body), body.cells_np)
         return vol.min() / np.median(vol)
 
+    # Measured smallest / median cell volume at h = 10 and 5 mm: cylinder 0.900 and 0.900,
+    # ellipsoid 0.546 and 0.449 (concentric); elliptical ellipsoid 0.151 and 0.037.
     for h in (0.01, 0.005):
-        assert ratio(lattice.cylinder(0.05, 0.02, h, MAT, device=device)) > 0.8
-        assert ratio(lattice.ellipsoid(AXES, h, MAT, device=device)) > 0.3
+        assert ratio(lattice.cylinder(0.05, 0.02, h, MAT, device=device)) > 0.89
+        assert ratio(lattice.ellipsoid(AXES, h, MAT, device=device)) > 0.44
     coarse = ratio(lattice.ellipsoid(AXES, 0.01, MAT, mapping="elliptical", device=device))
     fine = ratio(lattice.ellipsoid(AXES, 0.005, MAT, mapping="elliptical", device=device))
-    assert 0.0 < fine < 0.5 * coarse
+    assert 0.0 < fine < 0.3 * coarse  # measured 0.25: the corner cells collapse as h shrinks
 
 
 # -- surface -----------------------------------------------------------------------
@@ -141,8 +143,10 @@ def relative_errors(make, exact, spacings):
 
 
 def assert_converges(errs):
+    # O(h^2): halving h divides the error by 4. Measured 3.966-3.999 for every shape
+    # and map; 3.9-4.1 holds that (an O(h) or O(h^3) term would move it well outside).
     for coarse, fine in zip(errs, errs[1:]):
-        assert abs(fine) < abs(coarse) / 3.0, errs  # O(h^2) would give 4
+        assert 3.9 < coarse / fine < 4.1, errs
 
 
 def test_slab_volume_is_exact(device):
@@ -159,7 +163,7 @@ def test_cylinder_volume_converges(device, mapping):
     errs = relative_errors(lambda h: lattice.cylinder(r, length, h, MAT, mapping=mapping, device=device),
                            math.pi * r * r * length, spacings)
     assert all(e < 0.0 for e in errs)  # an inscribed polygon
-    assert abs(errs[0]) < 0.01
+    assert abs(errs[0]) < 0.005  # measured 0.41 % (concentric), 0.42 % (elliptical) at h = 10 mm
     assert_converges(errs)
 
 
@@ -170,7 +174,7 @@ def test_ellipsoid_volume_converges(device, mapping):
     errs = relative_errors(lambda h: lattice.ellipsoid(AXES, h, MAT, mapping=mapping, device=device),
                            4.0 / 3.0 * math.pi * a * b * c, spacings)
     assert all(e < 0.0 for e in errs)  # an inscribed polyhedron
-    assert abs(errs[0]) < 0.03
+    assert abs(errs[0]) < 0.02  # measured 1.90 % with either map at h = 10 mm
     assert_converges(errs)
 
 
@@ -187,7 +191,7 @@ def test_shell_volume_converges(device, layers):
         lambda h: lattice.ellipsoid(AXES, h, MAT, shell_layers=layers, shell_thickness=t, device=device),
         exact, (0.01, 0.005, 0.0025))
     assert all(e < 0.0 for e in errs)
-    assert abs(errs[0]) < 0.03
+    assert abs(errs[0]) < 0.02  # measured 1.90 % (the solid's, as said above)
     assert_converges(errs)
 
 
@@ -434,5 +438,19 @@ def test_slab_pocket_is_cut_down_to_the_wall(device):
     from voxcol.body import signed_volume
     missing = signed_volume(full.rest_positions.numpy(), full.surface_triangles_np) - \
         signed_volume(x, body.surface_triangles_np)
+    # Independently in numpy: the full slab's regular 5 mm cells (20 x 20 x 8, from z = 0
+    # up to 0.04) with a corner strictly inside the half ellipsoid above the pocket's
+    # centre or the elliptic cylinder under it, down to the wall (the docstring's rule).
+    h = 0.005
+    ijk = np.stack(np.meshgrid(np.arange(20), np.arange(20), np.arange(8), indexing="ij"), -1).reshape(-1, 3)
+    lo = np.array([-0.05, -0.05, 0.0]) + ijk * h
+    corners = lo[:, None] + h * np.array([[b & 1, b >> 1 & 1, b >> 2 & 1] for b in range(8)])
+    q = (corners - np.array(center)) / np.array(axes)
+    in_pocket = ((q ** 2).sum(axis=2) < 1.0) | ((q[..., 2] < 0.0) & ((q[..., :2] ** 2).sum(axis=2) < 1.0))
+    removed = int(in_pocket.any(axis=1).sum())
+    assert removed == len(full.cells_np) - len(body.cells_np) == 600
+    assert missing == pytest.approx(removed * h**3, rel=1e-5)  # float32 positions
+    # The cut is no smaller than the pocket itself (half ellipsoid over a cylinder of
+    # height c); at h = 5 mm it removes 1.33x its volume (the cells it grazes go too).
     half_ellipsoid_and_cylinder = (2 / 3 * np.pi + np.pi) * axes[0] * axes[1] * axes[2]
-    assert missing == pytest.approx(half_ellipsoid_and_cylinder, rel=0.6)
+    assert half_ellipsoid_and_cylinder < missing < 1.4 * half_ellipsoid_and_cylinder
