@@ -120,3 +120,27 @@ def test_readme_test_command_is_what_ci_runs():
     command = 'python3 -m venv .venv && .venv/bin/pip install -e ".[test]" && .venv/bin/pytest'
     assert command in (root / "README.md").read_text()
     assert (root / ".ci" / "run").read_text().strip().splitlines()[-1] == command
+
+
+def test_readme_prose_states_the_schema_defaults():
+    """The defaults the README's prose names are the schema's (it once said
+    coarse_refresh = 4 while the default was 8)."""
+    import re
+    from pathlib import Path
+
+    from voxcol.schema import SIMULATION
+
+    text = " ".join((Path(__file__).resolve().parents[1] / "README.md").read_text().split())
+    stated = {
+        "coarse_refresh": r"`simulation\.coarse_refresh` = (\d+) frames",
+        "coarse": r"aggregate of (\d+)×\d+×\d+ lattice spacings",
+        "tolerance": r"`simulation\.tolerance` \(relative CG residual, default ([\de.-]+)\)",
+        "max_iterations": r"`simulation\.max_iterations` \((\d+)\)",
+        "equilibrium_step": r"\(`equilibrium_step`, ([\d.]+) s\)",
+        "equilibrium_tolerance": r"`equilibrium_tolerance` \(([\de.-]+) N\)",
+        "equilibrium_max_steps": r"`equilibrium_max_steps` \((\d+)\)",
+    }
+    for key, pattern in stated.items():
+        found = re.search(pattern, text)
+        assert found, f"README no longer states {key} as {pattern!r}"
+        assert float(found.group(1)) == SIMULATION[key].default, (key, found.group(1), SIMULATION[key].default)
