@@ -47,14 +47,24 @@ def test_overfull_cavity_has_no_suction(device):
     assert not np.any(body.forces.numpy())
 
 
+@pytest.mark.slow
 def test_inflation_tracks_its_schedule(device):
+    """README: "the volume tracks the schedule to within p/K" (22 500 explicit substeps,
+    about 7 s of CPU)."""
     body = shell(device)
     v0 = lattice.cavity_volume(body)
     sched = FillSchedule([0.0, 0.3], [v0, 1.5 * v0])
-    drv = InflationDriver(body, lattice.cavity_triangles(body), sched, bulk_modulus=5e5)
+    k = 5e5
+    drv = InflationDriver(body, lattice.cavity_triangles(body), sched, bulk_modulus=k)
     sim = Simulator([body], drivers=[drv], dt=2e-5, gravity=(0, 0, 0), damping=20.0)
-    sim.step(int(0.45 / sim.dt))
-    assert lattice.cavity_volume(body) == pytest.approx(1.5 * v0, rel=0.03)
+    for _ in range(9):
+        sim.step(2500)
+        shortfall = lattice.cavity_volume(body) / sched.volume(sim.time) - 1.0
+        # Measured: the shortfall equals -p/K to 1e-5 at every sample (p read a substep
+        # earlier); 5e-5 leaves room for that lag and float32 volumes.
+        assert shortfall == pytest.approx(-drv.pressure / k, abs=5e-5), sim.time
+    # Measured 0.868 % short at the end (the pressure that holds the stretched wall).
+    assert lattice.cavity_volume(body) == pytest.approx(1.5 * v0, rel=0.01)
 
 
 def test_plane_wall_pushes_only_vertices_behind_it(block, device):
@@ -108,5 +118,8 @@ def test_inflation_tracks_its_schedule_with_implicit_steps_far_above_the_pressur
         volumes.append(lattice.cavity_volume(body))
     assert sim.total_failures == 0
     assert np.all(np.isfinite(body.positions_np()))
-    assert volumes[-1] == pytest.approx(1.5 * v0, rel=0.03)
-    assert volumes[5] == pytest.approx(sched.volume(sim.dt * 5 * 6), rel=0.05)
+    # Measured: 0.22 % short at the end, and at most 0.81 % short of the schedule over
+    # the fill (0.76 % at step 6): tolerances 0.3 % and 1 %.
+    assert volumes[-1] == pytest.approx(1.5 * v0, rel=0.003)
+    for i, v in enumerate(volumes):
+        assert v == pytest.approx(sched.volume(sim.dt * 5 * (i + 1)), rel=0.01), i
