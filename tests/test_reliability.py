@@ -78,6 +78,7 @@ def test_missing_file_and_unwritable_output(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["mini.toml"]
 
 
+@pytest.mark.slow  # runs a scene in a new process
 def test_blow_up_exits_3_and_keeps_the_frames_before(tmp_path):
     # The stability check trusts strain_limit; stretching far past it stiffens the
     # cubic law beyond what dt can carry.
@@ -105,6 +106,7 @@ displacements = [[0.0, 0.0, 0.0], [0.0, 0.0, 0.008]]
         assert np.all(np.isfinite(np.array(UsdGeom.Mesh.Get(stage, "/World/block").GetPointsAttr().Get(t))))
 
 
+@pytest.mark.slow  # runs a scene in a new process
 @pytest.mark.parametrize("signum,code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
 def test_interruption_keeps_a_valid_usd_and_the_metrics(tmp_path, signum, code):
     path = scene_file(tmp_path, SCENE.replace("frames = 4", "frames = 100000"))
@@ -129,6 +131,7 @@ def test_interruption_keeps_a_valid_usd_and_the_metrics(tmp_path, signum, code):
     assert not list(tmp_path.glob(".*tmp*"))
 
 
+@pytest.mark.slow  # runs a scene in a new process
 def test_two_runs_give_bit_identical_frames(tmp_path):
     path = scene_file(tmp_path)
     a = run_scene(path, usd=tmp_path / "a.usdc")
