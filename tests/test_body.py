@@ -14,15 +14,18 @@ K_EDGE, K_FACE, K_BODY = 11 / 70, 3 / 35, 6 / 35
 @pytest.mark.parametrize("neighbourhood, coefficients", [(26, (K_EDGE, K_FACE, K_BODY)), (18, (0.1, 0.2, 0.0))])
 def test_single_cell_springs_follow_the_rule(block, device, neighbourhood, coefficients):
     # 18-neighbourhood: isotropy asks k_edge = k_face = 0.4*E*h in bulk, so 1/10 and 1/5 per cell.
-    e, h = 3000.0, 0.01
-    body = block((1, 1, 1), h, Material(youngs_modulus=e), device=device, neighbourhood=neighbourhood)
+    # Damping: the README's "by the same rule as E", with the viscosity eta [Pa*s] for E.
+    e, eta, h = 3000.0, 7.0, 0.01
+    body = block((1, 1, 1), h, Material(youngs_modulus=e, viscosity=eta), device=device, neighbourhood=neighbourhood)
     assert body.num_vertices == 8 and body.num_springs == {26: 28, 18: 24}[neighbourhood]
     k = body.springs.stiffness.numpy()
+    c = body.springs.damping.numpy()
     lengths = body.springs.rest_length.numpy()
     for cls, coefficient in enumerate(coefficients, start=1):
         sel = np.isclose(lengths, h * np.sqrt(cls))
         assert sel.sum() == ((12, 12, 4)[cls - 1] if coefficient else 0)
         np.testing.assert_allclose(k[sel], coefficient * e * h, rtol=1e-6)  # float32 stiffness
+        np.testing.assert_allclose(c[sel], coefficient * eta * h, rtol=1e-6)
 
 
 def test_interior_links_sum_the_cells_that_share_them(block, device):

@@ -59,11 +59,13 @@ def test_forces_are_minus_the_energy_gradient_and_balance(block, device):
     d = rng.normal(size=x.shape)
     eps = 1e-5
     de = (energies(body, x + eps * d, device) - energies(body, x - eps * d, device)) / (2 * eps)
-    assert -(f * d).sum() == pytest.approx(de, rel=2e-2, abs=1e-9)
-    assert np.abs(f.sum(axis=0)).max() < 1e-6 * np.abs(f).max()
+    # Measured 1.6e-4 (seeds 1, 2: 3e-6, 4.3e-4): the float32 energies' rounding in the
+    # difference quotient; 2e-3 is 5x the worst.
+    assert -(f * d).sum() == pytest.approx(de, rel=2e-3, abs=1e-9)
+    assert np.abs(f.sum(axis=0)).max() < 1e-6 * np.abs(f).max()  # measured 7.6e-8 (seeds: up to 1.4e-7)
     # No torque either: the term does no work on a rigid rotation.
     torque = np.cross(x - x.mean(axis=0), f).sum(axis=0)
-    assert np.abs(torque).max() < 1e-5 * np.abs(f).max()
+    assert np.abs(torque).max() < 1e-7 * np.abs(f).max()  # measured 1.4e-9 (float32 forces)
 
 
 def test_compressed_cell_pushes_out_and_rest_is_force_free(block, device):
@@ -75,6 +77,13 @@ def test_compressed_cell_pushes_out_and_rest_is_force_free(block, device):
     f = forces(body, device)
     top = x[:, 2] > 0.005
     assert np.all(f[top, 2] > 0) and np.all(f[~top, 2] < 0)
+    # README: energy K_v V0 (V/V0 - 1)^2 / 2, K_v = E/(3(1 - 2 nu)) - E_s/1.5 with the
+    # springs' E_s = E/(0.8 (1 + nu)) (voxcol/materials.py's derivation, typed in here).
+    e, nu = 1e4, 0.45
+    k_v = e / (3 * (1 - 2 * nu)) - e / (0.8 * (1 + nu)) / 1.5
+    assert k == pytest.approx(k_v, rel=1e-6)  # float32 modulus
+    energy = energies(body, x.astype(np.float64) * np.array([1.0, 1.0, 0.8]), device)
+    assert energy == pytest.approx(k_v * 0.01**3 * (0.8 - 1.0) ** 2 / 2, rel=1e-5)  # measured 5e-7
 
 
 # -- the README's claim: the volume term keeps a deep press from folding cells ----------
