@@ -87,8 +87,9 @@ def test_equilibrium_under_gravity_matches_explicit(device):
     x_ex, x_im = explicit_body.positions_np(), implicit_body.positions_np()
     sag = np.abs(x_ex - explicit_body.rest_positions.numpy()).max()
     assert sag > 5e-4
-    # Stated tolerance: 1% of the largest sag (explicit has not fully stopped).
-    np.testing.assert_allclose(x_im, x_ex, atol=0.01 * sag)
+    # Measured: the two agree to 1.9e-6 of the 0.956 mm sag, the float32 rounding of the
+    # positions (the explicit run's motion has decayed by e^-60); 1e-4 leaves 50x.
+    np.testing.assert_allclose(x_im, x_ex, atol=1e-4 * sag)
 
 
 def test_stable_at_100x_the_explicit_limit(device):

@@ -206,7 +206,8 @@ def test_cavity_triangles_give_the_positive_cavity_volume(device):
     x = rest(body)
     v_cavity = enclosed_volume(x, cavity)
     exact = 4.0 / 3.0 * math.pi * (a - WALL) * (b - WALL) * (c - WALL)
-    assert v_cavity == pytest.approx(exact, rel=0.01)
+    # An inscribed polyhedron, as the solid: measured 0.480 % below at h = 5 mm.
+    assert exact * (1 - 0.006) < v_cavity < exact
     assert lattice.cavity_volume(body) == pytest.approx(v_cavity, rel=1e-6)
     # Outer surface minus cavity is the wall.
     v_outer = enclosed_volume(x, body.surface_triangles_np[np.isin(body.surface_triangles_np,
