@@ -117,7 +117,8 @@ def test_half_covers_only_the_side_facing_b(device):
     assert half.data.origin[2] < x0[2] and x0[2] - half.data.origin[2] < 0.006 + half.data.voxel_size + 1e-9
     assert half.data.upper[2] >= hi[2] + 0.006
     np.testing.assert_allclose(half.data.origin[:2], full.data.origin[:2])
-    assert half.data.num_voxels < 0.7 * full.data.num_voxels
+    # Measured 400 of 640 voxels: 5 of the full grid's 8 layers in z, x and y unchanged.
+    assert half.data.num_voxels <= 0.625 * full.data.num_voxels
     # The lower half of A is outside the half grid and is dropped there.
     inside = np.all(half.data.voxel_indices(a.positions.numpy()[a.surface_vertices_np]) >= 0, axis=1)
     z = a.positions.numpy()[a.surface_vertices_np, 2]
