@@ -1,6 +1,5 @@
 """The lattice against a published solution: a flat punch on a bonded layer."""
 
-import os
 
 import pytest
 
@@ -66,8 +65,6 @@ def test_flat_punch_at_three_depths_reproduces_the_readme_table(device):
 
 
 @pytest.mark.slow
-@pytest.mark.skipif(os.environ.get("VOXCOL_FULL_VALIDATION") != "1",
-                    reason="the finer lattices take about 80 s and 260 s of CPU: set VOXCOL_FULL_VALIDATION=1")
 @pytest.mark.parametrize("spacing", [0.0033, 0.0025])
 def test_flat_punch_on_the_finer_lattices_reproduces_the_readme_table(device, spacing):
     check_against_readme(spacing, validation.indentation(spacing, device=device))
