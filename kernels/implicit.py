@@ -36,7 +36,7 @@ import warp as wp
 
 from .cells import cell_positions, cell_rule, cell_volume_hessian_product
 from .contact_query import Contacts, SortedA
-from .penalty import ContactRule, Penalty, line_rule, normal_rule, plane3_rule
+from .penalty import ContactRule, PairArrays, pair_rule
 from .pressure import fill_rule, triangle_volume, wall_rule
 from .springs import spring_force, spring_rule
 from .voxel_grid import Grid
@@ -187,13 +187,9 @@ def write_rule(
 
 
 @wp.kernel
-def line_contact_jacobians(
-    contacts: Contacts,
-    positions_a: wp.array(dtype=wp.vec3),
-    velocities_a: wp.array(dtype=wp.vec3),
-    positions_b: wp.array(dtype=wp.vec3),
-    velocities_b: wp.array(dtype=wp.vec3),
-    p: Penalty,
+def pair_contact_jacobians(
+    kind: int,
+    q: PairArrays,
     offset_a: int,
     offset_b: int,
     base: int,
@@ -203,68 +199,17 @@ def line_contact_jacobians(
     jac: ContactJac,
     pdiag: wp.array(dtype=wp.mat33),
 ):
-    """``penalty.line_rule``'s Jacobian, one detector pair per slot; ``psd`` drops its
-    negative transverse stiffness."""
+    """``penalty.pair_rule``'s Jacobian, one slot per thread (as ``pair_forces``):
+    line: k n n^T and its negative transverse stiffness k (r - d)/d, which ``psd``
+    drops; normal: k * taper n n^T; plane3: k * taper J^T n n^T J over the three A
+    vertices, gap g = n . (x_B - sum w_k x_k) -- the normal, weights and taper held
+    fixed over the step."""
     t = wp.tid()
-    r = line_rule(contacts, t, positions_a, velocities_a, positions_b, velocities_b, p)
+    r = pair_rule(kind, q, t)
     kt = r.kt
     if psd != 0:
         kt = 0.0
     write_rule(jac, base + t, r, offset_b, offset_a, kt, ck, cc, pdiag)
-
-
-@wp.kernel
-def normal_contact_jacobians(
-    contacts: Contacts,
-    positions_a: wp.array(dtype=wp.vec3),
-    velocities_a: wp.array(dtype=wp.vec3),
-    normals_a: wp.array(dtype=wp.vec3),
-    positions_b: wp.array(dtype=wp.vec3),
-    velocities_b: wp.array(dtype=wp.vec3),
-    vertices_b: wp.array(dtype=wp.int32),
-    p: Penalty,
-    offset_a: int,
-    offset_b: int,
-    base: int,
-    ck: float,
-    cc: float,
-    jac: ContactJac,
-    pdiag: wp.array(dtype=wp.mat33),
-):
-    """``penalty.normal_rule``'s Jacobian: k * taper n n^T, with n and the taper held
-    fixed over the step."""
-    t = wp.tid()
-    r = normal_rule(contacts, t, positions_a, velocities_a, normals_a, positions_b, velocities_b, vertices_b, p)
-    write_rule(jac, base + t, r, offset_b, offset_a, 0.0, ck, cc, pdiag)
-
-
-@wp.kernel
-def plane3_contact_jacobians(
-    grid: Grid,
-    bounds: wp.array(dtype=wp.vec3),
-    a: SortedA,
-    contacts: Contacts,
-    positions_a: wp.array(dtype=wp.vec3),
-    velocities_a: wp.array(dtype=wp.vec3),
-    normals_a: wp.array(dtype=wp.vec3),
-    positions_b: wp.array(dtype=wp.vec3),
-    velocities_b: wp.array(dtype=wp.vec3),
-    vertices_b: wp.array(dtype=wp.int32),
-    p: Penalty,
-    offset_a: int,
-    offset_b: int,
-    base: int,
-    ck: float,
-    cc: float,
-    jac: ContactJac,
-    pdiag: wp.array(dtype=wp.mat33),
-):
-    """``penalty.plane3_rule``'s Jacobian: gap g = n . (x_B - sum w_k x_k) with n and
-    w held fixed, k * taper J^T n n^T J."""
-    t = wp.tid()
-    r = plane3_rule(grid, bounds, a, contacts, t, positions_a, velocities_a, normals_a, positions_b, velocities_b,
-                    vertices_b, p)
-    write_rule(jac, base + t, r, offset_b, offset_a, 0.0, ck, cc, pdiag)
 
 
 @wp.kernel

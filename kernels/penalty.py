@@ -28,6 +28,7 @@ the taper held fixed; where that is the true -dE/dx is said per rule.
 import warp as wp
 
 from .contact_query import Contacts, SortedA, closer, slot_position
+from .types import Eliminator
 from .voxel_grid import Grid, grid_anchor, voxel_coord
 
 wp.set_module_options({"enable_backward": False})
@@ -172,40 +173,6 @@ def line_rule(
     return r
 
 
-@wp.kernel
-def line_forces(
-    contacts: Contacts,
-    positions_a: wp.array(dtype=wp.vec3),
-    velocities_a: wp.array(dtype=wp.vec3),
-    positions_b: wp.array(dtype=wp.vec3),
-    velocities_b: wp.array(dtype=wp.vec3),
-    p: Penalty,
-    forces_a: wp.array(dtype=wp.vec3),
-    forces_b: wp.array(dtype=wp.vec3),
-    record_a: wp.array(dtype=wp.vec3),
-    record_b: wp.array(dtype=wp.vec3),
-):
-    """``line_rule``, one pair per thread, launched over the capacity (threads past
-    the pair count have no contact)."""
-    r = line_rule(contacts, wp.tid(), positions_a, velocities_a, positions_b, velocities_b, p)
-    apply_rule(r, forces_a, forces_b, record_a, record_b)
-
-
-@wp.kernel
-def line_energy(
-    contacts: Contacts,
-    positions_a: wp.array(dtype=wp.vec3),
-    velocities_a: wp.array(dtype=wp.vec3),
-    positions_b: wp.array(dtype=wp.vec3),
-    velocities_b: wp.array(dtype=wp.vec3),
-    p: Penalty,
-    energy: wp.array(dtype=float),
-):
-    """Each pair's elastic energy [J] into ``energy`` (one entry a thread, 0 where none)."""
-    t = wp.tid()
-    energy[t] = line_rule(contacts, t, positions_a, velocities_a, positions_b, velocities_b, p).energy
-
-
 @wp.func
 def unit_or_zero(v: wp.vec3) -> wp.vec3:
     n = wp.length(v)
@@ -261,45 +228,6 @@ def normal_rule(
         r.idx = wp.vec4i(ib, ia, -1, -1)
         r.w = wp.vec3(1.0, 0.0, 0.0)
     return r
-
-
-@wp.kernel
-def normal_forces(
-    contacts: Contacts,
-    positions_a: wp.array(dtype=wp.vec3),
-    velocities_a: wp.array(dtype=wp.vec3),
-    normals_a: wp.array(dtype=wp.vec3),
-    positions_b: wp.array(dtype=wp.vec3),
-    velocities_b: wp.array(dtype=wp.vec3),
-    vertices_b: wp.array(dtype=wp.int32),
-    p: Penalty,
-    forces_a: wp.array(dtype=wp.vec3),
-    forces_b: wp.array(dtype=wp.vec3),
-    record_a: wp.array(dtype=wp.vec3),
-    record_b: wp.array(dtype=wp.vec3),
-):
-    """``normal_rule``, one B surface vertex per thread."""
-    r = normal_rule(contacts, wp.tid(), positions_a, velocities_a, normals_a, positions_b, velocities_b, vertices_b,
-                    p)
-    apply_rule(r, forces_a, forces_b, record_a, record_b)
-
-
-@wp.kernel
-def normal_energy(
-    contacts: Contacts,
-    positions_a: wp.array(dtype=wp.vec3),
-    velocities_a: wp.array(dtype=wp.vec3),
-    normals_a: wp.array(dtype=wp.vec3),
-    positions_b: wp.array(dtype=wp.vec3),
-    velocities_b: wp.array(dtype=wp.vec3),
-    vertices_b: wp.array(dtype=wp.int32),
-    p: Penalty,
-    energy: wp.array(dtype=float),
-):
-    """Each B surface vertex's elastic energy [J] into ``energy`` (0 where none)."""
-    t = wp.tid()
-    energy[t] = normal_rule(contacts, t, positions_a, velocities_a, normals_a, positions_b, velocities_b,
-                            vertices_b, p).energy
 
 
 @wp.func
@@ -475,47 +403,58 @@ def plane3_rule(
     return r
 
 
+# -- one kernel per purpose for every pair rule ---------------------------------------
+@wp.struct
+class PairArrays:
+    """What the pair rules read, passed to their kernels as one argument: the
+    detector's contacts, both bodies' positions and velocities, A's outward vertex
+    normals (normal, plane3), B's surface vertices (normal, plane3), the voxel grid,
+    its bounds and A's sorted vertices (plane3), and the penalty law. A rule ignores
+    the fields it does not read (they may be left empty)."""
+
+    contacts: Contacts
+    positions_a: wp.array(dtype=wp.vec3)
+    velocities_a: wp.array(dtype=wp.vec3)
+    normals_a: wp.array(dtype=wp.vec3)
+    positions_b: wp.array(dtype=wp.vec3)
+    velocities_b: wp.array(dtype=wp.vec3)
+    vertices_b: wp.array(dtype=wp.int32)
+    grid: Grid
+    bounds: wp.array(dtype=wp.vec3)
+    sorted_a: SortedA
+    p: Penalty
+
+
+@wp.func
+def pair_rule(kind: int, q: PairArrays, t: int) -> ContactRule:
+    """The rule ``kind`` (``types.Eliminator``) for thread ``t``: a detector pair
+    (LINE) or a B surface vertex (PLANE3, NORMAL)."""
+    if kind == Eliminator.LINE:
+        return line_rule(q.contacts, t, q.positions_a, q.velocities_a, q.positions_b, q.velocities_b, q.p)
+    if kind == Eliminator.NORMAL:
+        return normal_rule(q.contacts, t, q.positions_a, q.velocities_a, q.normals_a, q.positions_b,
+                           q.velocities_b, q.vertices_b, q.p)
+    return plane3_rule(q.grid, q.bounds, q.sorted_a, q.contacts, t, q.positions_a, q.velocities_a, q.normals_a,
+                       q.positions_b, q.velocities_b, q.vertices_b, q.p)
+
+
 @wp.kernel
-def plane3_forces(
-    grid: Grid,
-    bounds: wp.array(dtype=wp.vec3),
-    a: SortedA,
-    contacts: Contacts,
-    positions_a: wp.array(dtype=wp.vec3),
-    velocities_a: wp.array(dtype=wp.vec3),
-    normals_a: wp.array(dtype=wp.vec3),
-    positions_b: wp.array(dtype=wp.vec3),
-    velocities_b: wp.array(dtype=wp.vec3),
-    vertices_b: wp.array(dtype=wp.int32),
-    p: Penalty,
+def pair_forces(
+    kind: int,
+    q: PairArrays,
     forces_a: wp.array(dtype=wp.vec3),
     forces_b: wp.array(dtype=wp.vec3),
     record_a: wp.array(dtype=wp.vec3),
     record_b: wp.array(dtype=wp.vec3),
 ):
-    """``plane3_rule``, one B surface vertex per thread."""
-    r = plane3_rule(grid, bounds, a, contacts, wp.tid(), positions_a, velocities_a, normals_a, positions_b,
-                    velocities_b, vertices_b, p)
-    apply_rule(r, forces_a, forces_b, record_a, record_b)
+    """``pair_rule``'s forces into both bodies and the records (line: launched over the
+    pair capacity, threads past the pair count have no contact; plane rules: one B
+    surface vertex per thread)."""
+    apply_rule(pair_rule(kind, q, wp.tid()), forces_a, forces_b, record_a, record_b)
 
 
 @wp.kernel
-def plane3_energy(
-    grid: Grid,
-    bounds: wp.array(dtype=wp.vec3),
-    a: SortedA,
-    contacts: Contacts,
-    positions_a: wp.array(dtype=wp.vec3),
-    velocities_a: wp.array(dtype=wp.vec3),
-    normals_a: wp.array(dtype=wp.vec3),
-    positions_b: wp.array(dtype=wp.vec3),
-    velocities_b: wp.array(dtype=wp.vec3),
-    vertices_b: wp.array(dtype=wp.int32),
-    p: Penalty,
-    energy: wp.array(dtype=float),
-):
-    """Each B surface vertex's elastic energy [J] into ``energy`` (0 where none)."""
+def pair_energy(kind: int, q: PairArrays, energy: wp.array(dtype=float)):
+    """Each thread's elastic contact energy [J] into ``energy`` (0 where none)."""
     t = wp.tid()
-    energy[t] = plane3_rule(grid, bounds, a, contacts, t, positions_a, velocities_a, normals_a, positions_b,
-                            velocities_b, vertices_b, p).energy
-
+    energy[t] = pair_rule(kind, q, t).energy

@@ -67,15 +67,13 @@ class Rig:
 
     # -- launches ------------------------------------------------------------------------
     def _inputs(self, fixed_normals):
-        det, a, b, p = self.col.detector, self.a, self.b, self.col.eliminator.params
-        if self.rule == "line":
-            return det.capacity, [det.contacts, a.positions, a.velocities, b.positions, b.velocities, p]
-        normals = self.normals0 if fixed_normals else self.col.eliminator.outward_normals(a)
-        common = [a.positions, a.velocities, normals, b.positions, b.velocities, det.vertices_b, p]
-        if self.rule == "normal":
-            return det.num_b, [det.contacts] + common
-        data = det.data
-        return det.num_b, [data.grid, data.bounds, data.sorted, det.contacts] + common
+        """(threads, [rule id, PairArrays]) of the rule's kernels, A's normals held at
+        their start values when ``fixed_normals``."""
+        det, a, b, el = self.col.detector, self.a, self.b, self.col.eliminator
+        q = el.pair_arrays(det, a, b)
+        if fixed_normals and el.uses_normals:
+            q.normals_a = self.normals0
+        return el.slot_count(det), [int(el.kind), q]
 
     def _set(self, xa, xb):
         self.a.positions.assign(_f32(xa))
@@ -86,7 +84,7 @@ class Rig:
         self._set(self.xa if xa is None else xa, self.xb if xb is None else xb)
         dim, inputs = self._inputs(fixed_normals)
         out = [wp.zeros(n, dtype=wp.vec3, device=self.device) for n in (self.na, self.nb, self.na, self.nb)]
-        wp.launch(getattr(pk, f"{self.rule}_forces"), dim=dim, inputs=inputs, outputs=out, device=self.device)
+        wp.launch(pk.pair_forces, dim=dim, inputs=inputs, outputs=out, device=self.device)
         fa, fb, ra, rb = (o.numpy().astype(np.float64) for o in out)
         np.testing.assert_array_equal(fa, ra)  # the record is the force
         np.testing.assert_array_equal(fb, rb)
@@ -97,7 +95,7 @@ class Rig:
         self._set(self.xa if xa is None else xa, self.xb if xb is None else xb)
         dim, inputs = self._inputs(fixed_normals)
         e = wp.zeros(dim, dtype=float, device=self.device)
-        wp.launch(getattr(pk, f"{self.rule}_energy"), dim=dim, inputs=inputs + [e], device=self.device)
+        wp.launch(pk.pair_energy, dim=dim, inputs=inputs + [e], device=self.device)
         return e.numpy().astype(np.float64)
 
     def jacobian(self):
@@ -106,9 +104,8 @@ class Rig:
         dim, inputs = self._inputs(True)
         jac = _contact_jac(dim, self.device)
         pdiag = wp.zeros(self.na + self.nb, dtype=wp.mat33, device=self.device)
-        psd = [0] if self.rule == "line" else []
-        kernel = getattr(ik, f"{self.rule}_contact_jacobians")
-        wp.launch(kernel, dim=dim, inputs=inputs + [0, self.na, 0] + psd + [1.0, 0.0, jac, pdiag], device=self.device)
+        wp.launch(ik.pair_contact_jacobians, dim=dim, inputs=inputs + [0, self.na, 0, 0, 1.0, 0.0, jac, pdiag],
+                  device=self.device)
         return jac
 
     def stiffness_product(self, jac, ua, ub):

@@ -99,6 +99,48 @@ class _Penalty:
     def stiffness(self) -> float:
         return float(self.params.stiffness)
 
+    # -- the rule's kernels (``penalty.pair_rule`` dispatches on ``kind``) ----------------
+    kind: Eliminator
+    uses_normals = False  # the rule reads A's outward vertex normals
+
+    def slot_count(self, detector) -> int:
+        """Threads of the rule's kernels and slots of its Jacobian: one per B surface
+        vertex (a subclass may say otherwise)."""
+        return detector.num_b
+
+    def pair_arrays(self, detector, body_a, body_b) -> penalty_kernels.PairArrays:
+        """What the rule's kernels read, at the bodies' current positions (A's normals
+        recomputed when the rule uses them)."""
+        q = penalty_kernels.PairArrays()
+        q.contacts = detector.contacts
+        q.positions_a, q.velocities_a = body_a.positions, body_a.velocities
+        q.positions_b, q.velocities_b = body_b.positions, body_b.velocities
+        if self.uses_normals:
+            q.normals_a = self.outward_normals(body_a)
+        q.vertices_b = detector.vertices_b
+        data = detector.data
+        q.grid, q.bounds, q.sorted_a = data.grid, data.bounds, data.sorted
+        q.p = self.params
+        return q
+
+    def apply(self, detector, body_a, body_b, record_a, record_b):
+        n = self.slot_count(detector)
+        if n:
+            wp.launch(penalty_kernels.pair_forces, dim=n, device=body_a.device,
+                      inputs=[int(self.kind), self.pair_arrays(detector, body_a, body_b)],
+                      outputs=[body_a.forces, body_b.forces, record_a, record_b])
+
+    def energy(self, collision) -> float:
+        a, b, det = collision.body_a, collision.body_b, collision.detector
+        return summed_energy(penalty_kernels.pair_energy, self.slot_count(det),
+                             [int(self.kind), self.pair_arrays(det, a, b)], a.device)
+
+    def assemble(self, op, collision, base, ck, cc):
+        a, b, det = collision.body_a, collision.body_b, collision.detector
+        wp.launch(implicit_kernels.pair_contact_jacobians, dim=self.slot_count(det), device=op.device,
+                  inputs=[int(self.kind), self.pair_arrays(det, a, b), a.offset, b.offset, base, 1 if op.psd else 0,
+                          ck, cc, op.contact_jac, op.pdiag])
+
     def outward_normals(self, body) -> wp.array:
         """Area-weighted outward vertex normals of ``body`` at its current positions
         (unnormalised, one kernel over its surface triangles)."""
@@ -118,25 +160,8 @@ class LineEliminator(_Penalty):
     kind = Eliminator.LINE
     name = "line"
 
-    def apply(self, detector, body_a, body_b, record_a, record_b):
-        wp.launch(penalty_kernels.line_forces, dim=detector.capacity, device=body_a.device,
-                  inputs=[detector.contacts, body_a.positions, body_a.velocities, body_b.positions,
-                          body_b.velocities, self.params],
-                  outputs=[body_a.forces, body_b.forces, record_a, record_b])
-
     def slot_count(self, detector) -> int:
         return detector.capacity  # one slot per detected pair
-
-    def energy(self, collision) -> float:
-        a, b, det = collision.body_a, collision.body_b, collision.detector
-        return summed_energy(penalty_kernels.line_energy, det.capacity,
-                       [det.contacts, a.positions, a.velocities, b.positions, b.velocities, self.params], a.device)
-
-    def assemble(self, op, collision, base, ck, cc):
-        a, b, det = collision.body_a, collision.body_b, collision.detector
-        wp.launch(implicit_kernels.line_contact_jacobians, dim=self.slot_count(det), device=op.device,
-                  inputs=[det.contacts, a.positions, a.velocities, b.positions, b.velocities, self.params, a.offset,
-                          b.offset, base, 1 if op.psd else 0, ck, cc, op.contact_jac, op.pdiag])
 
 
 class NormalEliminator(_Penalty):
@@ -148,31 +173,7 @@ class NormalEliminator(_Penalty):
 
     kind = Eliminator.NORMAL
     name = "normal"
-
-    def apply(self, detector, body_a, body_b, record_a, record_b):
-        if detector.num_b == 0:
-            return
-        normals = self.outward_normals(body_a)
-        wp.launch(penalty_kernels.normal_forces, dim=detector.num_b, device=body_a.device,
-                  inputs=[detector.contacts, body_a.positions, body_a.velocities, normals, body_b.positions,
-                          body_b.velocities, detector.vertices_b, self.params],
-                  outputs=[body_a.forces, body_b.forces, record_a, record_b])
-
-    def slot_count(self, detector) -> int:
-        return detector.num_b  # one slot per B surface vertex
-
-    def energy(self, collision) -> float:
-        a, b, det = collision.body_a, collision.body_b, collision.detector
-        return summed_energy(penalty_kernels.normal_energy, det.num_b,
-                       [det.contacts, a.positions, a.velocities, self.outward_normals(a), b.positions, b.velocities,
-                        det.vertices_b, self.params], a.device)
-
-    def assemble(self, op, collision, base, ck, cc):
-        a, b, det = collision.body_a, collision.body_b, collision.detector
-        normals = self.outward_normals(a)
-        wp.launch(implicit_kernels.normal_contact_jacobians, dim=self.slot_count(det), device=op.device,
-                  inputs=[det.contacts, a.positions, a.velocities, normals, b.positions, b.velocities, det.vertices_b,
-                          self.params, a.offset, b.offset, base, ck, cc, op.contact_jac, op.pdiag])
+    uses_normals = True
 
 
 class Plane3Eliminator(_Penalty):
@@ -182,36 +183,7 @@ class Plane3Eliminator(_Penalty):
 
     kind = Eliminator.PLANE3
     name = "plane3"
-
-    def apply(self, detector, body_a, body_b, record_a, record_b):
-        if detector.num_b == 0:
-            return
-        normals = self.outward_normals(body_a)
-        data = detector.data
-        wp.launch(penalty_kernels.plane3_forces, dim=detector.num_b, device=body_a.device,
-                  inputs=[data.grid, data.bounds, data.sorted, detector.contacts, body_a.positions,
-                          body_a.velocities, normals, body_b.positions, body_b.velocities, detector.vertices_b,
-                          self.params],
-                  outputs=[body_a.forces, body_b.forces, record_a, record_b])
-
-    def slot_count(self, detector) -> int:
-        return detector.num_b  # one slot per B surface vertex
-
-    def energy(self, collision) -> float:
-        a, b, det = collision.body_a, collision.body_b, collision.detector
-        data = det.data
-        return summed_energy(penalty_kernels.plane3_energy, det.num_b,
-                       [data.grid, data.bounds, data.sorted, det.contacts, a.positions, a.velocities,
-                        self.outward_normals(a), b.positions, b.velocities, det.vertices_b, self.params], a.device)
-
-    def assemble(self, op, collision, base, ck, cc):
-        a, b, det = collision.body_a, collision.body_b, collision.detector
-        normals = self.outward_normals(a)
-        data = det.data
-        wp.launch(implicit_kernels.plane3_contact_jacobians, dim=self.slot_count(det), device=op.device,
-                  inputs=[data.grid, data.bounds, data.sorted, det.contacts, a.positions, a.velocities, normals,
-                          b.positions, b.velocities, det.vertices_b, self.params, a.offset, b.offset, base, ck, cc,
-                          op.contact_jac, op.pdiag])
+    uses_normals = True
 
 
 # The registry, in the order of ``kernels.types.Eliminator``: the scene schema and
