@@ -37,3 +37,9 @@ def block():
         return Body.from_hex_mesh(v, c, material or Material(), spacing=spacing, **kw)
 
     return make
+
+
+@pytest.fixture
+def hex_mesh():
+    """``hex_grid`` itself, for tests that shape the vertices before building a Body."""
+    return hex_grid

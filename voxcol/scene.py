@@ -389,7 +389,7 @@ def build_world(scene: Scene, device: str | None = None) -> World:
             f"collisions.{name}", Collision, bodies[c["body_a"]], bodies[c["body_b"]], c["radius"],
             stiffness=c["stiffness"], damping=c["damping"], friction=c["friction"],
             voxel_size=c["voxel_size"] or None, power_of_two=c["power_of_two"], half=c["half"], mode=c["mode"],
-            eliminator=c["eliminator"], growth=max(c["growth"], growth.get(c["body_a"], 1.0)))
+            eliminator=c["eliminator"], thickness=c["thickness"], growth=max(c["growth"], growth.get(c["body_a"], 1.0)))
 
     walls = {name: build(f"walls.{name}", PlaneWall, bodies[w["body"]], w["point"], w["normal"],
                          stiffness=w["stiffness"], damping=w["damping"], name=name)

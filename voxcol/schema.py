@@ -189,6 +189,8 @@ COLLISION = {
     "growth": Field("float", 1.0, "-", "grid sized for A's bounding box times this (an inflating implant)", low=1.0),
     "mode": Field("str", "radius", "", "detector rule", choices=("radius", "voxel")),
     "eliminator": Field("str", "line", "", "force rule", choices=ELIMINATORS),
+    "thickness": Field("float", 2.0e-4, "m", "contact thickness delta of the 'surface' rule", low=0.0,
+                       low_open=True),
 }
 
 WALL = {

@@ -12,6 +12,7 @@ from ..body import Body
 from ..terms import ForceTerm, JacobianKind
 from .detector import VoxelDetector
 from .eliminator import ELIMINATORS, make_eliminator, partner_estimate
+from .surface import DEFAULT_THICKNESS
 from .initializer import DEFAULT_VOXEL_BUDGET, MODES, Initializer
 
 
@@ -29,7 +30,11 @@ class Collision(ForceTerm):
         speed; friction: Coulomb mu [-]; slip_speed: its regularisation [m/s];
     voxel_size, power_of_two, half, growth, extent, voxel_budget: the grid, see
         ``Initializer``; mode: "radius" or "voxel" (``VoxelDetector``);
-    eliminator: "line", "plane3" or "normal"; capacity: pairs held per substep
+    eliminator: "line", "plane3", "normal" (vertex rules: contact within r) or
+        "surface" (vertex-triangle both ways within ``thickness``, see
+        ``voxcol.collision.surface``; r then only sizes the grid: take about the
+        spacing); thickness: the surface rule's contact thickness delta [m];
+        margin: its initial detection margin [m] (default delta); capacity: pairs held per substep
         (grown on overflow, see ``check_overflow``); copy_positions: keep A's positions
         in voxel order for the query.
 
@@ -40,7 +45,7 @@ class Collision(ForceTerm):
     def __init__(self, body_a, body_b, radius, *, stiffness, damping=0.0, friction=0.0, slip_speed=1.0e-3,
                  voxel_size=None, power_of_two: bool = True, half: bool = False, mode: str = "radius",
                  eliminator: str = "line", growth=1.0, extent=None, voxel_budget=DEFAULT_VOXEL_BUDGET,
-                 capacity=None, copy_positions: bool = True):
+                 capacity=None, copy_positions: bool = True, thickness=DEFAULT_THICKNESS, margin=None):
         for label, body in (("body_a", body_a), ("body_b", body_b)):
             if not isinstance(body, Body):
                 raise ValueError(f"{label} must be a voxcol.Body, got {type(body).__name__}")
@@ -68,7 +73,8 @@ class Collision(ForceTerm):
         # the farthest two points of one voxel can be: its diagonal.
         self.reach = self.radius if mode == "radius" else math.sqrt(3.0) * self.data.voxel_size
         self.eliminator = make_eliminator(eliminator, stiffness, damping=damping, friction=friction,
-                                          slip_speed=slip_speed, reach=self.reach)
+                                          slip_speed=slip_speed, reach=self.reach, thickness=thickness,
+                                          margin=margin)
         d = body_a.device
         self.contact_force_a = wp.zeros(body_a.num_vertices, dtype=wp.vec3, device=d)
         self.contact_force_b = wp.zeros(body_b.num_vertices, dtype=wp.vec3, device=d)
@@ -77,7 +83,7 @@ class Collision(ForceTerm):
     def apply(self) -> None:
         """Detect at the current positions and add the contact forces [N] into
         ``body_a.forces`` and ``body_b.forces`` (no host synchronisation)."""
-        self.detector.detect(self.body_a.positions, self.body_b.positions)
+        self.detector.detect(self.body_a.positions, self.body_b.positions, query=self.eliminator.uses_pairs)
         self.contact_force_a.zero_()
         self.contact_force_b.zero_()
         self.eliminator.apply(self.detector, self.body_a, self.body_b, self.contact_force_a, self.contact_force_b)
@@ -110,15 +116,22 @@ class Collision(ForceTerm):
         self.eliminator.assemble(op, self, base, ck, cc)
 
     def check_overflow(self) -> bool:
-        """Once per frame: True when the pair capacity overflowed in the frame; it has
-        been doubled (logged), and the caller must restore and recompute the frame."""
-        return self.detector.check_overflow()
+        """Once per frame: True when the pair capacity overflowed in the frame (it has
+        been doubled) or the eliminator adapted (the surface rule's margin), logged;
+        the caller must restore and recompute the frame."""
+        overflowed = self.detector.check_overflow()
+        return self.eliminator.check() or overflowed
+
+    def energy(self) -> float:
+        """Penalty energy [J] at the last detection (the surface rule only)."""
+        return self.eliminator.energy(self)
 
     # -- read access ---------------------------------------------------------------
     @property
     def num_contacts(self) -> int:
-        """Pairs found in the last substep."""
-        return self.detector.num_contacts
+        """Pairs found in the last substep (the surface rule: vertices of either body
+        within the thickness of the other surface)."""
+        return self.eliminator.num_contacts(self.detector)
 
     def contacts(self) -> tuple[np.ndarray, np.ndarray]:
         """(pairs (K, 2) int64 rows (index in A, index in B), distances (K,) [m])."""

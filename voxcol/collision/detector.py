@@ -104,8 +104,9 @@ class VoxelDetector:
         self.contacts.distance = wp.zeros(capacity, dtype=float, device=self.device)
 
     # -- the step ---------------------------------------------------------------
-    def detect(self, positions_a: wp.array, positions_b: wp.array) -> None:
-        """Rebuild A's voxel lists at the current positions and query B's vertices."""
+    def detect(self, positions_a: wp.array, positions_b: wp.array, query: bool = True) -> None:
+        """Rebuild A's voxel lists at the current positions and query B's vertices
+        (only the former when ``query`` is False: a rule that searches on its own)."""
         data, d = self.data, self.device
         self.contacts.count.zero_()
         if self.num_a:
@@ -125,7 +126,7 @@ class VoxelDetector:
         else:
             data.counts.zero_()
             data.offsets.zero_()
-        if not self.num_b:
+        if not self.num_b or not query:
             return
         self._counts_b.zero_()
         wp.launch(grid_kernels.count_vertices, dim=self.num_b, device=d,

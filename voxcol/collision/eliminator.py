@@ -1,4 +1,6 @@
-"""CollisionEliminator (the interface) and the penalty rules "line", "plane3", "normal".
+"""CollisionEliminator (the interface) and the penalty rules "line", "plane3", "normal"
+(vertex rules, a contact radius r); "surface" (vertex-triangle both ways, a contact
+thickness) is in ``voxcol.collision.surface``.
 
 Force law (all rules, see ``voxcol.kernels.penalty``)
 ----------------------------------------------------
@@ -53,6 +55,7 @@ from .. import _checks
 from ..kernels import geometry as geometry_kernels
 from ..kernels import implicit as implicit_kernels
 from ..kernels import penalty as penalty_kernels
+from .surface import DEFAULT_THICKNESS, SurfaceEliminator
 
 
 @runtime_checkable
@@ -62,8 +65,12 @@ class CollisionEliminator(Protocol):
     ``apply`` also adds the same forces into ``record_a``/``record_b`` (vec3 [N] per
     vertex) so that the contact force of each vertex can be read back.
     For the implicit integrator it writes its Jacobian into ``slot_count(detector)``
-    rows of the operator's contact slot table (``assemble``).
+    rows of the operator's contact slot table (``assemble``). ``uses_pairs``: whether
+    it reads the detector's vertex pairs (else the detector only sorts A); ``check``:
+    once per frame, True when the frame must be recomputed (the rule has adapted).
     """
+
+    uses_pairs: bool
 
     name: str
 
@@ -72,6 +79,10 @@ class CollisionEliminator(Protocol):
     def slot_count(self, detector) -> int: ...
 
     def assemble(self, op, collision, base: int, ck: float, cc: float) -> None: ...
+
+    def num_contacts(self, detector) -> int: ...
+
+    def check(self) -> bool: ...
 
 
 def penalty_parameters(stiffness, damping, friction, slip_speed, reach) -> penalty_kernels.Penalty:
@@ -86,8 +97,11 @@ def penalty_parameters(stiffness, damping, friction, slip_speed, reach) -> penal
 
 class _Penalty:
     name = ""
+    uses_pairs = True  # reads the detector's vertex pairs / nearest partners
 
-    def __init__(self, stiffness, *, damping=0.0, friction=0.0, slip_speed=1.0e-3, reach):
+    def __init__(self, stiffness, *, damping=0.0, friction=0.0, slip_speed=1.0e-3, reach, thickness=None,
+                 margin=None):
+        # thickness, margin: the surface rule's; the radius rules measure against reach.
         self.params = penalty_parameters(stiffness, damping, friction, slip_speed, reach)
         self._normals = None
 
@@ -106,6 +120,15 @@ class _Penalty:
             wp.launch(geometry_kernels.accumulate_vertex_normals, dim=len(body.surface_triangles_np),
                       inputs=[body.positions, body.surface_triangles, self._normals], device=body.device)
         return self._normals
+
+    def num_contacts(self, detector) -> int:
+        return detector.num_contacts
+
+    def check(self) -> bool:
+        return False
+
+    def energy(self, collision) -> float:
+        raise NotImplementedError(f"the {self.name!r} eliminator reports no energy (only 'surface' does)")
 
 
 class LineEliminator(_Penalty):
@@ -191,15 +214,18 @@ class Plane3Eliminator(_Penalty):
 
 # The registry: the scene schema and ``Collision`` learn the eliminators' names from it.
 # Adding a rule is one class above and one entry here.
-REGISTRY = {cls.name: cls for cls in (LineEliminator, Plane3Eliminator, NormalEliminator)}
+REGISTRY = {cls.name: cls for cls in (LineEliminator, Plane3Eliminator, NormalEliminator, SurfaceEliminator)}
 ELIMINATORS = tuple(REGISTRY)
 
 
-def make_eliminator(name: str, stiffness, *, damping=0.0, friction=0.0, slip_speed=1.0e-3, reach) -> _Penalty:
-    """The eliminator called ``name`` (a key of ``REGISTRY``)."""
+def make_eliminator(name: str, stiffness, *, damping=0.0, friction=0.0, slip_speed=1.0e-3, reach,
+                    thickness=DEFAULT_THICKNESS, margin=None):
+    """The eliminator called ``name`` (a key of ``REGISTRY``); ``thickness`` and
+    ``margin`` [m] are the surface rule's (``voxcol.collision.surface``)."""
     if name not in REGISTRY:
         raise ValueError(f"eliminator must be one of {ELIMINATORS}, got {name!r}")
-    return REGISTRY[name](stiffness, damping=damping, friction=friction, slip_speed=slip_speed, reach=reach)
+    return REGISTRY[name](stiffness, damping=damping, friction=friction, slip_speed=slip_speed, reach=reach,
+                          thickness=thickness, margin=margin)
 
 
 def partner_estimate(mode: str, eliminator: str, reach: float, spacing_a: float, spacing_b: float) -> int:
@@ -212,6 +238,10 @@ def partner_estimate(mode: str, eliminator: str, reach: float, spacing_a: float,
     can be the partner of every B vertex around it (h_A/h_B)^2.
     """
     h = min(spacing_a, spacing_b)
+    if eliminator == "surface":
+        # Its own query (one triangle) plus every vertex of the other body whose
+        # closest point lies on a triangle around it, both ways.
+        return 2 + math.ceil(math.pi * (max(spacing_a, spacing_b) / h) ** 2)
     if eliminator == "line" and mode == "radius":
         return 1 + math.ceil(math.pi * (reach / h) ** 2)
     if eliminator == "line":

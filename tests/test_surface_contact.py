@@ -1,0 +1,407 @@
+"""The "surface" eliminator: vertex-triangle contact both ways (voxcol.collision.surface).
+
+References: numpy brute force over every vertex-triangle pair (float64), central
+finite differences of the rule's own energy and force, the sum of forces and
+torques, and a resting block that must not pass through a stretched slab."""
+
+import numpy as np
+import pytest
+import warp as wp
+
+from voxcol import Body, Material
+from voxcol.collision import Collision
+from voxcol.implicit import ImplicitSimulator
+from voxcol.kernels import surface as surface_kernels
+
+H = 0.01
+hex_grid = None  # conftest's, set by the autouse fixture below
+
+
+@pytest.fixture(autouse=True)
+def _hex(hex_mesh):
+    global hex_grid
+    hex_grid = hex_mesh
+
+
+def _block(cells, spacing=H, origin=(0.0, 0.0, 0.0), device="cpu", stretch=(1.0, 1.0, 1.0), jitter=0.0, seed=0,
+           material=None, name=None, **kw):
+    """A hex block whose vertex positions are stretched per axis and jittered by
+    ``jitter`` [m]; its nominal spacing stays ``spacing`` (a mapped lattice)."""
+    v, c = hex_grid(cells, spacing)
+    v = v * np.asarray(stretch) + np.asarray(origin)
+    if jitter:
+        v = v + np.random.default_rng(seed).uniform(-jitter, jitter, v.shape)
+    return Body.from_hex_mesh(v, c, material or Material(youngs_modulus=3e3), spacing=spacing, device=device,
+                              name=name or f"block{seed}_{origin[2]:g}", **kw)
+
+
+def point_triangle_distances(x, tri_points):
+    """Unsigned distances (T,) [m] from x (3,) to triangles (T, 3, 3), float64: the
+    plane distance where the projection is inside, else the nearest edge."""
+    a, b, c = tri_points[:, 0], tri_points[:, 1], tri_points[:, 2]
+    n = np.cross(b - a, c - a)
+    area2 = np.einsum("ij,ij->i", n, n)
+    ok = area2 > 0
+    nn = np.where(ok[:, None], n / np.sqrt(np.where(ok, area2, 1.0))[:, None], 0.0)
+    q = x - np.einsum("ij,ij->i", x - a, nn)[:, None] * nn
+    inside = ok.copy()
+    for p0, p1 in ((a, b), (b, c), (c, a)):
+        inside &= np.einsum("ij,ij->i", np.cross(p1 - p0, q - p0), n) >= 0
+    plane = np.linalg.norm(x - q, axis=1)
+
+    def seg(p0, p1):
+        e = p1 - p0
+        t = np.clip(np.einsum("ij,ij->i", x - p0, e) / np.maximum(np.einsum("ij,ij->i", e, e), 1e-300), 0, 1)
+        return np.linalg.norm(x - (p0 + t[:, None] * e), axis=1)
+
+    edges = np.minimum(np.minimum(seg(a, b), seg(b, c)), seg(c, a))
+    return np.where(inside, plane, edges)
+
+
+def brute_force(points, positions, triangles, band):
+    """Per point: (closest triangle or -1, its distance [m], second-closest distance)
+    over every triangle, -1 where none is within ``band``."""
+    tp = positions[triangles]
+    best, dist, second = [], [], []
+    for x in points:
+        d = point_triangle_distances(x, tp)
+        order = np.argsort(d, kind="stable")
+        best.append(order[0] if d[order[0]] <= band else -1)
+        dist.append(d[order[0]])
+        second.append(d[order[1]] if len(d) > 1 else np.inf)
+    return np.array(best), np.array(dist), np.array(second)
+
+
+def winding_inside(points, positions, triangles):
+    """True where the generalized winding number of the closed surface is > 1/2."""
+    tp = positions[triangles][None] - points[:, None, None, :]
+    a, b, c = tp[..., 0, :], tp[..., 1, :], tp[..., 2, :]
+    la, lb, lc = (np.linalg.norm(v, axis=-1) for v in (a, b, c))
+    num = np.einsum("...i,...i", a, np.cross(b, c))
+    den = la * lb * lc + np.einsum("...i,...i", a, b) * lc + np.einsum("...i,...i", b, c) * la \
+        + np.einsum("...i,...i", c, a) * lb
+    return np.arctan2(num, den).sum(axis=1) / (2 * np.pi) > 0.5
+
+
+def _check_against_brute_force(col, a, b):
+    """Both directions' hits equal the brute force: the same queries within the band,
+    the same distance, the same triangle unless two are tied."""
+    el = col.eliminator
+    band = el.band
+    hits = el.hits()
+    checked = 0
+    for key, tri_body, query_body in (("b_on_a", a, b), ("a_on_b", b, a)):
+        verts, tris, dists, _, _ = hits[key]
+        xq = query_body.positions_np().astype(np.float64)[query_body.surface_vertices_np]
+        xt = tri_body.positions_np().astype(np.float64)
+        ref_tri, ref_d, ref_second = brute_force(xq, xt, tri_body.surface_triangles_np, band)
+        got = np.full(len(xq), -1)
+        got_d = np.full(len(xq), np.nan)
+        pos = {v: i for i, v in enumerate(query_body.surface_vertices_np)}
+        for v, t, d in zip(verts, tris, dists):
+            got[pos[v]] = t
+            got_d[pos[v]] = abs(d)
+        # Float32 positions put a distance within ~1e-8 m of float64 (measured
+        # up to 9e-9 m at 1-10 cm coordinates); points that close to the band edge
+        # may go either way and are left out.
+        tol = 5e-8
+        clear = np.abs(ref_d - band) > tol
+        assert np.array_equal(got[clear] >= 0, ref_tri[clear] >= 0), key
+        found = (got >= 0) & clear
+        assert found.sum() > 10, key  # the test has cases to compare
+        np.testing.assert_allclose(got_d[found], ref_d[found], atol=tol, err_msg=key)
+        untied = found & (ref_second - ref_d > tol)
+        assert np.array_equal(got[untied], ref_tri[untied]), key
+        checked += int(found.sum())
+    return checked
+
+
+@pytest.mark.parametrize("stretch", [(1.0, 1.0, 1.0), (2.0, 2.0, 1.0)], ids=["regular", "stretched"])
+def test_detection_matches_brute_force_on_random_meshes(device, stretch):
+    """A jittered (and stretched: faces 2x the nominal spacing) slab A and points
+    scattered within about a spacing of its top: every pair within the band is found,
+    both ways (B's scattered vertices make a random triangle mesh for A's queries)."""
+    a = _block((5, 5, 2), stretch=stretch, jitter=0.2 * H, seed=1, device=device)
+    b = _block((6, 6, 2), spacing=0.8 * H, origin=(0.0, 0.0, 0.02), device=device)
+    rng = np.random.default_rng(2)
+    top = 0.02
+    pts = np.column_stack([rng.uniform(-0.005, 0.05 * stretch[0] + 0.005, b.num_vertices),
+                           rng.uniform(-0.005, 0.05 * stretch[1] + 0.005, b.num_vertices),
+                           top + rng.uniform(-0.6 * H, 0.6 * H, b.num_vertices)])
+    b.positions.assign(pts.astype(np.float32))
+    col = Collision(a, b, H, stiffness=100.0, eliminator="surface", thickness=0.15 * H)
+    col.apply()
+    assert _check_against_brute_force(col, a, b) > 50
+
+
+def test_detection_matches_brute_force_for_points_on_voxel_faces(device):
+    """B's vertices placed exactly on voxel boundaries of the grid (x and y multiples
+    of the voxel from its origin): the half-open voxel convention loses none."""
+    a = _block((4, 4, 2), jitter=0.15 * H, seed=3, device=device)
+    b = _block((5, 5, 1), spacing=H, origin=(0.0, 0.0, 0.02), device=device)
+    col = Collision(a, b, H, stiffness=100.0, eliminator="surface", thickness=0.2 * H)
+    col.apply()
+    v = col.data.voxel_size
+    origin = col.data.origin
+    rng = np.random.default_rng(4)
+    n = b.num_vertices
+    i = rng.integers(0, col.data.dims[0], n)
+    j = rng.integers(0, col.data.dims[1], n)
+    pts = np.column_stack([origin[0] + i * v, origin[1] + j * v, 0.02 + rng.uniform(-0.4 * H, 0.4 * H, n)])
+    b.positions.assign(pts.astype(np.float32))
+    col.apply()
+    assert _check_against_brute_force(col, a, b) > 20
+
+
+def test_signed_distance_and_normal_follow_the_outward_surface(device):
+    """Sign and normal against a winding-number reference on a jittered block: points
+    inside get d < 0, outside d > 0, and the normal points out of the triangle body."""
+    a = _block((4, 4, 2), jitter=0.15 * H, seed=5, device=device)
+    b = _block((8, 8, 1), spacing=0.5 * H, device=device)
+    rng = np.random.default_rng(6)
+    pts = np.column_stack([rng.uniform(0, 0.04, b.num_vertices), rng.uniform(0, 0.04, b.num_vertices),
+                           0.02 + rng.uniform(-0.3 * H, 0.3 * H, b.num_vertices)])
+    b.positions.assign(pts.astype(np.float32))
+    col = Collision(a, b, H, stiffness=100.0, eliminator="surface", thickness=0.2 * H)
+    col.apply()
+    verts, tris, d, w, n = col.eliminator.hits()["b_on_a"]
+    x = b.positions_np().astype(np.float64)[verts]
+    inside = winding_inside(x, a.positions_np().astype(np.float64), a.surface_triangles_np)
+    clear = np.abs(d) > 1e-6  # the sign of a point on the surface is either
+    assert clear.sum() > 50 and inside[clear].any() and (~inside[clear]).any()
+    assert np.array_equal(d[clear] < 0, inside[clear])
+    # The closest point q = sum w_k a_k and x - q = d n (n a unit vector).
+    xa = a.positions_np().astype(np.float64)
+    q = np.einsum("ij,ijk->ik", w, xa[a.surface_triangles_np[tris]])
+    np.testing.assert_allclose(np.linalg.norm(n, axis=1), 1.0, atol=1e-6)
+    # float32 geometry: measured 3e-9 m at 1 cm coordinates.
+    np.testing.assert_allclose(x - q, d[:, None] * n, atol=3e-8)
+
+
+def _pressed_pair(device, jitter=0.1 * H, depth=0.6):
+    """A jittered slab A and a finer block B pressed into A's top by ``depth``
+    thicknesses, B's vertices offset from A's so that most hits are face interiors."""
+    thickness = 0.1 * H
+    a = _block((4, 4, 2), jitter=jitter, seed=7, device=device)
+    b = _block((3, 3, 2), spacing=0.7 * H, origin=(0.0083, 0.0061, 0.02 + thickness * (1.0 - depth)),
+               jitter=jitter, seed=8, device=device)
+    col = Collision(a, b, H, stiffness=200.0, damping=0.05, eliminator="surface", thickness=thickness)
+    return a, b, col
+
+
+def test_forces_are_minus_the_gradient_of_the_energy(device):
+    """Central differences of the rule's energy along a random direction of every
+    vertex of both bodies equal -F . p (F the recorded contact forces)."""
+    a, b, col = _pressed_pair(device)
+    rng = np.random.default_rng(9)
+    x0 = [body.positions_np().copy() for body in (a, b)]
+    p = [rng.normal(size=x.shape) for x in x0]
+
+    def energy(s):
+        for body, x, pp in zip((a, b), x0, p):
+            body.positions.assign((x + s * pp).astype(np.float32))
+        col.apply()
+        return col.energy()
+
+    energy(0.0)
+    assert col.num_contacts > 10
+    fa, fb = col.contact_force_a.numpy().astype(np.float64), col.contact_force_b.numpy().astype(np.float64)
+    directional = -(np.sum(fa * p[0]) + np.sum(fb * p[1]))
+    eps = 5e-6  # [m]: small against the thickness 1 mm, large against float32 steps (2e-9 m)
+    fd = (energy(eps) - energy(-eps)) / (2 * eps)
+    # Measured relative difference 3e-4 (8e-4 at eps = 2e-6: float32 positions).
+    assert abs(fd - directional) <= 2e-3 * abs(directional)
+
+
+def test_forces_and_torques_balance(device):
+    """Newton's third law: the contact forces of both bodies sum to zero, and so do
+    their torques about the origin (the reaction acts at the closest point)."""
+    a, b, col = _pressed_pair(device)
+    b.velocities.assign(np.tile(np.array([[0.01, -0.02, -0.05]], np.float32), (b.num_vertices, 1)))
+    col.apply()
+    fa, fb = col.contact_force_a.numpy().astype(np.float64), col.contact_force_b.numpy().astype(np.float64)
+    xa, xb = a.positions_np().astype(np.float64), b.positions_np().astype(np.float64)
+    scale = np.abs(fb).sum()
+    assert scale > 0.1
+    force = fa.sum(axis=0) + fb.sum(axis=0)
+    torque = np.cross(xa, fa).sum(axis=0) + np.cross(xb, fb).sum(axis=0)
+    # float32 sums of ~100 contributions: measured 2e-8 of the force scale and
+    # 5e-8 of scale * H for the torque; a reaction at the wrong point (equal thirds,
+    # the nearest corner) would be ~0.1 of scale * H.
+    assert np.abs(force).max() <= 1e-5 * scale
+    assert np.abs(torque).max() <= 1e-5 * scale * H
+
+
+def _simulators(device, with_friction=False):
+    a, b, col = _pressed_pair(device)
+    if with_friction:
+        col.eliminator.law.friction = 0.3
+    bare = ImplicitSimulator([a, b], dt=1e-3)
+    sim = ImplicitSimulator([a, b], [col], dt=1e-3)
+    return a, b, col, sim, bare
+
+
+def _contact_fd_and_product(a, b, sim, bare, p, eps=2e-6):
+    """(central difference of the contact forces along p, the operator's df/dx p),
+    the contact part of each: with minus without the collision (springs cancel)."""
+    x0 = np.concatenate([a.positions_np(), b.positions_np()]).astype(np.float64)
+    out = []
+    for s in (eps, -eps):
+        x = x0 + s * p
+        a.positions.assign(x[:a.num_vertices].astype(np.float32))
+        b.positions.assign(x[a.num_vertices:].astype(np.float32))
+        out.append(sim.global_forces() - bare.global_forces())
+    a.positions.assign(x0[:a.num_vertices].astype(np.float32))
+    b.positions.assign(x0[a.num_vertices:].astype(np.float32))
+    return (out[0] - out[1]) / (2 * eps), sim.jacobian_products(p)[0] - bare.jacobian_products(p)[0]
+
+
+def test_jacobian_is_exact_on_b_rows_at_face_interiors(device):
+    """One small cell B pressed into the interior of one face of A (no A vertex near
+    B's triangles, B's bottom corners clear of A's diagonal): perturbing B's
+    vertices, B's rows of df/dx p equal central differences of the force (there
+    d = n . (x_b - a_0), n and the triangle fixed, so k min(g/delta, 1) n n^T is
+    the whole derivative)."""
+    thickness = 0.1 * H
+    a = _block((3, 3, 1), device=device, name="slab")
+    b = _block((1, 1, 1), spacing=0.36 * H, origin=(0.0122, 0.0131, H + 0.4 * thickness), device=device,
+               name="cell")
+    col = Collision(a, b, H, stiffness=200.0, eliminator="surface", thickness=thickness)
+    sim = ImplicitSimulator([a, b], [col], dt=1e-3)
+    bare = ImplicitSimulator([a, b], dt=1e-3)
+    sim.global_forces()
+    hits = col.eliminator.hits()
+    assert len(hits["a_on_b"][0]) == 0 and len(hits["b_on_a"][0]) == 4  # one direction, B's bottom corners
+    assert hits["b_on_a"][3].min() > 0.05  # face interiors
+    rng = np.random.default_rng(11)
+    p = np.zeros((a.num_vertices + b.num_vertices, 3))
+    rows = a.num_vertices + np.arange(b.num_vertices)
+    p[rows] = rng.normal(size=(len(rows), 3))
+    fd, jp = _contact_fd_and_product(a, b, sim, bare, p)
+    scale = np.abs(jp[rows]).max()
+    assert scale > 10.0
+    # Measured 2e-4 of the row scale (float32 forces differenced over 2e-6 m).
+    np.testing.assert_allclose(jp[rows], fd[rows], atol=2e-3 * scale)
+
+
+def test_jacobian_matches_finite_differences_on_both_bodies(device):
+    """A jittered pair pressed together, every vertex perturbed: the operator's
+    product against central differences of the force on both bodies' rows. What the
+    rule holds fixed over a step -- the triangle's normal and the weights of the
+    closest point -- contributes f dn/dx and f dw/dx, of relative size about
+    g / (2 h) against f'(g) = k g / delta; the measured difference is that size."""
+    a, b, col, sim, bare = _simulators(device)
+    p = np.random.default_rng(12).normal(size=(a.num_vertices + b.num_vertices, 3))
+    fd, jp = _contact_fd_and_product(a, b, sim, bare, p)
+    for rows in (slice(0, a.num_vertices), slice(a.num_vertices, None)):
+        assert np.linalg.norm(fd[rows]) > 1.0
+        err = np.linalg.norm(jp[rows] - fd[rows]) / np.linalg.norm(fd[rows])
+        # Measured 0.19 on A's rows, 0.14 on B's (g up to 2 mm with the jitter
+        # against 7-10 mm faces, and hits on edges and corners, whose transverse
+        # stiffness f/|x - q| is left out too); a wrong sign or a missing body
+        # would be >= 1.
+        assert err < 0.3, err
+
+
+def test_damping_acts_on_approach_only(device):
+    """Every contact slot has normal damping c min(g/delta, 1) exactly when its
+    relative normal speed is an approach (v_q - sum w_k v_k) . n < 0, and none when
+    separating (no glue); B moving down into A has such slots, moving up fewer."""
+    a, b, col, sim, bare = _simulators(device)
+    n = a.num_vertices + b.num_vertices
+    p = np.zeros((n, 3))
+    p[a.num_vertices:] = [0.0, 0.0, 1.0]
+    approaching = []
+    for vz in (-0.05, 0.05):
+        b.velocities.assign(np.tile(np.array([[0.0, 0.0, vz]], np.float32), (b.num_vertices, 1)))
+        sim.jacobian_products(p)
+        jac = sim.operator.contact_jac
+        idx, w, nrm, cn = jac.idx.numpy(), jac.w.numpy(), jac.n.numpy(), jac.cn.numpy()
+        live = idx[:, 0] >= 0
+        v = np.concatenate([a.velocities.numpy(), b.velocities.numpy()]).astype(np.float64)
+        v_rel = v[idx[live, 0]] - np.einsum("ij,ijk->ik", w[live], v[idx[live, 1:]])
+        vn = np.einsum("ij,ij->i", v_rel, nrm[live])
+        assert live.sum() > 10
+        assert np.array_equal(cn[live] > 0, vn < 0)
+        assert np.all(cn[live] <= 0.05 + 1e-9)  # c min(g/delta, 1) <= c
+        approaching.append(int((vn < 0).sum()))
+    assert approaching[0] > 2 * approaching[1]
+
+
+def test_block_over_face_centres_does_not_slip_through_a_stretched_slab(device):
+    """The issue's slip-through case: a block whose bottom vertices sit over the face
+    centres of a slab with faces 2x its nominal spacing, pressed down by gravity, at
+    a thin and a thick contact thickness. With the line rule at r = 0.72 h it falls
+    through; here no vertex of either body ends inside the other (winding number)
+    and the block rests within the thickness."""
+    def make(lift):
+        a = _block((4, 4, 1), stretch=(2.0, 2.0, 1.0), device=device, material=Material(youngs_modulus=1e5),
+                   fixed=np.flatnonzero(hex_grid((4, 4, 1), H)[0][:, 2] < 1e-9), name="slab")
+        # B's lattice shifted by half a stretched face: its bottom vertices over A's face centres.
+        b = _block((2, 2, 1), spacing=2 * H, origin=(2 * H + H, 2 * H + H, H + lift), device=device,
+                   material=Material(youngs_modulus=1e5, density=1000.0), name="block")
+        return a, b
+
+    for thickness in (0.02 * H, 0.3 * H):
+        a, b = make(0.5 * thickness)
+        load = 9.81 * float(b.masses_np.sum()) / 9  # per bottom vertex (3 x 3 of them)
+        col = Collision(a, b, 2 * H, stiffness=8 * load / thickness, damping=0.5, eliminator="surface",
+                        thickness=thickness)
+        sim = ImplicitSimulator([a, b], [col], dt=2e-3, gravity=(0, 0, -9.81))
+        for _ in range(150):
+            sim.substep()
+        xa = a.positions_np().astype(np.float64)
+        xb = b.positions_np().astype(np.float64)
+        assert not winding_inside(xb[b.surface_vertices_np], xa, a.surface_triangles_np).any()
+        assert not winding_inside(xa[a.surface_vertices_np], xb, b.surface_triangles_np).any()
+        gap = xb[:, 2].min() - xa[:, 2].max()
+        # k = 8 F / delta holds a vertex's mean load F at g = delta / 2; the bottom
+        # vertices carry unequal shares and A gives way: measured gaps 0.28 delta
+        # (0.02 h) and 0.56 delta (0.3 h) after 0.3 s.
+        assert 0.0 < gap < thickness, (thickness, gap)
+    # Positive controls: the winding test sees a point in the slab, and the line rule
+    # at r = 0.72 h, which the scene loader accepts, lets the block fall through.
+    assert winding_inside(np.array([[0.04, 0.04, 0.5 * H]]), xa, a.surface_triangles_np).all()
+    a, b = make(0.0)
+    col = Collision(a, b, 0.72 * H, stiffness=8 * load / (0.1 * H), damping=0.5, eliminator="line")
+    sim = ImplicitSimulator([a, b], [col], dt=2e-3, gravity=(0, 0, -9.81))
+    for _ in range(150):
+        sim.substep()
+    assert b.positions_np()[:, 2].max() < 0.0  # below the whole slab
+
+
+def test_gap_law_is_c2_and_the_kernels_energy_is_its_closed_form(device):
+    """E(g) of the module docstring: the kernel's per-vertex energies equal it, its
+    derivative is f(g), and f and df/dg are continuous at g = 0 and g = delta (E is
+    C2). The kernels' force is -dE/dx by ``test_forces_are_minus_the_gradient...``."""
+    k, delta = 300.0, 1e-3
+    law = surface_kernels.SurfaceLaw()
+    law.stiffness, law.damping, law.friction, law.slip_speed, law.thickness = k, 0.0, 0.0, 1e-3, delta
+    g = np.linspace(-1e-3, 3e-3, 4001)  # steps of 1e-6 m, joins on the grid
+
+    def energy(g):
+        e = g - delta
+        return np.where(g <= 0, 0.0, np.where(g <= delta, k * g ** 3 / (6 * delta),
+                                              k * delta ** 2 / 6 + k * delta * e / 2 + k * e ** 2 / 2))
+
+    def force(g):
+        return np.where(g <= 0, 0.0, np.where(g <= delta, k * g ** 2 / (2 * delta), k * (g - delta / 2)))
+
+    step = g[1] - g[0]
+    # Central differences of a cubic/quadratic: exact up to k step^2 / 6 ~ 5e-11 N.
+    np.testing.assert_allclose((energy(g[2:]) - energy(g[:-2])) / (2 * step), force(g[1:-1]), atol=1e-6)
+    slope = np.diff(force(g)) / step
+    for join in (0.0, delta):
+        i = int(np.argmin(np.abs(g - join)))
+        assert abs(force(g[i + 1]) - force(g[i - 1])) < 2 * k * step  # f continuous
+        assert abs(slope[i] - slope[i - 1]) < 0.01 * k  # df/dg continuous (0 at g=0, k at delta)
+    out = wp.zeros(len(g), dtype=float, device=device)
+    hits = surface_kernels.Hits()
+    hits.triangle = wp.zeros(len(g), dtype=wp.int32, device=device)
+    d = (delta - g).astype(np.float32)
+    hits.d = wp.array(d, dtype=float, device=device)
+    hits.w = wp.zeros(len(g), dtype=wp.vec3, device=device)
+    hits.n = wp.zeros(len(g), dtype=wp.vec3, device=device)
+    wp.launch(surface_kernels.surface_energies, dim=len(g), inputs=[hits, law, out], device=device)
+    # float32 of d and E: relative 1e-6 (measured 3e-7).
+    np.testing.assert_allclose(out.numpy(), energy(delta - d.astype(np.float64)), rtol=1e-5, atol=1e-13)

@@ -1,0 +1,268 @@
+"""The "surface" eliminator: vertex-triangle contact both ways at the bodies' surfaces.
+
+Each surface vertex of B is tested against A's surface triangles and each surface
+vertex of A against B's, through the pair's one voxel grid (fixed to A, covering
+its region of interest): the detector sorts A's surface vertices into it, this rule
+sorts B's into the same grid (vertices outside it are left out), and a triangle is
+found through its corners (``voxcol.kernels.surface``: complete for triangles of any
+current size). The force law, its C2 energy and the Jacobian are in that module.
+
+Choosing the thickness delta [m] and the stiffness k [N/m]
+---------------------------------------------------------
+Contact acts while a vertex is closer than delta to the other surface; bodies come
+to rest at most delta apart, so take delta well under the accuracy wanted (default
+0.2 mm). A vertex carrying a load F [N] (pressure times its share of the surface
+area, e.g. p h^2) settles at the gap d = delta - sqrt(2 delta F / k) while
+F < k delta / 2, and goes through the surface past that; so take
+
+    k >= 2 F / delta      (k delta / 2 = the largest load held without penetration),
+
+e.g. k = 4 F / delta keeps every loaded vertex in the outer 30 % of the thickness.
+Both directions act where both surfaces are fine enough, so a flat contact of two
+similar lattices is held by about twice that. The implicit integrator takes such
+stiffness at any step; the explicit one bounds it as the other rules (2 k P in the
+Gershgorin row, ``Collision.stability_stiffness``).
+
+Detection margin
+----------------
+Detection runs at every force evaluation over the band delta + m (m the margin,
+initially delta): a vertex whose surface is within delta when the step starts is
+found, and so is one that went through by less than m in the last step. Each
+detection records the largest motion of a surface vertex of either body since the
+previous one; when two of them together exceed m (the pair's relative motion can),
+``check`` doubles m until it holds, logs it, and has the frame recomputed.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+import warp as wp
+
+from .. import _checks
+from ..kernels import surface as surface_kernels
+from ..kernels import voxel_grid as grid_kernels
+from .voxel_data import VoxelData
+
+log = logging.getLogger("voxcol.collision")
+
+DEFAULT_THICKNESS = 2.0e-4  # [m]
+
+
+def incident_triangles(triangles: np.ndarray, num_vertices: int) -> tuple[np.ndarray, np.ndarray]:
+    """(offsets (V+1,), triangle ids): CSR of the triangles incident to each vertex."""
+    tris = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
+    vert = tris.reshape(-1)
+    tri_of = np.repeat(np.arange(len(tris)), 3)
+    order = np.argsort(vert, kind="stable")
+    counts = np.bincount(vert, minlength=num_vertices)
+    offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int32)
+    return offsets, tri_of[order].astype(np.int32)
+
+
+class _Side:
+    """One direction's data: the triangle body, its CSR, its reach and the hits of
+    the other body's surface vertices."""
+
+    def __init__(self, tri_body, query_body):
+        d = tri_body.device
+        offsets, incident = incident_triangles(tri_body.surface_triangles_np, tri_body.num_vertices)
+        s = surface_kernels.TriangleSide()
+        s.triangles = wp.array(tri_body.surface_triangles_np.astype(np.int32), dtype=wp.vec3i, device=d)
+        s.incident_offsets = wp.array(offsets, dtype=wp.int32, device=d)
+        s.incident = wp.array(incident if len(incident) else np.zeros(1, np.int32), dtype=wp.int32, device=d)
+        self.side = s
+        self.num_triangles = len(tri_body.surface_triangles_np)
+        self.tri_body, self.query_body = tri_body, query_body
+        self.queries = query_body.surface_vertices
+        self.num_queries = len(query_body.surface_vertices_np)
+        n = max(self.num_queries, 1)
+        h = surface_kernels.Hits()
+        h.triangle = wp.full(n, -1, dtype=wp.int32, device=d)
+        h.w = wp.zeros(n, dtype=wp.vec3, device=d)
+        h.n = wp.zeros(n, dtype=wp.vec3, device=d)
+        h.d = wp.zeros(n, dtype=float, device=d)
+        self.hits = h
+        self.reach = wp.zeros(1, dtype=float, device=d)
+
+    def query(self, data, sorted_side, band: float):
+        d = self.tri_body.device
+        wp.launch(surface_kernels.reset_reach, dim=1, inputs=[self.reach, band], device=d)
+        if self.num_triangles:
+            wp.launch(surface_kernels.accumulate_reach, dim=self.num_triangles, device=d,
+                      inputs=[self.side, self.tri_body.positions, band, self.reach])
+        if self.num_queries:
+            wp.launch(surface_kernels.surface_query, dim=self.num_queries, device=d,
+                      inputs=[data.grid, data.bounds, sorted_side, self.side, self.tri_body.positions,
+                              self.query_body.positions, self.queries, self.reach, band, self.hits])
+
+
+class SurfaceEliminator:
+    """Vertex-triangle penalty both ways (see the module docstring).
+
+    stiffness: k [N/m]; damping: c [N*s/m] on the approach speed; friction: mu [-];
+    slip_speed: [m/s]; thickness: delta [m]; margin: the initial detection margin m
+    [m] (default delta); reach: unused (the radius rules' overlap distance).
+    """
+
+    name = "surface"
+    uses_pairs = False  # the detector's vertex pairs are not needed, only A's sort
+
+    def __init__(self, stiffness, *, damping=0.0, friction=0.0, slip_speed=1.0e-3, reach=None,
+                 thickness=DEFAULT_THICKNESS, margin=None):
+        law = surface_kernels.SurfaceLaw()
+        law.stiffness = _checks.positive("stiffness", stiffness)
+        law.damping = _checks.non_negative("damping", damping)
+        law.friction = _checks.non_negative("friction", friction)
+        law.slip_speed = _checks.positive("slip_speed", slip_speed)
+        law.thickness = _checks.positive("thickness", thickness)
+        self.law = law
+        self.params = law  # what Collision.stability_damping reads
+        self.margin = law.thickness if margin is None else _checks.positive("margin", margin)
+        self.margin_growths = 0
+        self._pair = None
+
+    @property
+    def stiffness(self) -> float:
+        return float(self.law.stiffness)
+
+    @property
+    def thickness(self) -> float:
+        return float(self.law.thickness)
+
+    @property
+    def band(self) -> float:
+        """delta + margin [m]: the distance within which a triangle is searched."""
+        return self.thickness + self.margin
+
+    def _bind(self, detector, body_a, body_b):
+        """Built on first use: B's sort into A's grid, both directions' data."""
+        if self._pair is not None and self._pair[0] is detector:
+            return self._pair
+        data = detector.data
+        grid_b = VoxelData(data.dims, data.shift, data.voxel_size, len(body_b.surface_vertices_np),
+                           copy_positions=True, device=body_a.device)
+        to_b = _Side(body_a, body_b)  # B's vertices against A's triangles
+        to_a = _Side(body_b, body_a)  # A's vertices against B's triangles
+        d = body_a.device
+        verts = [body_a.surface_vertices, body_b.surface_vertices]
+        previous = [wp.zeros(max(len(b.surface_vertices_np), 1), dtype=wp.vec3, device=d) for b in (body_a, body_b)]
+        for v, prev, body in zip(verts, previous, (body_a, body_b)):
+            if v.shape[0]:
+                wp.launch(surface_kernels.copy_listed, dim=v.shape[0], inputs=[body.positions, v, prev], device=d)
+        self._pair = (detector, grid_b, to_b, to_a, previous, wp.zeros(2, dtype=float, device=d))
+        self._fresh = False
+        return self._pair
+
+    def detect(self, detector, body_a, body_b):
+        """Both directions' closest triangles at the current positions (A's sort is
+        the detector's, run just before)."""
+        det, grid_b, to_b, to_a, previous, moved = self._bind(detector, body_a, body_b)
+        data, d = detector.data, body_a.device
+        for k, body in enumerate((body_a, body_b)):
+            n = len(body.surface_vertices_np)
+            if n:
+                kernel = surface_kernels.copy_listed if self._fresh else surface_kernels.max_displacement
+                args = [body.positions, body.surface_vertices, previous[k]]
+                if not self._fresh:
+                    args.append(moved[k:k + 1])
+                wp.launch(kernel, dim=n, inputs=args, device=d)
+        self._fresh = False
+        nb = len(body_b.surface_vertices_np)
+        grid_b.counts.zero_()
+        if nb:
+            wp.launch(grid_kernels.count_vertices, dim=nb, device=d,
+                      inputs=[data.grid, data.bounds, body_b.positions, body_b.surface_vertices, grid_b.counts,
+                              grid_b.cell_of, grid_b.rank, -1, grid_b.dropped])
+            wp.utils.array_scan(grid_b.counts, grid_b.offsets, inclusive=False)
+            wp.launch(grid_kernels.scatter_vertices, dim=nb, device=d,
+                      inputs=[body_b.positions, body_b.surface_vertices, grid_b.cell_of, grid_b.rank,
+                              grid_b.offsets, 1],
+                      outputs=[grid_b.sorted_index, grid_b.sorted_positions])
+        to_b.query(data, data.sorted, self.band)
+        to_a.query(data, grid_b.sorted, self.band)
+
+    # -- the eliminator interface -----------------------------------------------------
+    def apply(self, detector, body_a, body_b, record_a, record_b):
+        self.detect(detector, body_a, body_b)
+        _, _, to_b, to_a, _, _ = self._pair
+        for side, rec_q, rec_t in ((to_b, record_b, record_a), (to_a, record_a, record_b)):
+            if side.num_queries:
+                q, t = side.query_body, side.tri_body
+                wp.launch(surface_kernels.surface_forces, dim=side.num_queries, device=q.device,
+                          inputs=[side.hits, side.side, side.queries, q.positions, q.velocities, t.velocities,
+                                  self.law],
+                          outputs=[q.forces, t.forces, rec_q, rec_t])
+
+    def slot_count(self, detector) -> int:
+        return detector.num_b + detector.num_a  # one slot per surface vertex of either body
+
+    def assemble(self, op, collision, base, ck, cc):
+        _, _, to_b, to_a, _, _ = self._bind(collision.detector, collision.body_a, collision.body_b)
+        for side in (to_b, to_a):
+            if side.num_queries:
+                q, t = side.query_body, side.tri_body
+                wp.launch(surface_kernels.surface_jacobians, dim=side.num_queries, device=op.device,
+                          inputs=[side.hits, side.side, side.queries, q.velocities, t.velocities, self.law,
+                                  q.offset, t.offset, base, ck, cc, op.contact_jac, op.pdiag])
+            base += side.num_queries
+
+    def num_contacts(self, detector) -> int:
+        """Surface vertices of either body closer than the thickness to the other
+        surface in the last detection (reads the device)."""
+        if self._pair is None:
+            return 0
+        return sum(int(np.count_nonzero((tri >= 0) & (d < self.thickness))) for tri, d, _, _ in self._hit_arrays())
+
+    def energy(self, collision) -> float:
+        """Penalty energy [J] of the last detection, both directions (float64 sum)."""
+        if self._pair is None:
+            return 0.0
+        total = 0.0
+        for side in self._pair[2:4]:
+            if side.num_queries:
+                out = wp.zeros(side.num_queries, dtype=float, device=collision.body_a.device)
+                wp.launch(surface_kernels.surface_energies, dim=side.num_queries,
+                          inputs=[side.hits, self.law, out], device=collision.body_a.device)
+                total += float(out.numpy().astype(np.float64).sum())
+        return total
+
+    def check(self) -> bool:
+        """Once per frame: True when the surface vertices moved farther between two
+        detections than the margin covers (the margin has been doubled, logged, and
+        the frame must be recomputed)."""
+        if self._pair is None:
+            return False
+        moved = self._pair[5]
+        largest = moved.numpy().astype(np.float64)
+        moved.zero_()
+        self._fresh = True  # a recomputed frame starts from restored positions
+        relative = float(largest.sum())
+        if relative <= self.margin:
+            return False
+        old = self.margin
+        while self.margin < relative:
+            self.margin *= 2.0
+        self.margin_growths += 1
+        log.info("surface contact margin %.3g m was passed by a step's motion (%.3g m): grown to %.3g m, "
+                 "recomputing the frame", old, relative, self.margin)
+        return True
+
+    # -- host views ----------------------------------------------------------------------
+    def _hit_arrays(self):
+        return [(s.hits.triangle.numpy()[: s.num_queries], s.hits.d.numpy()[: s.num_queries],
+                 s.hits.w.numpy()[: s.num_queries], s.hits.n.numpy()[: s.num_queries]) for s in self._pair[2:4]]
+
+    def hits(self) -> dict:
+        """{"b_on_a", "a_on_b": (query vertex ids (body numbering), triangle ids,
+        signed distances d [m], weights (K, 3), normals (K, 3))} of the last detection,
+        rows with a triangle within the band only."""
+        out = {}
+        for key, side, h in zip(("b_on_a", "a_on_b"), self._pair[2:4], self._hit_arrays()):
+            tri, dist, w, n = h
+            keep = tri >= 0
+            verts = side.query_body.surface_vertices_np[: side.num_queries]
+            out[key] = (verts[keep].astype(np.int64), tri[keep].astype(np.int64), dist[keep].astype(np.float64),
+                        w[keep].astype(np.float64), n[keep].astype(np.float64))
+        return out
