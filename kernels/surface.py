@@ -39,7 +39,7 @@ from .voxel_grid import Grid, grid_anchor
 wp.set_module_options({"enable_backward": False})
 
 REGION_FACE = wp.constant(0)
-REGION_EDGE = wp.constant(1)  # + k: the edge opposite corner k... see closest_on_triangle
+REGION_EDGE = wp.constant(1)  # + k: the edge opposite corner k
 REGION_VERTEX = wp.constant(4)  # + k: corner k
 
 
@@ -339,6 +339,23 @@ def normal_force(g: float, vn: float, law: SurfaceLaw) -> float:
     return fn
 
 
+@wp.func
+def hit_gap(hits: Hits, law: SurfaceLaw, t: int) -> float:
+    """g = delta - d of query t [m], 0 without a hit."""
+    if hits.triangle[t] < 0:
+        return 0.0
+    return law.thickness - hits.d[t]
+
+
+@wp.func
+def friction_damping(law: SurfaceLaw, fn: float, vt: wp.vec3) -> float:
+    """mu f_n / sqrt(|v_t|^2 + v_s^2) [N*s/m]: the regularised Coulomb friction is
+    -that * v_t, and that is its transverse damping in the Jacobian."""
+    if law.friction <= 0.0:
+        return 0.0
+    return law.friction * fn / wp.sqrt(wp.length_sq(vt) + law.slip_speed * law.slip_speed)
+
+
 @wp.kernel
 def surface_forces(
     hits: Hits,
@@ -356,23 +373,17 @@ def surface_forces(
     """The penalty of each query vertex with a hit: f n (+ friction) on it, -w_k of
     that on its triangle's corners."""
     t = wp.tid()
-    tri_id = hits.triangle[t]
-    if tri_id < 0:
-        return
-    g = law.thickness - hits.d[t]
+    g = hit_gap(hits, law, t)
     if g <= 0.0:
         return
     iq = vertices_q[t]
-    tri = side.triangles[tri_id]
+    tri = side.triangles[hits.triangle[t]]
     w = hits.w[t]
     n = hits.n[t]
     v_rel = velocities_q[iq] - corner_velocity(velocities_t, tri, w)
     vn = wp.dot(v_rel, n)
     fn = normal_force(g, vn, law)
-    f = fn * n
-    if law.friction > 0.0:
-        vt = v_rel - vn * n
-        f = f - (law.friction * fn / wp.sqrt(wp.length_sq(vt) + law.slip_speed * law.slip_speed)) * vt
+    f = fn * n - friction_damping(law, fn, v_rel - vn * n) * (v_rel - vn * n)
     wp.atomic_add(forces_q, iq, f)
     wp.atomic_add(record_q, iq, f)
     for k in range(3):
@@ -384,9 +395,7 @@ def surface_forces(
 def surface_energies(hits: Hits, law: SurfaceLaw, out: wp.array(dtype=float)):
     """Per query vertex: E(delta - d) [J] (0 without a hit)."""
     t = wp.tid()
-    out[t] = 0.0
-    if hits.triangle[t] >= 0:
-        out[t] = gap_energy(law.thickness - hits.d[t], law)
+    out[t] = gap_energy(hit_gap(hits, law, t), law)
 
 
 @wp.kernel
@@ -412,26 +421,20 @@ def surface_jacobians(
     t = wp.tid()
     slot = base + t
     jac.idx[slot] = wp.vec4i(-1, -1, -1, -1)
-    tri_id = hits.triangle[t]
-    if tri_id < 0:
-        return
-    g = law.thickness - hits.d[t]
+    g = hit_gap(hits, law, t)
     if g <= 0.0:
         return
     iq = vertices_q[t]
-    tri = side.triangles[tri_id]
+    tri = side.triangles[hits.triangle[t]]
     w = hits.w[t]
-    n = hits.n[t]
     v_rel = velocities_q[iq] - corner_velocity(velocities_t, tri, w)
+    n = hits.n[t]
     vn = wp.dot(v_rel, n)
     kn = law.stiffness * ramp(g, law)
     cn = float(0.0)
     if vn < 0.0:
         cn = law.damping * ramp(g, law)
-    cf = float(0.0)
-    if law.friction > 0.0:
-        vt = v_rel - vn * n
-        cf = law.friction * normal_force(g, vn, law) / wp.sqrt(wp.length_sq(vt) + law.slip_speed * law.slip_speed)
+    cf = friction_damping(law, normal_force(g, vn, law), v_rel - vn * n)
     idx = wp.vec4i(iq + offset_q, tri[0] + offset_t, tri[1] + offset_t, tri[2] + offset_t)
     write_slot(jac, slot, idx, w, n, kn, 0.0, cn, cf, ck, cc, pdiag)
 

@@ -405,3 +405,26 @@ def test_gap_law_is_c2_and_the_kernels_energy_is_its_closed_form(device):
     wp.launch(surface_kernels.surface_energies, dim=len(g), inputs=[hits, law, out], device=device)
     # float32 of d and E: relative 1e-6 (measured 3e-7).
     np.testing.assert_allclose(out.numpy(), energy(delta - d.astype(np.float64)), rtol=1e-5, atol=1e-13)
+
+
+def test_margin_grows_when_a_step_moves_farther_and_the_frame_is_redone(device):
+    """Detection covers delta + margin; when surface vertices moved farther between
+    two detections than the margin, the once-per-frame check doubles it until it
+    covers the motion and asks for the frame again; the restored start of the
+    redone frame is not counted as motion."""
+    a, b, col = _pressed_pair(device, jitter=0.0)
+    el = col.eliminator
+    delta = el.thickness
+    assert el.margin == delta and el.band == 2 * delta
+    col.apply()
+    x0 = b.positions_np().copy()
+    b.positions.assign((x0 + [0.0, 0.0, -3.0 * delta]).astype(np.float32))
+    col.apply()
+    assert col.check_overflow()  # moved 3 delta > margin delta
+    assert el.margin == 4 * delta and el.margin_growths == 1
+    b.positions.assign(x0.astype(np.float32))  # the caller restores the frame's start
+    col.apply()
+    b.positions.assign((x0 + [0.0, 0.0, -1.0 * delta]).astype(np.float32))
+    col.apply()
+    assert not col.check_overflow()  # 1 delta of motion (the restore jump is not counted)
+    assert el.margin == 4 * delta

@@ -375,9 +375,10 @@ def build_world(scene: Scene, device: str | None = None) -> World:
     collisions = {}
     for name, c in cfg["collisions"].items():
         h_a = bodies[c["body_a"]].spacing
-        if c["mode"] == "radius" and c["radius"] < h_a / math.sqrt(2.0):
+        if c["mode"] == "radius" and c["eliminator"] != "surface" and c["radius"] < h_a / math.sqrt(2.0):
             # Farther than h/sqrt(2) from every A vertex is the middle of a lattice face:
-            # a B vertex there would pass through A unseen.
+            # a B vertex there would pass through A unseen (the surface rule searches
+            # triangles, whatever the radius).
             raise SceneError(src, f"collisions.{name}.radius", f"must be at least {h_a / math.sqrt(2.0):.4g} m "
                              f"(body A's spacing {h_a:.4g} m over sqrt 2) or B's vertices slip between A's, "
                              f"got {c['radius']:g}")

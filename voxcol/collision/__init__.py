@@ -3,7 +3,8 @@
 Architecture after the paper's figure 4: ``Collision`` is the facade over one pair;
 ``Initializer`` builds its ``VoxelData`` (a dense grid fixed to body A); a
 ``CollisionDetector`` (``VoxelDetector``) finds the contacts; a
-``CollisionEliminator`` ("line", "plane3", "normal") turns them into forces.
+``CollisionEliminator`` ("line", "plane3", "normal": vertex rules within a radius;
+"surface": vertex-triangle contact both ways within a thickness) turns them into forces.
 ``find_contacts`` runs the same kernels on two bare point sets.
 """
 
@@ -19,6 +20,7 @@ from .eliminator import (
 )
 from .find import find_contacts
 from .initializer import DEFAULT_VOXEL_BUDGET, MODES, Initializer, voxel_size_for
+from .surface import SurfaceEliminator
 from .voxel_data import VoxelData
 
 __all__ = [
@@ -32,6 +34,7 @@ __all__ = [
     "MODES",
     "NormalEliminator",
     "Plane3Eliminator",
+    "SurfaceEliminator",
     "VoxelData",
     "VoxelDetector",
     "find_contacts",
