@@ -48,7 +48,9 @@ def test_contacts_are_readable_and_match_find_contacts(device):
     assert sorted(map(tuple, pairs.tolist())) == sorted(map(tuple, ref.tolist()))
 
 
-@pytest.mark.parametrize("eliminator", ELIMINATORS)
+# The surface rule keeps no pair list, so it has no capacity to overflow; its own
+# frame redo (the detection margin) is tested in test_surface_contact.py.
+@pytest.mark.parametrize("eliminator", [e for e in ELIMINATORS if e != "surface"])
 def test_overflow_grows_capacity_and_recomputes_the_same(eliminator, device, caplog):
     a, b = _pair(device)
     right = Collision(a, b, 0.7 * H, stiffness=100.0, eliminator=eliminator)
@@ -127,7 +129,13 @@ def test_block_settles_on_slab_with_its_weight(eliminator, device):
     xb = block.positions_np()
     penetration = 0.0 - xb[:, 2].min()
     assert penetration < 0.25 * H
-    _, dist = col.contacts()
-    overlap = r - dist.min()
-    assert overlap < 0.25 * H, overlap
+    if eliminator == "surface":
+        # No pair list: the block's vertices rest within the thickness, none past
+        # A's surface (k delta / 2 = 0.02 N per vertex holds the 0.011 N each carries).
+        d = col.eliminator.hits()["b_on_a"][2]
+        assert len(d) and d.min() > 0.0, d.min()
+    else:
+        _, dist = col.contacts()
+        overlap = r - dist.min()
+        assert overlap < 0.25 * H, overlap
     assert np.abs(block.velocities.numpy()).max() < 0.01
