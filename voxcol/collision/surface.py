@@ -23,6 +23,14 @@ similar lattices is held by about twice that. The implicit integrator takes such
 stiffness at any step; the explicit one bounds it as the other rules (2 k P in the
 Gershgorin row, ``Collision.stability_stiffness``).
 
+The grid
+--------
+Only vertices inside the pair's grid take part as triangle corners (the grid covers
+A's box plus the radius r, or the half facing B): B's triangles are found from an A
+vertex through corners inside the grid, so r should exceed the reach band + R of B's
+triangles (R ~ h_B / sqrt 2 on a regular lattice, more on a mapped or stretched one);
+r ~ the larger spacing does.
+
 Detection margin
 ----------------
 Detection runs at every force evaluation over the band delta + m (m the margin,
