@@ -26,8 +26,11 @@ class Eliminator(IntEnum):
     PLANE3: along the normal of the plane through the three nearest A vertices,
         the reaction split over them by barycentric weights.
     NORMAL: along A's outward vertex normal, with signed depth.
+    SURFACE: each surface vertex of either body against the other's closest surface
+        triangle, within a contact thickness (``voxcol.collision.surface``).
     """
 
     LINE = 0
     PLANE3 = 1
     NORMAL = 2
+    SURFACE = 3

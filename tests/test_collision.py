@@ -48,7 +48,9 @@ def test_contacts_are_readable_and_match_find_contacts(device):
     assert sorted(map(tuple, pairs.tolist())) == sorted(map(tuple, ref.tolist()))
 
 
-@pytest.mark.parametrize("eliminator", ELIMINATORS)
+# The surface rule keeps no pair list, so it has no capacity to overflow; its own
+# frame redo (the detection margin) is tested in test_surface_contact.py.
+@pytest.mark.parametrize("eliminator", [e for e in ELIMINATORS if e != "surface"])
 def test_overflow_grows_capacity_and_recomputes_the_same(eliminator, device, caplog):
     a, b = _pair(device)
     right = Collision(a, b, 0.7 * H, stiffness=100.0, eliminator=eliminator)
@@ -153,7 +155,13 @@ def test_block_settles_on_slab_with_its_weight(eliminator, device):
     # vertex measured 0.69 h (line) and 0.91 h (plane3, normal) above it; the pairs are
     # pressed 0.003 h / 0.022 h / 0.021 h into the shell of radius r = h.
     xb = block.positions_np()
-    assert xb[:, 2].min() > 0.5 * H
-    _, dist = col.contacts()
-    overlap = r - dist.min()
-    assert 0.0 < overlap < 0.04 * H, overlap
+    if eliminator == "surface":
+        # No pair list and no shell: the block's vertices rest within the thickness,
+        # none past A's surface (k delta / 2 = 0.02 N per vertex holds the 0.011 N each carries).
+        d = col.eliminator.hits()["b_on_a"][2]
+        assert len(d) and 0.0 < d.min() < col.eliminator.thickness, d.min()
+    else:
+        assert xb[:, 2].min() > 0.5 * H
+        _, dist = col.contacts()
+        overlap = r - dist.min()
+        assert 0.0 < overlap < 0.04 * H, overlap

@@ -441,9 +441,10 @@ def build_world(scene: Scene, device: str | None = None) -> World:
         extent = reach_extent(scene, c["body_a"], bodies[c["body_a"]])
         grid = dict(growth=c["growth"]) if extent is None else dict(extent=extent * c["growth"])
         h_a = bodies[c["body_a"]].spacing
-        if c["mode"] == "radius" and c["radius"] < h_a / math.sqrt(2.0):
+        if c["mode"] == "radius" and c["eliminator"] != "surface" and c["radius"] < h_a / math.sqrt(2.0):
             # Farther than h/sqrt(2) from every A vertex is the middle of a lattice face:
-            # a B vertex there would pass through A unseen.
+            # a B vertex there would pass through A unseen (the surface rule searches
+            # triangles, whatever the radius).
             raise SceneError(src, f"collisions.{name}.radius", f"must be at least {h_a / math.sqrt(2.0):.4g} m "
                              f"(body A's spacing {h_a:.4g} m over sqrt 2) or B's vertices slip between A's, "
                              f"got {c['radius']:g}")
@@ -455,7 +456,7 @@ def build_world(scene: Scene, device: str | None = None) -> World:
             f"collisions.{name}", Collision, bodies[c["body_a"]], bodies[c["body_b"]], c["radius"],
             stiffness=c["stiffness"], damping=c["damping"], friction=c["friction"],
             voxel_size=c["voxel_size"] or None, power_of_two=c["power_of_two"], half=c["half"], mode=c["mode"],
-            eliminator=c["eliminator"], **grid)
+            eliminator=c["eliminator"], thickness=c["thickness"], **grid)
 
     walls = {name: build(f"walls.{name}", PlaneWall, bodies[w["body"]], w["point"], w["normal"],
                          stiffness=w["stiffness"], damping=w["damping"], name=name)
