@@ -33,7 +33,8 @@ barycentric weights of q: forces and torques about any point sum to zero.
 import warp as wp
 
 from .contact_query import SortedA, closer, slot_position
-from .implicit import ContactJac, write_slot
+from .implicit import ContactJac, write_rule
+from .penalty import ContactRule
 from .voxel_grid import Grid, grid_anchor
 
 wp.set_module_options({"enable_backward": False})
@@ -435,8 +436,14 @@ def surface_jacobians(
     if vn < 0.0:
         cn = law.damping * ramp(g, law)
     cf = friction_damping(law, normal_force(g, vn, law), v_rel - vn * n)
-    idx = wp.vec4i(iq + offset_q, tri[0] + offset_t, tri[1] + offset_t, tri[2] + offset_t)
-    write_slot(jac, slot, idx, w, n, kn, 0.0, cn, cf, ck, cc, pdiag)
+    r = ContactRule()
+    r.idx = wp.vec4i(iq, tri[0], tri[1], tri[2])
+    r.w = w
+    r.n = n
+    r.kn = kn
+    r.cn = cn
+    r.cf = cf
+    write_rule(jac, slot, r, offset_q, offset_t, 0.0, ck, cc, pdiag)
 
 
 @wp.kernel

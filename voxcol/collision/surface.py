@@ -149,6 +149,13 @@ class SurfaceEliminator:
     def _bind(self, detector, body_a, body_b):
         """Built on first use: B's sort into A's grid, both directions' data."""
         if self._pair is not None and self._pair[0] is detector:
+            if self._pair[1].dims == detector.data.dims and self._pair[1].shift == detector.data.shift:
+                return self._pair
+            # A's grid was regrown: B's sort follows it (the rest is kept)
+            data = detector.data
+            grid_b = VoxelData(data.dims, data.shift, data.voxel_size, len(body_b.surface_vertices_np),
+                               copy_positions=True, device=body_a.device)
+            self._pair = (self._pair[0], grid_b) + self._pair[2:]
             return self._pair
         data = detector.data
         grid_b = VoxelData(data.dims, data.shift, data.voxel_size, len(body_b.surface_vertices_np),
@@ -184,7 +191,8 @@ class SurfaceEliminator:
         if nb:
             wp.launch(grid_kernels.count_vertices, dim=nb, device=d,
                       inputs=[data.grid, data.bounds, body_b.positions, body_b.surface_vertices, grid_b.counts,
-                              grid_b.cell_of, grid_b.rank, -1, grid_b.dropped])
+                              grid_b.cell_of, grid_b.rank, -1, grid_b.dropped, -1, 0, grid_b.escapes,
+                              grid_b.escapes_max, grid_b.box_max])  # B's escapes are its own scratch
             wp.utils.array_scan(grid_b.counts, grid_b.offsets, inclusive=False)
             wp.launch(grid_kernels.scatter_vertices, dim=nb, device=d,
                       inputs=[body_b.positions, body_b.surface_vertices, grid_b.cell_of, grid_b.rank,
