@@ -37,7 +37,7 @@ import warp as wp
 from .cells import cell_positions, cell_rule, cell_volume_hessian_product
 from .contact_query import Contacts, SortedA
 from .penalty import ContactRule, PairArrays, pair_rule
-from .pressure import fill_rule, triangle_volume, wall_rule
+from .pressure import Wall, fill_rule, triangle_volume, wall_rule
 from .springs import spring_force, spring_rule
 from .voxel_grid import Grid
 
@@ -214,13 +214,7 @@ def pair_contact_jacobians(
 
 @wp.kernel
 def wall_jacobians(
-    indices: wp.array(dtype=wp.int32),
-    positions: wp.array(dtype=wp.vec3),
-    velocities: wp.array(dtype=wp.vec3),
-    point: wp.vec3,
-    normal: wp.vec3,
-    stiffness: float,
-    damping: float,
+    wall: Wall,
     offset: int,
     base: int,
     ck: float,
@@ -231,7 +225,7 @@ def wall_jacobians(
     """``pressure.wall_rule``'s Jacobian: k n n^T behind the plane, c n n^T while
     approaching; a slot with the vertex as b and no A vertex."""
     t = wp.tid()
-    r = wall_rule(indices[t], positions, velocities, point, normal, stiffness, damping)
+    r = wall_rule(wall, t)
     write_rule(jac, base + t, r, offset, 0, 0.0, ck, cc, pdiag)
 
 

@@ -81,31 +81,36 @@ def apply_fill_pressure(
     wp.atomic_add(forces, k, f)
 
 
+@wp.struct
+class Wall:
+    """A plane wall and the vertices it holds, passed to its kernels as one argument."""
+
+    indices: wp.array(dtype=wp.int32)  # the body's vertices it acts on
+    positions: wp.array(dtype=wp.vec3)  # [m]
+    velocities: wp.array(dtype=wp.vec3)  # [m/s]
+    point: wp.vec3  # a point of the plane [m]
+    normal: wp.vec3  # unit, towards the allowed side
+    stiffness: float  # [N/m] per vertex
+    damping: float  # [N*s/m] per vertex, on approach
+
+
 @wp.func
-def wall_rule(
-    i: int,
-    positions: wp.array(dtype=wp.vec3),
-    velocities: wp.array(dtype=wp.vec3),
-    point: wp.vec3,
-    normal: wp.vec3,
-    stiffness: float,
-    damping: float,
-) -> ContactRule:
-    """A fixed plane through ``point`` [m] with unit ``normal`` (towards the allowed
-    side) on vertex ``i``: the penalty law with overlap -d, d = (x - point) . normal,
+def wall_rule(wall: Wall, t: int) -> ContactRule:
+    """The wall on its vertex ``wall.indices[t]``: the penalty law with overlap -d, d = (x - point) . normal,
     taper 1 and no friction, so k * (-d) plus damping of approach.
 
     Energy k d^2 / 2 behind the plane: the elastic force is exactly -dE/dx, and
     kn n n^T exactly -df/dx. The slot has the vertex as b and no A vertex.
     """
+    i = wall.indices[t]
     law = Penalty()
-    law.stiffness = stiffness
-    law.damping = damping
+    law.stiffness = wall.stiffness
+    law.damping = wall.damping
     law.friction = 0.0
     law.slip_speed = 0.0
     law.reach = 0.0
-    d = wp.dot(positions[i] - point, normal)
-    r = penalty_response(normal, -d, velocities[i], law, 1.0)
+    d = wp.dot(wall.positions[i] - wall.point, wall.normal)
+    r = penalty_response(wall.normal, -d, wall.velocities[i], law, 1.0)
     if r.kn > 0.0:
         r.idx = wp.vec4i(i, -1, -1, -1)
         r.w = wp.vec3(0.0)
@@ -123,19 +128,13 @@ def fill_energy(volume: wp.array(dtype=float), target_volume: float, bulk_modulu
 
 @wp.kernel
 def apply_plane_wall(
-    indices: wp.array(dtype=wp.int32),
-    positions: wp.array(dtype=wp.vec3),
-    velocities: wp.array(dtype=wp.vec3),
-    point: wp.vec3,
-    normal: wp.vec3,
-    stiffness: float,
-    damping: float,
+    wall: Wall,
     forces: wp.array(dtype=wp.vec3),
     wall_force: wp.array(dtype=wp.vec3),
 ):
-    """``wall_rule`` on each vertex of ``indices``. ``wall_force`` accumulates the
+    """``wall_rule`` on each of the wall's vertices. ``wall_force`` accumulates the
     total force [N] the wall exerts (for the metrics)."""
-    r = wall_rule(indices[wp.tid()], positions, velocities, point, normal, stiffness, damping)
+    r = wall_rule(wall, wp.tid())
     if r.idx[0] < 0:
         return
     wp.atomic_add(forces, r.idx[0], r.f)
@@ -144,15 +143,9 @@ def apply_plane_wall(
 
 @wp.kernel
 def wall_energy(
-    indices: wp.array(dtype=wp.int32),
-    positions: wp.array(dtype=wp.vec3),
-    velocities: wp.array(dtype=wp.vec3),
-    point: wp.vec3,
-    normal: wp.vec3,
-    stiffness: float,
-    damping: float,
+    wall: Wall,
     energy: wp.array(dtype=float),
 ):
     """Each vertex's elastic energy [J] behind the wall into ``energy`` (0 in front)."""
     t = wp.tid()
-    energy[t] = wall_rule(indices[t], positions, velocities, point, normal, stiffness, damping).energy
+    energy[t] = wall_rule(wall, t).energy

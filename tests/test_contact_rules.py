@@ -348,8 +348,10 @@ class Wall:
     def inputs(self, x):
         self.body.positions.assign(_f32(x))
         b = self.body
-        return [self.indices, b.positions, b.velocities, wp.vec3(*self.point), wp.vec3(*self.normal), K,
-                self.damping]
+        w = prk.Wall()
+        w.indices, w.positions, w.velocities = self.indices, b.positions, b.velocities
+        w.point, w.normal, w.stiffness, w.damping = wp.vec3(*self.point), wp.vec3(*self.normal), K, self.damping
+        return [w]
 
     def forces(self, x):
         f = wp.zeros(self.n, dtype=wp.vec3, device=self.device)

@@ -309,11 +309,17 @@ class PlaneWall(ForceTerm):
         """Adds the wall's force into the body's forces; with ``measure`` also into the
         metric (``mean_force``): an implicit step measures at its end state only."""
         b = self.body
-        wp.launch(pressure_kernels.apply_plane_wall, dim=self.indices.shape[0],
-                  inputs=[self.indices, b.positions, b.velocities, wp.vec3(*self.point), wp.vec3(*self.normal),
-                          self.stiffness, self.damping],
+        wp.launch(pressure_kernels.apply_plane_wall, dim=self.indices.shape[0], inputs=[self.wall_arrays()],
                   outputs=[b.forces, self.force if measure else self._unmeasured], device=b.device)
         self.samples += 1 if measure else 0
+
+    def wall_arrays(self) -> pressure_kernels.Wall:
+        """What the wall's kernels read, at the body's current arrays."""
+        w = pressure_kernels.Wall()
+        w.indices, w.positions, w.velocities = self.indices, self.body.positions, self.body.velocities
+        w.point, w.normal = wp.vec3(*self.point), wp.vec3(*self.normal)
+        w.stiffness, w.damping = float(self.stiffness), float(self.damping)
+        return w
 
     def stability_rows(self, body):
         """2 k and 2 c on the body's surface vertices (one wall contact each)."""
@@ -329,14 +335,8 @@ class PlaneWall(ForceTerm):
 
     def energy(self) -> float:
         """k d^2 / 2 [J] over the surface vertices behind the plane (``wall_rule``)."""
-        b = self.body
-        return summed_energy(pressure_kernels.wall_energy, self.slot_count(),
-                             [self.indices, b.positions, b.velocities, wp.vec3(*self.point), wp.vec3(*self.normal),
-                              self.stiffness, self.damping], b.device)
+        return summed_energy(pressure_kernels.wall_energy, self.slot_count(), [self.wall_arrays()], self.body.device)
 
     def assemble(self, op, base, cm, ck, cc, forces=None):
-        b = self.body
         wp.launch(ik.wall_jacobians, dim=self.slot_count(), device=op.device,
-                  inputs=[self.indices, b.positions, b.velocities, wp.vec3(*self.point), wp.vec3(*self.normal),
-                          float(self.stiffness), float(self.damping), b.offset, base, ck, cc, op.contact_jac,
-                          op.pdiag])
+                  inputs=[self.wall_arrays(), self.body.offset, base, ck, cc, op.contact_jac, op.pdiag])
