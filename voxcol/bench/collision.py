@@ -212,9 +212,11 @@ def bench_scene(name: str, repeats: int, device, gap_fraction: float = 0.4) -> d
 
 
 def run(sizes=(10_000, 100_000, 1_000_000), repeats: int = 5, device="cpu", scenes=("cylinder_press",),
-        out=print) -> list[dict]:
+        out=print, finders: int | None = 100_000) -> list[dict]:
     """Times every method on uniform points of each size and on each scene's surfaces,
-    prints a table through ``out``, returns the rows."""
+    prints a table through ``out``, returns the rows; then, at ``finders`` points per
+    side (None: skipped), ``find_contacts`` against a wp.HashGrid two-pass extraction
+    and the vertex-triangle finder against brute force and wp.Mesh (``find_bench``)."""
     if repeats < 5:
         raise ValueError(f"repeats must be at least 5 (the median of 5 runs), got {repeats!r}")
     wp.init()
@@ -229,6 +231,10 @@ def run(sizes=(10_000, 100_000, 1_000_000), repeats: int = 5, device="cpu", scen
         ratio_b = f"{r['brute'] / r['voxel']:9.1f}" if "brute" in r else f"{'-':>9}"
         out(f"{r['case']:>24} {r['n_a']:>8} {r['n_b']:>8} {r['pairs']:>9} {r['voxel']:9.2f} {r['hashgrid']:9.2f} "
             f"{r['hash_dim']:>5} {brute} {r['hashgrid'] / r['voxel']:8.2f} {ratio_b} {str(r['identical']):>5}")
+    if finders:
+        from . import find_bench
+
+        find_bench.run(int(finders), repeats, device, out=out)
     return rows
 
 

@@ -4,7 +4,9 @@ Architecture after the paper's figure 4: ``Collision`` is the facade over one pa
 ``Initializer`` builds its ``VoxelData`` (a dense grid fixed to body A, regrown when
 A leaves it); a ``CollisionDetector`` (``VoxelDetector``) finds the contacts; a
 ``CollisionEliminator`` ("line", "plane3", "normal") turns them into forces.
-``find_contacts`` runs the same kernels on two bare point sets.
+``find_contacts`` / ``ContactFinder`` find pairs between two bare point sets by the
+grid's counting sort and a two-pass exact-slot output; ``find_triangle_contacts`` /
+``TriangleContactFinder`` points within a band of a triangle mesh.
 """
 
 from .collision import Collision, GridOverflowError
@@ -17,13 +19,15 @@ from .eliminator import (
     Plane3Eliminator,
     make_eliminator,
 )
-from .find import find_contacts
+from .find import find_contacts, find_triangle_contacts
+from .finder import ContactFinder, TriangleContactFinder
 from .initializer import DEFAULT_VOXEL_BUDGET, MODES, Initializer, voxel_size_for
 from .voxel_data import VoxelData
 
 __all__ = [
     "Collision",
     "CollisionDetector",
+    "ContactFinder",
     "CollisionEliminator",
     "DEFAULT_VOXEL_BUDGET",
     "ELIMINATORS",
@@ -33,9 +37,11 @@ __all__ = [
     "MODES",
     "NormalEliminator",
     "Plane3Eliminator",
+    "TriangleContactFinder",
     "VoxelData",
     "VoxelDetector",
     "find_contacts",
+    "find_triangle_contacts",
     "make_eliminator",
     "voxel_size_for",
 ]
