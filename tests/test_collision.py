@@ -31,7 +31,7 @@ def test_contacts_are_readable_and_match_find_contacts(device):
     from voxcol.collision import find_contacts
 
     a, b = _pair(device)
-    col = Collision(a, b, 0.7 * H, stiffness=100.0)
+    col = Collision(a, b, 0.7 * H, stiffness=100.0, check_radius=False)
     assert isinstance(col.detector, CollisionDetector)
     assert isinstance(col.eliminator, CollisionEliminator)
     col.apply()
@@ -51,8 +51,8 @@ def test_contacts_are_readable_and_match_find_contacts(device):
 @pytest.mark.parametrize("eliminator", ELIMINATORS)
 def test_overflow_grows_capacity_and_recomputes_the_same(eliminator, device, caplog):
     a, b = _pair(device)
-    right = Collision(a, b, 0.7 * H, stiffness=100.0, eliminator=eliminator)
-    small = Collision(a, b, 0.7 * H, stiffness=100.0, eliminator=eliminator, capacity=3)
+    right = Collision(a, b, 0.7 * H, stiffness=100.0, eliminator=eliminator, check_radius=False)
+    small = Collision(a, b, 0.7 * H, stiffness=100.0, eliminator=eliminator, capacity=3, check_radius=False)
     fa_ref, fb_ref = _forces(right)
     assert not right.check_overflow()
     _forces(small)
@@ -71,7 +71,7 @@ def test_overflow_grows_capacity_and_recomputes_the_same(eliminator, device, cap
 
 def test_stability_stiffness(device):
     a, b = _pair(device)
-    k, partners = Collision(a, b, 0.7 * H, stiffness=250.0).stability_stiffness()
+    k, partners = Collision(a, b, 0.7 * H, stiffness=250.0, check_radius=False).stability_stiffness()
     assert k == 250.0 and partners >= 2
     k2, p2 = Collision(a, b, 1.5 * H, stiffness=250.0).stability_stiffness()
     assert p2 > partners
@@ -108,7 +108,7 @@ def test_block_settles_on_slab_with_its_weight(eliminator, device):
     block = slab((0.03, 0.03, 0.02), H, stiff, center=(0.0031, 0.0022, 0.02 + r), fix_bottom=False,
                  name="block", device=device)
     weight = block.total_mass * 9.81
-    col = Collision(base, block, r, stiffness=200.0, damping=0.05, eliminator=eliminator)
+    col = Collision(base, block, r, stiffness=200.0, damping=0.05, eliminator=eliminator, check_radius=False)
     probe = Simulator([base, block], [col], dt=1e-4, damping=30.0, check_stability=False)
     dt = 0.5 * probe.stability_limit().dt_max
     sim = Simulator([base, block], [col], dt=dt, damping=30.0)

@@ -56,7 +56,8 @@ class Rig:
             x = body.positions.numpy().astype(np.float64)
             body.positions.assign(_f32(x + rng.normal(scale=0.04 * H, size=x.shape)))
         self.rule, self.device, self.a, self.b = rule, device, a, b
-        self.col = Collision(a, b, RADIUS, stiffness=K, damping=damping, friction=friction, eliminator=rule)
+        self.col = Collision(a, b, RADIUS, stiffness=K, damping=damping, friction=friction, eliminator=rule,
+                             check_radius=False)
         det = self.col.detector
         det.detect(a.positions, b.positions)
         assert self.col.num_contacts > 0

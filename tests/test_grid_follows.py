@@ -28,7 +28,8 @@ MINI = Path(__file__).parent / "data" / "mini.toml"
 # implant_inflate at 8 mm (a shell 8 mm thick), 5 implicit steps a frame, filled in
 # 0.33 s: a frame takes about 1.5 s on 2 busy cores.
 COARSE = ["bodies.expander.spacing=0.008", "bodies.tissue.spacing=0.008", "simulation.substeps=5",
-          "drivers.fill.times=[0.0, 0.02, 0.35]"]
+          "drivers.fill.times=[0.0, 0.02, 0.35]",
+          "collisions.pocket.check_radius=false"]  # the 8 mm shell's faces reach 6.44 mm > r: a grid test
 
 
 def _schedule(top_ml: float) -> str:
@@ -135,7 +136,7 @@ def _scattered_pair(device):
 def test_a_leaving_its_grid_regrows_it_and_redoes_the_frame(device, caplog):
     a, b = _scattered_pair(device)
     r = 0.005
-    col = Collision(a, b, r, stiffness=10.0)
+    col = Collision(a, b, r, stiffness=10.0, check_radius=False)
     sim = Simulator([a, b], [col], dt=1e-4)
     world = SimpleNamespace(simulator=sim, bodies={"a": a, "b": b}, collisions={"ab": col}, drivers={})
     snap = frame_snapshot(world)
@@ -170,7 +171,7 @@ def test_a_leaving_its_grid_regrows_it_and_redoes_the_frame(device, caplog):
 
 def test_half_grid_far_side_is_not_counted_as_left(device):
     a, b = _scattered_pair(device)  # B lies above A: the half grid faces +z
-    col = Collision(a, b, 0.005, stiffness=10.0, half=True)
+    col = Collision(a, b, 0.005, stiffness=10.0, half=True, check_radius=False)
     col.apply()
     assert int(col.data.dropped.numpy()[0]) > 0  # A's lower half lies outside by design
     assert not col.check_overflow() and col.detector.outside_a == 0 and col.grid_growths == 0
@@ -188,7 +189,7 @@ def test_a_grid_over_the_budget_is_an_error_not_a_missed_contact(device):
     from voxcol.collision import GridOverflowError
 
     a, b = _scattered_pair(device)
-    col = Collision(a, b, 0.005, stiffness=10.0, voxel_budget=600)
+    col = Collision(a, b, 0.005, stiffness=10.0, voxel_budget=600, check_radius=False)
     assert col.data.num_voxels <= 600
     col.apply()
     assert not col.check_overflow()
@@ -249,7 +250,7 @@ def test_grid_of_a_path_driven_body_covers_its_path(device):
     assert col.grid_growths == 0
     # Positive control: a grid sized for the body as built loses the left-behind shape.
     a.positions.assign(rest)
-    plain = Collision(a, col.body_b, col.radius, stiffness=10.0)
+    plain = Collision(a, col.body_b, col.radius, stiffness=10.0, check_radius=False)
     as_built = plain.data
     x = rest.copy()
     x[top] += driver.path.displacement(0.04).astype(np.float32)

@@ -34,7 +34,8 @@ def test_contact_forces_sum_to_zero(eliminator, mode, device):
              device=device)
     rng = np.random.default_rng(1)
     b.velocities.assign(rng.normal(0, 0.05, (b.num_vertices, 3)).astype(np.float32))
-    col = Collision(a, b, 0.6 * H, stiffness=500.0, damping=0.3, friction=0.4, mode=mode, eliminator=eliminator)
+    col = Collision(a, b, 0.6 * H, stiffness=500.0, damping=0.3, friction=0.4, mode=mode, eliminator=eliminator,
+                    check_radius=False)
     fa, fb = _apply(col)
     assert col.num_contacts > 0
     total = fa.sum(axis=0) + fb.sum(axis=0)
@@ -57,7 +58,7 @@ def test_normal_pushes_a_vertex_inside_a_outwards_where_line_pushes_it_in(device
     bottom = np.flatnonzero(np.isclose(zb, -0.2 * H))
     assert len(bottom) == 4
     for eliminator, sign in (("normal", 1.0), ("plane3", 1.0), ("line", -1.0)):
-        col = Collision(a, b, 0.6 * H, stiffness=1000.0, eliminator=eliminator)
+        col = Collision(a, b, 0.6 * H, stiffness=1000.0, eliminator=eliminator, check_radius=False)
         fa, fb = _apply(col)
         fz = fb[bottom, 2]
         inside = bottom[np.isclose(b.positions.numpy()[bottom, 0] - 0.003, 0.0, atol=1e-6)
@@ -83,7 +84,7 @@ def test_plane3_normals_point_out_of_a(side, device):
     centre[axis] = s[axis] * ({0: 0.02, 1: 0.02, 2: 0.0}[axis] + 0.1 * H)
     b = slab((H / 2, H / 2, H / 2), H / 2, SOFT, center=centre + [0.0, 0.0, H / 4], fix_bottom=False, name="b",
              device=device)
-    col = Collision(a, b, 0.8 * H, stiffness=1000.0, eliminator="plane3")
+    col = Collision(a, b, 0.8 * H, stiffness=1000.0, eliminator="plane3", check_radius=False)
     fa, fb = _apply(col)
     touched = np.flatnonzero(np.linalg.norm(fb, axis=1) > 0)
     assert len(touched) >= 2
@@ -95,7 +96,7 @@ def test_plane3_normals_point_out_of_a(side, device):
 def test_damping_acts_on_approach_only(device):
     a = _base(device)
     b = _cube(device, center_top=(0.003 + H / 2, 0.001 + H / 2, 0.8 * H))
-    col = Collision(a, b, 0.6 * H, stiffness=1000.0, damping=2.0, eliminator="normal")
+    col = Collision(a, b, 0.6 * H, stiffness=1000.0, damping=2.0, eliminator="normal", check_radius=False)
     still = _apply(col)[1].sum(axis=0)
     b.velocities.fill_(0.0)
     b.velocities.assign(np.tile([0.0, 0.0, -0.1], (b.num_vertices, 1)).astype(np.float32))
@@ -110,7 +111,8 @@ def test_damping_acts_on_approach_only(device):
 def test_friction_opposes_slip_and_is_bounded(device):
     a = _base(device)
     b = _cube(device, center_top=(0.003 + H / 2, 0.001 + H / 2, 0.8 * H))
-    col = Collision(a, b, 0.6 * H, stiffness=1000.0, friction=0.5, slip_speed=1e-3, eliminator="normal")
+    col = Collision(a, b, 0.6 * H, stiffness=1000.0, friction=0.5, slip_speed=1e-3, eliminator="normal",
+                    check_radius=False)
     b.velocities.assign(np.tile([0.2, 0.0, 0.0], (b.num_vertices, 1)).astype(np.float32))
     f = _apply(col)[1].sum(axis=0)
     assert f[0] < 0

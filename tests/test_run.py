@@ -24,6 +24,7 @@ FAST_PRESS = ["bodies.tissue.spacing=0.005", "bodies.indenter.spacing=0.005", "b
               "drivers.press.times=[0.0, 0.05, 0.15]",
               "drivers.press.displacements=[[0.0, 0.0, 0.0], [0.0, 0.0, -0.0005], [0.0, 0.0, -0.0035]]"]
 FAST_FILL = ["bodies.expander.spacing=0.006", "bodies.tissue.spacing=0.006", "collisions.pocket.radius=0.006",
+             "collisions.pocket.check_radius=false",  # the 6 mm shell's faces reach 6.11 mm > r: not a contact test
              "bodies.tissue.pocket_clearance=0.0065", "simulation.frames=6",
              "drivers.fill.times=[0.0, 0.3]", "drivers.fill.volumes_ml=[180.0, 250.0]"]
 # The scenes run implicit by default; the explicit path at the coarse test resolution.

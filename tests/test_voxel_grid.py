@@ -87,7 +87,7 @@ def test_counting_sort_groups_vertices_and_drops_the_outside(device):
 
 def test_grid_follows_body_a(device):
     a, b = _pair(device)
-    col = Collision(a, b, 0.004, stiffness=100.0)
+    col = Collision(a, b, 0.004, stiffness=100.0, check_radius=False)
     col.apply()
     lo, hi = a.bounds()
     np.testing.assert_allclose(col.data.anchor, 0.5 * (lo + hi), atol=1e-6)
@@ -107,8 +107,8 @@ def test_grid_follows_body_a(device):
 
 def test_half_covers_only_the_side_facing_b(device):
     a, b = _pair(device)  # B lies above A (+z)
-    full = Collision(a, b, 0.006, stiffness=100.0)
-    half = Collision(a, b, 0.006, stiffness=100.0, half=True)
+    full = Collision(a, b, 0.006, stiffness=100.0, check_radius=False)
+    half = Collision(a, b, 0.006, stiffness=100.0, half=True, check_radius=False)
     half.apply()
     full.apply()
     lo, hi = a.bounds()
@@ -144,7 +144,7 @@ def test_growth_and_extent_size_the_grid(device):
 def test_over_budget_grid_is_refused_with_sizes(device):
     a, b = _pair(device)
     with pytest.raises(ValueError, match=r"voxel grid of \d+ x \d+ x \d+ = \d+ voxels .*voxel_budget=1000"):
-        Collision(a, b, 0.001, stiffness=1.0, voxel_budget=1000)
+        Collision(a, b, 0.001, stiffness=1.0, voxel_budget=1000, check_radius=False)
 
 
 @pytest.mark.parametrize("kwargs, word", [

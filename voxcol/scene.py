@@ -361,7 +361,7 @@ def build_world(scene: Scene, device: str | None = None) -> World:
     import warp as wp
 
     from . import lattice
-    from .collision import Collision
+    from .collision import Collision, face_size
     from .drivers import FillSchedule, InflationDriver, KinematicDriver, PlaneWall, TranslationPath
     from .simulator import Simulator
 
@@ -440,13 +440,13 @@ def build_world(scene: Scene, device: str | None = None) -> World:
     for name, c in cfg["collisions"].items():
         extent = reach_extent(scene, c["body_a"], bodies[c["body_a"]])
         grid = dict(growth=c["growth"]) if extent is None else dict(extent=extent * c["growth"])
-        h_a = bodies[c["body_a"]].spacing
-        if c["mode"] == "radius" and c["radius"] < h_a / math.sqrt(2.0):
-            # Farther than h/sqrt(2) from every A vertex is the middle of a lattice face:
-            # a B vertex there would pass through A unseen.
-            raise SceneError(src, f"collisions.{name}.radius", f"must be at least {h_a / math.sqrt(2.0):.4g} m "
-                             f"(body A's spacing {h_a:.4g} m over sqrt 2) or B's vertices slip between A's, "
-                             f"got {c['radius']:g}")
+        if c["check_radius"]:
+            # The vertex rules see B only through A's vertices: the radius must reach
+            # the middle of A's largest surface face (measured, see face_size).
+            try:
+                face_size.check_radius(c["radius"], c["eliminator"], bodies[c["body_a"]], c["mode"])
+            except ValueError as e:
+                raise SceneError(src, f"collisions.{name}.radius", str(e)) from None
         lo, hi = bodies[c["body_a"]].bounds()
         if c["radius"] > float(np.max(hi - lo)):
             raise SceneError(src, f"collisions.{name}.radius", f"{c['radius']:g} m is larger than the voxel grid's "
@@ -455,7 +455,7 @@ def build_world(scene: Scene, device: str | None = None) -> World:
             f"collisions.{name}", Collision, bodies[c["body_a"]], bodies[c["body_b"]], c["radius"],
             stiffness=c["stiffness"], damping=c["damping"], friction=c["friction"],
             voxel_size=c["voxel_size"] or None, power_of_two=c["power_of_two"], half=c["half"], mode=c["mode"],
-            eliminator=c["eliminator"], **grid)
+            eliminator=c["eliminator"], check_radius=False, **grid)
 
     walls = {name: build(f"walls.{name}", PlaneWall, bodies[w["body"]], w["point"], w["normal"],
                          stiffness=w["stiffness"], damping=w["damping"], name=name)

@@ -189,6 +189,8 @@ COLLISION = {
     "growth": Field("float", 1.0, "-", "grid sized for the largest box A reaches in the run (its drivers) times this", low=1.0),
     "mode": Field("str", "radius", "", "detector rule", choices=("radius", "voxel")),
     "eliminator": Field("str", "line", "", "force rule", choices=ELIMINATORS),
+    "check_radius": Field("bool", True, "", "refuse a radius below what the vertex rule needs on A's measured "
+                                            "largest surface face (README: the radius rule)"),
 }
 
 WALL = {

@@ -82,6 +82,9 @@ vertices = "top"
 [collisions.touch]
 body_a = "pusher"
 body_b = "block"
+# the radius is below the "line" bound of the pusher's mapped faces (6.06 mm, README:
+# the radius rule), kept as it was: a small fast scene, not a slip-through test
+check_radius = false
 radius = 0.005
 stiffness = 50.0
 [output]

@@ -11,6 +11,7 @@ import warp as wp
 from .. import _checks
 from ..body import Body
 from ..terms import ForceTerm, JacobianKind
+from . import face_size
 from .detector import VoxelDetector
 from .eliminator import ELIMINATORS, make_eliminator, partner_estimate
 from .initializer import DEFAULT_VOXEL_BUDGET, MODES, Initializer
@@ -36,7 +37,11 @@ class Collision(ForceTerm):
         speed; friction: Coulomb mu [-]; slip_speed: its regularisation [m/s];
     voxel_size, power_of_two, half, growth, extent, voxel_budget: the grid, see
         ``Initializer``; mode: "radius" or "voxel" (``VoxelDetector``);
-    eliminator: "line", "plane3" or "normal"; capacity: pairs held per substep
+    eliminator: "line", "plane3" or "normal"; check_radius: refuse (ValueError) a
+        radius below what the vertex rule needs on A's measured surface faces
+        (``voxcol.collision.face_size``: r >= sqrt(2) rho for "line", r >= rho for
+        "plane3" and "normal", rho the largest distance from a face centre of A to
+        its corners); False for hand-placed test geometry; capacity: pairs held per substep
         (grown on overflow, see ``check_overflow``); copy_positions: keep A's positions
         in voxel order for the query.
 
@@ -50,7 +55,7 @@ class Collision(ForceTerm):
     def __init__(self, body_a, body_b, radius, *, stiffness, damping=0.0, friction=0.0, slip_speed=1.0e-3,
                  voxel_size=None, power_of_two: bool = True, half: bool = False, mode: str = "radius",
                  eliminator: str = "line", growth=1.0, extent=None, voxel_budget=DEFAULT_VOXEL_BUDGET,
-                 capacity=None, copy_positions: bool = True):
+                 capacity=None, copy_positions: bool = True, check_radius: bool = True):
         for label, body in (("body_a", body_a), ("body_b", body_b)):
             if not isinstance(body, Body):
                 raise ValueError(f"{label} must be a voxcol.Body, got {type(body).__name__}")
@@ -67,6 +72,8 @@ class Collision(ForceTerm):
         self.body_a, self.body_b = body_a, body_b
         self.name = f"{body_a.name}-{body_b.name}"
         self.radius = _checks.positive("radius", radius)
+        if not isinstance(check_radius, bool):
+            raise ValueError(f"check_radius must be True or False, got {check_radius!r}")
         self.mode = mode
         self.initializer = Initializer(radius, voxel_size=voxel_size, power_of_two=power_of_two, half=half,
                                        growth=growth, extent=extent, voxel_budget=voxel_budget, mode=mode,
@@ -82,6 +89,8 @@ class Collision(ForceTerm):
         self.reach = self.radius if mode == "radius" else math.sqrt(3.0) * self.data.voxel_size
         self.eliminator = make_eliminator(eliminator, stiffness, damping=damping, friction=friction,
                                           slip_speed=slip_speed, reach=self.reach)
+        if check_radius:  # after the arguments' own checks, so that their errors come first
+            face_size.check_radius(self.radius, eliminator, body_a, mode)
         d = body_a.device
         self.contact_force_a = wp.zeros(body_a.num_vertices, dtype=wp.vec3, device=d)
         self.contact_force_b = wp.zeros(body_b.num_vertices, dtype=wp.vec3, device=d)
