@@ -31,7 +31,7 @@ def test_contacts_are_readable_and_match_find_contacts(device):
     from voxcol.collision import find_contacts
 
     a, b = _pair(device)
-    col = Collision(a, b, 0.7 * H, stiffness=100.0)
+    col = Collision(a, b, 0.7 * H, stiffness=100.0, check_radius=False)
     assert isinstance(col.detector, CollisionDetector)
     assert isinstance(col.eliminator, CollisionEliminator)
     col.apply()
@@ -53,8 +53,8 @@ def test_contacts_are_readable_and_match_find_contacts(device):
 @pytest.mark.parametrize("eliminator", [e for e in ELIMINATORS if e != "surface"])
 def test_overflow_grows_capacity_and_recomputes_the_same(eliminator, device, caplog):
     a, b = _pair(device)
-    right = Collision(a, b, 0.7 * H, stiffness=100.0, eliminator=eliminator)
-    small = Collision(a, b, 0.7 * H, stiffness=100.0, eliminator=eliminator, capacity=3)
+    right = Collision(a, b, 0.7 * H, stiffness=100.0, eliminator=eliminator, check_radius=False)
+    small = Collision(a, b, 0.7 * H, stiffness=100.0, eliminator=eliminator, capacity=3, check_radius=False)
     fa_ref, fb_ref = _forces(right)
     assert not right.check_overflow()
     _forces(small)
@@ -81,7 +81,7 @@ def most_partners(col):
 
 def test_stability_stiffness(device):
     a, b = _pair(device)
-    col = Collision(a, b, 0.7 * H, stiffness=250.0)
+    col = Collision(a, b, 0.7 * H, stiffness=250.0, check_radius=False)
     k, partners = col.stability_stiffness()
     # "line" in radius mode: the finer lattice (h_B = 5 mm) holds about pi (r/h_B)^2 =
     # 6.2 vertices within r = 7 mm of a point, so 7, and one more for where a surface
@@ -133,7 +133,7 @@ def test_block_settles_on_slab_with_its_weight(eliminator, device):
     block = slab((0.03, 0.03, 0.02), H, stiff, center=(0.0031, 0.0022, 0.02 + r), fix_bottom=False,
                  name="block", device=device)
     weight = block.total_mass * 9.81
-    col = Collision(base, block, r, stiffness=200.0, damping=0.05, eliminator=eliminator)
+    col = Collision(base, block, r, stiffness=200.0, damping=0.05, eliminator=eliminator, check_radius=False)
     probe = Simulator([base, block], [col], dt=1e-4, damping=30.0, check_stability=False)
     dt = 0.5 * probe.stability_limit().dt_max
     sim = Simulator([base, block], [col], dt=dt, damping=30.0)

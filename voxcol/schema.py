@@ -191,6 +191,8 @@ COLLISION = {
     "eliminator": Field("str", "line", "", "force rule", choices=ELIMINATORS),
     "thickness": Field("float", 2.0e-4, "m", "contact thickness delta of the 'surface' rule", low=0.0,
                        low_open=True),
+    "check_radius": Field("bool", True, "", "refuse a radius below what the vertex rule needs on A's measured "
+                                            "largest surface face (README: the radius rule)"),
 }
 
 WALL = {

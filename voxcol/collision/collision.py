@@ -11,6 +11,7 @@ import warp as wp
 from .. import _checks
 from ..body import Body
 from ..terms import ForceTerm, JacobianKind
+from . import face_size
 from .detector import VoxelDetector
 from .eliminator import ELIMINATORS, make_eliminator, partner_estimate
 from .surface import DEFAULT_THICKNESS
@@ -42,6 +43,10 @@ class Collision(ForceTerm):
         ``voxcol.collision.surface``; r then only sizes the grid: take about the
         spacing); thickness: the surface rule's contact thickness delta [m];
         margin: its initial detection margin [m] (default delta); capacity: pairs held per substep
+    check_radius: refuse (ValueError) a radius below what a vertex rule needs on A's
+        measured surface faces (``voxcol.collision.face_size``: r >= sqrt(2) rho for
+        "line", r >= rho for "plane3" and "normal", rho the largest distance from a
+        face centre of A to its corners); False for hand-placed test geometry;
         (grown on overflow, see ``check_overflow``); copy_positions: keep A's positions
         in voxel order for the query.
 
@@ -55,7 +60,8 @@ class Collision(ForceTerm):
     def __init__(self, body_a, body_b, radius, *, stiffness, damping=0.0, friction=0.0, slip_speed=1.0e-3,
                  voxel_size=None, power_of_two: bool = True, half: bool = False, mode: str = "radius",
                  eliminator: str = "line", growth=1.0, extent=None, voxel_budget=DEFAULT_VOXEL_BUDGET,
-                 capacity=None, copy_positions: bool = True, thickness=DEFAULT_THICKNESS, margin=None):
+                 capacity=None, copy_positions: bool = True, thickness=DEFAULT_THICKNESS, margin=None,
+                 check_radius: bool = True):
         for label, body in (("body_a", body_a), ("body_b", body_b)):
             if not isinstance(body, Body):
                 raise ValueError(f"{label} must be a voxcol.Body, got {type(body).__name__}")
@@ -72,6 +78,8 @@ class Collision(ForceTerm):
         self.body_a, self.body_b = body_a, body_b
         self.name = f"{body_a.name}-{body_b.name}"
         self.radius = _checks.positive("radius", radius)
+        if not isinstance(check_radius, bool):
+            raise ValueError(f"check_radius must be True or False, got {check_radius!r}")
         self.mode = mode
         self.initializer = Initializer(radius, voxel_size=voxel_size, power_of_two=power_of_two, half=half,
                                        growth=growth, extent=extent, voxel_budget=voxel_budget, mode=mode,
@@ -88,6 +96,8 @@ class Collision(ForceTerm):
         self.eliminator = make_eliminator(eliminator, stiffness, damping=damping, friction=friction,
                                           slip_speed=slip_speed, reach=self.reach, thickness=thickness,
                                           margin=margin)
+        if check_radius:  # after the arguments' own checks, so that their errors come first
+            face_size.check_radius(self.radius, eliminator, body_a, mode)
         d = body_a.device
         self.contact_force_a = wp.zeros(body_a.num_vertices, dtype=wp.vec3, device=d)
         self.contact_force_b = wp.zeros(body_b.num_vertices, dtype=wp.vec3, device=d)
