@@ -363,7 +363,8 @@ def test_block_over_face_centres_does_not_slip_through_a_stretched_slab(device):
     # at r = 0.72 h, which the scene loader accepts, lets the block fall through.
     assert winding_inside(np.array([[0.04, 0.04, 0.5 * H]]), xa, a.surface_triangles_np).all()
     a, b = make(0.0)
-    col = Collision(a, b, 0.72 * H, stiffness=8 * load / (0.1 * H), damping=0.5, eliminator="line")
+    col = Collision(a, b, 0.72 * H, stiffness=8 * load / (0.1 * H), damping=0.5, eliminator="line",
+                    check_radius=False)  # the case the radius rule refuses: shown falling through
     sim = ImplicitSimulator([a, b], [col], dt=2e-3, gravity=(0, 0, -9.81))
     for _ in range(150):
         sim.substep()
