@@ -129,7 +129,8 @@ def test_detection_matches_brute_force_on_random_meshes(device, stretch):
                            rng.uniform(-0.005, 0.05 * stretch[1] + 0.005, b.num_vertices),
                            top + rng.uniform(-0.6 * H, 0.6 * H, b.num_vertices)])
     b.positions.assign(pts.astype(np.float32))
-    col = Collision(a, b, H, stiffness=100.0, eliminator="surface", thickness=0.15 * H)
+    col = Collision(a, b, H, stiffness=100.0, eliminator="surface", thickness=0.15 * H,
+                    check_radius=False)  # brute force checks completeness here
     col.apply()
     assert _check_against_brute_force(col, a, b) > 50
 
@@ -139,7 +140,8 @@ def test_detection_matches_brute_force_for_points_on_voxel_faces(device):
     of the voxel from its origin): the half-open voxel convention loses none."""
     a = _block((4, 4, 2), jitter=0.15 * H, seed=3, device=device)
     b = _block((5, 5, 1), spacing=H, origin=(0.0, 0.0, 0.02), device=device)
-    col = Collision(a, b, H, stiffness=100.0, eliminator="surface", thickness=0.2 * H)
+    col = Collision(a, b, H, stiffness=100.0, eliminator="surface", thickness=0.2 * H,
+                    check_radius=False)  # brute force checks completeness here
     col.apply()
     v = col.data.voxel_size
     origin = col.data.origin
@@ -162,7 +164,8 @@ def test_signed_distance_and_normal_follow_the_outward_surface(device):
     pts = np.column_stack([rng.uniform(0, 0.04, b.num_vertices), rng.uniform(0, 0.04, b.num_vertices),
                            0.02 + rng.uniform(-0.3 * H, 0.3 * H, b.num_vertices)])
     b.positions.assign(pts.astype(np.float32))
-    col = Collision(a, b, H, stiffness=100.0, eliminator="surface", thickness=0.2 * H)
+    col = Collision(a, b, H, stiffness=100.0, eliminator="surface", thickness=0.2 * H,
+                    check_radius=False)  # brute force checks completeness here
     col.apply()
     verts, tris, d, w, n = col.eliminator.hits()["b_on_a"]
     x = b.positions_np().astype(np.float64)[verts]
@@ -345,7 +348,7 @@ def test_block_over_face_centres_does_not_slip_through_a_stretched_slab(device):
     for thickness in (0.02 * H, 0.3 * H):
         a, b = make(0.5 * thickness)
         load = 9.81 * float(b.masses_np.sum()) / 9  # per bottom vertex (3 x 3 of them)
-        col = Collision(a, b, 2 * H, stiffness=8 * load / thickness, damping=0.5, eliminator="surface",
+        col = Collision(a, b, 2.5 * H, stiffness=8 * load / thickness, damping=0.5, eliminator="surface",
                         thickness=thickness)
         sim = ImplicitSimulator([a, b], [col], dt=2e-3, gravity=(0, 0, -9.81))
         for _ in range(150):
@@ -429,3 +432,14 @@ def test_margin_grows_when_a_step_moves_farther_and_the_frame_is_redone(device):
     col.apply()
     assert not col.check_overflow()  # 1 delta of motion (the restore jump is not counted)
     assert el.margin == 4 * delta
+
+
+def test_a_radius_that_cannot_reach_the_other_bodys_triangles_is_refused(device):
+    """The surface rule finds B's triangles through their corners in A's grid (A's box
+    plus r): a radius below band + B's triangle reach misses contacts silently (a
+    review found r = 1 mm on 10 mm faces finding nothing), so it is refused."""
+    a = _block((4, 4, 2), device=device)
+    b = _block((2, 2, 2), spacing=0.2 * H, origin=(0.015, 0.015, 0.0199), device=device)
+    with pytest.raises(ValueError, match="too small for the 'surface' rule"):
+        Collision(b, a, 0.1 * H, stiffness=100.0, eliminator="surface", thickness=0.02 * H)
+    Collision(b, a, 1.2 * H, stiffness=100.0, eliminator="surface", thickness=0.02 * H)  # enough

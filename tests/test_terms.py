@@ -87,3 +87,41 @@ def test_the_simulators_energy_is_the_terms_plus_gravity(device):
     m = sim.model.masses.numpy().astype(np.float64)
     expected = float(m @ x[:, 2]) * 9.81 + sum(t.energy() for t in sim.terms)
     assert sim.energy() == pytest.approx(expected, rel=1e-9)
+
+
+def test_a_refused_simulator_leaves_its_bodies_free(block, device):
+    """A simulator refused after joining its bodies into a model detaches them, so the
+    same bodies serve the next try, in any order (review finding)."""
+    from voxcol.implicit import ImplicitSimulator
+
+    a = block((2, 2, 2), 0.01, device=device, name="a")
+    b = block((2, 2, 2), 0.01, device=device, name="b", origin=(0.0, 0.0, 0.05))
+    with pytest.raises(ValueError, match="stability limit"):
+        Simulator([a, b], dt=1.0)
+    assert a.model is None and b.model is None
+    with pytest.raises(ValueError, match="tolerance"):
+        ImplicitSimulator([a, b], dt=1e-3, tolerance=-1.0)
+    assert a.model is None
+    sim = ImplicitSimulator([b, a], dt=1e-3)
+    again = Simulator([a, b], dt=1e-6)  # the same set in another order shares the model
+    assert again.model is sim.model and {x.name for x in again.bodies} == {"a", "b"}
+
+
+def test_a_probe_made_before_the_simulator_follows_the_bodies(device):
+    """A PenetrationProbe built before its bodies join a simulator (their arrays become
+    views then) measures the live positions, not the arrays it was built on."""
+    from voxcol.metrics import PenetrationProbe
+
+    soft = Material(youngs_modulus=3e3)
+    slab = lattice.slab((0.03, 0.03, 0.012), H, [(0.012, soft)], name="slab", device=device)
+    cube = lattice.slab((0.008, 0.008, 0.008), H, [(0.008, soft)], center=(0.0, 0.0, 0.006), name="cube",
+                        device=device)
+    probe = PenetrationProbe(slab, cube)  # before the simulator
+    sim = Simulator([slab, cube], dt=1e-6, gravity=(0, 0, 0), check_stability=False)
+    x = cube.positions.numpy().astype(np.float64)
+    x[:, 2] -= 0.001  # the cube's bottom (at z = -2 mm: a slab's centre is its top face) now 3 mm in
+    sim.model.positions.assign(np.concatenate([slab.positions.numpy(), x.astype(np.float32)]))
+    depths, _ = probe.probe()
+    # The cube's bottom face is 3 mm below the slab's top (z = 0), 9 mm above its
+    # bottom: 3 mm deep (a probe left on the pre-simulator arrays reads 0).
+    assert depths.max() == pytest.approx(0.003, abs=1e-6)

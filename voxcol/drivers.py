@@ -176,8 +176,10 @@ class InflationDriver(ForceTerm):
         """The fill's collective mode in the explicit bound. Its stiffness is the dense
         rank-one (K / V_t) g g^T (g = dV/dx), whose one eigenvalue of M^-1 K is
         omega^2 = (K / V_t) sum_j |g_j|^2 / m_j; by Weyl's inequality adding omega^2 to
-        every vertex's bound of the other terms bounds the sum. Taken at the rest
-        shape and the schedule's smallest target (the stiffest K / V_t)."""
+        every vertex's bound of the other terms bounds the sum. g is an area, so a
+        shell inflated from the cavity's rest volume V_0 to V_t has |g|^2 about
+        (V_t / V_0)^(4/3) times its rest value, and omega^2 grows as V_t^(1/3): the
+        bound takes the schedule's largest target (and the rest volume, if larger)."""
         if body is not self.body:
             return None
         tris = self.triangles.numpy()
@@ -188,7 +190,10 @@ class InflationDriver(ForceTerm):
         np.add.at(g, tris[:, 0], np.cross(b, c) / 6.0)
         np.add.at(g, tris[:, 1], np.cross(c, a) / 6.0)
         np.add.at(g, tris[:, 2], np.cross(a, b) / 6.0)
-        omega_squared = self.bulk_modulus / float(self.schedule.volumes.min()) * float(
+        rest_volume = float(np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6.0)
+        targets = np.asarray(self.schedule.volumes, dtype=np.float64)
+        growth = np.maximum(targets / rest_volume, 1.0) ** (4.0 / 3.0)  # |g|^2 at each target's shape
+        omega_squared = float(np.max(self.bulk_modulus / targets * growth)) * float(
             np.sum(np.einsum("ij,ij->i", g, g) / body.masses_np))
         return omega_squared * body.masses_np, 0.0
 

@@ -48,9 +48,10 @@ class PenetrationProbe:
 
     def __init__(self, body_a: Body, body_b: Body):
         self.body_a, self.body_b = body_a, body_b
-        tris = outer_triangles(body_a).astype(np.int32)
-        self.mesh = wp.Mesh(points=body_a.positions, indices=wp.array(tris.ravel(), dtype=wp.int32,
-                            device=body_a.device), support_winding_number=True)
+        self._triangles = wp.array(outer_triangles(body_a).astype(np.int32).ravel(), dtype=wp.int32,
+                                   device=body_a.device)
+        self.mesh = None
+        self._mesh_of()
         self.indices = body_b.surface_vertices
         n = self.indices.shape[0]
         self.depth = wp.zeros(n, dtype=float, device=body_b.device)  # [m] per B surface vertex, 0 outside
@@ -58,6 +59,13 @@ class PenetrationProbe:
         self._no_force = None
         lo, hi = body_a.bounds()
         self.max_distance = float(4.0 * np.linalg.norm(hi - lo) + 1.0)
+
+    def _mesh_of(self) -> wp.Mesh:
+        """The wp.Mesh over A's current positions array: rebuilt when A joined a model
+        (a simulator) after this probe was made, since its positions became a view."""
+        if self.mesh is None or self.mesh.points.ptr != self.body_a.positions.ptr:
+            self.mesh = wp.Mesh(points=self.body_a.positions, indices=self._triangles, support_winding_number=True)
+        return self.mesh
 
     def probe(self, forces_b=None) -> tuple[np.ndarray, np.ndarray]:
         """(depths (S,) [m], gaps (K,) [m]): the depth of each of B's S surface vertices
@@ -68,7 +76,7 @@ class PenetrationProbe:
             if self._no_force is None:
                 self._no_force = wp.zeros(self.body_b.num_vertices, dtype=wp.vec3, device=self.body_b.device)
             forces_b = self._no_force
-        self.mesh.refit()
+        self._mesh_of().refit()
         wp.launch(metric_kernels.surface_probe, dim=self.indices.shape[0],
                   inputs=[self.mesh.id, self.indices, self.body_b.positions, forces_b, self.max_distance],
                   outputs=[self.depth, self.gap], device=self.body_b.device)

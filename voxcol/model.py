@@ -127,6 +127,19 @@ class Model:
             setattr(c, field, whole)
         return c, ranges
 
+    def detach(self) -> None:
+        """Give every body its own arrays again (copies of its views) and leave the
+        model: for a simulator whose construction failed after joining its bodies."""
+        for b in self.bodies:
+            for key in VERTEX_ARRAYS:
+                setattr(b, key, wp.clone(getattr(b, key)))
+            for field in ("rest_length", "stiffness", "damping", "law", "law_params"):
+                setattr(b.springs, field, wp.clone(getattr(b.springs, field)))
+            if b.cells is not None:
+                for field in ("rest_volume", "modulus"):
+                    setattr(b.cells, field, wp.clone(getattr(b.cells, field)))
+            b.model, b.offset = None, 0
+
     # -- access ------------------------------------------------------------------------
     @property
     def num_springs(self) -> int:
@@ -149,9 +162,11 @@ class Model:
 
 
 def model_of(bodies: Sequence[Body]) -> Model:
-    """The model of exactly these bodies: the one they already share, else a new one."""
+    """The model of exactly these bodies (in any order): the one they already share,
+    else a new one."""
     bodies = list(bodies)
     model = bodies[0].model if bodies else None
-    if model is not None and len(model.bodies) == len(bodies) and all(a is b for a, b in zip(model.bodies, bodies)):
+    if model is not None and len(model.bodies) == len(bodies) and {id(b) for b in model.bodies} == {
+            id(b) for b in bodies}:
         return model
     return Model(bodies)

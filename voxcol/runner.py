@@ -186,22 +186,30 @@ def advance_frame(world: World, advance, snap: dict, on_redo=None) -> int:
 
 @contextlib.contextmanager
 def _signals_deferred(on_term):
-    """SIGINT and SIGTERM wait until the block is done, then act as they would have
-    (KeyboardInterrupt, or ``on_term``): a signal between a frame's metrics row and its
-    USD frame left the CSV one frame ahead of the USD."""
+    """SIGINT and SIGTERM wait until the block is done, then act as the handlers in
+    force before it would have (a signal between a frame's metrics row and its USD
+    frame left the CSV one frame ahead of the USD): a callable handler is called, an
+    ignored signal stays ignored, SIGINT's default raises KeyboardInterrupt and
+    SIGTERM's default ``on_term``."""
     pending = []
     keep = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
-    for s in keep:
-        signal.signal(s, lambda signum, _frame: pending.append(signum))
+    for s, handler in keep.items():
+        if handler is not signal.SIG_IGN:
+            signal.signal(s, lambda signum, _frame: pending.append(signum))
     try:
         yield
     finally:
         for s, handler in keep.items():
             signal.signal(s, handler)
     if pending:
-        if pending[0] == signal.SIGINT:
+        signum = pending[0]
+        handler = keep[signum]
+        if callable(handler):
+            handler(signum, None)
+        elif signum == signal.SIGINT:
             raise KeyboardInterrupt
-        on_term(pending[0], None)
+        else:
+            on_term(signum, None)
 
 
 def _frame_list(frames: list[int], most: int = 10) -> str:

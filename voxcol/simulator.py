@@ -99,7 +99,20 @@ class Simulator:
         threads: int | None = None,
         observers: Sequence = (),
     ):
+        bodies = list(bodies)
+        fresh = not bodies or bodies[0].model is None
         self.model = model_of(bodies)
+        self._joined_here = fresh  # a refused simulator (here or in a subclass) detaches what it joined
+        try:
+            self._set_up(collisions, drivers, force_terms, dt=dt, gravity=gravity, damping=damping,
+                         check_stability=check_stability, threads=threads, observers=observers)
+        except BaseException:
+            if fresh:  # a refused simulator leaves its bodies free for the next try
+                self.model.detach()
+            raise
+
+    def _set_up(self, collisions, drivers, force_terms, *, dt, gravity, damping, check_stability, threads,
+                observers):
         self.bodies = self.model.bodies
         self.collisions = list(collisions)
         self.drivers = list(drivers)

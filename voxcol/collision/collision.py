@@ -46,7 +46,8 @@ class Collision(ForceTerm):
     check_radius: refuse (ValueError) a radius below what a vertex rule needs on A's
         measured surface faces (``voxcol.collision.face_size``: r >= sqrt(2) rho for
         "line", r >= rho for "plane3" and "normal", rho the largest distance from a
-        face centre of A to its corners); False for hand-placed test geometry;
+        face centre of A to its corners), or, for "surface", below its search band
+        plus B's largest triangle reach; False for hand-placed test geometry;
         (grown on overflow, see ``check_overflow``); copy_positions: keep A's positions
         in voxel order for the query.
 
@@ -98,6 +99,8 @@ class Collision(ForceTerm):
                                           margin=margin)
         if check_radius:  # after the arguments' own checks, so that their errors come first
             face_size.check_radius(self.radius, eliminator, body_a, mode)
+            if eliminator == "surface":  # below it the rule misses B's triangles, silently
+                face_size.check_surface_radius(self.radius, self.eliminator.band, body_b)
         d = body_a.device
         self.contact_force_a = wp.zeros(body_a.num_vertices, dtype=wp.vec3, device=d)
         self.contact_force_b = wp.zeros(body_b.num_vertices, dtype=wp.vec3, device=d)

@@ -97,3 +97,34 @@ def check_radius(radius: float, eliminator: str, body_a, mode: str = "radius") -
             f"radius {radius:.6g} m is too small for the {eliminator!r} rule on body A {body_a.name!r}: its largest "
             f"surface face has its centre {rho:.6g} m from a corner (measured; nominal spacing "
             f"{body_a.spacing:.6g} m), and {eliminator!r} needs r >= {how}, {bound:.6g} m, or B's vertices slip through A's faces")
+
+
+def triangle_reach(body, positions=None) -> float:
+    """The largest min(circumradius, 2/3 of the longest edge) [m] over ``body``'s
+    surface triangles: how far a point of a triangle can be from its nearest corner
+    (``kernels.surface.accumulate_reach``, here on the host)."""
+    x = (body.positions.numpy() if positions is None else np.asarray(positions)).astype(np.float64)
+    tris = body.surface_triangles_np
+    if len(tris) == 0:
+        return 0.0
+    p = x[tris]
+    a, b, c = p[:, 1] - p[:, 0], p[:, 2] - p[:, 1], p[:, 0] - p[:, 2]
+    la, lb, lc = (np.linalg.norm(v, axis=1) for v in (a, b, c))
+    reach = (2.0 / 3.0) * np.maximum(la, np.maximum(lb, lc))
+    area2 = np.linalg.norm(np.cross(a, c), axis=1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        circum = np.where(area2 > 0.0, la * lb * lc / (2.0 * np.where(area2 > 0, area2, 1.0)), np.inf)
+    return float(np.minimum(reach, circum).max())
+
+
+def check_surface_radius(radius: float, band: float, body_b) -> None:
+    """ValueError unless the grid's radius covers the surface rule's search: A's grid
+    spans A's box plus r, and B's triangles are reached through their corners, so a
+    corner up to ``band`` [m] (thickness plus margin) plus B's triangle reach from A
+    must still lie in the grid, or A's vertices miss B's triangles unseen."""
+    need = band + triangle_reach(body_b)
+    if radius < need * (1.0 - RELATIVE_SLACK):
+        raise ValueError(
+            f"radius {radius:.6g} m is too small for the 'surface' rule: the grid must reach the search band "
+            f"{band:.6g} m (thickness plus margin) plus body B {body_b.name!r}'s largest triangle reach "
+            f"{need - band:.6g} m (measured), {need:.6g} m, or contacts are missed; take radius >= {need:.4g} m")

@@ -81,29 +81,34 @@ class ImplicitSimulator(QuasiStatic, Simulator):
     ):
         super().__init__(bodies, collisions, drivers, force_terms, dt=dt, gravity=gravity, damping=damping,
                          check_stability=False, threads=threads, observers=observers)
-        self.tolerance = _checks.positive("tolerance", tolerance)
-        self.atol = _checks.non_negative("atol", atol)
-        self.max_iterations = _checks.positive_int("max_iterations", max_iterations)
-        self.coarse = _checks.non_negative("coarse", coarse)
-        self.coarse_refresh = _checks.positive_int("coarse_refresh", coarse_refresh)
-        self.max_coarse_unknowns = _checks.positive_int("max_coarse_unknowns", max_coarse_unknowns)
-        self.warm_start = bool(warm_start)
-        self.device = d = self.model.device
-        if check_every is None:
-            check_every = 1 if d.is_cpu else 8
-        self.check_every = _checks.positive_int("check_every", check_every)
-        self.operator = op = Operator(self.model, self.terms, threads=self.threads, psd=psd)
-        if self.coarse:
-            op.coarse_level = TwoLevel(op, self.coarse, self.max_coarse_unknowns, self.coarse_refresh)
-        self.pcg = PCG(op, tolerance=self.tolerance, atol=self.atol, max_iterations=self.max_iterations,
-                       check_every=self.check_every, solver=solver)
-        self.num_dofs = n = op.num_dofs
-        f3 = lambda: wp.zeros(n, dtype=wp.vec3, device=d)  # noqa: E731
-        self.b, self.dv, self.dv_prev = f3(), f3(), f3()  # right-hand side, velocity change, its last value
-        self._norms = wp.zeros(2, dtype=float, device=d)
-        self.last_iterations, self.last_residual, self.converged = 0, 0.0, True
-        self.total_iterations = self.total_failures = self.steps_done = 0
-        self._reset_frame()
+        try:
+            self.tolerance = _checks.positive("tolerance", tolerance)
+            self.atol = _checks.non_negative("atol", atol)
+            self.max_iterations = _checks.positive_int("max_iterations", max_iterations)
+            self.coarse = _checks.non_negative("coarse", coarse)
+            self.coarse_refresh = _checks.positive_int("coarse_refresh", coarse_refresh)
+            self.max_coarse_unknowns = _checks.positive_int("max_coarse_unknowns", max_coarse_unknowns)
+            self.warm_start = bool(warm_start)
+            self.device = d = self.model.device
+            if check_every is None:
+                check_every = 1 if d.is_cpu else 8
+            self.check_every = _checks.positive_int("check_every", check_every)
+            self.operator = op = Operator(self.model, self.terms, threads=self.threads, psd=psd)
+            if self.coarse:
+                op.coarse_level = TwoLevel(op, self.coarse, self.max_coarse_unknowns, self.coarse_refresh)
+            self.pcg = PCG(op, tolerance=self.tolerance, atol=self.atol, max_iterations=self.max_iterations,
+                           check_every=self.check_every, solver=solver)
+            self.num_dofs = n = op.num_dofs
+            f3 = lambda: wp.zeros(n, dtype=wp.vec3, device=d)  # noqa: E731
+            self.b, self.dv, self.dv_prev = f3(), f3(), f3()  # right-hand side, velocity change, its last value
+            self._norms = wp.zeros(2, dtype=float, device=d)
+            self.last_iterations, self.last_residual, self.converged = 0, 0.0, True
+            self.total_iterations = self.total_failures = self.steps_done = 0
+            self._reset_frame()
+        except BaseException:
+            if self._joined_here:
+                self.model.detach()
+            raise
 
     # -- views of the pieces ----------------------------------------------------------
     @property
