@@ -80,13 +80,22 @@ def test_every_terms_force_is_minus_the_gradient_of_its_energy(which, device):
     assert slope == pytest.approx(-float(np.sum(f * p)), rel=3e-3, abs=1e-3 * np.abs(f).sum() * eps)
 
 
-def test_the_simulators_energy_is_the_terms_plus_gravity(device):
+def test_the_simulators_energy_is_invariant_but_for_gravity_under_a_translation(device):
+    """Moving every body rigidly by dz leaves every term's energy unchanged (springs,
+    cells, the contact between them and the fill depend on relative positions only)
+    and raises gravity's by M g dz: an independent check of Simulator.energy()."""
     sim = _world(device)
+    sim.terms = [t for t in sim.terms if type(t).__name__ != "PlaneWall"]  # a wall is not translation invariant
     sim.gravity = (0.0, 0.0, -9.81)
     x = sim.model.positions.numpy().astype(np.float64)
-    m = sim.model.masses.numpy().astype(np.float64)
-    expected = float(m @ x[:, 2]) * 9.81 + sum(t.energy() for t in sim.terms)
-    assert sim.energy() == pytest.approx(expected, rel=1e-9)
+    e0 = sim.energy()
+    dz = 1e-3  # [m]
+    sim.model.positions.assign((x + [0.0, 0.0, dz]).astype(np.float32))
+    e1 = sim.energy()
+    mass = float(sim.model.masses.numpy().astype(np.float64).sum())
+    # Measured |e1 - e0 - M g dz| / (M g dz) = 1.0e-5 (float32 positions near 1e-2 m,
+    # rounded ~1e-9 m, in the elastic energies); 2e-4 leaves a factor 20.
+    assert e1 - e0 == pytest.approx(mass * 9.81 * dz, rel=2e-4)
 
 
 def test_a_refused_simulator_leaves_its_bodies_free(block, device):

@@ -40,16 +40,17 @@ class Collision(ForceTerm):
         ``Initializer``; mode: "radius" or "voxel" (``VoxelDetector``);
     eliminator: "line", "plane3", "normal" (vertex rules: contact within r) or
         "surface" (vertex-triangle both ways within ``thickness``, see
-        ``voxcol.collision.surface``; r then only sizes the grid: take about the
-        spacing); thickness: the surface rule's contact thickness delta [m];
-        margin: its initial detection margin [m] (default delta); capacity: pairs held per substep
+        ``voxcol.collision.surface``; r then sizes the grid: at least the search band
+        plus B's largest triangle reach, see ``check_radius``); thickness: the surface
+        rule's contact thickness delta [m]; margin: its initial detection margin [m]
+        (default delta); capacity: pairs held per substep (grown on overflow, see
+        ``check_overflow``);
     check_radius: refuse (ValueError) a radius below what a vertex rule needs on A's
         measured surface faces (``voxcol.collision.face_size``: r >= sqrt(2) rho for
         "line", r >= rho for "plane3" and "normal", rho the largest distance from a
         face centre of A to its corners), or, for "surface", below its search band
         plus B's largest triangle reach; False for hand-placed test geometry;
-        (grown on overflow, see ``check_overflow``); copy_positions: keep A's positions
-        in voxel order for the query.
+        copy_positions: keep A's positions in voxel order for the query.
 
     Per substep the simulator calls ``apply()`` after the spring forces; once per
     frame it calls ``check_overflow()`` and recomputes the frame when that is True:
