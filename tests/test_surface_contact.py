@@ -443,3 +443,26 @@ def test_a_radius_that_cannot_reach_the_other_bodys_triangles_is_refused(device)
     with pytest.raises(ValueError, match="too small for the 'surface' rule"):
         Collision(b, a, 0.1 * H, stiffness=100.0, eliminator="surface", thickness=0.02 * H)
     Collision(b, a, 1.2 * H, stiffness=100.0, eliminator="surface", thickness=0.02 * H)  # enough
+
+
+def test_the_margin_sees_motion_across_frames_of_one_step(device):
+    """Motion between detections is measured across frame boundaries too: with one
+    step a frame and 3 delta of motion a step the margin must grow (a review found it
+    reset every frame, so it never grew; only a recomputed frame restarts it)."""
+    from voxcol import Simulator, lattice
+
+    slab = lattice.slab((0.04, 0.04, 0.02), 0.004, Material(youngs_modulus=3e3), name="slab", device=device)
+    cyl = lattice.cylinder(0.008, 0.01, 0.004, Material(youngs_modulus=3e5), center=(0, 0, 0.02), name="ind",
+                           device=device)
+    col = Collision(cyl, slab, 0.004, stiffness=100.0, eliminator="surface", check_radius=False)
+    dt = 1e-4
+    sim = Simulator([slab, cyl], [col], dt=dt, gravity=(0, 0, 0), check_stability=False)
+    v = np.zeros((cyl.num_vertices, 3), np.float32)
+    v[:, 2] = -3 * col.eliminator.thickness / dt  # 3 delta a step
+    margin0 = col.eliminator.margin
+    grew = []
+    for _ in range(3):
+        cyl.velocities.assign(v)
+        sim.substep()
+        grew.append(col.check_overflow())
+    assert any(grew) and col.eliminator.margin >= 3 * col.eliminator.thickness > margin0

@@ -180,6 +180,8 @@ def advance_frame(world: World, advance, snap: dict, on_redo=None) -> int:
         sim.time, sim.substeps_done = clock
         for d in world.drivers.values():
             d.set_time(sim.time)
+        for c in world.collisions.values():
+            c.restored()
         if on_redo is not None:
             on_redo()
 

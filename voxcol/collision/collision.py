@@ -143,6 +143,10 @@ class Collision(ForceTerm):
         self.eliminator.detect(self.detector, self.body_a, self.body_b)
         return self.eliminator.energy(self)
 
+    def restored(self) -> None:
+        """Called when the bodies were put back to a frame's start to recompute it."""
+        self.eliminator.restored()
+
     def slot_count(self) -> int:
         return self.eliminator.slot_count(self.detector)
 

@@ -90,6 +90,8 @@ class CollisionEliminator(Protocol):
 
     def detect(self, detector, body_a, body_b) -> None: ...
 
+    def restored(self) -> None: ...
+
 
 def penalty_parameters(stiffness, damping, friction, slip_speed, reach) -> penalty_kernels.Penalty:
     p = penalty_kernels.Penalty()
@@ -177,6 +179,9 @@ class _Penalty:
 
     def detect(self, detector, body_a, body_b) -> None:
         """The vertex rules read the detector's pairs and nearest partners: nothing more to find."""
+
+    def restored(self) -> None:
+        """The vertex rules keep nothing between detections: nothing to restart."""
 
 
 class LineEliminator(_Penalty):

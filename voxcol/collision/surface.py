@@ -246,6 +246,11 @@ class SurfaceEliminator:
                 total += float(out.numpy().astype(np.float64).sum())
         return total
 
+    def restored(self) -> None:
+        """The bodies were put back to a frame's start (a recomputed frame): the next
+        detection restarts the motion baseline instead of counting the jump."""
+        self._fresh = True
+
     def check(self) -> bool:
         """Once per frame: True when the surface vertices moved farther between two
         detections than the margin covers (the margin has been doubled, logged, and
@@ -255,7 +260,6 @@ class SurfaceEliminator:
         moved = self._pair[5]
         largest = moved.numpy().astype(np.float64)
         moved.zero_()
-        self._fresh = True  # a recomputed frame starts from restored positions
         relative = float(largest.sum())
         if relative <= self.margin:
             return False
