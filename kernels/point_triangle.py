@@ -10,43 +10,10 @@ each point's run sorted by triangle index.
 import warp as wp
 
 from .find_pairs import sort_run
+from .geometry import triangle_distance_sq
 from .voxel_grid import Grid, flat_index, grid_anchor
 
 wp.set_module_options({"enable_backward": False})
-
-
-@wp.func
-def closest_point_triangle(p: wp.vec3, a: wp.vec3, b: wp.vec3, c: wp.vec3) -> wp.vec3:
-    """The point of triangle (a, b, c) closest to p (Ericson, Real-Time Collision
-    Detection, 5.1.5: by the Voronoi regions of the vertices, edges and face)."""
-    ab = b - a
-    ac = c - a
-    ap = p - a
-    d1 = wp.dot(ab, ap)
-    d2 = wp.dot(ac, ap)
-    if d1 <= 0.0 and d2 <= 0.0:
-        return a
-    bp = p - b
-    d3 = wp.dot(ab, bp)
-    d4 = wp.dot(ac, bp)
-    if d3 >= 0.0 and d4 <= d3:
-        return b
-    vc = d1 * d4 - d3 * d2
-    if vc <= 0.0 and d1 >= 0.0 and d3 <= 0.0:
-        return a + ab * (d1 / (d1 - d3))
-    cp = p - c
-    d5 = wp.dot(ab, cp)
-    d6 = wp.dot(ac, cp)
-    if d6 >= 0.0 and d5 <= d6:
-        return c
-    vb = d5 * d2 - d1 * d6
-    if vb <= 0.0 and d2 >= 0.0 and d6 <= 0.0:
-        return a + ac * (d2 / (d2 - d6))
-    va = d3 * d6 - d5 * d4
-    if va <= 0.0 and (d4 - d3) >= 0.0 and (d5 - d6) >= 0.0:
-        return b + (c - b) * ((d4 - d3) / ((d4 - d3) + (d5 - d6)))
-    denom = 1.0 / (va + vb + vc)
-    return a + ab * (vb * denom) + ac * (vc * denom)
 
 
 @wp.kernel
@@ -161,9 +128,8 @@ def band_pass(
         hi = box_upper[t]
         if x[0] < lo[0] or x[1] < lo[1] or x[2] < lo[2] or x[0] > hi[0] or x[1] > hi[1] or x[2] > hi[2]:
             continue
-        q = closest_point_triangle(x, positions[triangles[t, 0]], positions[triangles[t, 1]],
-                                   positions[triangles[t, 2]])
-        d = wp.length(x - q)
+        d = wp.sqrt(triangle_distance_sq(x, positions[triangles[t, 0]], positions[triangles[t, 1]],
+                                         positions[triangles[t, 2]]))
         if d < band:
             if write != 0:
                 pairs[base + n] = wp.vec2i(iq, t)

@@ -24,7 +24,7 @@ import warp as wp
 
 from ..collision.finder import ContactFinder, TriangleContactFinder
 from ..collision.find import find_contacts
-from ..kernels import point_triangle as tri_kernels
+from ..kernels import geometry as geometry_kernels
 from .collision import _median_ms
 
 wp.set_module_options({"enable_backward": False})
@@ -126,9 +126,8 @@ def _brute_triangles(points: wp.array(dtype=wp.vec3), vertices: wp.array(dtype=w
     if write != 0:
         base = first[t]
     for k in range(triangles.shape[0]):
-        q = tri_kernels.closest_point_triangle(x, vertices[triangles[k, 0]], vertices[triangles[k, 1]],
-                                               vertices[triangles[k, 2]])
-        d = wp.length(x - q)
+        d = wp.sqrt(geometry_kernels.triangle_distance_sq(x, vertices[triangles[k, 0]], vertices[triangles[k, 1]],
+                                                          vertices[triangles[k, 2]]))
         if d < band:
             if write != 0:
                 pairs[base + n] = wp.vec2i(t, k)
