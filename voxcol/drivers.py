@@ -6,7 +6,7 @@ import numpy as np
 import warp as wp
 
 from . import _checks
-from .body import Body
+from .body import Body, signed_volume
 from .kernels import coarse as coarse_kernels
 from .kernels import implicit as ik
 from .kernels import integrate as integrate_kernels
@@ -190,7 +190,7 @@ class InflationDriver(ForceTerm):
         np.add.at(g, tris[:, 0], np.cross(b, c) / 6.0)
         np.add.at(g, tris[:, 1], np.cross(c, a) / 6.0)
         np.add.at(g, tris[:, 2], np.cross(a, b) / 6.0)
-        rest_volume = float(np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6.0)
+        rest_volume = signed_volume(x, tris)
         targets = np.asarray(self.schedule.volumes, dtype=np.float64)
         growth = np.maximum(targets / rest_volume, 1.0) ** (4.0 / 3.0)  # |g|^2 at each target's shape
         omega_squared = float(np.max(self.bulk_modulus / targets * growth)) * float(
