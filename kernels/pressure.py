@@ -43,14 +43,19 @@ def fill_rule(volume: float, target_volume: float, bulk_modulus: float):
 def accumulate_enclosed_volume(
     positions: wp.array(dtype=wp.vec3),
     triangles: wp.array2d(dtype=wp.int32),
+    reference: wp.vec3,
     volume: wp.array(dtype=float),
 ):
-    """Adds each triangle's share of the enclosed volume [m^3] (divergence theorem).
+    """Adds each triangle's share of the enclosed volume [m^3] (divergence theorem),
+    summed about ``reference`` [m], a point near the surface: each share is a triple
+    product of the corners' offsets from it, so its float32 rounding scales with the
+    body's size, not with its distance from the origin.
 
     ``triangles`` face out of the enclosed region; ``volume`` must start at zero.
     """
     t = wp.tid()
-    v, w = triangle_volume(positions[triangles[t, 0]], positions[triangles[t, 1]], positions[triangles[t, 2]])
+    v, w = triangle_volume(positions[triangles[t, 0]] - reference, positions[triangles[t, 1]] - reference,
+                           positions[triangles[t, 2]] - reference)
     wp.atomic_add(volume, 0, v)
 
 

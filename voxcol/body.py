@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from typing import Sequence
 
 import numpy as np
@@ -22,6 +23,21 @@ def signed_volume(points: np.ndarray, triangles: np.ndarray) -> float:
     """
     p = np.asarray(points, dtype=np.float64)[np.asarray(triangles)]
     return float(np.einsum("ij,ij->i", p[:, 0], np.cross(p[:, 1], p[:, 2])).sum() / 6.0)
+
+
+def reference_point(points: np.ndarray) -> np.ndarray:
+    """A reference point [m] (float64, (3,)) near ``points`` [m]: the centre of their
+    box rounded to a multiple of s, the power of two at or above the box's largest
+    extent (1 m for a single point). Within s of every point, so the points' offsets
+    from it are no larger than the body; with few significant bits, so a body moved
+    by a multiple of s gets its reference moved by exactly that, and a body whose
+    box centre lies within s/2 of the world origin keeps the origin (its offsets are
+    then its coordinates, bit for bit)."""
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    lo, hi = p.min(axis=0), p.max(axis=0)
+    extent = float(np.max(hi - lo))
+    step = 2.0 ** math.ceil(math.log2(extent)) if extent > 0.0 else 1.0
+    return np.round(0.5 * (lo + hi) / step) * step + 0.0  # + 0.0: no -0.0
 
 
 def kuhn_volume_gradients(vertices: np.ndarray, cells: np.ndarray) -> np.ndarray:
@@ -52,6 +68,14 @@ class Body:
     surface_triangles: int32 (T, 3), outward counter-clockwise
     surface_vertices: int32 (S,), the vertices that lie on the surface, sorted
     The same topology is kept on the host as numpy arrays (``*_np``).
+
+    origin: float64 (3,) [m], the world point the arrays measure from: a vertex's
+    world position is ``origin + positions[i]`` (README: coordinates). Float32 keeps
+    24 bits, 0.1 um at 1 m, which is a strain of 2e-4 on a 0.5 mm spring: a body
+    far from the world origin is stored about a nearby origin instead. It is the
+    world origin unless ``from_hex_mesh`` is given one, or a caller that built the
+    body about a local centre sets it (``voxcol.scene.build_world``); bodies of one
+    simulation share it, so contacts between them need no change of frame.
     """
 
     def __init__(
@@ -127,6 +151,7 @@ class Body:
         self.original_index = np.arange(n)
         self.model = None  # the voxcol.model.Model whose arrays this body views, once in a simulation
         self.offset = 0  # its first vertex in the model's global numbering
+        self.origin = np.zeros(3)  # [m] world position of the point the arrays measure from
 
         d = self.device
         self.positions = wp.array(x, dtype=wp.vec3, device=d)
@@ -166,6 +191,7 @@ class Body:
         device=None,
         spatial_order: bool = True,
         vertex_sets: dict | None = None,
+        origin=None,
     ) -> "Body":
         """Build a body from hexahedral cells by the rule of ``voxcol.materials``.
 
@@ -177,9 +203,16 @@ class Body:
         spatial_order: renumber vertices along a Z-order curve so that neighbours in
         space are near in memory. ``Body.original_index`` maps new to given numbers;
         vertex_sets: named vertex index arrays (in the given numbering), kept as
-        ``Body.vertex_sets`` in the body's numbering (e.g. "top" for a driver).
+        ``Body.vertex_sets`` in the body's numbering (e.g. "top" for a driver);
+        origin: (3,) [m], the world point the body's arrays measure from (default the
+        world origin; ``reference_point(vertices)`` is a good one for a body alone,
+        bodies of one simulation need the same): ``vertices`` are world coordinates,
+        stored as ``vertices - origin``.
         """
         x = _checks.array(f"{name}: vertices", vertices, shape=(None, 3), kind="float")
+        if origin is not None:
+            origin = _checks.vector3(f"{name}: origin", origin)
+            x = x - origin
         cells = _checks.array(f"{name}: cells", cells, shape=(None, 8), kind="int")
         if len(cells) == 0:
             raise ValueError(f"{name}: cells must hold at least one cell, got 0")
@@ -221,6 +254,8 @@ class Body:
             name=name, device=device,
         )
         body.original_index = order
+        if origin is not None:
+            body.origin = np.asarray(origin, dtype=np.float64) + 0.0
         for set_name, indices in (vertex_sets or {}).items():
             mapped = new_index[cls._as_indices(f"{name}: vertex set {set_name!r}", indices, len(new_index))]
             body.vertex_sets[set_name] = np.sort(mapped[mapped >= 0]).astype(np.int32)

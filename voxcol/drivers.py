@@ -6,7 +6,7 @@ import numpy as np
 import warp as wp
 
 from . import _checks
-from .body import Body, signed_volume
+from .body import Body, reference_point, signed_volume
 from .kernels import coarse as coarse_kernels
 from .kernels import implicit as ik
 from .kernels import integrate as integrate_kernels
@@ -147,6 +147,10 @@ class InflationDriver(ForceTerm):
         self.bulk_modulus = _checks.positive(f"{name}: bulk_modulus", bulk_modulus)
         d = body.device
         self.triangles = wp.array(tris.astype(np.int32), dtype=wp.int32, device=d)
+        # The volume is summed about a point near the cavity (its rest box, rounded):
+        # about the origin its triple products would carry float32's rounding of the
+        # distance to it (-0.16 % of implant_inflate's cavity moved to (1, 1, 1) m).
+        self.reference = reference_point(body.rest_positions.numpy()[np.unique(tris)])
         self._volume = wp.zeros(1, dtype=float, device=d)
         self._pressure = wp.zeros(1, dtype=float, device=d)
         self._time = 0.0
@@ -167,7 +171,7 @@ class InflationDriver(ForceTerm):
         volume = wp.zeros(1, dtype=float, device=d)
         energy = wp.zeros(1, dtype=float, device=d)
         wp.launch(pressure_kernels.accumulate_enclosed_volume, dim=self.triangles.shape[0],
-                  inputs=[b.positions, self.triangles], outputs=[volume], device=d)
+                  inputs=[b.positions, self.triangles, wp.vec3(*self.reference)], outputs=[volume], device=d)
         wp.launch(pressure_kernels.fill_energy, dim=1, inputs=[volume, self.schedule.volume(self._time),
                                                               self.bulk_modulus, energy], device=d)
         return float(energy.numpy()[0])
@@ -213,8 +217,9 @@ class InflationDriver(ForceTerm):
         b = self.body
         self._volume.zero_()
         n = self.triangles.shape[0]
-        wp.launch(pressure_kernels.accumulate_enclosed_volume, dim=n, inputs=[b.positions, self.triangles],
-                  outputs=[self._volume], device=b.device)
+        wp.launch(pressure_kernels.accumulate_enclosed_volume, dim=n,
+                  inputs=[b.positions, self.triangles, wp.vec3(*self.reference)], outputs=[self._volume],
+                  device=b.device)
         wp.launch(pressure_kernels.apply_fill_pressure, dim=n,
                   inputs=[b.positions, self.triangles, self._volume, self.schedule.volume(self._time), self.bulk_modulus],
                   outputs=[b.forces, self._pressure], device=b.device)
@@ -280,7 +285,8 @@ class PlaneWall(ForceTerm):
 
     A force term: one contact slot per surface vertex in the implicit operator.
 
-    point [m], normal (normalised here), stiffness [N/m] and damping [N*s/m] per vertex.
+    point [m] (world coordinates: the kernels get it less ``body.origin``), normal
+    (normalised here), stiffness [N/m] and damping [N*s/m] per vertex.
     """
 
     def __init__(self, body: Body, point, normal, *, stiffness: float, damping: float = 0.0, name: str = "wall"):
@@ -322,7 +328,7 @@ class PlaneWall(ForceTerm):
         """What the wall's kernels read, at the body's current arrays."""
         w = pressure_kernels.Wall()
         w.indices, w.positions, w.velocities = self.indices, self.body.positions, self.body.velocities
-        w.point, w.normal = wp.vec3(*self.point), wp.vec3(*self.normal)
+        w.point, w.normal = wp.vec3(*(self.point - self.body.origin)), wp.vec3(*self.normal)
         w.stiffness, w.damping = float(self.stiffness), float(self.damping)
         return w
 

@@ -36,7 +36,9 @@ class Model:
     forces, external_forces [N]; masses [kg], inv_masses [1/kg]; ``springs``: a
     ``kernels.springs.Springs`` over every body's springs (pairs in global indices;
     the other fields are shared with the bodies' ``springs``); ``cells``: a
-    ``kernels.cells.Cells`` of every cell volume term (corners global), or None.
+    ``kernels.cells.Cells`` of every cell volume term (corners global), or None;
+    ``origin`` [m] the world point all the positions measure from (``Body.origin``,
+    the same for every body).
     """
 
     def __init__(self, bodies: Sequence[Body]):
@@ -53,7 +55,12 @@ class Model:
             if b.model is not None:
                 raise ValueError(f"body {b.name!r} already belongs to a model with bodies "
                                  f"{[o.name for o in b.model.bodies]}; build new bodies for another simulation")
+            if not np.array_equal(b.origin, self.bodies[0].origin):
+                # One frame for all: contacts, walls and the fill compare positions across bodies.
+                raise ValueError(f"all bodies must measure from one origin, got {self.bodies[0].origin.tolist()} m "
+                                 f"({self.bodies[0].name!r}) and {b.origin.tolist()} m ({b.name!r})")
         self.device = d
+        self.origin = np.array(self.bodies[0].origin, dtype=np.float64)
         self.offsets: dict[str, int] = {}
         n = 0
         for b in self.bodies:

@@ -145,6 +145,8 @@ def validate(raw: dict, source: str, default_name: str = "scene", overrides=()) 
             raise SceneError(source, key, f"unknown key{schema.suggest(key, allowed)}")
     top = schema.check_table(source, "", schema.TOP, {k: raw[k] for k in schema.TOP if k in raw})
     cfg: dict[str, Any] = {"name": top["name"] or default_name, "description": top["description"]}
+    if any(top["translate"]):  # kept out at zero: a scene hashes as it did before the key existed
+        cfg["translate"] = top["translate"]
     for section, spec in schema.SECTIONS.items():
         cfg[section] = schema.check_table(source, section, spec, raw.get(section, {}))
 
@@ -272,6 +274,7 @@ class World:
     walls: dict
     simulator: Any
     expanders: dict = field(default_factory=dict)  # body name -> InflationDriver
+    origin: np.ndarray = field(default_factory=lambda: np.zeros(3))  # [m] what the bodies' arrays measure from
 
 
 def expander_shape(body_cfg: dict, volume_ml: float | None = None) -> tuple[np.ndarray, float]:
@@ -356,6 +359,24 @@ def reach_extent(scene: Scene, name: str, body) -> np.ndarray | None:
     return extent
 
 
+ORIGIN_STEP = 2.0 ** -3  # [m]
+
+
+def scene_origin(points) -> np.ndarray:
+    """The world point [m] a scene's bodies are stored about: the centre of the box
+    of ``points`` (the bodies' centres, in world coordinates) rounded to a multiple
+    of ``ORIGIN_STEP``. One for all bodies, so contacts need no change of frame; near
+    them, so their float32 offsets from it keep the resolution they would have at
+    the world origin (a 0.3 m scene: 3e-8 m); a power of two, so a scene moved by a
+    multiple of it (the bundled ones by 1 m) gets its origin moved by exactly that
+    and the same local coordinates, and a scene around the world origin (every
+    bundled one) keeps it."""
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    if len(p) == 0:
+        return np.zeros(3)
+    return np.round(0.5 * (p.min(axis=0) + p.max(axis=0)) / ORIGIN_STEP) * ORIGIN_STEP + 0.0
+
+
 def build_world(scene: Scene, device: str | None = None) -> World:
     """Bodies, collisions, drivers, walls and a checked Simulator for ``scene``."""
     import warp as wp
@@ -384,20 +405,31 @@ def build_world(scene: Scene, device: str | None = None) -> World:
         except ValueError as e:
             raise SceneError(src, what, str(e)) from None
 
+    # Bodies are built about the scene's origin (README: coordinates): positions,
+    # rest lengths and volumes come from the local values the float32 arrays hold.
+    shift = np.asarray(cfg.get("translate", (0.0, 0.0, 0.0)), dtype=np.float64)
+    origin = scene_origin([np.asarray(b["center"]) + shift for b in cfg["bodies"].values()])
+
+    def local(point) -> np.ndarray:
+        # shift - origin first: exact (Sterbenz), so a scene moved by a multiple of
+        # ORIGIN_STEP gets bit for bit the local centres it has unmoved (one float64
+        # rounding more would renumber vertices on cell boundaries: vertex_order).
+        return np.asarray(point, dtype=np.float64) + (shift - origin)
+
     def pocket_of(b) -> tuple | None:
         if not b.get("pocket"):
             return None
         other = cfg["bodies"][b["pocket"]]
         if other["shape"] == "expander":
             axes, _ = expander_shape(other)
-            center = np.asarray(other["center"]) + np.array([0.0, 0.0, axes[2]])
+            center = local(other["center"]) + np.array([0.0, 0.0, axes[2]])
         else:
-            axes, center = np.asarray(other["semi_axes"]), np.asarray(other["center"])
+            axes, center = np.asarray(other["semi_axes"]), local(other["center"])
         return tuple(center), tuple(np.asarray(axes) + b["pocket_clearance"])
 
     bodies = {}
     for name, b in cfg["bodies"].items():
-        common = dict(center=b["center"], name=name, device=device, neighbourhood=b["neighbourhood"])
+        common = dict(center=tuple(local(b["center"])), name=name, device=device, neighbourhood=b["neighbourhood"])
         key = f"bodies.{name}"
         if b["shape"] == "slab":
             layers = [(layer["thickness"], mats[layer["material"]]) for layer in b["layers"]]
@@ -414,13 +446,14 @@ def build_world(scene: Scene, device: str | None = None) -> World:
                 axes, thickness = expander_shape(b)
             except SceneError as e:
                 raise SceneError(src, f"{key}.{e.key}", e.problem) from None
-            common["center"] = tuple(np.asarray(b["center"]) + np.array([0.0, 0.0, axes[2]]))
+            common["center"] = tuple(local(b["center"]) + np.array([0.0, 0.0, axes[2]]))
             body = build(key, lattice.ellipsoid, tuple(axes), b["spacing"], mats[b["material"]],
                          shell_layers=b["shell_layers"], shell_thickness=thickness, **common)
         for s in b["fix"]:
             if s not in body.vertex_sets:
                 raise SceneError(src, f"{key}.fix", f"this {b['shape']} has no vertex set {s!r}")
             body.fix(body.vertex_sets[s])
+        body.origin = origin.copy()
         bodies[name] = body
 
     drivers, expanders = {}, {}
@@ -457,7 +490,7 @@ def build_world(scene: Scene, device: str | None = None) -> World:
             voxel_size=c["voxel_size"] or None, power_of_two=c["power_of_two"], half=c["half"], mode=c["mode"],
             eliminator=c["eliminator"], thickness=c["thickness"], check_radius=False, **grid)
 
-    walls = {name: build(f"walls.{name}", PlaneWall, bodies[w["body"]], w["point"], w["normal"],
+    walls = {name: build(f"walls.{name}", PlaneWall, bodies[w["body"]], np.asarray(w["point"]) + shift, w["normal"],
                          stiffness=w["stiffness"], damping=w["damping"], name=name)
              for name, w in cfg["walls"].items()}
 
@@ -477,4 +510,4 @@ def build_world(scene: Scene, device: str | None = None) -> World:
                             threads=sim_cfg["threads"])
         except ValueError as e:
             raise SceneError(src, "simulation.substeps", str(e)) from None
-    return World(scene, bodies, collisions, drivers, walls, sim, expanders)
+    return World(scene, bodies, collisions, drivers, walls, sim, expanders, origin)

@@ -85,6 +85,8 @@ def _material_fields() -> dict[str, Field]:
 TOP = {
     "name": Field("str", None, "", "scene name (default: the file name)"),
     "description": Field("str", "", "", "one line shown by `voxcol scenes`"),
+    "translate": Field("vec3", (0.0, 0.0, 0.0), "m", "moves every body and wall by this vector (e.g. into "
+                       "scanner coordinates); results do not depend on it (README: coordinates)"),
 }
 
 SIMULATION = {

@@ -27,6 +27,13 @@ index: ``points``, ``extent``, and vertex-interpolated primvars ``displacement``
 
 Lengths (points, extent, displacement) are in stage units, i.e. metres divided by
 ``meters_per_unit`` (metres for the default 1.0); pressure is always [Pa].
+
+Points are world coordinates: each body's ``origin`` (``Body.origin``, the point its
+float32 arrays measure from) is added back in float64 before the one rounding to the
+file's float32, so every reader of ``points`` sees the user's coordinates, with no
+xform op to apply (a translate op on each mesh would keep the local values'
+resolution, but a reader that takes ``points`` as they are, as most scripts do, would
+see coordinates nobody gave). The displacement is computed from the local values.
 """
 
 from __future__ import annotations
@@ -103,11 +110,19 @@ class _MeshOut:
         self.num_vertices = body.num_vertices
         self.surface = np.asarray(body.surface_vertices_np, dtype=np.int64)
         self.rest = body.rest_positions.numpy()[self.surface].astype(np.float64)
+        self.origin = np.asarray(body.origin, dtype=np.float64)  # [m], added back to what is written
         local = np.full(body.num_vertices, -1, dtype=np.int64)
         local[self.surface] = np.arange(len(self.surface))
         self.face_indices = local[np.asarray(body.surface_triangles_np, dtype=np.int64)].astype(np.int32)
         self.tint = tuple(float(c) for c in tint)
         self.attrs: dict = {}
+
+    def world(self, x: np.ndarray) -> np.ndarray:
+        """Body-local positions [m] (float64) in world coordinates, as the file holds
+        them: the origin is added in float64, then the sum is rounded once to the
+        file's float32 (half an ulp: 0.06 um at 1 m). Added only when not zero, so a
+        body at the origin is written bit for bit as stored (x + 0.0 turns -0.0 into 0.0)."""
+        return x + self.origin if self.origin.any() else x
 
 
 class UsdWriter(UsdFile):
@@ -234,7 +249,7 @@ class UsdWriter(UsdFile):
         mesh.CreateDoubleSidedAttr(False)
         # Rest geometry as the default value, so the mesh is whole at the default time
         # and in tools that ignore time samples.
-        rest = self._to_stage_units(m.rest)
+        rest = self._to_stage_units(m.world(m.rest))
         m.attrs["points"] = mesh.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(rest))
         m.attrs["extent"] = mesh.CreateExtentAttr(self._extent(rest))
         pv = UsdGeom.PrimvarsAPI(prim)
@@ -291,8 +306,9 @@ class UsdWriter(UsdFile):
     ):
         """Time-sample every body at time code ``frame_index``.
 
-        positions_by_body: {body name: (N, 3) [m] positions of all N body vertices}
-            (numpy or Warp arrays); None reads each body's ``positions`` now. Every
+        positions_by_body: {body name: (N, 3) [m] positions of all N body vertices,
+            about the body's ``origin`` as its arrays hold them} (numpy or Warp
+            arrays); None reads each body's ``positions`` now. Every
             body must be given.
         contact_pressure_by_body: {body name: (N,) [Pa]}; a body left out, or None,
             has 0 pressure.
@@ -338,7 +354,7 @@ class UsdWriter(UsdFile):
         nbytes = 0
         for name, m in self._meshes.items():
             x, d, dmag, p = frame[name]
-            points = self._to_stage_units(x)
+            points = self._to_stage_units(m.world(x))
             a = m.attrs
             a["points"].Set(Vt.Vec3fArray.FromNumpy(points), t)
             a["extent"].Set(self._extent(points), t)

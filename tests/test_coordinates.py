@@ -1,0 +1,234 @@
+"""Body-local coordinates: a scene far from the world origin computes what it computes
+at the origin (README: coordinates).
+
+The two fault tests go through the scene file's existing keys (body centres, wall
+points), so they run unchanged on the code before local coordinates; what they read
+there is recorded beside each assertion.
+"""
+
+import numpy as np
+import pytest
+
+import voxcol
+from voxcol import Body, Material, lattice
+from voxcol.body import reference_point, signed_volume
+from voxcol.model import Model
+from voxcol.scene import load_scene, scene_origin
+
+SHIFT = 1.0  # [m] on every axis: "scanner coordinates"
+
+EXPANDER = """
+name = "lone_expander"
+[simulation]
+integrator = "implicit"
+gravity = [0.0, 0.0, 0.0]
+frames = 1
+substeps = 1
+[materials.silicone]
+youngs_modulus = 0.3e6
+density = 1100.0
+[bodies.expander]   # implant_inflate's
+shape = "expander"
+base_width_mm = 120.0
+projection_mm = 60.0
+fill_volume_ml = 450.0
+initial_fill_ml = 180.0
+material = "silicone"
+spacing = 0.004
+shell_layers = 1
+[drivers.fill]
+type = "inflation"
+body = "expander"
+times = [0.0]
+volumes_ml = [180.0]
+bulk_modulus = 2.0e6
+"""
+
+LATTICE = """
+name = "fine_lattice"
+[simulation]
+integrator = "implicit"
+gravity = [0.0, 0.0, 0.0]
+frames = 1
+substeps = 1
+[materials.fat]     # the bundled scenes' fat
+poisson_ratio = 0.45
+youngs_modulus = 3.25e3
+density = 1000.0
+[bodies.tissue]     # a 0.5 mm lattice, 20 x 20 x 10 cells
+shape = "slab"
+size = [0.01, 0.01, 0.005]
+spacing = 0.0005
+layers = [{ thickness = 0.005, material = "fat" }]
+fix = ["bottom"]
+"""
+
+
+def world_at(tmp_path, text, body, shift):
+    path = tmp_path / "scene.toml"
+    path.write_text(text)
+    return load_scene(path, overrides=[f"bodies.{body}.center=[{shift}, {shift}, {shift}]"]).build()
+
+
+def fill_at_rest(world, target_over_rest=1.01):
+    """(cavity volume [m^3] as the fill kernel sums it, its pressure [Pa], the float64
+    volume of the stored lattice [m^3]) with the target 1 % above the rest volume."""
+    e, fill = world.bodies["expander"], world.expanders["expander"]
+    rest = signed_volume(e.positions.numpy().astype(np.float64), lattice.cavity_triangles(e))
+    fill.schedule = voxcol.drivers.FillSchedule([0.0], [target_over_rest * rest])
+    e.forces.zero_()
+    fill.add_forces()
+    return fill.volume, fill.pressure, rest
+
+
+def test_cavity_volume_far_from_the_origin(tmp_path):
+    """Fault 1 of issue 14: the fill volume summed in absolute float32 coordinates."""
+    v_origin, p_origin, exact = fill_at_rest(world_at(tmp_path, EXPANDER, "expander", 0.0))
+    v_far, p_far, _ = fill_at_rest(world_at(tmp_path, EXPANDER, "expander", SHIFT))
+    p_exact = 2.0e6 * 0.01 / 1.01  # K (V_t - V) / V_t [Pa]
+    # The reference: the float64 volume of the lattice at the origin (178.846 ml),
+    # whose float32 positions are within 4e-9 m of the built ones. Measured at the
+    # origin, and now at (1, 1, 1) m, 1.7e-7: float32's rounding of the sum.
+    assert v_origin == pytest.approx(exact, rel=1e-5)
+    # The code before local coordinates read 178.564 ml at (1, 1, 1) m (-1.6e-3) and a
+    # fill pressure of 22.93 kPa instead of 19.80 kPa (+16 %).
+    assert v_far == pytest.approx(exact, rel=1e-5)
+    # Measured 2e-5 (the volume's rounding times V/(V_t - V) = 100) at both places.
+    assert p_origin == pytest.approx(p_exact, rel=1e-3)
+    assert p_far == pytest.approx(p_exact, rel=1e-3)
+
+
+def unloaded_force_over_weight(world) -> float:
+    """Largest net force on a free vertex of the lattice as built, over its weight."""
+    b = world.bodies["tissue"]
+    f = world.simulator.global_forces()
+    free = b.inv_masses.numpy() > 0.0
+    return float(np.max(np.linalg.norm(f[free], axis=1) / (9.81 * b.masses_np[free])))
+
+
+def test_unloaded_lattice_far_from_the_origin(tmp_path):
+    """Fault 2 of issue 14: rest lengths and volumes from float64 positions that the
+    float32 arrays do not hold. The lattice as built must be at rest."""
+    at_origin = unloaded_force_over_weight(world_at(tmp_path, LATTICE, "tissue", 0.0))
+    far = unloaded_force_over_weight(world_at(tmp_path, LATTICE, "tissue", SHIFT))
+    # The code before local coordinates: 1.18 vertex weights at (1, 1, 1) m (5.5e-3 at
+    # the origin). Now the same at both places; the bound is 4x the measured value.
+    assert at_origin < 0.02
+    assert far < 0.02
+
+
+def test_translate_moves_the_world_not_the_local_coordinates():
+    base = load_scene("cylinder_press").build()
+    moved = load_scene("cylinder_press", overrides=[f"translate=[{SHIFT}, {SHIFT}, {SHIFT}]"]).build()
+    assert base.origin.tolist() == [0.0, 0.0, 0.0]
+    assert moved.origin.tolist() == [SHIFT] * 3
+    for name, b in base.bodies.items():
+        m = moved.bodies[name]
+        assert m.origin.tolist() == [SHIFT] * 3 and m.model.origin.tolist() == [SHIFT] * 3
+        # The same local float32 values (the builders' float64 centres differ by the
+        # float64 rounding of c + 1 - 1, far below float32's step).
+        np.testing.assert_array_equal(m.positions.numpy(), b.positions.numpy())
+        np.testing.assert_array_equal(m.springs.rest_length.numpy(), b.springs.rest_length.numpy())
+    # The content hash sees the key only when it moves something.
+    assert load_scene("cylinder_press", overrides=["translate=[0, 0, 0]"]).content_hash == \
+        load_scene("cylinder_press").content_hash
+    assert moved.scene.content_hash != base.scene.content_hash
+
+
+def test_a_wall_is_given_in_world_coordinates():
+    """The chest wall moves with the scene: its kernels get the local point."""
+    world = load_scene("implant_inflate", overrides=[f"translate=[{SHIFT}, {SHIFT}, {SHIFT}]"]).build()
+    wall = world.walls["chest"]
+    assert wall.point.tolist() == [SHIFT] * 3
+    w = wall.wall_arrays()
+    assert np.asarray(w.point).tolist() == [0.0, 0.0, 0.0]
+
+
+def test_reference_points():
+    rng = np.random.default_rng(1)
+    x = rng.uniform(-0.03, 0.05, size=(200, 3))  # a box 8 cm wide around the origin
+    assert reference_point(x).tolist() == [0.0, 0.0, 0.0]
+    # Moved by a multiple of its step (0.125 m), it moves by exactly that.
+    assert reference_point(x + 1.0).tolist() == [1.0, 1.0, 1.0]
+    assert np.all(np.abs(reference_point(x + [0.3, -2.2, 7.0]) - (x + [0.3, -2.2, 7.0]).mean(axis=0)) <= 0.125)
+    assert scene_origin([[1.0, 1.0, 1.0], [1.0, 1.0, 1.013]]).tolist() == [1.0, 1.0, 1.0]
+    assert scene_origin([[0.0, 0.0, 0.0], [0.0, 0.0, 0.05]]).tolist() == [0.0, 0.0, 0.0]
+
+
+def hex_grid(n=2, h=0.01):
+    """Vertices [m] and bit-ordered cells of an n^3 block of cubes of side h [m]."""
+    ijk = np.stack(np.meshgrid(*[np.arange(n + 1)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    vid = np.arange(len(ijk)).reshape(n + 1, n + 1, n + 1)
+    c = np.stack(np.meshgrid(*[np.arange(n)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    corners = [vid[c[:, 0] + (b & 1), c[:, 1] + (b >> 1 & 1), c[:, 2] + (b >> 2 & 1)] for b in range(8)]
+    return ijk * h, np.stack(corners, axis=1)
+
+
+def test_from_hex_mesh_stores_offsets_from_its_origin():
+    v, c = hex_grid()
+    near = Body.from_hex_mesh(v, c, Material(), spacing=0.01, name="near")
+    far = Body.from_hex_mesh(v + 1.0, c, Material(), spacing=0.01, origin=(1.0, 1.0, 1.0), name="far")
+    np.testing.assert_array_equal(far.positions.numpy(), near.positions.numpy())
+    np.testing.assert_array_equal(far.springs.rest_length.numpy(), near.springs.rest_length.numpy())
+    assert far.origin.tolist() == [1.0, 1.0, 1.0] and near.origin.tolist() == [0.0, 0.0, 0.0]
+    with pytest.raises(ValueError, match="one origin"):
+        Model([near, far])
+
+
+def test_usd_holds_world_coordinates(tmp_path):
+    """The reader of the USD sees the user's coordinates in ``points``."""
+    pytest.importorskip("pxr")
+    from pxr import Usd, UsdGeom
+
+    from voxcol.usd_writer import UsdWriter
+
+    v, c = hex_grid()
+    body = Body.from_hex_mesh(v + 1.0, c, Material(), spacing=0.01, origin=(1.0, 1.0, 1.0), name="b")
+    path = tmp_path / "far.usda"
+    with UsdWriter(path, [body], frame_rate=10.0) as w:
+        w.write_frame(0)
+    stage = Usd.Stage.Open(str(path))  # held: a prim outlives no stage
+    mesh = UsdGeom.Mesh.Get(stage, "/World/b")
+    points = np.asarray(mesh.GetPointsAttr().Get(0), dtype=np.float64)
+    expected = 1.0 + body.positions.numpy().astype(np.float64)[body.surface_vertices_np]
+    # One rounding to the file's float32 at 1 m: half an ulp, 6e-8 m.
+    np.testing.assert_allclose(points, expected, rtol=0, atol=6e-8)
+    assert points.min() > 0.99  # world, not local
+
+
+def frame_values(result, keys):
+    return {k: np.array([row[k] for row in result.metrics]) for k in keys}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("scene, frames, keys", [
+    # 5 frames: the indenter touches in frame 3 (0.1 s) and presses 1.7 mm by frame 5.
+    ("cylinder_press", 5, ["press.force_on_a_x_N", "press.force_on_a_y_N", "press.force_on_a_z_N", "press.contacts"]),
+    # 2 frames: the fill pushes from the start (178.8 ml at rest, 180 ml targeted).
+    ("implant_inflate", 2, ["fill.volume_ml", "fill.pressure_Pa", "pocket.force_on_a_z_N", "chest.force_z_N",
+                            "pocket.contacts"]),
+])
+def test_shifted_bundled_scene_gives_the_same_results(tmp_path, scene, frames, keys):
+    """Issue 14, done when: the copy moved by (1, 1, 1) m gives the same reaction
+    force and fill volume per frame, within 1e-4 relative (about 50 s and 150 s of CPU)."""
+    from pxr import Usd, UsdGeom
+
+    from voxcol.runner import run_scene
+
+    base = run_scene(scene, usd=tmp_path / "base.usdc", frames=frames)
+    moved = run_scene(scene, usd=tmp_path / "moved.usdc", frames=frames,
+                      overrides=[f"translate=[{SHIFT}, {SHIFT}, {SHIFT}]"])
+    a, b = frame_values(base, keys), frame_values(moved, keys)
+    for k in keys:
+        # Relative to the run's largest value (a force is 0 before contact). Measured:
+        # identical (the local float32 values are the same, so is every operation).
+        scale = max(np.abs(a[k]).max(), 1e-30)
+        assert np.abs(b[k] - a[k]).max() <= 1e-4 * scale, (k, a[k], b[k])
+    assert a[keys[0]].any()  # a positive control: something to compare
+    for name in base.world.bodies:
+        stage_a = Usd.Stage.Open(str(tmp_path / "base.usdc"))
+        stage_b = Usd.Stage.Open(str(tmp_path / "moved.usdc"))
+        pa = np.asarray(UsdGeom.Mesh.Get(stage_a, f"/World/{name}").GetPointsAttr().Get(frames), dtype=np.float64)
+        pb = np.asarray(UsdGeom.Mesh.Get(stage_b, f"/World/{name}").GetPointsAttr().Get(frames), dtype=np.float64)
+        # The file's float32 at 1 m: half an ulp, 6e-8 m, on top of the original's.
+        np.testing.assert_allclose(pb - SHIFT, pa, rtol=0, atol=1.2e-7)
