@@ -25,18 +25,22 @@ def signed_volume(points: np.ndarray, triangles: np.ndarray) -> float:
     return float(np.einsum("ij,ij->i", p[:, 0], np.cross(p[:, 1], p[:, 2])).sum() / 6.0)
 
 
-def reference_point(points: np.ndarray) -> np.ndarray:
+def reference_point(points: np.ndarray, step: float | None = None) -> np.ndarray:
     """A reference point [m] (float64, (3,)) near ``points`` [m]: the centre of their
-    box rounded to a multiple of s, the power of two at or above the box's largest
-    extent (1 m for a single point). Within s of every point, so the points' offsets
-    from it are no larger than the body; with few significant bits, so a body moved
-    by a multiple of s gets its reference moved by exactly that, and a body whose
-    box centre lies within s/2 of the world origin keeps the origin (its offsets are
-    then its coordinates, bit for bit)."""
+    box rounded to a multiple of ``step`` [m], by default the power of two at or above
+    the box's largest extent (1 m for a single point). Within the box plus ``step``/2
+    of every point, so their offsets from it are no larger than the body (the default)
+    or the scene; with few significant bits, so points moved by a multiple of the step
+    get their reference moved by exactly that, and points whose box centre lies within
+    half a step of the world origin keep the origin (their offsets are then their
+    coordinates, bit for bit). The origin for no points."""
     p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    if len(p) == 0:
+        return np.zeros(3)
     lo, hi = p.min(axis=0), p.max(axis=0)
-    extent = float(np.max(hi - lo))
-    step = 2.0 ** math.ceil(math.log2(extent)) if extent > 0.0 else 1.0
+    if step is None:
+        extent = float(np.max(hi - lo))
+        step = 2.0 ** math.ceil(math.log2(extent)) if extent > 0.0 else 1.0
     return np.round(0.5 * (lo + hi) / step) * step + 0.0  # + 0.0: no -0.0
 
 

@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from . import schema
+from .body import reference_point
 from .materials import Material
 from .schema import SceneError
 
@@ -365,16 +366,13 @@ ORIGIN_STEP = 2.0 ** -3  # [m]
 def scene_origin(points) -> np.ndarray:
     """The world point [m] a scene's bodies are stored about: the centre of the box
     of ``points`` (the bodies' centres, in world coordinates) rounded to a multiple
-    of ``ORIGIN_STEP``. One for all bodies, so contacts need no change of frame; near
-    them, so their float32 offsets from it keep the resolution they would have at
-    the world origin (a 0.3 m scene: 3e-8 m); a power of two, so a scene moved by a
-    multiple of it (the bundled ones by 1 m) gets its origin moved by exactly that
-    and the same local coordinates, and a scene around the world origin (every
-    bundled one) keeps it."""
-    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-    if len(p) == 0:
-        return np.zeros(3)
-    return np.round(0.5 * (p.min(axis=0) + p.max(axis=0)) / ORIGIN_STEP) * ORIGIN_STEP + 0.0
+    of ``ORIGIN_STEP`` (``body.reference_point``). One for all bodies, so contacts
+    need no change of frame; near them, so their float32 offsets from it keep the
+    resolution they would have at the world origin (a 0.3 m scene: 3e-8 m); a power
+    of two, so a scene moved by a multiple of it (the bundled ones by 1 m) gets its
+    origin moved by exactly that and the same local coordinates, and a scene around
+    the world origin (every bundled one) keeps it."""
+    return reference_point(points, ORIGIN_STEP)
 
 
 def build_world(scene: Scene, device: str | None = None) -> World:
