@@ -111,10 +111,15 @@ def test_unloaded_lattice_far_from_the_origin(tmp_path):
     float32 arrays do not hold. The lattice as built must be at rest."""
     at_origin = unloaded_force_over_weight(world_at(tmp_path, LATTICE, "tissue", 0.0))
     far = unloaded_force_over_weight(world_at(tmp_path, LATTICE, "tissue", SHIFT))
+    off_centre = unloaded_force_over_weight(world_at(tmp_path, LATTICE, "tissue", SHIFT + 0.06))
     # The code before local coordinates: 1.18 vertex weights at (1, 1, 1) m (5.5e-3 at
-    # the origin). Now the same at both places; the bound is 4x the measured value.
-    assert at_origin < 0.02
-    assert far < 0.02
+    # the origin). Local coordinates with rest lengths and volumes from the float64
+    # positions: 5.5e-3 at both, but 0.089 at 6 cm from the scene's origin (1.06 m).
+    # From the stored float32 values: 1.0e-3, 1.0e-3 and 1.2e-3 (the force kernels' own
+    # float32 arithmetic); the bound is 4x the largest.
+    assert at_origin < 5e-3
+    assert far < 5e-3
+    assert off_centre < 5e-3
 
 
 def test_translate_moves_the_world_not_the_local_coordinates():

@@ -241,6 +241,14 @@ class Body:
         order, new_index = vertex_order(x, cells, h)
         cells = new_index[cells]
         x = x[order]
+        # Rest lengths and volumes from the values the float32 arrays hold: from the
+        # float64 ones the lattice as built would carry their rounding as strain, which
+        # grows with the distance from the origin (a 0.5 mm lattice 6 cm from it:
+        # forces of 9 % of a vertex's weight; from the stored values 0.1 % anywhere, the
+        # kernels' own float32 arithmetic). Masses stay the cells' as given: they load
+        # nothing at rest.
+        x = x.astype(np.float32).astype(np.float64)
+        rest_volumes = hex_volumes(x, cells)
         springs = cell_springs(x, cells, mats, cm, neighbourhood, name)
         density = np.array([m.density for m in mats])[cm]
         masses = lumped_masses(len(x), cells, density * vol)
@@ -268,7 +276,7 @@ class Body:
         body.spring_tangent_factor_np = np.array([m.max_tangent_factor() for m in mats])[springs.material]
         volume_modulus = np.array([m.volume_modulus for m in mats])[cm]
         if np.any(volume_modulus > 0.0):
-            body.set_cell_volume_terms(cells[volume_modulus > 0.0], vol[volume_modulus > 0.0],
+            body.set_cell_volume_terms(cells[volume_modulus > 0.0], rest_volumes[volume_modulus > 0.0],
                                        volume_modulus[volume_modulus > 0.0])
         return body
 
