@@ -215,7 +215,8 @@ def frame_values(result, keys):
 ])
 def test_shifted_bundled_scene_gives_the_same_results(tmp_path, scene, frames, keys):
     """Issue 14, done when: the copy moved by (1, 1, 1) m gives the same reaction
-    force and fill volume per frame, within 1e-4 relative (about 50 s and 150 s of CPU)."""
+    force and fill volume per frame, within 1e-4 relative (both scenes: about 2 min of
+    CPU, 5 min on the loaded 2-core machine)."""
     from pxr import Usd, UsdGeom
 
     from voxcol.runner import run_scene
