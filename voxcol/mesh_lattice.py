@@ -1,0 +1,656 @@
+"""Hexahedral lattices from the user's closed surfaces (``voxcol.mesh_input.Surface``).
+
+``body_from_surface`` covers the surface's box with cubic cells of the given spacing,
+keeps the cells whose centre the surface's generalised winding number puts inside
+(``wp.Mesh``, robust to small holes and scan noise), and moves the vertices of the
+lattice's outer boundary onto the closest point of the real surface, under a cell
+quality guard: a cell whose smallest corner Jacobian or Kuhn tetrahedron falls below
+``quality`` of a regular cell's has its moved corners pulled back halfway, again
+until none does (a corner pulled back all the way is the regular grid's, so it ends).
+
+Why vertices moved, not the surface embedded with trilinear weights: the contact rule
+and the penetration probe act on the lattice's own surface, so only a lattice whose
+surface lies on the real one touches where the real one does. An embedded surface
+would leave the lattice's staircase, up to sqrt(3)/2 of a spacing away, as what the
+other body meets (measured on a sphere of radius 20 mm at 4 mm spacing: staircase
+Hausdorff 3.1 mm = 0.78 h and volume -6 %, moved 0.05 h and -0.3 %; see the README).
+The imported surface itself is still embedded, for the USD only (``ImportedSurface``).
+
+Tissue gets layers by depth below the outer surface (each cell by its centre's
+distance to it), vertex sets by region (half-spaces, boxes), and a pocket cut by
+another body's shape; an implant can be solid or a closed shell with a cavity (the
+inflation driver's), ``shell_layers`` cells thick below the surface.
+
+Every body built here carries ``body.mesh_report`` (``MeshReport``): its volume
+against the surface's own, the two-way Hausdorff distance between its outer surface
+and the input, the smallest cell volume against the median, inverted cells.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable, Sequence
+
+import numpy as np
+
+from .body import Body, signed_volume
+from .hexmesh import HEX_FACES, hex_volumes
+from .lattice import _build, _check_common, _check_material, _grid_cells
+from .materials import DEFAULT_NEIGHBOURHOOD, Material
+from .mesh_input import MeshError, Surface
+
+__all__ = ["body_from_surface", "body_from_arrays", "MeshReport", "ImportedSurface", "SurfaceQuery",
+           "Region", "thinnest_part"]
+
+OUTSIDE, KEPT, CAVITY, POCKET = 0, 1, 2, 3
+SMOOTHING_PASSES = 0
+DEEP = 0.35  # [h] the core's corners lie at least this deep: the pillow's thinnest
+KUHN_TETS = ((0, 1, 3, 7), (0, 1, 7, 5), (0, 2, 7, 3), (0, 2, 6, 7), (0, 4, 5, 7), (0, 4, 7, 6))
+
+
+class SurfaceQuery:
+    """A ``wp.Mesh`` of a surface, built about its box centre (float32 keeps its
+    precision there, wherever the surface lies), answering in float64 scene metres."""
+
+    def __init__(self, vertices: np.ndarray, triangles: np.ndarray, device=None, winding: bool = True):
+        import warp as wp
+
+        self.device = wp.get_device(device)
+        self.reference = 0.5 * (vertices.min(axis=0) + vertices.max(axis=0))
+        self.vertices = np.asarray(vertices, dtype=np.float64)
+        self.triangles = np.asarray(triangles, dtype=np.int64)
+        self._points = wp.array((self.vertices - self.reference).astype(np.float32), dtype=wp.vec3, device=self.device)
+        self.mesh = wp.Mesh(points=self._points,
+                            indices=wp.array(self.triangles.astype(np.int32).ravel(), dtype=wp.int32, device=self.device),
+                            support_winding_number=winding)
+        self.winding = winding
+
+    def query(self, points: np.ndarray, max_distance: float = 1.0e6):
+        """(closest (N, 3) [m], face (N,), bary (N, 2), inside (N,) bool or None)."""
+        import warp as wp
+
+        from .kernels import mesh_query as mq
+
+        n = len(points)
+        d = self.device
+        x = wp.array((np.asarray(points, dtype=np.float64) - self.reference).astype(np.float32), dtype=wp.vec3, device=d)
+        closest = wp.empty(n, dtype=wp.vec3, device=d)
+        face = wp.empty(n, dtype=wp.int32, device=d)
+        bary = wp.empty(n, dtype=wp.vec2, device=d)
+        inside = None
+        if n == 0:
+            return np.zeros((0, 3)), np.zeros(0, dtype=np.int64), np.zeros((0, 2)), np.zeros(0, dtype=bool)
+        if self.winding:
+            inside_dev = wp.empty(n, dtype=wp.int32, device=d)
+            wp.launch(mq.closest_and_winding, dim=n, inputs=[self.mesh.id, x, float(max_distance)],
+                      outputs=[closest, face, bary, inside_dev], device=d)
+            inside = inside_dev.numpy().astype(bool)
+        else:
+            wp.launch(mq.closest_unsigned, dim=n, inputs=[self.mesh.id, x, float(max_distance)],
+                      outputs=[closest, face, bary], device=d)
+        return (closest.numpy().astype(np.float64) + self.reference, face.numpy().astype(np.int64),
+                bary.numpy().astype(np.float64), inside)
+
+    def distance(self, points: np.ndarray) -> np.ndarray:
+        """Unsigned distance [m] of each point to the surface."""
+        closest, _, _, _ = self.query(points)
+        return np.linalg.norm(np.asarray(points, dtype=np.float64) - closest, axis=1)
+
+    def rays(self, origins: np.ndarray, directions: np.ndarray, max_distance: float) -> np.ndarray:
+        """Distance [m] along each ray to the first hit (``max_distance`` if none)."""
+        import warp as wp
+
+        from .kernels import mesh_query as mq
+
+        d = self.device
+        out = wp.empty(len(origins), dtype=float, device=d)
+        wp.launch(mq.ray_hit_distance, dim=len(origins),
+                  inputs=[self.mesh.id, wp.array((origins - self.reference).astype(np.float32), dtype=wp.vec3, device=d),
+                          wp.array(directions.astype(np.float32), dtype=wp.vec3, device=d), float(max_distance)],
+                  outputs=[out], device=d)
+        return out.numpy().astype(np.float64)
+
+
+def thinnest_part(surface: Surface, query: SurfaceQuery | None = None) -> float:
+    """The body's thinnest part [m]: the 1st percentile over its triangles of the
+    distance from the centroid inward along the normal to the far side (a percentile,
+    not the minimum, so that a ray grazing a crease or a scan spike does not decide)."""
+    query = query or SurfaceQuery(surface.vertices, surface.triangles, winding=False)
+    p = surface.vertices[surface.triangles]
+    n = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+    norm = np.linalg.norm(n, axis=1)
+    ok = norm > 0.0
+    n = n[ok] / norm[ok, None]
+    c = p[ok].mean(axis=1)
+    reach = float(np.linalg.norm(surface.extent))
+    eps = 1.0e-6 * reach
+    dist = query.rays(c - eps * n, -n, 2.0 * reach) + eps
+    return float(np.percentile(dist, 1.0))
+
+
+@dataclass
+class Region:
+    """A vertex set by position: a half-space {x : (x - point) . normal >= 0} or a box."""
+
+    kind: str  # "half_space" or "box"
+    a: tuple  # point [m] or box lower corner [m]
+    b: tuple  # normal [-] or box upper corner [m]
+
+    def contains(self, x: np.ndarray) -> np.ndarray:
+        a, b = np.asarray(self.a, dtype=np.float64), np.asarray(self.b, dtype=np.float64)
+        if self.kind == "half_space":
+            return (x - a) @ b >= 0.0
+        return np.all((x >= a) & (x <= b), axis=1)
+
+
+@dataclass
+class MeshReport:
+    """What a body from a surface measured when it was built (lengths [m], volumes [m^3])."""
+
+    source: str
+    spacing: float
+    cells: int
+    volume_mesh: float  # the input surface's, divergence theorem
+    volume_lattice: float  # the cells' own, plus the cavity of a shell
+    hausdorff_body_to_mesh: float  # largest distance of the body's outer surface to the input's (sampled)
+    hausdorff_mesh_to_body: float  # and of the input's to the body's
+    min_cell_volume: float
+    median_cell_volume: float
+    inverted_cells: int  # cells with a non-positive hexahedral or Kuhn volume
+    vertices_moved: int  # outer vertices moved onto the surface
+    vertices_held_back: int  # of them, pulled back (not all the way) by the quality guard
+    thinnest: float  # thinnest_part of the input
+    cells_dropped: int = 0  # in pieces not connected to the largest by faces
+    pocket_cells: int = 0
+    notes: list = field(default_factory=list)
+
+    @property
+    def volume_error(self) -> float:
+        """(lattice - mesh) / mesh [-]."""
+        return (self.volume_lattice - self.volume_mesh) / self.volume_mesh
+
+    @property
+    def hausdorff(self) -> float:
+        return max(self.hausdorff_body_to_mesh, self.hausdorff_mesh_to_body)
+
+    def line(self) -> str:
+        """One line for the run summary."""
+        return (f"{self.cells} cells at {self.spacing * 1e3:.3g} mm; volume {self.volume_lattice * 1e6:.2f} ml vs mesh "
+                f"{self.volume_mesh * 1e6:.2f} ml ({self.volume_error:+.2%}); Hausdorff {self.hausdorff * 1e3:.3f} mm "
+                f"({self.hausdorff / self.spacing:.3f} h); smallest cell {self.min_cell_volume / self.median_cell_volume:.3f}"
+                f" of the median; {self.inverted_cells} inverted")
+
+
+class ImportedSurface:
+    """The user's own surface embedded in a body's cells, for the USD.
+
+    Each imported vertex follows the cell holding it by trilinear weights (its corners
+    ``cell_corners`` (V, 8), body numbering; ``weights`` (V, 8)); its contact pressure
+    is the barycentric blend of the lattice surface triangle closest to it
+    (``pressure_vertices`` (V, 3), ``pressure_weights`` (V, 3)), since the pressure
+    lives on the lattice's surface vertices only (trilinear weights would mix in the
+    cell's inner corners, which carry none).
+    """
+
+    def __init__(self, vertices, triangles, cell_corners, weights, pressure_vertices, pressure_weights, source):
+        self.rest = np.asarray(vertices, dtype=np.float64)
+        self.triangles = np.asarray(triangles, dtype=np.int32)
+        self.cell_corners = cell_corners
+        self.weights = weights
+        self.pressure_vertices = pressure_vertices
+        self.pressure_weights = pressure_weights
+        self.source = source
+
+    def positions(self, body_positions: np.ndarray) -> np.ndarray:
+        """Imported vertex positions (V, 3) [m] from all body vertex positions (N, 3)."""
+        x = np.asarray(body_positions, dtype=np.float64)
+        return np.einsum("vc,vci->vi", self.weights, x[self.cell_corners])
+
+    def pressure(self, body_pressure: np.ndarray) -> np.ndarray:
+        """Contact pressure (V,) [Pa] from the body's per-vertex pressure (N,)."""
+        p = np.asarray(body_pressure, dtype=np.float64)
+        return (self.pressure_weights * p[self.pressure_vertices]).sum(axis=1)
+
+
+# -- geometry helpers ----------------------------------------------------------------
+_CORNER_SIGNS = np.array([[1 - 2 * ((c >> a) & 1) for a in range(3)] for c in range(8)], dtype=np.float64)
+
+
+def cell_quality(x: np.ndarray, cells: np.ndarray, h: float) -> np.ndarray:
+    """Per cell: the smaller of its smallest corner Jacobian over h^3 and its smallest
+    Kuhn tetrahedron over a regular one's (h^3/6): 1 for a cube, <= 0 when inverted."""
+    p = x[cells]  # (C, 8, 3)
+    q = np.full(len(cells), np.inf)
+    for c in range(8):
+        e = np.stack([(p[:, c ^ (1 << a)] - p[:, c]) * _CORNER_SIGNS[c, a] for a in range(3)], axis=1)
+        q = np.minimum(q, np.linalg.det(e) / h ** 3)
+    for tet in KUHN_TETS:
+        a, b, c, d = (p[:, i] for i in tet)
+        vol = np.einsum("ij,ij->i", b - a, np.cross(c - a, d - a)) / 6.0
+        q = np.minimum(q, vol / (h ** 3 / 6.0))
+    return q
+
+
+def _trilinear(ref: np.ndarray, corners: np.ndarray, iterations: int = 12) -> tuple[np.ndarray, np.ndarray]:
+    """Weights (V, 8) with sum_c w_c corners[:, c] = ref, by Newton on the trilinear map
+    (parameters kept in [-0.5, 1.5]: a point just outside its cell extrapolates)."""
+    xi = np.full((len(ref), 3), 0.5)
+    bits = np.array([[(c >> a) & 1 for a in range(3)] for c in range(8)], dtype=np.float64)  # (8, 3)
+
+    def shape(xi):
+        f = bits[None] * xi[:, None, :] + (1 - bits[None]) * (1 - xi[:, None, :])  # (V, 8, 3)
+        return f, f.prod(axis=2)
+
+    for _ in range(iterations):
+        f, w = shape(xi)
+        r = np.einsum("vc,vci->vi", w, corners) - ref
+        jac = np.empty((len(ref), 3, 3))
+        for a in range(3):
+            df = f.copy()
+            df[:, :, a] = 2 * bits[None, :, a] - 1
+            jac[:, :, a] = np.einsum("vc,vci->vi", df.prod(axis=2), corners)
+        xi = np.clip(xi - np.linalg.solve(jac, r[..., None])[..., 0], -0.5, 1.5)
+    f, w = shape(xi)
+    return w, np.linalg.norm(np.einsum("vc,vci->vi", w, corners) - ref, axis=1)
+
+
+def _sample_triangles(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """The corners, edge midpoints and centroids of the triangles (where a Hausdorff
+    distance between two triangulations is sampled)."""
+    p = vertices[triangles]
+    return np.concatenate([vertices[np.unique(triangles)], 0.5 * (p[:, 0] + p[:, 1]), 0.5 * (p[:, 1] + p[:, 2]),
+                           0.5 * (p[:, 2] + p[:, 0]), p.mean(axis=1)])
+
+
+def _face_components(keep: np.ndarray) -> np.ndarray:
+    """Labels (same shape) of the face-connected components of ``keep`` (-1 elsewhere)."""
+    big = np.iinfo(np.int64).max
+    label = np.where(keep, np.arange(keep.size).reshape(keep.shape), big)
+    while True:
+        new = label.copy()
+        for axis in range(3):
+            for shift in (1, -1):
+                rolled = np.roll(label, shift, axis=axis)
+                edge = [slice(None)] * 3
+                edge[axis] = 0 if shift == 1 else -1
+                rolled[tuple(edge)] = big  # no wrap-around
+                new = np.where(keep, np.minimum(new, rolled), big)
+        if np.array_equal(new, label):
+            return np.where(keep, label, -1)
+        label = new
+
+
+def _block_groups(pattern: int, value: int) -> list[list[int]]:
+    """Face-connected groups (cells differing in one bit) of the cells of a 2x2x2 block
+    whose bit in ``pattern`` equals ``value``."""
+    members = [c for c in range(8) if (pattern >> c) & 1 == value]
+    groups, seen = [], set()
+    for c in members:
+        if c in seen:
+            continue
+        stack, group = [c], []
+        seen.add(c)
+        while stack:
+            a = stack.pop()
+            group.append(a)
+            for b in (a ^ 1, a ^ 2, a ^ 4):
+                if b in members and b not in seen:
+                    seen.add(b)
+                    stack.append(b)
+        groups.append(group)
+    return groups
+
+
+def _manifold_table(add: bool) -> np.ndarray:
+    """For each of the 256 patterns of kept cells around a vertex, the pattern with
+    cells put in (``add``) or taken out until the kept and the other cells are each
+    face-connected (the surface through the vertex is then one disc)."""
+    table = np.arange(256, dtype=np.int64)
+    for pattern in range(256):
+        p = pattern
+        while True:
+            kept, empty = _block_groups(p, 1), _block_groups(p, 0)
+            if len(kept) <= 1 and len(empty) <= 1:
+                break
+            if add:
+                if len(empty) > 1:  # fill all but the largest empty group
+                    best = max(empty, key=len)
+                    p = 255 & ~sum(1 << c for c in best)
+                else:  # join the kept groups through the empty cell touching most of them
+                    cand = [c for c in range(8) if not (p >> c) & 1]
+                    c = max(cand, key=lambda c: sum((p >> b) & 1 for b in (c ^ 1, c ^ 2, c ^ 4)))
+                    p |= 1 << c
+            elif len(kept) > 1:
+                best = max(kept, key=len)
+                p = sum(1 << c for c in best)
+            else:  # take out the kept cell touching most of the other cells by a face
+                cand = [c for c in range(8) if (p >> c) & 1]
+                c = max(cand, key=lambda c: sum(not (p >> b) & 1 for b in (c ^ 1, c ^ 2, c ^ 4)))
+                p &= ~(1 << c)
+        table[pattern] = p
+    return table
+
+
+_MANIFOLD_ADD = _manifold_table(True)
+_MANIFOLD_REMOVE = _manifold_table(False)
+
+
+def _block_patterns(mask: np.ndarray) -> np.ndarray:
+    m = np.pad(mask, 1)
+    shape = tuple(s - 1 for s in m.shape)
+    pattern = np.zeros(shape, dtype=np.int64)
+    for c in range(8):
+        di, dj, dk = c & 1, (c >> 1) & 1, (c >> 2) & 1
+        pattern |= m[dk:dk + shape[0], dj:dj + shape[1], di:di + shape[2]].astype(np.int64) << c
+    return pattern
+
+
+def _scatter_blocks(bits: np.ndarray) -> np.ndarray:
+    shape = tuple(s + 1 for s in bits.shape)
+    out = np.zeros(shape, dtype=bool)
+    for c in range(8):
+        di, dj, dk = c & 1, (c >> 1) & 1, (c >> 2) & 1
+        out[dk:dk + bits.shape[0], dj:dj + bits.shape[1], di:di + bits.shape[2]] |= ((bits >> c) & 1) > 0
+    return out[1:-1, 1:-1, 1:-1]
+
+
+def _make_manifold(labels: np.ndarray, may_add: np.ndarray) -> int:
+    """Make the core's boundary a manifold at every vertex (cells meeting by an edge or
+    a corner only would share pillow corners that must be two): cells are put in where
+    ``may_add`` allows (wholly inside the surface), else taken out (to OUTSIDE).
+    Returns how many were taken out."""
+    taken = 0
+    for _ in range(100):
+        pattern = _block_patterns(labels == KEPT)
+        fixed = _MANIFOLD_ADD[pattern]
+        if np.array_equal(_MANIFOLD_REMOVE[pattern], pattern):
+            return taken
+        add = _scatter_blocks(fixed & ~pattern) & (labels == OUTSIDE) & may_add
+        if add.any():
+            labels[add] = KEPT
+            continue
+        remove = _scatter_blocks(pattern & ~_MANIFOLD_REMOVE[pattern]) & (labels == KEPT)
+        taken += int(remove.sum())
+        labels[remove] = OUTSIDE
+    return taken
+
+def _neighbour_label(labels: np.ndarray, axis: int, side: int) -> np.ndarray:
+    """The label of each cell's neighbour across its (axis, side) face; OUTSIDE past the grid.
+    labels is indexed (k, j, i), axis 0 = x = i."""
+    arr_axis = 2 - axis
+    out = np.full_like(labels, OUTSIDE)
+    src = [slice(None)] * 3
+    dst = [slice(None)] * 3
+    if side == 1:
+        src[arr_axis], dst[arr_axis] = slice(1, None), slice(None, -1)
+    else:
+        src[arr_axis], dst[arr_axis] = slice(None, -1), slice(1, None)
+    out[tuple(dst)] = labels[tuple(src)]
+    return out
+
+
+# -- the builder ---------------------------------------------------------------------
+def body_from_surface(
+    surface: Surface,
+    spacing: float,
+    material: Material,
+    *,
+    layers: Sequence[tuple[float, Material]] = (),
+    shell_layers: int = 0,
+    regions: dict[str, Region] | None = None,
+    pocket: Callable[[np.ndarray], np.ndarray] | None = None,
+    quality: float = 1e-3,
+    embed: bool = True,
+    name: str = "mesh",
+    device=None,
+    neighbourhood: int = DEFAULT_NEIGHBOURHOOD,
+) -> Body:
+    """A body of cubic cells filling a closed surface, its outer vertices on the surface.
+
+    surface: a ``voxcol.mesh_input.Surface`` [m]
+    spacing: lattice spacing h [m]; refused (MeshError) when the surface's thinnest
+        part (``thinnest_part``) is less than 2 h
+    material: the body's Material (below any layers)
+    layers: (thickness [m], Material) from the outer surface in (skin, then ...): a cell
+        whose centre lies less deep than a layer's lower bound gets that layer
+    shell_layers: 0 for a solid; n > 0 keeps only the cells whose centre lies less than
+        n h below the surface: a closed shell round a cavity (``inner_surface_triangles_np``)
+    regions: {set name: Region}: vertex sets by position (after the surface fit)
+    pocket: a function of points (N, 3) [m] -> bool (N,): cells with a corner where it
+        is True are cut out (the cavity another body lies in)
+    quality: the guard's smallest corner Jacobian / Kuhn volume as a fraction of a
+        regular cell's (0 < quality < 1)
+    embed: attach ``body.imported_surface`` (the input, embedded; for the USD)
+
+    vertex_sets: "surface" (outer boundary), "inner" (a shell's cavity wall), "pocket"
+    (the pocket's wall), and one per region. ``body.mesh_report`` holds the measures.
+    """
+    import warp as wp
+
+    name = _check_common(name, neighbourhood, device)
+    _check_material(f"{name}: material", material)
+    if not isinstance(surface, Surface):
+        raise ValueError(f"{name}: surface must be a voxcol.mesh_input.Surface, got {surface!r}")
+    h = float(spacing)
+    if not np.isfinite(h) or h <= 0.0:
+        raise ValueError(f"{name}: spacing must be a positive number, got {spacing!r}")
+    if not 0.0 < quality < 1.0:
+        raise ValueError(f"{name}: quality must be in (0, 1), got {quality!r}")
+    mats = [(_checks_positive(f"{name}: layers[{i}] thickness", t), _check_material(f"{name}: layers[{i}] material", m))
+            for i, (t, m) in enumerate(layers)]
+    if isinstance(shell_layers, bool) or not isinstance(shell_layers, (int, np.integer)) or shell_layers < 0:
+        raise ValueError(f"{name}: shell_layers must be a non-negative integer, got {shell_layers!r}")
+
+    q_in = SurfaceQuery(surface.vertices, surface.triangles, device=device)
+    thin = thinnest_part(surface, q_in)
+    need = 2.0 * h * (shell_layers + 1 if shell_layers else 1)
+    if thin < need:
+        what = f"a {shell_layers}-cell shell round a cavity needs {need * 1e3:.3g} mm" if shell_layers else \
+            "two cells across need 2 h"
+        raise MeshError(surface.source, f"spacing {h * 1e3:.4g} mm leaves fewer than two cells across the body's "
+                                        f"thinnest part ({thin * 1e3:.3g} mm; {what}): use at most "
+                                        f"{thin / (need / h) * 1e3:.3g} mm")
+
+    # The grid: the box with two spare cells each side, centred on the box.
+    lo, hi = surface.vertices.min(axis=0), surface.vertices.max(axis=0)
+    counts = np.ceil((hi - lo) / h).astype(np.int64) + 4
+    origin = 0.5 * (lo + hi) - 0.5 * counts * h
+    ni, nj, nk = (int(c) for c in counts)
+    if ni * nj * nk > 4_000_000:
+        raise MeshError(surface.source, f"spacing {h * 1e3:.4g} mm makes {ni} x {nj} x {nk} cells over the body's box: "
+                                        "too many (coarsen the spacing)")
+    zz, yy, xx = np.meshgrid(np.arange(nk + 1), np.arange(nj + 1), np.arange(ni + 1), indexing="ij")
+    grid = origin + h * np.stack([xx.ravel(), yy.ravel(), zz.ravel()], axis=1).astype(np.float64)
+    cells_all = _grid_cells((ni, nj, nk))
+    closest_g, _, _, inside_g = q_in.query(grid)
+    depth_g = np.where(inside_g, 1.0, -1.0) * np.linalg.norm(grid - closest_g, axis=1)  # signed, + inside
+    centres = grid[cells_all[:, 0]] + 0.5 * h
+    depth_c = q_in.distance(centres).reshape(nk, nj, ni)
+    # The core: cells whose every corner lies DEEP inside, so that the layer of cells
+    # between it and the surface (the pillow) is nowhere thinner than DEEP.
+    labels = np.where((depth_g[cells_all] >= DEEP * h).all(axis=1), KEPT, OUTSIDE).reshape(nk, nj, ni)
+
+    pocket_cells = 0
+    if pocket is not None:
+        in_pocket = np.asarray(pocket(grid), dtype=bool)
+        cut = in_pocket[cells_all].any(axis=1).reshape(nk, nj, ni) & (labels == KEPT)
+        labels[cut] = POCKET
+        pocket_cells = int(cut.sum())
+    if shell_layers:
+        labels[(labels == KEPT) & (depth_c >= (shell_layers + DEEP + 0.5) * h)] = CAVITY
+        # A cavity cell touching the outside (or the pocket) by a face, edge or corner
+        # would open the shell there or pinch it to nothing: it becomes shell.
+        near = np.zeros(labels.shape, dtype=bool)
+        padded = np.pad((labels == OUTSIDE) | (labels == POCKET), 1, constant_values=True)
+        for dk in (-1, 0, 1):
+            for dj in (-1, 0, 1):
+                for di in (-1, 0, 1):
+                    near |= padded[1 + dk:1 + dk + nk, 1 + dj:1 + dj + nj, 1 + di:1 + di + ni]
+        labels[(labels == CAVITY) & near] = KEPT
+    may_add = (depth_g[cells_all] > 0.05 * h).all(axis=1).reshape(labels.shape)
+    dropped = _make_manifold(labels, may_add)
+    comp = _face_components(labels == KEPT)
+    kept_ids = comp[comp >= 0]
+    if len(kept_ids) == 0:
+        raise MeshError(surface.source, f"no cell of spacing {h * 1e3:.4g} mm fits inside the surface")
+    ids, sizes = np.unique(kept_ids, return_counts=True)
+    largest = ids[np.argmax(sizes)]
+    dropped += int((comp >= 0).sum() - sizes.max())
+    labels[(comp >= 0) & (comp != largest)] = OUTSIDE
+
+    flat = labels.ravel()
+    kept = np.flatnonzero(flat == KEPT)
+    core = cells_all[kept]
+    # Boundary faces of the core by what lies across them.
+    quads = {OUTSIDE: [], CAVITY: [], POCKET: []}
+    kept_mask = flat == KEPT
+    for axis in range(3):
+        for side in (0, 1):
+            across = _neighbour_label(labels, axis, side).ravel()
+            for kind in quads:
+                sel = np.flatnonzero(kept_mask & (across == kind))
+                if len(sel):
+                    quads[kind].append(cells_all[sel][:, HEX_FACES[2 * axis + side]])
+    quads = {k: (np.concatenate(v) if v else np.zeros((0, 4), dtype=np.int64)) for k, v in quads.items()}
+
+    # The pillow: each outer face of the core extruded to the surface, its corners to
+    # their closest points there (one new vertex per core vertex, so neighbouring
+    # pillow cells share their sides). Bit order: (q0, q1, q3, q2) inside, then out.
+    stair = np.unique(quads[OUTSIDE])
+    slot = np.full(len(grid), -1, dtype=np.int64)
+    slot[stair] = len(grid) + np.arange(len(stair))
+    target, _, _, _ = q_in.query(grid[stair])
+    q = quads[OUTSIDE]
+    # Where the nearest surface lies behind the core's face (a thin wall's other
+    # side), the closest point would fold the pillow: take the surface along the
+    # core's outward vertex normal instead.
+    qx = grid[q]
+    face_normal = np.cross(qx[:, 2] - qx[:, 0], qx[:, 3] - qx[:, 1])
+    vertex_normal = np.zeros((len(grid), 3))
+    for c in range(4):
+        np.add.at(vertex_normal, q[:, c], face_normal)
+    vertex_normal = vertex_normal[stair]
+    vertex_normal /= np.linalg.norm(vertex_normal, axis=1, keepdims=True)
+    step = target - grid[stair]
+    behind = np.einsum("ij,ij->i", step, vertex_normal) < 0.3 * np.linalg.norm(step, axis=1)
+    if behind.any():
+        t_hit = q_in.rays(grid[stair][behind], vertex_normal[behind], 3.0 * h)
+        hit = t_hit < 3.0 * h
+        fixed = target[behind]
+        fixed[hit] = grid[stair][behind][hit] + t_hit[hit, None] * vertex_normal[behind][hit]
+        target[behind] = fixed
+    # Closest points crowd where the surface curves towards the core and cross at
+    # the core's steps: a few passes of half-weight averaging over the outer faces'
+    # edges, each projected back onto the surface, spread them out again.
+    ring = slot[q] - len(grid)
+    edges = np.concatenate([ring[:, [0, 1]], ring[:, [1, 2]], ring[:, [2, 3]], ring[:, [3, 0]]])
+    degree = np.bincount(edges.ravel(), minlength=len(stair)).astype(np.float64)
+    for _ in range(SMOOTHING_PASSES):
+        total = np.zeros_like(target)
+        np.add.at(total, edges[:, 0], target[edges[:, 1]])
+        np.add.at(total, edges[:, 1], target[edges[:, 0]])
+        target, _, _, _ = q_in.query(0.5 * target + 0.5 * total / degree[:, None])
+    inner = q[:, [0, 1, 3, 2]]
+    pillow = np.concatenate([inner, slot[inner]], axis=1)
+    cells = np.concatenate([core, pillow])
+    is_pillow = np.r_[np.zeros(len(core), dtype=bool), np.ones(len(pillow), dtype=bool)]
+    alpha = np.ones(len(stair))
+    vertices = np.concatenate([grid, grid[stair]])
+    for _ in range(30):  # the quality guard: pull a bad pillow cell's outer corners back halfway
+        vertices[len(grid):] = grid[stair] + alpha[:, None] * (target - grid[stair])
+        bad = cell_quality(vertices, cells, h) < quality
+        if not bad.any():
+            break
+        s = cells[bad][:, 4:].ravel() - len(grid)
+        s = np.unique(s[s >= 0])
+        alpha[s] = np.maximum(0.5 * alpha[s], 0.5 ** 8)
+    held_back = int((alpha < 1.0).sum())
+    folded = int((cell_quality(vertices, cells, h) <= 0.0).sum())
+    if folded:
+        raise MeshError(surface.source, f"spacing {h * 1e3:.4g} mm is too coarse for this surface: {folded} cells "
+                                        f"fold where it comes within a few cells of itself (thinnest part "
+                                        f"{thin * 1e3:.3g} mm); use a finer spacing")
+    outer = len(grid) + np.arange(len(stair))
+
+    # Layers by the depth of each cell's centre below the outer surface.
+    depth_now = q_in.distance(vertices[cells].mean(axis=1))
+    materials = [m for _, m in mats] + [material]
+    cell_materials = np.full(len(cells), len(mats), dtype=np.int64)
+    bounds = np.cumsum([t for t, _ in mats]) if mats else np.zeros(0)
+    for i in reversed(range(len(mats))):
+        cell_materials[depth_now < bounds[i]] = i
+
+    vertex_sets = {"surface": outer, "inner": np.unique(quads[CAVITY]), "pocket": np.unique(quads[POCKET])}
+    used = np.unique(cells)
+    for set_name, region in (regions or {}).items():
+        vertex_sets[set_name] = used[region.contains(vertices[used])]
+    body = _build(vertices, cells, materials, cell_materials, vertex_sets=vertex_sets, spacing=h, name=name,
+                  device=device, neighbourhood=neighbourhood)
+    new_index = np.full(len(vertices), -1, dtype=np.int64)
+    new_index[body.original_index] = np.arange(len(body.original_index))
+    x_body = vertices[body.original_index]  # float64, body numbering
+
+    def tris_of(q):
+        return np.concatenate([q[:, [0, 1, 2]], q[:, [0, 2, 3]]])
+
+    cavity_volume = 0.0
+    if shell_layers:
+        cavity = np.ascontiguousarray(new_index[tris_of(quads[CAVITY])][:, ::-1]).astype(np.int32)
+        body.inner_surface_triangles_np = cavity
+        body.inner_surface_triangles = wp.array(cavity, dtype=wp.int32, device=body.device)
+        body.shell_thickness = (shell_layers + DEEP) * h
+        cavity_volume = signed_volume(x_body - q_in.reference, cavity)
+    outer_quads = slot[q]  # the pillow's outer faces, outward
+    quad_cell_row = len(core) + np.arange(len(q))  # row in ``cells`` of each outer face's pillow cell
+    # The measures.
+    vol = hex_volumes(x_body - q_in.reference, body.cells_np)
+    inverted = int(((vol <= 0.0) | (cell_quality(x_body, body.cells_np, h) <= 0.0)).sum())
+    outer_tris = new_index[tris_of(outer_quads)]
+    lattice_query = SurfaceQuery(x_body, outer_tris, device=device, winding=False)
+    body_samples = _sample_triangles(x_body, outer_tris)
+    mesh_samples = _sample_triangles(surface.vertices, surface.triangles)
+    report = MeshReport(
+        source=surface.source, spacing=h, cells=len(cells), volume_mesh=surface.volume,
+        volume_lattice=float(vol.sum()) + cavity_volume,
+        hausdorff_body_to_mesh=float(q_in.distance(body_samples).max()),
+        hausdorff_mesh_to_body=float(lattice_query.distance(mesh_samples).max()),
+        min_cell_volume=float(vol.min()), median_cell_volume=float(np.median(vol)), inverted_cells=inverted,
+        vertices_moved=int((alpha > 0.0).sum()), vertices_held_back=held_back, thinnest=thin,
+        cells_dropped=dropped, pocket_cells=pocket_cells,
+    )
+    if dropped:
+        report.notes.append(f"{dropped} cells in pieces joined to the body by no face were left out")
+    body.mesh_report = report
+    body.mesh_source = surface.source
+    body.outer_surface_triangles_np = outer_tris.astype(np.int32)
+
+    if embed:
+        # Each imported vertex in the cell of the lattice surface triangle closest to it.
+        tri_row = np.concatenate([quad_cell_row, quad_cell_row])  # pillow cell of each outer triangle
+        closest_l, face_l, bary_l, _ = lattice_query.query(surface.vertices)
+        rows = tri_row[face_l]
+        corners = body.cells_np[rows].astype(np.int64)
+        weights, residual = _trilinear(surface.vertices, x_body[corners])
+        tri_v = outer_tris[face_l]
+        # wp.mesh_eval_position: p = u a + v b + (1 - u - v) c
+        tri_w = np.stack([bary_l[:, 0], bary_l[:, 1], 1.0 - bary_l[:, 0] - bary_l[:, 1]], axis=1)
+        body.imported_surface = ImportedSurface(surface.vertices, surface.triangles, corners, weights, tri_v, tri_w,
+                                                surface.source)
+        report.notes.append(f"imported surface embedded: largest rest residual {residual.max():.2e} m")
+    return body
+
+
+def _checks_positive(label, value) -> float:
+    from . import _checks
+
+    return _checks.positive(label, value)
+
+
+def body_from_arrays(vertices, triangles, spacing: float, material: Material, *, repair: bool = False,
+                     transform: dict | None = None, **kw) -> Body:
+    """``body_from_surface`` of vertices (V, 3) [m] and triangles (T, 3) given from Python
+    (``transform``: the keywords of ``voxcol.mesh_input.transform_points``)."""
+    from .mesh_input import surface_from_arrays
+
+    surface = surface_from_arrays(vertices, triangles, name=kw.get("name", "arrays"), repair=repair, **(transform or {}))
+    return body_from_surface(surface, spacing, material, **kw)
