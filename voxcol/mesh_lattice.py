@@ -43,7 +43,7 @@ __all__ = ["body_from_surface", "body_from_arrays", "MeshReport", "ImportedSurfa
            "Region", "thinnest_part"]
 
 OUTSIDE, KEPT, CAVITY, POCKET = 0, 1, 2, 3
-SMOOTHING_PASSES = 0
+EROSION_ROUNDS = 4
 DEEP = 0.35  # [h] the core's corners lie at least this deep: the pillow's thinnest
 KUHN_TETS = ((0, 1, 3, 7), (0, 1, 7, 5), (0, 2, 7, 3), (0, 2, 6, 7), (0, 4, 5, 7), (0, 4, 7, 6))
 
@@ -161,6 +161,7 @@ class MeshReport:
     vertices_held_back: int  # of them, pulled back (not all the way) by the quality guard
     thinnest: float  # thinnest_part of the input
     cells_dropped: int = 0  # in pieces not connected to the largest by faces
+    cells_eroded: int = 0  # core cells taken out under pillow cells that came out bad
     pocket_cells: int = 0
     notes: list = field(default_factory=list)
 
@@ -389,6 +390,49 @@ def _neighbour_label(labels: np.ndarray, axis: int, side: int) -> np.ndarray:
     return out
 
 
+def _core_faces(labels: np.ndarray, cells_all: np.ndarray) -> tuple[dict, np.ndarray]:
+    """The boundary faces of the KEPT cells by what lies across them ({label: (F, 4)},
+    outward counter-clockwise), and the grid cell each OUTSIDE face belongs to."""
+    flat = labels.ravel()
+    kept_mask = flat == KEPT
+    quads = {OUTSIDE: [], CAVITY: [], POCKET: []}
+    owner = []
+    for axis in range(3):
+        for side in (0, 1):
+            across = _neighbour_label(labels, axis, side).ravel()
+            for kind in quads:
+                sel = np.flatnonzero(kept_mask & (across == kind))
+                if len(sel):
+                    quads[kind].append(cells_all[sel][:, HEX_FACES[2 * axis + side]])
+                    if kind == OUTSIDE:
+                        owner.append(sel)
+    quads = {k: (np.concatenate(v) if v else np.zeros((0, 4), dtype=np.int64)) for k, v in quads.items()}
+    return quads, (np.concatenate(owner) if owner else np.zeros(0, dtype=np.int64))
+
+
+def _surface_targets(q_in: SurfaceQuery, grid: np.ndarray, q: np.ndarray, stair: np.ndarray, h: float) -> np.ndarray:
+    """Where each core vertex on the outer faces ``q`` goes: its closest surface point,
+    or, where that lies behind the core's face (a thin wall's other side, which would
+    fold the pillow), the surface along the core's outward vertex normal."""
+    target, _, _, _ = q_in.query(grid[stair])
+    qx = grid[q]
+    face_normal = np.cross(qx[:, 2] - qx[:, 0], qx[:, 3] - qx[:, 1])
+    vertex_normal = np.zeros((len(grid), 3))
+    for c in range(4):
+        np.add.at(vertex_normal, q[:, c], face_normal)
+    vertex_normal = vertex_normal[stair]
+    vertex_normal /= np.linalg.norm(vertex_normal, axis=1, keepdims=True)
+    step = target - grid[stair]
+    behind = np.einsum("ij,ij->i", step, vertex_normal) < 0.3 * np.linalg.norm(step, axis=1)
+    if behind.any():
+        t_hit = q_in.rays(grid[stair][behind], vertex_normal[behind], 3.0 * h)
+        hit = t_hit < 3.0 * h
+        fixed = target[behind]
+        fixed[hit] = grid[stair][behind][hit] + t_hit[hit, None] * vertex_normal[behind][hit]
+        target[behind] = fixed
+    return target
+
+
 # -- the builder ---------------------------------------------------------------------
 def body_from_surface(
     surface: Surface,
@@ -498,64 +542,35 @@ def body_from_surface(
     dropped += int((comp >= 0).sum() - sizes.max())
     labels[(comp >= 0) & (comp != largest)] = OUTSIDE
 
-    flat = labels.ravel()
-    kept = np.flatnonzero(flat == KEPT)
-    core = cells_all[kept]
-    # Boundary faces of the core by what lies across them.
-    quads = {OUTSIDE: [], CAVITY: [], POCKET: []}
-    kept_mask = flat == KEPT
-    for axis in range(3):
-        for side in (0, 1):
-            across = _neighbour_label(labels, axis, side).ravel()
-            for kind in quads:
-                sel = np.flatnonzero(kept_mask & (across == kind))
-                if len(sel):
-                    quads[kind].append(cells_all[sel][:, HEX_FACES[2 * axis + side]])
-    quads = {k: (np.concatenate(v) if v else np.zeros((0, 4), dtype=np.int64)) for k, v in quads.items()}
-
     # The pillow: each outer face of the core extruded to the surface, its corners to
-    # their closest points there (one new vertex per core vertex, so neighbouring
-    # pillow cells share their sides). Bit order: (q0, q1, q3, q2) inside, then out.
-    stair = np.unique(quads[OUTSIDE])
-    slot = np.full(len(grid), -1, dtype=np.int64)
-    slot[stair] = len(grid) + np.arange(len(stair))
-    target, _, _, _ = q_in.query(grid[stair])
-    q = quads[OUTSIDE]
-    # Where the nearest surface lies behind the core's face (a thin wall's other
-    # side), the closest point would fold the pillow: take the surface along the
-    # core's outward vertex normal instead.
-    qx = grid[q]
-    face_normal = np.cross(qx[:, 2] - qx[:, 0], qx[:, 3] - qx[:, 1])
-    vertex_normal = np.zeros((len(grid), 3))
-    for c in range(4):
-        np.add.at(vertex_normal, q[:, c], face_normal)
-    vertex_normal = vertex_normal[stair]
-    vertex_normal /= np.linalg.norm(vertex_normal, axis=1, keepdims=True)
-    step = target - grid[stair]
-    behind = np.einsum("ij,ij->i", step, vertex_normal) < 0.3 * np.linalg.norm(step, axis=1)
-    if behind.any():
-        t_hit = q_in.rays(grid[stair][behind], vertex_normal[behind], 3.0 * h)
-        hit = t_hit < 3.0 * h
-        fixed = target[behind]
-        fixed[hit] = grid[stair][behind][hit] + t_hit[hit, None] * vertex_normal[behind][hit]
-        target[behind] = fixed
-    # Closest points crowd where the surface curves towards the core and cross at
-    # the core's steps: a few passes of half-weight averaging over the outer faces'
-    # edges, each projected back onto the surface, spread them out again.
-    ring = slot[q] - len(grid)
-    edges = np.concatenate([ring[:, [0, 1]], ring[:, [1, 2]], ring[:, [2, 3]], ring[:, [3, 0]]])
-    degree = np.bincount(edges.ravel(), minlength=len(stair)).astype(np.float64)
-    for _ in range(SMOOTHING_PASSES):
-        total = np.zeros_like(target)
-        np.add.at(total, edges[:, 0], target[edges[:, 1]])
-        np.add.at(total, edges[:, 1], target[edges[:, 0]])
-        target, _, _, _ = q_in.query(0.5 * target + 0.5 * total / degree[:, None])
-    inner = q[:, [0, 1, 3, 2]]
-    pillow = np.concatenate([inner, slot[inner]], axis=1)
-    cells = np.concatenate([core, pillow])
-    is_pillow = np.r_[np.zeros(len(core), dtype=bool), np.ones(len(pillow), dtype=bool)]
+    # the surface (one new vertex per core vertex, so neighbouring pillow cells share
+    # their sides). Where a pillow cell would still come out worse than ``quality``,
+    # the core cell under it is taken out (the pillow there then starts deeper, which
+    # is what a tight curve needs) and the pillow made again; what remains bad after
+    # that the guard pulls back towards the core.
+    eroded = 0
+    for erosion in range(EROSION_ROUNDS + 1):
+        quads, owner = _core_faces(labels, cells_all)
+        kept = np.flatnonzero(labels.ravel() == KEPT)
+        core = cells_all[kept]
+        q = quads[OUTSIDE]
+        stair = np.unique(q)
+        slot = np.full(len(grid), -1, dtype=np.int64)
+        slot[stair] = len(grid) + np.arange(len(stair))
+        target = _surface_targets(q_in, grid, q, stair, h)
+        inner = q[:, [0, 1, 3, 2]]  # bit order: (q0, q1, q3, q2) inside, then their targets
+        pillow = np.concatenate([inner, slot[inner]], axis=1)
+        cells = np.concatenate([core, pillow])
+        vertices = np.concatenate([grid, target])
+        bad = cell_quality(vertices, cells, h)[len(core):] < quality
+        if not bad.any() or erosion == EROSION_ROUNDS:
+            break
+        flat = labels.reshape(-1)
+        flat[owner[bad]] = OUTSIDE
+        eroded += int(bad.sum()) + _make_manifold(labels, np.zeros(labels.shape, dtype=bool))
+        if not (labels == KEPT).any():
+            raise MeshError(surface.source, f"spacing {h * 1e3:.4g} mm is too coarse for this surface: no core left")
     alpha = np.ones(len(stair))
-    vertices = np.concatenate([grid, grid[stair]])
     for _ in range(30):  # the quality guard: pull a bad pillow cell's outer corners back halfway
         vertices[len(grid):] = grid[stair] + alpha[:, None] * (target - grid[stair])
         bad = cell_quality(vertices, cells, h) < quality
@@ -616,7 +631,7 @@ def body_from_surface(
         hausdorff_mesh_to_body=float(lattice_query.distance(mesh_samples).max()),
         min_cell_volume=float(vol.min()), median_cell_volume=float(np.median(vol)), inverted_cells=inverted,
         vertices_moved=int((alpha > 0.0).sum()), vertices_held_back=held_back, thinnest=thin,
-        cells_dropped=dropped, pocket_cells=pocket_cells,
+        cells_dropped=dropped, cells_eroded=eroded, pocket_cells=pocket_cells,
     )
     if dropped:
         report.notes.append(f"{dropped} cells in pieces joined to the body by no face were left out")

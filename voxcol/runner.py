@@ -105,6 +105,10 @@ class RunResult:
             lines.append(f"  frames        {result.frames} ({result.simulated_time:.3f} s simulated, "
                          f"dt = {result.world.simulator.dt:.3g} s)")
         lines.append(f"  wall time     {result.wall_time:.1f} s (real-time factor {result.real_time_factor:.3g})")
+        for body in result.world.bodies.values():
+            report = getattr(body, "mesh_report", None)
+            if report is not None:
+                lines.append(f"  mesh          {body.name}: {report.line()}")
         if rows:
             last = rows[-1]
             lines.append(f"  contacts      {last['contacts']} at the last frame, max {max(r['contacts'] for r in rows)}")

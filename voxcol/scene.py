@@ -30,7 +30,20 @@ VERTEX_SETS = {
     "cylinder": ("top", "bottom", "side"),
     "ellipsoid": ("outer", "inner", "bottom_half"),
     "expander": ("outer", "inner", "bottom_half"),
+    "mesh": ("surface", "inner", "pocket"),  # and one per region
 }
+POCKET_SHAPES = ("ellipsoid", "expander", "mesh")
+
+
+def vertex_sets_of(body_cfg: dict) -> tuple[str, ...]:
+    """The vertex set names a body of this configuration has (a mesh's regions included)."""
+    return VERTEX_SETS[body_cfg["shape"]] + tuple(name for name, _ in body_cfg.get("regions", ()))
+
+
+def mesh_path(source: str, body_cfg: dict) -> Path:
+    """A mesh body's file: as given when absolute, else relative to the scene file's folder."""
+    p = Path(body_cfg["file"]).expanduser()
+    return p if p.is_absolute() else Path(source).parent / p
 
 
 def bundled_scenes() -> dict[str, Path]:
@@ -172,10 +185,21 @@ def validate(raw: dict, source: str, default_name: str = "scene", overrides=()) 
             _ref(source, f"{prefix}.layers[{layer_i}].material", layer["material"], materials, "material")
         if "material" in body:
             _ref(source, f"{prefix}.material", body["material"], materials, "material")
+        sets = vertex_sets_of(body)
         for s in body["fix"]:
-            if s not in VERTEX_SETS[shape]:
+            if s not in sets:
                 raise SceneError(source, f"{prefix}.fix", f"unknown vertex set {s!r} of a {shape}"
-                                 f"{schema.suggest(s, VERTEX_SETS[shape])} (has: {', '.join(VERTEX_SETS[shape])})")
+                                 f"{schema.suggest(s, sets)} (has: {', '.join(sets)})")
+        if shape == "mesh":
+            if body["pocket"]:
+                _ref(source, f"{prefix}.pocket", body["pocket"], bodies_raw, "body")
+                other = bodies_raw.get(body["pocket"])
+                if body["pocket"] == name or not isinstance(other, dict) or other.get("shape") not in POCKET_SHAPES:
+                    raise SceneError(source, f"{prefix}.pocket", f"must name another ellipsoid, expander or mesh "
+                                     f"body, got {body['pocket']!r}")
+            clash = set(dict(body["regions"])) & set(VERTEX_SETS["mesh"])
+            if clash:
+                raise SceneError(source, f"{prefix}.regions", f"{sorted(clash)[0]!r} is a built-in vertex set name")
         if shape == "slab":
             total = sum(layer["thickness"] for layer in body["layers"])
             if not math.isclose(total, body["size"][2], rel_tol=0.0, abs_tol=0.5 * body["spacing"]):
@@ -205,20 +229,23 @@ def validate(raw: dict, source: str, default_name: str = "scene", overrides=()) 
         drv = schema.check_table(source, prefix, {**schema.DRIVER_COMMON, **schema.DRIVER_TYPES[kind]}, table)
         _ref(source, f"{prefix}.body", drv["body"], cfg["bodies"], "body")
         shape = cfg["bodies"][drv["body"]]["shape"]
+        sets = vertex_sets_of(cfg["bodies"][drv["body"]])
         times = drv["times"]
         if any(b <= a for a, b in zip(times, times[1:])) or times[0] < 0.0:
             raise SceneError(source, f"{prefix}.times", f"must be non-negative and increase strictly, got {list(times)}")
         if kind == "path":
-            if drv["vertices"] not in VERTEX_SETS[shape]:
+            if drv["vertices"] not in sets:
                 raise SceneError(source, f"{prefix}.vertices", f"unknown vertex set {drv['vertices']!r} of a {shape}"
-                                 f"{schema.suggest(drv['vertices'], VERTEX_SETS[shape])}")
+                                 f"{schema.suggest(drv['vertices'], sets)}")
             if len(drv["displacements"]) != len(times):
                 raise SceneError(source, f"{prefix}.displacements",
                                  f"needs one entry per time ({len(times)}), got {len(drv['displacements'])}")
         else:
-            if shape != "expander":
-                raise SceneError(source, f"{prefix}.body", f"an inflation driver needs an expander body, "
-                                 f"{drv['body']!r} is a {shape}")
+            fillable = shape == "expander" or (shape == "mesh" and cfg["bodies"][drv["body"]]["shell_layers"] > 0)
+            if not fillable:
+                raise SceneError(source, f"{prefix}.body", f"an inflation driver needs an expander or a mesh body with "
+                                 f"shell_layers > 0, {drv['body']!r} is a {shape}"
+                                 + (" without a shell" if shape == "mesh" else ""))
             if len(drv["volumes_ml"]) != len(times):
                 raise SceneError(source, f"{prefix}.volumes_ml",
                                  f"needs one entry per time ({len(times)}), got {len(drv['volumes_ml'])}")
@@ -313,7 +340,7 @@ def _check_fill_reach(source: str, cfg: dict) -> None:
             raise SceneError(source, f"bodies.{name}.initial_fill_ml", _beyond(name, b, [b["initial_fill_ml"]]))
     for name, d in cfg["drivers"].items():
         b = cfg["bodies"][d["body"]]
-        if d["type"] == "inflation" and max(d["volumes_ml"]) > expander_capacity_ml(b):
+        if d["type"] == "inflation" and b["shape"] == "expander" and max(d["volumes_ml"]) > expander_capacity_ml(b):
             raise SceneError(source, f"drivers.{name}.volumes_ml", _beyond(d["body"], b, d["volumes_ml"]))
 
 
@@ -345,7 +372,14 @@ def reach_extent(scene: Scene, name: str, body) -> np.ndarray | None:
     extent = box.copy()
     b = scene.config["bodies"][name]
     for d in drivers:
-        if d["type"] == "inflation":
+        if d["type"] == "inflation" and b["shape"] == "mesh":
+            # A mesh shell has no shape model: it may grow every way, as a sphere would.
+            from .body import signed_volume
+
+            v0 = abs(signed_volume(body.positions_np(), body.inner_surface_triangles_np))
+            v1 = max(d["volumes_ml"]) * ML
+            extent = np.maximum(extent, box * max(1.0, v1 / v0) ** (1.0 / 3.0))
+        elif d["type"] == "inflation":
             c0 = expander_shape(b)[0][2]
             c1 = expander_shape(b, max(max(d["volumes_ml"]), b["initial_fill_ml"]))[0][2]
             extent[2] = max(extent[2], box[2] * c1 / c0)
@@ -384,6 +418,31 @@ def build_world(scene: Scene, device: str | None = None) -> World:
         except ValueError as e:
             raise SceneError(src, what, str(e)) from None
 
+    from . import mesh_lattice
+    from .mesh_input import read_surface
+
+    surfaces = {}
+    for name, b in cfg["bodies"].items():
+        if b["shape"] == "mesh":
+            surfaces[name] = build(f"bodies.{name}.file", read_surface, mesh_path(src, b), units=b["units"],
+                                   up_axis=b["up_axis"], scale=b["scale"], rotate_deg=b["rotate_deg"],
+                                   translate=tuple(np.add(b["translate"], b["center"])), repair=b["repair"])
+
+    def pocket_cut(b):
+        """For a mesh body: a function of points -> inside the pocket's body grown by the clearance."""
+        if not b["pocket"]:
+            return None
+        other, clearance = cfg["bodies"][b["pocket"]], b["pocket_clearance"]
+        if other["shape"] == "mesh":
+            query = mesh_lattice.SurfaceQuery(surfaces[b["pocket"]].vertices, surfaces[b["pocket"]].triangles, device)
+
+            def inside(x):
+                closest, _, _, within = query.query(x)
+                return within | (np.linalg.norm(x - closest, axis=1) < clearance)
+            return inside
+        center, axes = pocket_of(b)
+        return lambda x: (((x - np.asarray(center)) / np.asarray(axes)) ** 2).sum(axis=1) < 1.0
+
     def pocket_of(b) -> tuple | None:
         if not b.get("pocket"):
             return None
@@ -405,6 +464,19 @@ def build_world(scene: Scene, device: str | None = None) -> World:
                          **common)
         elif b["shape"] == "cylinder":
             body = build(key, lattice.cylinder, b["radius"], b["height"], b["spacing"], mats[b["material"]], **common)
+        elif b["shape"] == "mesh":
+            layers = [(layer["thickness"], mats[layer["material"]]) for layer in b["layers"]]
+            regions = {}
+            for region_name, items in b["regions"]:
+                r = dict(items)
+                regions[region_name] = (mesh_lattice.Region("half_space", r["point"], r["normal"]) if "point" in r
+                                        else mesh_lattice.Region("box", r["min"], r["max"]))
+            body = build(key, mesh_lattice.body_from_surface, surfaces[name], b["spacing"], mats[b["material"]],
+                         layers=layers, shell_layers=b["shell_layers"], regions=regions, pocket=pocket_cut(b),
+                         name=name, device=device, neighbourhood=b["neighbourhood"])
+            for region_name in regions:
+                if len(body.vertex_sets[region_name]) == 0:
+                    raise SceneError(src, f"{key}.regions.{region_name}", "holds no vertex of the body")
         elif b["shape"] == "ellipsoid":
             shell = b["shell_layers"] or None
             body = build(key, lattice.ellipsoid, b["semi_axes"], b["spacing"], mats[b["material"]],

@@ -123,9 +123,9 @@ OUTPUT = {
 }
 
 BODY_COMMON = {
-    "shape": Field("str", REQUIRED, "", "lattice builder", choices=("slab", "cylinder", "ellipsoid", "expander")),
+    "shape": Field("str", REQUIRED, "", "lattice builder", choices=("slab", "cylinder", "ellipsoid", "expander", "mesh")),
     "spacing": Field("float", REQUIRED, "m", "target lattice spacing", low=0.0, low_open=True),
-    "center": Field("vec3", (0.0, 0.0, 0.0), "m", "slab: centre of its top face; others: centre"),
+    "center": Field("vec3", (0.0, 0.0, 0.0), "m", "slab: centre of its top face; mesh: added to translate; others: centre"),
     "fix": Field("strs", (), "", "vertex sets pinned in place (e.g. [\"bottom\"])"),
     "neighbourhood": Field("int", 26, "-", "links per cell: 26 (with body diagonals) or 18", choices=(18, 26)),
 }
@@ -157,6 +157,26 @@ BODY_SHAPES = {
         "material": Field("str", REQUIRED, "", "shell material (name of a [materials] table)"),
         "shell_layers": Field("int", 1, "-", "shell thickness in cells", low=1, high=2),
     },
+}
+
+BODY_SHAPES["mesh"] = {
+    "file": Field("str", REQUIRED, "", "closed surface mesh (.stl, .obj, .ply, .usd, .usda, .usdc), relative to the scene file"),
+    "units": Field("str", "auto", "", "the file's length unit (auto: a USD file's metersPerUnit, else m)",
+                   choices=("auto", "m", "dm", "cm", "mm", "um", "in")),
+    "up_axis": Field("str", "auto", "", "the file's up axis, turned to z (auto: a USD file's upAxis, else Z)",
+                     choices=("auto", "Y", "Z")),
+    "scale": Field("float", 1.0, "-", "uniform scale after the units", low=0.0, low_open=True),
+    "rotate_deg": Field("vec3", (0.0, 0.0, 0.0), "deg", "rotation about x, then y, then z (fixed axes), after the scale"),
+    "translate": Field("vec3", (0.0, 0.0, 0.0), "m", "offset after the rotation"),
+    "repair": Field("bool", False, "", "close small holes (trimesh) instead of refusing an open surface"),
+    "material": Field("str", REQUIRED, "", "material below the layers (name of a [materials] table)"),
+    "layers": Field("layers", (), "", "[{thickness [m], material}] from the outer surface in (skin, ...): by cell depth"),
+    "shell_layers": Field("int", 0, "-", "0: solid; n: a closed shell about n + 1/4 cells thick round a fillable cavity",
+                          low=0, high=3),
+    "regions": Field("regions", (), "", "vertex sets by position: {NAME = {point, normal}} (the half-space "
+                                        "(x - point).normal >= 0) or {NAME = {min, max}} (a box) [m]"),
+    "pocket": Field("str", "", "", "name of an ellipsoid, expander or mesh body whose shape is cut out"),
+    "pocket_clearance": Field("float", 0.0, "m", "gap added around the pocket's body", low=0.0),
 }
 
 DRIVER_TYPES = {
@@ -260,6 +280,22 @@ def coerce(source: str, key: str, spec: Field, value):
         if not isinstance(value, (list, tuple)) or not all(isinstance(v, str) for v in value):
             fail(f"must be a list of strings, got {value!r}")
         out = tuple(value)
+    elif k == "regions":
+        if not isinstance(value, dict):
+            fail(f"must be a table of named regions, e.g. {{ chest = {{ point = [0, 0, 0.01], normal = [0, 0, -1] }} }}, "
+                 f"got {value!r}")
+        half = {"point": Field("vec3", REQUIRED, "m"), "normal": Field("vec3", REQUIRED, "-")}
+        box = {"min": Field("vec3", REQUIRED, "m"), "max": Field("vec3", REQUIRED, "m")}
+        items = []
+        for name, region in value.items():
+            spec_r = half if isinstance(region, dict) and ("point" in region or "normal" in region) else box
+            r = check_table(source, f"{key}.{name}", spec_r, region)
+            if spec_r is half and not any(r["normal"]):
+                fail(f"{name}: normal must not be zero")
+            if spec_r is box and any(a > b for a, b in zip(r["min"], r["max"])):
+                fail(f"{name}: min must not exceed max, got {list(r['min'])} and {list(r['max'])}")
+            items.append((name, tuple(sorted(r.items()))))
+        out = tuple(items)
     elif k == "layers":
         if not isinstance(value, (list, tuple)) or not value:
             fail(f"must be a non-empty list of {{thickness = ..., material = ...}}, got {value!r}")

@@ -110,6 +110,23 @@ class _MeshOut:
         self.attrs: dict = {}
 
 
+class _ImportedOut(_MeshOut):
+    """The user's own surface of a body from a mesh (``voxcol.mesh_lattice.ImportedSurface``),
+    written beside the lattice's: its vertices follow the cells that embed them."""
+
+    def __init__(self, body, prim_path: str, tint):
+        imported = body.imported_surface
+        self.name = body.name
+        self.path = prim_path
+        self.num_vertices = body.num_vertices
+        self.imported = imported
+        self.surface = np.arange(len(imported.rest))  # bodyVertexIndex: -1, these are no body vertices
+        self.rest = imported.positions(_host(f"{body.name}: rest positions", body.rest_positions, (body.num_vertices, 3)))
+        self.face_indices = np.asarray(imported.triangles, dtype=np.int32)
+        self.tint = tuple(float(c) for c in tint)
+        self.attrs: dict = {}
+
+
 class UsdWriter(UsdFile):
     """Writes the frames of one run to a USD stage, safely against crashes and Ctrl-C.
 
@@ -210,6 +227,7 @@ class UsdWriter(UsdFile):
             raise ValueError(f"colors name bodies that are not written: {sorted(unknown)}")
         used: set[str] = set()
         self._meshes: dict[str, _MeshOut] = {}
+        self._imported: dict[str, _ImportedOut] = {}  # body name -> its imported surface, where it has one
         for i, body in enumerate(self.bodies):
             ident = Tf.MakeValidIdentifier(body.name)
             candidate, k = ident, 2
@@ -222,6 +240,17 @@ class UsdWriter(UsdFile):
                 raise ValueError(f"{body.name}: has no surface triangles to write")
             self._define_mesh(m)
             self._meshes[body.name] = m
+            if getattr(body, "imported_surface", None) is not None:
+                candidate, k = f"{ident}_imported", 2
+                while candidate in used:
+                    candidate, k = f"{ident}_imported_{k}", k + 1
+                used.add(candidate)
+                im = _ImportedOut(body, f"/World/{candidate}", tint)
+                self._define_mesh(im)
+                im.attrs["bodyVertexIndex"] = UsdGeom.PrimvarsAPI(self._stage.GetPrimAtPath(im.path)).GetPrimvar(
+                    "bodyVertexIndex")
+                im.attrs["bodyVertexIndex"].Set(Vt.IntArray.FromNumpy(np.full(len(im.rest), -1, dtype=np.int32)))
+                self._imported[body.name] = im
 
     def _define_mesh(self, m: _MeshOut):
         mesh = UsdGeom.Mesh.Define(self._stage, m.path)
@@ -315,9 +344,11 @@ class UsdWriter(UsdFile):
 
         # Everything is computed before anything is authored, so that a bad input
         # leaves no half-written frame behind.
+        imported_frame = {}
         frame = {}
         for name, m in self._meshes.items():
-            x = _host(f"{name}: positions", positions_by_body[name], (m.num_vertices, 3))[m.surface]
+            full = _host(f"{name}: positions", positions_by_body[name], (m.num_vertices, 3))
+            x = full[m.surface]
             if not np.all(np.isfinite(x)):
                 raise ValueError(f"frame {frame_index}: {name} has non-finite positions on its surface")
             if name in pressures and pressures[name] is not None:
@@ -328,6 +359,14 @@ class UsdWriter(UsdFile):
                 p = np.zeros(len(m.surface))
             d = x - m.rest
             frame[name] = (x, d, np.linalg.norm(d, axis=1), p)
+            if name in self._imported:
+                im = self._imported[name]
+                xi = im.imported.positions(full)
+                pi = np.zeros(len(xi))
+                if name in pressures and pressures[name] is not None:
+                    pi = im.imported.pressure(_host(f"{name}: contact pressure", pressures[name], (m.num_vertices,)))
+                di = xi - im.rest
+                imported_frame[name] = (xi, di, np.linalg.norm(di, axis=1), pi)
 
         auto_p = max((float(f[3].max()) for f in frame.values()), default=0.0)
         auto_d = max((float(f[2].max()) for f in frame.values()), default=0.0)
@@ -336,8 +375,9 @@ class UsdWriter(UsdFile):
 
         t = Usd.TimeCode(frame_index)
         nbytes = 0
-        for name, m in self._meshes.items():
-            x, d, dmag, p = frame[name]
+        outs = [(m, frame[name]) for name, m in self._meshes.items()]
+        outs += [(self._imported[name], f) for name, f in imported_frame.items()]
+        for m, (x, d, dmag, p) in outs:
             points = self._to_stage_units(x)
             a = m.attrs
             a["points"].Set(Vt.Vec3fArray.FromNumpy(points), t)
