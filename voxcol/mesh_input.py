@@ -162,6 +162,33 @@ def _merge(vertices: np.ndarray, triangles: np.ndarray) -> tuple[np.ndarray, np.
     return vertices[first][used], t.reshape(-1, 3)
 
 
+def _fill_holes(vertices: np.ndarray, triangles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each boundary loop closed by a fan round its centroid (trimesh's fill_holes needs
+    networkx, which we do not otherwise need)."""
+    e = triangles[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+    key = np.sort(e, axis=1)
+    n = len(vertices)
+    _, inverse, count = np.unique(key[:, 0] * n + key[:, 1], return_inverse=True, return_counts=True)
+    open_edges = e[count[inverse.ravel()] == 1]  # directed as their one triangle has them
+    following = {int(a): int(b) for a, b in open_edges}
+    v, t = [vertices], [triangles]
+    base = n
+    while following:
+        start = next(iter(following))
+        loop, a = [], start
+        while a in following:
+            loop.append(a)
+            a = following.pop(a)
+        if len(loop) < 3:
+            continue
+        v.append(vertices[loop].mean(axis=0, keepdims=True))
+        ring = np.array(loop)
+        # The triangle beside the hole runs a -> b; the fill runs b -> a.
+        t.append(np.stack([np.roll(ring, -1), ring, np.full(len(ring), base)], axis=1))
+        base += 1
+    return np.concatenate(v), np.concatenate(t)
+
+
 def _finish(where: str, vertices, triangles, *, repair: bool, check_size_units: str | None = None) -> Surface:
     v = np.asarray(vertices, dtype=np.float64)
     t = np.asarray(triangles)
@@ -184,11 +211,7 @@ def _finish(where: str, vertices, triangles, *, repair: bool, check_size_units: 
     if boundary:
         if not repair:
             raise MeshError(where, f"open surface: {boundary} boundary edges (set repair = true to close small holes)")
-        import trimesh
-
-        tm = trimesh.Trimesh(v, t, process=False)
-        trimesh.repair.fill_holes(tm)
-        v, t = np.asarray(tm.vertices, dtype=np.float64), np.asarray(tm.faces, dtype=np.int64)
+        v, t = _fill_holes(v, t)
         repaired = boundary
         # What fill_holes cannot close, the winding number still classifies (it is
         # robust to small holes): a repaired surface is accepted with what remains.

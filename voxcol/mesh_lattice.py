@@ -44,6 +44,7 @@ __all__ = ["body_from_surface", "body_from_arrays", "MeshReport", "ImportedSurfa
 
 OUTSIDE, KEPT, CAVITY, POCKET = 0, 1, 2, 3
 EROSION_ROUNDS = 4
+ERODE_BELOW = 1e-3  # pillow cell quality (``cell_quality``) under which the core cell beneath goes (0.05 eroded the teardrop into folding)
 DEEP = 0.35  # [h] the core's corners lie at least this deep: the pillow's thinnest
 KUHN_TETS = ((0, 1, 3, 7), (0, 1, 7, 5), (0, 2, 7, 3), (0, 2, 6, 7), (0, 4, 5, 7), (0, 4, 7, 6))
 
@@ -162,6 +163,7 @@ class MeshReport:
     thinnest: float  # thinnest_part of the input
     cells_dropped: int = 0  # in pieces not connected to the largest by faces
     cells_eroded: int = 0  # core cells taken out under pillow cells that came out bad
+    pillow_cells_removed: int = 0  # pillow cells still folded at the end, left out
     pocket_cells: int = 0
     notes: list = field(default_factory=list)
 
@@ -562,7 +564,7 @@ def body_from_surface(
         pillow = np.concatenate([inner, slot[inner]], axis=1)
         cells = np.concatenate([core, pillow])
         vertices = np.concatenate([grid, target])
-        bad = cell_quality(vertices, cells, h)[len(core):] < quality
+        bad = cell_quality(vertices, cells, h)[len(core):] < ERODE_BELOW
         if not bad.any() or erosion == EROSION_ROUNDS:
             break
         flat = labels.reshape(-1)
@@ -580,11 +582,18 @@ def body_from_surface(
         s = np.unique(s[s >= 0])
         alpha[s] = np.maximum(0.5 * alpha[s], 0.5 ** 8)
     held_back = int((alpha < 1.0).sum())
-    folded = int((cell_quality(vertices, cells, h) <= 0.0).sum())
-    if folded:
-        raise MeshError(surface.source, f"spacing {h * 1e3:.4g} mm is too coarse for this surface: {folded} cells "
-                                        f"fold where it comes within a few cells of itself (thinnest part "
+    # A pillow cell still folded (where the surface comes back within a few cells of
+    # itself, or meets the pocket) goes: the core face under it becomes surface there.
+    folded = cell_quality(vertices, cells, h) <= 0.0
+    folded_pillow = folded[len(core):]
+    if folded[:len(core)].any() or folded_pillow.sum() > max(8, 0.01 * len(q)):
+        raise MeshError(surface.source, f"spacing {h * 1e3:.4g} mm is too coarse for this surface: {int(folded.sum())} "
+                                        f"cells fold where it comes within a few cells of itself (thinnest part "
                                         f"{thin * 1e3:.3g} mm); use a finer spacing")
+    if folded_pillow.any():
+        keep_pillow = ~folded_pillow
+        cells = np.concatenate([core, pillow[keep_pillow]])
+        q = q[keep_pillow]
     outer = len(grid) + np.arange(len(stair))
 
     # Layers by the depth of each cell's centre below the outer surface.
@@ -628,11 +637,16 @@ def body_from_surface(
         source=surface.source, spacing=h, cells=len(cells), volume_mesh=surface.volume,
         volume_lattice=float(vol.sum()) + cavity_volume,
         hausdorff_body_to_mesh=float(q_in.distance(body_samples).max()),
-        hausdorff_mesh_to_body=float(lattice_query.distance(mesh_samples).max()),
+        hausdorff_mesh_to_body=float(lattice_query.distance(
+            mesh_samples if pocket is None else mesh_samples[~np.asarray(pocket(mesh_samples), dtype=bool)]).max()),
         min_cell_volume=float(vol.min()), median_cell_volume=float(np.median(vol)), inverted_cells=inverted,
         vertices_moved=int((alpha > 0.0).sum()), vertices_held_back=held_back, thinnest=thin,
-        cells_dropped=dropped, cells_eroded=eroded, pocket_cells=pocket_cells,
+        cells_dropped=dropped, cells_eroded=eroded, pillow_cells_removed=int(folded_pillow.sum()),
+        pocket_cells=pocket_cells,
     )
+    if pocket is not None:
+        report.notes.append(f"the pocket took {pocket_cells} cells ({pocket_cells * h ** 3 * 1e6:.1f} ml of grid) out of "
+                            "the volume; the Hausdorff distance leaves out the input surface inside the pocket")
     if dropped:
         report.notes.append(f"{dropped} cells in pieces joined to the body by no face were left out")
     body.mesh_report = report

@@ -1,0 +1,143 @@
+"""Lattices from closed surfaces (voxcol.mesh_lattice) against independent references:
+the analytic sphere, the mesh's own divergence-theorem volume, numpy depths, pxr."""
+
+import math
+
+import numpy as np
+import pytest
+import trimesh
+
+from voxcol import Material
+from voxcol.hexmesh import hex_volumes
+from voxcol.mesh_input import surface_from_arrays
+from voxcol.mesh_lattice import Region, body_from_surface, cell_quality
+
+SOFT = Material(youngs_modulus=1.0e4)
+R = 0.03  # [m]
+
+
+def _sphere(radius=R, subdivisions=4):
+    m = trimesh.creation.icosphere(subdivisions=subdivisions, radius=radius)
+    return surface_from_arrays(m.vertices, m.faces, name="sphere")
+
+
+def _hollow(outer=0.03, inner=0.022):
+    o = trimesh.creation.icosphere(subdivisions=4, radius=outer)
+    i = trimesh.creation.icosphere(subdivisions=4, radius=inner)
+    return surface_from_arrays(np.vstack([o.vertices, i.vertices]),
+                               np.vstack([o.faces, i.faces[:, ::-1] + len(o.vertices)]), name="hollow")
+
+
+def test_cell_quality_sees_an_inverted_cell():
+    # positive control of the inverted-cell count: a unit cube, then the same cube mirrored
+    x = np.array([[(c & 1), (c >> 1) & 1, (c >> 2) & 1] for c in range(8)], dtype=float)
+    cell = np.arange(8)[None]
+    assert cell_quality(x, cell, 1.0)[0] == pytest.approx(1.0)
+    assert cell_quality(x * [1, 1, -1], cell, 1.0)[0] < 0.0
+
+
+@pytest.mark.parametrize("spacing", [0.004, 0.003])
+def test_sphere_volume_hausdorff_and_cells(spacing):
+    s = _sphere()
+    body = body_from_surface(s, spacing, SOFT, name="ball")
+    r = body.mesh_report
+    x = body.rest_positions.numpy().astype(np.float64)
+    vol = hex_volumes(x, body.cells_np)
+    # Volume: the cells' own sum against the mesh's divergence theorem (measured -0.97 %
+    # at 4 mm, -0.5 % at 3 mm: the outer faces are chords of the sphere).
+    assert abs(vol.sum() / s.volume - 1.0) < 0.02
+    assert r.volume_lattice == pytest.approx(vol.sum(), rel=1e-12)
+    # Hausdorff, body to surface, against the analytic sphere instead of the wp.Mesh
+    # query: the body's outer vertices, edge midpoints and centroids (measured 0.054 h).
+    t = body.outer_surface_triangles_np
+    p = x[t]
+    samples = np.concatenate([x[np.unique(t)], 0.5 * (p[:, 0] + p[:, 1]), p.mean(axis=1)])
+    analytic = np.abs(np.linalg.norm(samples, axis=1) - R).max()
+    assert analytic <= 0.15 * spacing + 2e-5  # + the icosphere's own chord depth (<= 20 um at R = 30 mm)
+    assert r.hausdorff <= 0.15 * spacing
+    assert r.inverted_cells == 0 and np.all(vol > 0.0)
+    assert (cell_quality(x, body.cells_np, spacing) > 0.0).all()
+
+
+def test_sphere_volume_converges():
+    s = _sphere()
+    errors = [abs(body_from_surface(s, h, SOFT, name="ball", embed=False).mesh_report.volume_error)
+              for h in (0.006, 0.004, 0.003)]
+    assert errors[0] > errors[1] > errors[2]  # measured 2.3 %, 0.97 %, 0.5 %
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("spacing", [0.002, 0.0016])
+def test_thin_walled_shell(spacing):
+    # A hollow ball with an 8 mm wall: 4 and 5 cells across it (measured -0.18 % and
+    # 0.034 h at 2 mm).
+    s = _hollow()
+    r = body_from_surface(s, spacing, SOFT, name="hollow", embed=False).mesh_report
+    assert abs(r.volume_error) < 0.02
+    assert r.hausdorff <= 0.15 * spacing
+    assert r.inverted_cells == 0
+
+
+def test_layers_by_depth_and_regions():
+    s = _sphere()
+    skin = Material(youngs_modulus=5.0e4, name="skin")
+    body = body_from_surface(s, 0.004, SOFT, layers=[(0.004, skin)], name="ball", embed=False,
+                             regions={"low": Region("half_space", (0, 0, -0.0195), (0, 0, -1)),
+                                      "box": Region("box", (-0.0105, -0.0105, -0.0105), (0.0105, 0.0105, 0.0105))})
+    x = body.rest_positions.numpy().astype(np.float64)
+    centre_depth = R - np.linalg.norm(x[body.cells_np].mean(axis=1), axis=1)  # analytic depth
+    is_skin = body.cell_materials_np == 0
+    # Away from the 4 mm boundary (where mesh and analytic depth differ by the icosphere's
+    # chords) every cell has the layer of its analytic depth.
+    clear = np.abs(centre_depth - 0.004) > 1e-4
+    assert np.array_equal(is_skin[clear], centre_depth[clear] < 0.004)
+    assert is_skin.any() and (~is_skin).any()
+    assert np.array_equal(np.sort(body.vertex_sets["low"]), np.flatnonzero(x[:, 2] <= -0.0195))
+    inside_box = np.flatnonzero(np.all(np.abs(x) <= 0.0105, axis=1))
+    assert np.array_equal(np.sort(body.vertex_sets["box"]), inside_box) and len(inside_box)
+
+
+def test_pocket_cut_and_shell_cavity():
+    s = _sphere()
+    centre, radius = np.array([0.0, 0.0, -0.01]), 0.012
+    body = body_from_surface(s, 0.004, SOFT, pocket=lambda p: np.linalg.norm(p - centre, axis=1) < radius,
+                             name="ball", embed=False)
+    x = body.rest_positions.numpy().astype(np.float64)
+    assert np.all(np.linalg.norm(x - centre, axis=1) >= radius - 1e-12)  # no vertex in the pocket
+    assert len(body.vertex_sets["pocket"]) > 0
+    shell = body_from_surface(s, 0.004, SOFT, shell_layers=1, name="shell", embed=False)
+    from voxcol.body import signed_volume
+
+    cavity = signed_volume(shell.rest_positions.numpy().astype(np.float64), shell.inner_surface_triangles_np)
+    r = shell.mesh_report
+    assert 0.0 < cavity < s.volume
+    assert abs(r.volume_error) < 0.02  # cells plus cavity against the mesh
+
+
+def test_usd_shows_the_imported_surface_moving_with_the_lattice(tmp_path):
+    from pxr import Usd, UsdGeom
+
+    from voxcol.usd_writer import UsdWriter
+
+    s = _sphere(subdivisions=3)
+    body = body_from_surface(s, 0.004, SOFT, name="ball")
+    writer = UsdWriter(tmp_path / "ball.usda", [body], frame_rate=10.0)
+    rest = body.rest_positions.numpy().astype(np.float64)
+    shift = np.array([0.0, 0.0, 0.001])
+    writer.write_frame(0, {"ball": rest})
+    writer.write_frame(1, {"ball": rest + shift}, {"ball": np.full(body.num_vertices, 250.0)})
+    writer.close()
+    stage = Usd.Stage.Open(str(tmp_path / "ball.usda"))
+    mesh = UsdGeom.Mesh(stage.GetPrimAtPath("/World/ball_imported"))
+    assert mesh, "the imported surface is written beside the lattice's"
+    assert stage.GetPrimAtPath("/World/ball")
+    assert np.array_equal(np.asarray(mesh.GetFaceVertexIndicesAttr().Get()).reshape(-1, 3), s.triangles)
+    p0 = np.asarray(mesh.GetPointsAttr().Get(0), dtype=np.float64)
+    p1 = np.asarray(mesh.GetPointsAttr().Get(1), dtype=np.float64)
+    # At rest the embedded vertices are the user's own (float32 in the file).
+    assert np.abs(p0 - s.vertices).max() < 1e-8
+    # A rigid shift of the lattice moves them by the shift (trilinear weights sum to 1).
+    assert np.abs(p1 - p0 - shift).max() < 1e-8
+    pv = UsdGeom.PrimvarsAPI(mesh.GetPrim())
+    assert np.allclose(np.asarray(pv.GetPrimvar("displacement").Get(1)), shift, atol=1e-8)
+    assert np.allclose(np.asarray(pv.GetPrimvar("contactPressure").Get(1)), 250.0, rtol=1e-6)
