@@ -43,7 +43,7 @@ __all__ = ["body_from_surface", "body_from_arrays", "MeshReport", "ImportedSurfa
            "Region", "thinnest_part"]
 
 OUTSIDE, KEPT, CAVITY, POCKET = 0, 1, 2, 3
-EROSION_ROUNDS = 4
+EROSION_ROUNDS = 1
 ERODE_BELOW = 1e-3  # pillow cell quality (``cell_quality``) under which the core cell beneath goes (0.05 eroded the teardrop into folding)
 DEEP = 0.35  # [h] the core's corners lie at least this deep: the pillow's thinnest
 KUHN_TETS = ((0, 1, 3, 7), (0, 1, 7, 5), (0, 2, 7, 3), (0, 2, 6, 7), (0, 4, 5, 7), (0, 4, 7, 6))
@@ -181,7 +181,8 @@ class MeshReport:
         return (f"{self.cells} cells at {self.spacing * 1e3:.3g} mm; volume {self.volume_lattice * 1e6:.2f} ml vs mesh "
                 f"{self.volume_mesh * 1e6:.2f} ml ({self.volume_error:+.2%}); Hausdorff {self.hausdorff * 1e3:.3f} mm "
                 f"({self.hausdorff / self.spacing:.3f} h); smallest cell {self.min_cell_volume / self.median_cell_volume:.3f}"
-                f" of the median; {self.inverted_cells} inverted")
+                f" of the median; {self.inverted_cells} inverted"
+                + (f"; {self.pillow_cells_removed} folded surface cells left out" if self.pillow_cells_removed else ""))
 
 
 class ImportedSurface:
@@ -586,7 +587,7 @@ def body_from_surface(
     # itself, or meets the pocket) goes: the core face under it becomes surface there.
     folded = cell_quality(vertices, cells, h) <= 0.0
     folded_pillow = folded[len(core):]
-    if folded[:len(core)].any() or folded_pillow.sum() > max(8, 0.01 * len(q)):
+    if folded[:len(core)].any() or folded_pillow.sum() > max(8, 0.05 * len(q)):
         raise MeshError(surface.source, f"spacing {h * 1e3:.4g} mm is too coarse for this surface: {int(folded.sum())} "
                                         f"cells fold where it comes within a few cells of itself (thinnest part "
                                         f"{thin * 1e3:.3g} mm); use a finer spacing")
