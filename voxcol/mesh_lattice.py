@@ -43,8 +43,9 @@ __all__ = ["body_from_surface", "body_from_arrays", "MeshReport", "ImportedSurfa
            "Region", "thinnest_part"]
 
 OUTSIDE, KEPT, CAVITY, POCKET = 0, 1, 2, 3
-EROSION_ROUNDS = 1
-ERODE_BELOW = 1e-3  # pillow cell quality (``cell_quality``) under which the core cell beneath goes (0.05 eroded the teardrop into folding)
+EROSION_ROUNDS = 4
+KEEP_ABOVE = 0.02  # pillow cells of a lower quality at the end are left out
+ERODE_BELOW = 1e-3  # pillow cell quality under which the core cell beneath goes (more eroded the teardrop into folding)
 DEEP = 0.35  # [h] the core's corners lie at least this deep: the pillow's thinnest
 KUHN_TETS = ((0, 1, 3, 7), (0, 1, 7, 5), (0, 2, 7, 3), (0, 2, 6, 7), (0, 4, 5, 7), (0, 4, 7, 6))
 
@@ -182,7 +183,7 @@ class MeshReport:
                 f"{self.volume_mesh * 1e6:.2f} ml ({self.volume_error:+.2%}); Hausdorff {self.hausdorff * 1e3:.3f} mm "
                 f"({self.hausdorff / self.spacing:.3f} h); smallest cell {self.min_cell_volume / self.median_cell_volume:.3f}"
                 f" of the median; {self.inverted_cells} inverted"
-                + (f"; {self.pillow_cells_removed} folded surface cells left out" if self.pillow_cells_removed else ""))
+                + (f"; {self.pillow_cells_removed} folded or sliver surface cells left out" if self.pillow_cells_removed else ""))
 
 
 class ImportedSurface:
@@ -585,11 +586,15 @@ def body_from_surface(
     held_back = int((alpha < 1.0).sum())
     # A pillow cell still folded (where the surface comes back within a few cells of
     # itself, or meets the pocket) goes: the core face under it becomes surface there.
-    folded = cell_quality(vertices, cells, h) <= 0.0
-    folded_pillow = folded[len(core):]
+    final_quality = cell_quality(vertices, cells, h)
+    folded = final_quality <= 0.0
+    # A sliver (a pillow cell flattened to a few per cent of a cube) is light and stiff:
+    # it would bound the step and blow an implicit run up; it goes with the folded ones.
+    folded_pillow = final_quality[len(core):] < KEEP_ABOVE
     if folded[:len(core)].any() or folded_pillow.sum() > max(8, 0.05 * len(q)):
+        folded = folded | np.r_[np.zeros(len(core), dtype=bool), folded_pillow]
         raise MeshError(surface.source, f"spacing {h * 1e3:.4g} mm is too coarse for this surface: {int(folded.sum())} "
-                                        f"cells fold where it comes within a few cells of itself (thinnest part "
+                                        f"cells fold or flatten where it comes within a few cells of itself (thinnest part "
                                         f"{thin * 1e3:.3g} mm); use a finer spacing")
     if folded_pillow.any():
         keep_pillow = ~folded_pillow

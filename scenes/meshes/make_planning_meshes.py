@@ -4,10 +4,10 @@
 
 breast_mound.stl  tissue over the chest wall, in millimetres: a surface of revolution
                   about z of a disc of radius 80 mm and 25 mm thick, its rim rounded by
-                  two 10 mm fillets, under a dome 35 mm high over radius 70 mm
-                  (z = 25 + 35 (1 - (r/70)^2), from r = 68 mm in); the chest wall is its
-                  flat bottom z = 0. The implant below has at least 15 mm of tissue over it.
-                  (Rounded: the lattice builder needs a surface whose edges curve over
+                  two 10 mm fillets, under a dome 30 mm high over radius 60 mm
+                  (z = 25 + 30 (1 - (r/60)^2)^1.5); the chest wall is its flat bottom z = 0.
+                  The planning scene scales the implant by 0.8 so that
+                  the tissue over its shoulder stays several cells thick. (Rounded: the lattice builder needs a surface whose edges curve over
                   about two cells or more, see voxcol.mesh_lattice.)
 teardrop_implant.ply  an anatomical implant, in millimetres: an oblate ellipsoid
                   100 mm wide and 50 mm in projection (semi-axes 50, 50, 25) whose upper
@@ -30,9 +30,9 @@ def mound() -> trimesh.Trimesh:
     t = np.linspace(0.0, 0.5 * np.pi, 9)
     bottom_fillet = np.stack([70.0 + 10.0 * np.sin(t), 10.0 - 10.0 * np.cos(t)], axis=1)  # (70, 0) -> (80, 10)
     top_fillet = np.stack([70.0 + 10.0 * np.cos(t), 15.0 + 10.0 * np.sin(t)], axis=1)  # (80, 15) -> (70, 25)
-    r = np.linspace(68.0, 0.0, 35)
-    dome = np.stack([r, 25.0 + 35.0 * (1.0 - (r / 70.0) ** 2)], axis=1)
-    profile = np.concatenate([[[0.0, 0.0]], bottom_fillet, top_fillet, dome])
+    r = np.linspace(60.0, 0.0, 31)
+    dome = np.stack([r, 25.0 + 30.0 * (1.0 - (r / 60.0) ** 2) ** 1.5], axis=1)
+    profile = np.concatenate([[[0.0, 0.0]], bottom_fillet, top_fillet, [[65.0, 25.0]], dome])
     m = trimesh.creation.revolve(profile, sections=72)
     m.merge_vertices()
     if m.volume < 0:
