@@ -43,12 +43,13 @@ def test_sphere_volume_hausdorff_and_cells(spacing):
     r = body.mesh_report
     x = body.rest_positions.numpy().astype(np.float64)
     vol = hex_volumes(x, body.cells_np)
-    # Volume: the cells' own sum against the mesh's divergence theorem (measured -0.97 %
-    # at 4 mm, -0.5 % at 3 mm: the outer faces are chords of the sphere).
+    # Volume: the cells' own sum against the mesh's divergence theorem (measured -1.10 %
+    # at 4 mm, -0.52 % at 3 mm: the outer faces are chords of the sphere).
     assert abs(vol.sum() / s.volume - 1.0) < 0.02
     assert r.volume_lattice == pytest.approx(vol.sum(), rel=1e-12)
     # Hausdorff, body to surface, against the analytic sphere instead of the wp.Mesh
-    # query: the body's outer vertices, edge midpoints and centroids (measured 0.054 h).
+    # query: the body's outer vertices, edge midpoints and centroids (measured 0.054 h
+    # and 0.041 h).
     t = body.outer_surface_triangles_np
     p = x[t]
     samples = np.concatenate([x[np.unique(t)], 0.5 * (p[:, 0] + p[:, 1]), p.mean(axis=1)])
@@ -63,13 +64,13 @@ def test_sphere_volume_converges():
     s = _sphere()
     errors = [abs(body_from_surface(s, h, SOFT, name="ball", embed=False).mesh_report.volume_error)
               for h in (0.006, 0.004, 0.003)]
-    assert errors[0] > errors[1] > errors[2]  # measured 2.3 %, 0.97 %, 0.5 %
+    assert errors[0] > errors[1] > errors[2]  # measured 2.51 %, 1.10 %, 0.52 %
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("spacing", [0.002, 0.0016])
 def test_thin_walled_shell(spacing):
-    # A hollow ball with an 8 mm wall: 4 and 5 cells across it (measured -0.18 % and
+    # A hollow ball with an 8 mm wall: 4 and 5 cells across it (measured -0.23 % and
     # 0.034 h at 2 mm).
     s = _hollow()
     r = body_from_surface(s, spacing, SOFT, name="hollow", embed=False).mesh_report
