@@ -1,0 +1,60 @@
+"""The bundled mesh scenes: listed, built, and run end to end with the imported
+surfaces in the USD (read back with pxr)."""
+
+import numpy as np
+import pytest
+
+import voxcol
+from voxcol.cli import main as cli_main
+from voxcol.scene import bundled_scenes
+
+
+def test_mesh_scenes_are_bundled_with_their_meshes():
+    found = bundled_scenes()
+    assert {"ball_press", "planning_teardrop"} <= set(found)
+    meshes = found["planning_teardrop"].parent / "meshes"
+    for name in ("breast_mound.stl", "teardrop_implant.ply", "warp_sphere.usd", "README.md",
+                 "make_planning_meshes.py"):
+        assert (meshes / name).is_file(), name
+
+
+def test_body_from_arrays():
+    import trimesh
+
+    from voxcol.mesh_lattice import body_from_arrays
+
+    m = trimesh.creation.icosphere(subdivisions=3, radius=20.0)  # mm
+    body = body_from_arrays(m.vertices, m.faces, 0.004, voxcol.Material(youngs_modulus=1e4), name="ball",
+                            transform={"meters_per_unit": 1e-3, "translate": (1.0, 1.0, 1.0)})
+    lo, hi = body.bounds()
+    assert np.allclose(0.5 * (lo + hi), 1.0, atol=1e-4) and body.mesh_report.inverted_cells == 0
+
+
+@pytest.mark.slow
+def test_planning_scene_builds():
+    world = voxcol.load_scene("planning_teardrop").build()
+    implant, tissue = world.bodies["implant"], world.bodies["tissue"]
+    for body in (implant, tissue):
+        assert body.mesh_report.inverted_cells == 0
+        assert body.imported_surface is not None
+    assert len(tissue.vertex_sets["pocket"]) and len(tissue.vertex_sets["chest"])
+    assert tissue.fixed_np[tissue.vertex_sets["chest"]].all()
+    assert len(set(tissue.cell_materials_np)) == 2  # skin and fat by depth
+    # The fill starts at the cavity the schedule names (24.7 ml, built at 4 mm).
+    from voxcol.lattice import cavity_volume
+
+    assert cavity_volume(implant) * 1e6 == pytest.approx(24.7, abs=0.05)
+
+
+@pytest.mark.slow
+def test_ball_press_runs_and_writes_the_imported_surface(tmp_path, capsys):
+    from pxr import Usd, UsdGeom
+
+    out = tmp_path / "ball.usdc"
+    assert cli_main(["run", "ball_press", "--frames", "2", "-q", "-o", str(out)]) == 0
+    stage = Usd.Stage.Open(str(out))
+    mesh = UsdGeom.Mesh(stage.GetPrimAtPath("/World/ball_imported"))
+    assert mesh and stage.GetPrimAtPath("/World/ball") and stage.GetPrimAtPath("/World/indenter")
+    # Warp's sphere.usd has 114 vertices; they are what the USD shows, time-sampled.
+    assert len(mesh.GetPointsAttr().Get(2)) == 114
+    assert list(mesh.GetPointsAttr().GetTimeSamples()) == [0.0, 1.0, 2.0]
