@@ -1,20 +1,28 @@
 """Hexahedral lattices from the user's closed surfaces (``voxcol.mesh_input.Surface``).
 
-``body_from_surface`` covers the surface's box with cubic cells of the given spacing,
-keeps the cells whose centre the surface's generalised winding number puts inside
-(``wp.Mesh``, robust to small holes and scan noise), and moves the vertices of the
-lattice's outer boundary onto the closest point of the real surface, under a cell
-quality guard: a cell whose smallest corner Jacobian or Kuhn tetrahedron falls below
-``quality`` of a regular cell's has its moved corners pulled back halfway, again
-until none does (a corner pulled back all the way is the regular grid's, so it ends).
+``body_from_surface`` covers the surface's box with cubic cells of the given spacing h.
+The *core* is the cells whose eight corners the surface's generalised winding number
+(``wp.Mesh``, robust to small holes and scan noise) puts inside, at least ``DEEP`` h
+deep; it is made manifold at every vertex and kept to its largest face-connected
+piece. A *pillow* then joins it to the surface: every outer face of the core is
+extruded to the surface, each core corner to its closest surface point (one new
+vertex per corner, so pillow cells share their sides), every pillow cell having
+exactly one face on the surface. Quality (``cell_quality``: smallest corner Jacobian
+or Kuhn tetrahedron against a cube's): a pillow cell at most ``ERODE_BELOW`` has the
+core cell under it taken out and the pillow rebuilt (``EROSION_ROUNDS``); what is still
+below ``quality`` has its outer corners pulled back halfway, repeatedly; a pillow cell
+still below ``KEEP_ABOVE`` (folded, or a light stiff sliver) is left out and counted.
 
-Why vertices moved, not the surface embedded with trilinear weights: the contact rule
-and the penetration probe act on the lattice's own surface, so only a lattice whose
-surface lies on the real one touches where the real one does. An embedded surface
-would leave the lattice's staircase, up to sqrt(3)/2 of a spacing away, as what the
-other body meets (measured on a sphere of radius 20 mm at 4 mm spacing: staircase
-Hausdorff 3.1 mm = 0.78 h and volume -6 %, moved 0.05 h and -0.3 %; see the README).
-The imported surface itself is still embedded, for the USD only (``ImportedSurface``).
+Why the boundary moved onto the surface, not the surface embedded in the cells with
+trilinear weights: the contact rule and the penetration probe act on the lattice's own
+surface, so only a lattice whose surface is the real one touches where the real one
+does (an embedded surface would leave the staircase, up to sqrt(3)/2 h away, as what
+the other body meets). Why a pillow, not the staircase's own boundary vertices moved:
+on a sphere of radius 30 mm at 4 mm, moving them flattened the cells with two faces on
+the boundary (224 of 552 came out below a fifth of a cube, and the guard pulled back
+476 of the 482 moved vertices, Hausdorff 0.42 h); the pillow needs no pull-back there
+(Hausdorff 0.054 h). The imported surface itself is still embedded, for the USD only
+(``ImportedSurface``).
 
 Tissue gets layers by depth below the outer surface (each cell by its centre's
 distance to it), vertex sets by region (half-spaces, boxes), and a pocket cut by
@@ -33,6 +41,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+from . import _checks
 from .body import Body, signed_volume
 from .hexmesh import HEX_FACES, hex_volumes
 from .lattice import _build, _check_common, _check_material, _grid_cells
@@ -462,7 +471,7 @@ def body_from_surface(
     layers: (thickness [m], Material) from the outer surface in (skin, then ...): a cell
         whose centre lies less deep than a layer's lower bound gets that layer
     shell_layers: 0 for a solid; n > 0 keeps only the cells whose centre lies less than
-        n h below the surface: a closed shell round a cavity (``inner_surface_triangles_np``)
+        (n + DEEP + 1/2) h below the surface: a closed shell round a cavity (``inner_surface_triangles_np``)
     regions: {set name: Region}: vertex sets by position (after the surface fit)
     pocket: a function of points (N, 3) [m] -> bool (N,): cells with a corner where it
         is True are cut out (the cavity another body lies in)
@@ -484,7 +493,7 @@ def body_from_surface(
         raise ValueError(f"{name}: spacing must be a positive number, got {spacing!r}")
     if not 0.0 < quality < 1.0:
         raise ValueError(f"{name}: quality must be in (0, 1), got {quality!r}")
-    mats = [(_checks_positive(f"{name}: layers[{i}] thickness", t), _check_material(f"{name}: layers[{i}] material", m))
+    mats = [(_checks.positive(f"{name}: layers[{i}] thickness", t), _check_material(f"{name}: layers[{i}] material", m))
             for i, (t, m) in enumerate(layers)]
     if isinstance(shell_layers, bool) or not isinstance(shell_layers, (int, np.integer)) or shell_layers < 0:
         raise ValueError(f"{name}: shell_layers must be a non-negative integer, got {shell_layers!r}")
@@ -628,7 +637,7 @@ def body_from_surface(
         cavity = np.ascontiguousarray(new_index[tris_of(quads[CAVITY])][:, ::-1]).astype(np.int32)
         body.inner_surface_triangles_np = cavity
         body.inner_surface_triangles = wp.array(cavity, dtype=wp.int32, device=body.device)
-        body.shell_thickness = (shell_layers + DEEP) * h
+        body.shell_thickness = (shell_layers + DEEP + 0.5) * h  # the depth the shell keeps cells to [m]
         cavity_volume = signed_volume(x_body - q_in.reference, cavity)
     outer_quads = slot[q]  # the pillow's outer faces, outward
     quad_cell_row = len(core) + np.arange(len(q))  # row in ``cells`` of each outer face's pillow cell
@@ -673,12 +682,6 @@ def body_from_surface(
                                                 surface.source)
         report.notes.append(f"imported surface embedded: largest rest residual {residual.max():.2e} m")
     return body
-
-
-def _checks_positive(label, value) -> float:
-    from . import _checks
-
-    return _checks.positive(label, value)
 
 
 def body_from_arrays(vertices, triangles, spacing: float, material: Material, *, repair: bool = False,

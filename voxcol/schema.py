@@ -171,7 +171,7 @@ BODY_SHAPES["mesh"] = {
     "repair": Field("bool", False, "", "close small holes (trimesh) instead of refusing an open surface"),
     "material": Field("str", REQUIRED, "", "material below the layers (name of a [materials] table)"),
     "layers": Field("layers", (), "", "[{thickness [m], material}] from the outer surface in (skin, ...): by cell depth"),
-    "shell_layers": Field("int", 0, "-", "0: solid; n: a closed shell about n + 1/4 cells thick round a fillable cavity",
+    "shell_layers": Field("int", 0, "-", "0: solid; n: a closed shell round a fillable cavity, the cells less than (n + 0.85) h deep",
                           low=0, high=3),
     "regions": Field("regions", (), "", "vertex sets by position: {NAME = {point, normal}} (the half-space "
                                         "(x - point).normal >= 0) or {NAME = {min, max}} (a box) [m]"),
