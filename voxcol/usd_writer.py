@@ -14,6 +14,10 @@ Layout of the stage::
     /World                 Xform, the default prim
     /World/<body name>     Mesh of the body's surface only (the surface vertices,
                            renumbered 0..S-1 in ascending body-vertex order)
+    /World/<body>_imported for a body built from the user's mesh (voxcol.mesh_lattice):
+                           that mesh's own vertices and triangles, moved with the
+                           cells embedding them, with the same primvars
+                           (bodyVertexIndex -1: its points are no body vertices)
 
 Per mesh, authored once (default time): ``faceVertexCounts``, ``faceVertexIndices``,
 ``orientation`` rightHanded, ``subdivisionScheme`` none, ``doubleSided`` false, the rest
@@ -247,9 +251,8 @@ class UsdWriter(UsdFile):
                 used.add(candidate)
                 im = _ImportedOut(body, f"/World/{candidate}", tint)
                 self._define_mesh(im)
-                im.attrs["bodyVertexIndex"] = UsdGeom.PrimvarsAPI(self._stage.GetPrimAtPath(im.path)).GetPrimvar(
-                    "bodyVertexIndex")
-                im.attrs["bodyVertexIndex"].Set(Vt.IntArray.FromNumpy(np.full(len(im.rest), -1, dtype=np.int32)))
+                UsdGeom.PrimvarsAPI(self._stage.GetPrimAtPath(im.path)).GetPrimvar("bodyVertexIndex").Set(
+                    Vt.IntArray.FromNumpy(np.full(len(im.rest), -1, dtype=np.int32)))
                 self._imported[body.name] = im
 
     def _define_mesh(self, m: _MeshOut):
