@@ -122,9 +122,12 @@ def test_unloaded_lattice_far_from_the_origin(tmp_path):
     assert off_centre < 5e-3
 
 
-def test_translate_moves_the_world_not_the_local_coordinates():
-    base = load_scene("cylinder_press").build()
-    moved = load_scene("cylinder_press", overrides=[f"translate=[{SHIFT}, {SHIFT}, {SHIFT}]"]).build()
+@pytest.mark.parametrize("scene_name", ["cylinder_press", "ball_press"])
+def test_translate_moves_the_world_not_the_local_coordinates(scene_name):
+    """ball_press's ball is a mesh read in world coordinates (its origin comes from the
+    mesh's box): moved, it must still be stored bit for bit as unmoved."""
+    base = load_scene(scene_name).build()
+    moved = load_scene(scene_name, overrides=[f"translate=[{SHIFT}, {SHIFT}, {SHIFT}]"]).build()
     assert base.origin.tolist() == [0.0, 0.0, 0.0]
     assert moved.origin.tolist() == [SHIFT] * 3
     for name, b in base.bodies.items():
@@ -135,8 +138,8 @@ def test_translate_moves_the_world_not_the_local_coordinates():
         np.testing.assert_array_equal(m.positions.numpy(), b.positions.numpy())
         np.testing.assert_array_equal(m.springs.rest_length.numpy(), b.springs.rest_length.numpy())
     # The content hash sees the key only when it moves something.
-    assert load_scene("cylinder_press", overrides=["translate=[0, 0, 0]"]).content_hash == \
-        load_scene("cylinder_press").content_hash
+    assert load_scene(scene_name, overrides=["translate=[0, 0, 0]"]).content_hash == \
+        load_scene(scene_name).content_hash
     assert moved.scene.content_hash != base.scene.content_hash
 
 
