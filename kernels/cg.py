@@ -254,3 +254,62 @@ def block_axpby(m: wp.array(dtype=wp.mat33), x: wp.array(dtype=wp.vec3), y: wp.a
     """z = alpha P x + beta y (block-Jacobi preconditioner as a LinearOperator)."""
     i = wp.tid()
     z[i] = alpha * (m[i] * x[i]) + beta * y[i]
+
+
+# -- Newton iterations on the incremental potential (voxcol.implicit.newton) ---------------
+@wp.kernel
+def newton_rhs(
+    f: wp.array(dtype=wp.vec3),
+    mass: wp.array(dtype=float),
+    v: wp.array(dtype=wp.vec3),
+    v0: wp.array(dtype=wp.vec3),
+    gravity: wp.vec3,
+    beta: float,
+    inertia: float,
+    h: float,
+    b: wp.array(dtype=wp.vec3),
+):
+    """b = h (f + m g - beta m v) - inertia m (v - v0): minus h times the gradient of
+    the incremental potential at the iterate x = x0 + h v (inertia 0: the potential
+    energy alone, the quasi-static load step)."""
+    i = wp.tid()
+    m = mass[i]
+    b[i] = h * (f[i] + m * gravity - (beta * m) * v[i]) - (inertia * m) * (v[i] - v0[i])
+
+
+@wp.kernel
+def line_point(
+    x: wp.array(dtype=wp.vec3),
+    v: wp.array(dtype=wp.vec3),
+    x_start: wp.array(dtype=wp.vec3),
+    v_start: wp.array(dtype=wp.vec3),
+    dv: wp.array(dtype=wp.vec3),
+    mask: wp.array(dtype=float),
+    alpha: float,
+    h: float,
+    move_velocity: int,
+):
+    """Free vertices: x = x_start + alpha h dv and (move_velocity) v = v_start + alpha dv."""
+    i = wp.tid()
+    if mask[i] == 0.0:
+        return
+    x[i] = x_start[i] + (alpha * h) * dv[i]
+    if move_velocity != 0:
+        v[i] = v_start[i] + alpha * dv[i]
+
+
+@wp.kernel
+def free_dot(a: wp.array(dtype=wp.vec3), b: wp.array(dtype=wp.vec3), mask: wp.array(dtype=float),
+             out: wp.array(dtype=float), slot: int):
+    """out[slot] += sum over free vertices of a . b."""
+    i = wp.tid()
+    if mask[i] != 0.0:
+        wp.atomic_add(out, slot, wp.dot(a[i], b[i]))
+
+
+@wp.kernel
+def precondition(pinv: wp.array(dtype=wp.mat33), b: wp.array(dtype=wp.vec3), mask: wp.array(dtype=float),
+                 dv: wp.array(dtype=wp.vec3)):
+    """dv = S P^-1 b, block Jacobi: a descent direction where CG's is not."""
+    i = wp.tid()
+    dv[i] = mask[i] * (pinv[i] * b[i])

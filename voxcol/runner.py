@@ -139,10 +139,15 @@ class RunResult:
         if rows and "equilibrium_converged" in rows[0]:
             tol = result.scene.simulation["equilibrium_tolerance"]
             steps = [r["equilibrium_steps"] for r in rows]
-            lines.append(f"  equilibrium   {sum(steps) / len(steps):.1f} implicit steps per load step on average, "
+            lines.append(f"  equilibrium   {sum(steps) / len(steps):.1f} Newton iterations per load step on average, "
                          f"at most {max(steps)}; largest final residual force "
-                         f"{max(r['equilibrium_residual_N'] for r in rows):.3g} N (tolerance {tol:g} N)")
+                         f"{max(r['equilibrium_residual_N'] for r in rows):.3g} N (tolerance {tol:g} N); "
+                         f"median wall time per load step {float(np.median([r['wall_time_s'] for r in rows])):.3g} s")
             unsettled = [r["frame"] for r in rows if not r["equilibrium_converged"]]
+            stalled = [r["frame"] for r in rows if r.get("equilibrium_stalled")]
+            if stalled:
+                lines.append(f"  WARNING       the line search found no lower energy in {len(stalled)} of {len(rows)} "
+                             f"load steps (frames {_frame_list(stalled)}), left unsettled at the last accepted state")
             if unsettled:
                 lines.append(f"  WARNING       no equilibrium within {result.scene.simulation['equilibrium_max_steps']} "
                              f"steps in {len(unsettled)} of {len(rows)} load steps (frames {_frame_list(unsettled)}): raise "
@@ -399,7 +404,8 @@ def _run(scene: Scene, usd_path: Path, metrics_path: Path, n_frames: int, device
             if quasi_static:
                 row.update({"equilibrium_steps": equilibrium["steps"],
                             "equilibrium_residual_N": equilibrium["residual_N"],
-                            "equilibrium_converged": bool(equilibrium["converged"])})
+                            "equilibrium_converged": bool(equilibrium["converged"]),
+                            "equilibrium_stalled": bool(equilibrium["stalled"])})
             # One shared copy of the column names, not one per row: a long run keeps
             # every row (RunResult.metrics), at about half the memory this way.
             row = {sys.intern(k): v for k, v in row.items()}

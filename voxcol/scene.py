@@ -470,7 +470,8 @@ def build_world(scene: Scene, device: str | None = None) -> World:
         sim = build("simulation", ImplicitSimulator, *parts, dt=scene.dt, gravity=sim_cfg["gravity"],
                     damping=sim_cfg["damping"], tolerance=sim_cfg["tolerance"],
                     max_iterations=sim_cfg["max_iterations"], threads=sim_cfg["threads"],
-                    coarse=sim_cfg["coarse"], coarse_refresh=sim_cfg["coarse_refresh"])
+                    coarse=sim_cfg["coarse"], coarse_refresh=sim_cfg["coarse_refresh"],
+                    newton_iterations=sim_cfg["newton_iterations"], newton_tolerance=sim_cfg["newton_tolerance"])
     else:
         try:
             sim = Simulator(*parts, dt=scene.dt, gravity=sim_cfg["gravity"], damping=sim_cfg["damping"],

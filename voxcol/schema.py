@@ -105,6 +105,11 @@ SIMULATION = {
     "coarse": Field("float", 4.0, "-", "implicit: edge of the two-level preconditioner's aggregates in lattice spacings "
                     "(grown until its coarse unknowns fit the cap); 0 = block Jacobi alone", low=0),
     "coarse_refresh": Field("int", 8, "-", "implicit: frames between rebuilds of the coarse matrix", low=1),
+    "newton_iterations": Field("int", 1, "-", "implicit: Newton iterations per substep at most (1: linearly implicit; "
+                               "more: the incremental potential minimised with an Armijo line search)", low=1),
+    "newton_tolerance": Field("float", 1.0e-3, "N", "implicit, newton_iterations > 1: largest net force on a free "
+                              "vertex of a substep's equation at which its Newton iterations stop", low=0.0,
+                              low_open=True),
     "quasi_static": Field("bool", False, "", "implicit only: each frame is a load step (drivers and fill at the "
                           "frame's time) solved to equilibrium, not time-stepped; substeps are not used"),
     "equilibrium_tolerance": Field("float", 1.0e-4, "N", "quasi-static: largest net force on a free vertex at "

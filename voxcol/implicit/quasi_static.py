@@ -1,4 +1,8 @@
-"""The quasi-static load step: implicit steps from rest until the net force vanishes."""
+"""The quasi-static load step: Newton on the potential energy until the net force vanishes.
+
+Each iteration is an implicit step from rest (the mass M/h^2 beside K as a proximal
+term) whose velocity change is the direction of a backtracking Armijo line search
+on U - g^T M x (``voxcol.implicit.newton``)."""
 
 from __future__ import annotations
 
@@ -9,44 +13,11 @@ import warp as wp
 from .. import _checks
 from ..kernels import cg as cgk
 
-MAX_BACKTRACKS = 4  # halvings of a step whose net force grew ...
-BACKTRACK_GROWTH = 2.0  # ... by more than this factor (Newton on contacts is not monotone)
-
 
 class QuasiStatic:
     """Equilibrium solves of an ``ImplicitSimulator`` (a mixin: it uses the
-    simulator's ``implicit_step``, ``compute_forces``, ``operator`` and model)."""
-
-    def _retake_step(self, before, h: float, factor: float):
-        """Back to the positions ``before`` the step, then the step's dv times ``factor``."""
-        d, n = self.device, self.num_dofs
-        m = self.model
-        for b, x0 in zip(self.bodies, before):
-            wp.copy(b.positions, x0)
-        m.velocities.zero_()
-        self.operator.update_mask()
-        wp.launch(cgk.scale_vectors, dim=n, inputs=[self.dv, factor], device=d)
-        wp.launch(cgk.integrate, dim=n, inputs=[m.positions, m.velocities, self.dv, self.mask, h], device=d)
-        m.velocities.zero_()
-
-    def quasi_static_step_limit(self) -> float:
-        """Largest vertex move [m] of one quasi-static step: half the smallest contact
-        radius (a vertex that moves farther in one linear step can pass its partner
-        before the next detection), else half the smallest lattice spacing."""
-        lengths = [c.radius for c in self.collisions] or [float(b.spacing) for b in self.bodies]
-        return 0.5 * min(lengths)
-
-    def _limit_step(self, h: float):
-        """Scale the free vertices' dv so that no vertex moves more than the step limit:
-        a Newton step on the elastic energy may overshoot far where the contact set
-        changes (one read of a device scalar)."""
-        d, n = self.device, self.num_dofs
-        self._norms.zero_()
-        wp.launch(cgk.max_free_length, dim=n, inputs=[self.dv, self.mask, self._norms], device=d)
-        move = h * float(self._norms.numpy()[0])
-        limit = self.quasi_static_step_limit()
-        if move > limit:
-            wp.launch(cgk.scale_vectors, dim=n, inputs=[self.dv, limit / move], device=d)
+    simulator's ``implicit_step``, the Newton pieces of ``voxcol.implicit.newton``,
+    ``compute_forces``, ``operator`` and model)."""
 
     # -- quasi-static -------------------------------------------------------------------
     def residual_force(self) -> tuple[float, float]:
@@ -61,14 +32,17 @@ class QuasiStatic:
 
     def solve_equilibrium(self, tol: float = 1.0e-4, max_steps: int = 50, *, h: float | None = None,
                           time: float | None = None) -> dict:
-        """Quasi-static load step: implicit steps of size h from rest until the largest
-        net force on a free vertex is below ``tol`` [N] (or ``max_steps``).
+        """Quasi-static load step: Newton iterations with the Armijo line search on the
+        potential energy until the largest net force on a free vertex is below ``tol``
+        [N], ``max_steps`` iterations, or a stall (no trial of a line search lowered
+        the energy: the state stays at the last accepted iterate).
 
         time: first move the drivers to this time [s] (the load step) and hold them;
-        h: step [s] (default 1 s: with M/h^2 small each step is a Newton step on the
-        elastic energy, regularised by the mass). Velocities are zero at the end.
-        Returns {"steps", "iterations", "residual_N", "residual_history_N",
-        "converged", "cg_converged"}.
+        h: the implicit step [s] of the direction (default 1 s: M/h^2 small beside K,
+        a proximal term that keeps a free-floating part solvable). Velocities are
+        zero at the end. Returns {"steps", "iterations" (CG, summed), "residual_N",
+        "residual_history_N", "converged", "cg_converged", "stalled",
+        "line_search_trials", "accepted_within_noise"}.
         """
         tol = _checks.positive("tol", tol)
         max_steps = _checks.positive_int("max_steps", max_steps)
@@ -83,36 +57,43 @@ class QuasiStatic:
         for b in self.bodies:  # from rest: the drivers' move leaves their velocities set
             b.velocities.zero_()
         history = []
-        iterations = 0
-        cg_ok = True
-        res, norm = self.residual_force()
+        iterations = trials = by_force = 0
+        cg_ok, stalled = True, False
+        self._newton_buffers()
+        self._nb["v0"].zero_()
+        res = self.newton_residual(h, 0.0, inertia=False)
         history.append(res)
         steps = 0
-        before = [wp.empty_like(b.positions) for b in self.bodies]
+        phi = None
         while res > tol and steps < max_steps:
-            for b, x0 in zip(self.bodies, before):
-                wp.copy(x0, b.positions)
-            it, cg_res, ok = self.implicit_step(h, quasi_static=True)
+            if phi is None:
+                phi, _ = self.potential()
+            self.save_iterate()
+            it, cg_res, ok = self.implicit_step(h, quasi_static=True, integrate=False)
             self._record(it, cg_res, ok)
             iterations += it
             cg_ok = cg_ok and ok
             steps += 1
-            for b in self.bodies:
-                b.velocities.zero_()
-            new_res, new_norm = self.residual_force()
-            # Backtracking: where the contact set or the fill's push switches within a
-            # step, the linear step can overshoot; halve it while the net force grows.
-            for _ in range(MAX_BACKTRACKS):
-                if new_norm <= BACKTRACK_GROWTH * norm:
-                    break
-                self._retake_step(before, h, 0.5)
-                new_res, new_norm = self.residual_force()
-            res, norm = new_res, new_norm
+            self.descent_direction(self.b)
+            self.cap_step(h)
+            pred = self._free_dot(self.b, self.dv)
+            search = self.line_search(lambda alpha: self.potential(), phi, pred, h, move_velocity=False,
+                                      residual=lambda: self.newton_residual(h, 0.0, inertia=False), residual0=res)
+            trials += search.trials
+            by_force += search.by_force
+            if not search.accepted:
+                stalled = True
+                res = self.newton_residual(h, 0.0, inertia=False)
+                history.append(res)
+                break
+            phi = search.merit
+            res = self.newton_residual(h, 0.0, inertia=False)
             history.append(res)
         for b in self.bodies:
             b.velocities.zero_()
         self._sample_end_of_step()
         self.last_iterations = iterations
         return {"steps": steps, "iterations": iterations, "residual_N": res, "residual_history_N": history,
-                "converged": res <= tol, "cg_converged": cg_ok}
+                "converged": res <= tol, "cg_converged": cg_ok,
+                "stalled": stalled, "line_search_trials": trials, "accepted_within_noise": by_force}
 

@@ -15,12 +15,13 @@ from ..simulator import Simulator
 from .coarse import TwoLevel
 from .operator import Operator
 from .pcg import PCG
+from .newton import Newton
 from .quasi_static import QuasiStatic
 
 log = logging.getLogger("voxcol.implicit")
 
 
-class ImplicitSimulator(QuasiStatic, Simulator):
+class ImplicitSimulator(QuasiStatic, Newton, Simulator):
     """Simulator with the linearly implicit backward-Euler step.
 
     Same arguments as ``Simulator`` (the explicit stability check is skipped: the
@@ -45,7 +46,12 @@ class ImplicitSimulator(QuasiStatic, Simulator):
         (``voxcol.implicit.coarse.TwoLevel``), in lattice spacings of each body (0:
         block Jacobi alone), grown by half until at most ``max_coarse_unknowns``;
     coarse_refresh: ``step()`` calls (frames, in the runner) between rebuilds of the
-        coarse matrix.
+        coarse matrix;
+    newton_iterations: Newton iterations per time step at most (1: the linearly
+        implicit step; more: ``voxcol.implicit.newton``, the incremental potential
+        minimised with the Armijo line search, every iteration's direction from PCG);
+    newton_tolerance: the largest net force [N] of the step's equation on a free
+        vertex at which the Newton iterations of a time step stop.
 
     ``operator`` (``voxcol.implicit.Operator``), ``pcg`` (``PCG``) and
     ``operator.coarse_level`` are the pieces. After each step: ``last_iterations``,
@@ -77,6 +83,8 @@ class ImplicitSimulator(QuasiStatic, Simulator):
         coarse: float = 4.0,
         coarse_refresh: int = 8,
         max_coarse_unknowns: int = 1500,
+        newton_iterations: int = 1,
+        newton_tolerance: float = 1.0e-3,
         observers: Sequence = (),
     ):
         super().__init__(bodies, collisions, drivers, force_terms, dt=dt, gravity=gravity, damping=damping,
@@ -89,6 +97,8 @@ class ImplicitSimulator(QuasiStatic, Simulator):
             self.coarse_refresh = _checks.positive_int("coarse_refresh", coarse_refresh)
             self.max_coarse_unknowns = _checks.positive_int("max_coarse_unknowns", max_coarse_unknowns)
             self.warm_start = bool(warm_start)
+            self.newton_iterations = _checks.positive_int("newton_iterations", newton_iterations)
+            self.newton_tolerance = _checks.positive("newton_tolerance", newton_tolerance)
             self.device = d = self.model.device
             if check_every is None:
                 check_every = 1 if d.is_cpu else 8
@@ -191,9 +201,11 @@ class ImplicitSimulator(QuasiStatic, Simulator):
 
     # -- the step ------------------------------------------------------------------------
     def implicit_step(self, h: float, *, t0: float | None = None, t1: float | None = None,
-                      quasi_static: bool = False) -> tuple[int, float, bool]:
+                      quasi_static: bool = False, integrate: bool = True) -> tuple[int, float, bool]:
         """One linearly implicit step of size h [s] from the current state (no driver
-        update, no clock). quasi_static: start from v = 0 and skip global damping."""
+        update, no clock). quasi_static: start from v = 0 and skip global damping;
+        integrate: False leaves the state as it was and the solution in ``dv`` (the
+        Newton direction of a load step)."""
         d, n, op, m = self.device, self.num_dofs, self.operator, self.model
         if quasi_static:
             m.velocities.zero_()
@@ -215,8 +227,8 @@ class ImplicitSimulator(QuasiStatic, Simulator):
             for drv in self.drivers:
                 drv.prescribe(self.dv, t0, t1)
         it, res, ok = self.pcg.solve(self.b, self.dv, cm, ck, cc, warm=self.warm_start and not quasi_static)
-        if quasi_static:
-            self._limit_step(h)
+        if not integrate:
+            return it, res, ok
         wp.launch(cgk.integrate, dim=n, inputs=[m.positions, m.velocities, self.dv, op.mask, h], device=d)
         wp.copy(self.dv_prev, self.dv)
         return it, res, ok
@@ -234,7 +246,69 @@ class ImplicitSimulator(QuasiStatic, Simulator):
             self.failures_in_frame += 1
             self.converged_in_frame = False
 
+    def newton_step(self, h: float, t0: float, t1: float):
+        """One time step by Newton iterations on the incremental potential
+        (``voxcol.implicit.newton``): the first is the linearly implicit step from x0,
+        line-searched along x0 + alpha h v1 with the drivers already at the step's
+        end; each further one from the iterate, until the net force of the step's
+        equation is below ``newton_tolerance`` or a line search stalls."""
+        nb = self._newton_buffers()
+        m, d, n, mask = self.model, self.device, self.num_dofs, self.operator.mask
+        beta = self.damping
+        cm, ck, cc = 1.0 + h * beta, h * h, h
+        wp.copy(nb["x0"], m.positions)
+        wp.copy(nb["v0"], m.velocities)
+        it, res, ok = self.implicit_step(h, t0=t0, t1=t1, integrate=False)
+        self._record(it, res, ok)
+        # The first line: from x0 at rest velocity along v1 = v0 + dv (free vertices).
+        wp.launch(cgk.mask_vector, dim=n, inputs=[self.dv, mask, 1], device=d)
+        wp.launch(cgk.add_masked, dim=n, inputs=[self.dv, nb["v0"], mask], device=d)
+        for drv in self.drivers:
+            drv.apply(t0, t1)
+        wp.launch(cgk.mask_vector, dim=n, inputs=[m.velocities, mask, 0], device=d)
+        self.product(self.dv, nb["r"], cm, ck, cc)
+        pred = self._free_dot(self.dv, nb["r"])
+        newton, stalls = 1, 0
+        b = None
+        while True:
+            move = self.cap_step(h)
+            if b is not None:
+                pred = self._free_dot(b, self.dv)
+            self.product(self.dv, nb["cdv"], 0.0, 0.0, 1.0)  # the damping's quadratic along the line
+            a1, a2 = self._free_dot(m.velocities, nb["cdv"]), self._free_dot(self.dv, nb["cdv"])
+            phi0, _ = self._conservative_merit(h, beta)
+            self.save_iterate()
+
+            def merit(alpha):
+                phi, scale = self._conservative_merit(h, beta)
+                return phi + h * (alpha * a1 + 0.5 * alpha * alpha * a2), scale
+
+            search = self.line_search(merit, phi0, pred, h, move_velocity=True)
+            if not search.accepted:
+                stalls += 1
+                break
+            res = self.newton_residual(h, beta, inertia=True)  # forces at the iterate, b in nb["r"]
+            if res <= self.newton_tolerance or newton >= self.newton_iterations or search.alpha * move <= 1e-12:
+                break
+            self.assemble(cm, ck, cc, spring_forces=False)
+            b = nb["r"]
+            self.dv.zero_()
+            it, cg_res, ok = self.pcg.solve(b, self.dv, cm, ck, cc, warm=False)
+            self._record(it, cg_res, ok)
+            self.descent_direction(b)
+            newton += 1
+        self.newton_in_frame += newton
+        self.newton_max_in_frame = max(self.newton_max_in_frame, newton)
+        self.stalls_in_frame += stalls
+
+    def _conservative_merit(self, h: float, beta: float) -> tuple[float, float]:
+        """(U - g^T M x + inertia, scale) [J] at the current positions."""
+        u, scale = self.potential()
+        inertia = self.inertia_potential(h, beta)
+        return u + inertia, scale + abs(inertia)
+
     def _reset_frame(self):
+        self.newton_in_frame = self.newton_max_in_frame = self.stalls_in_frame = 0
         self.steps_in_frame = 0
         self.iterations_in_frame = 0
         self.max_iterations_in_frame = 0
@@ -244,16 +318,22 @@ class ImplicitSimulator(QuasiStatic, Simulator):
 
     def frame_metrics(self) -> dict:
         """The frame's CG solves: iterations (largest, mean), worst residual, converged."""
-        return {"cg_iterations_max": self.max_iterations_in_frame,
-                "cg_iterations_mean": self.iterations_in_frame / max(1, self.steps_in_frame),
-                "cg_residual_max": self.max_residual_in_frame, "cg_converged": bool(self.converged_in_frame)}
+        row = {"cg_iterations_max": self.max_iterations_in_frame,
+               "cg_iterations_mean": self.iterations_in_frame / max(1, self.steps_in_frame),
+               "cg_residual_max": self.max_residual_in_frame, "cg_converged": bool(self.converged_in_frame)}
+        if self.newton_iterations > 1:
+            row.update({"newton_iterations_max": self.newton_max_in_frame, "line_search_stalls": self.stalls_in_frame})
+        return row
 
     def substep(self):
         """One implicit time step dt, then the drivers (as the explicit step)."""
         t0 = self.time
         t1 = (self.substeps_done + 1) * self.dt
-        it, res, ok = self.implicit_step(self.dt, t0=t0, t1=t1)
-        self._record(it, res, ok)
+        if self.newton_iterations > 1:
+            self.newton_step(self.dt, t0, t1)
+        else:
+            it, res, ok = self.implicit_step(self.dt, t0=t0, t1=t1)
+            self._record(it, res, ok)
         self.substeps_done += 1
         self.time = self.substeps_done * self.dt
         for drv in self.drivers:

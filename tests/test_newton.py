@@ -1,0 +1,178 @@
+"""The energy-based Newton solve (voxcol.implicit.newton).
+
+* the incremental potential's gradient is the step's residual: a central difference
+  of inertia + every term's energy + gravity against -b/h from ``newton_rhs``
+  (the per-term checks are in test_terms.py; this covers gravity, inertia and global
+  damping, and their sum with the terms);
+* the line search never accepts an energy increase: an ascent direction with a
+  positive predicted decrease is refused at every trial and the state restored, a
+  descent direction is accepted with a lower energy;
+* a load step's accepted iterates never raise the energy outside the rounding noise;
+* Newton iterations of a time step reduce its equation's net force below the
+  tolerance where the linearly implicit step leaves it above.
+"""
+
+import numpy as np
+import pytest
+import warp as wp
+
+from voxcol import Collision, Material
+from voxcol.implicit import ImplicitSimulator
+from voxcol.implicit import newton as newton_module
+from voxcol.lattice import slab
+
+H = 0.004
+
+
+def _pressed(device, **kw):
+    """A soft slab (fixed bottom) and a stiffer block resting on it in contact, under
+    gravity, perturbed: every piece of the potential is loaded."""
+    soft = Material(youngs_modulus=3e3, poisson_ratio=0.45, law="cubic", cubic_coefficient=10.0)
+    base = slab((0.024, 0.024, 0.012), H, [(0.012, soft)], fix_bottom=True, name="base", device=device)
+    top = slab((0.012, 0.012, 0.008), H, [(0.008, Material(youngs_modulus=2e4))], fix_bottom=False,
+               center=(0.0, 0.0, 0.0115), name="top", device=device)
+    rng = np.random.default_rng(5)
+    for body in (base, top):
+        x = body.rest_positions.numpy().astype(np.float64)
+        free = ~body.fixed_np[:, None]
+        body.positions.assign((x + rng.normal(scale=0.05 * H, size=x.shape) * free).astype(np.float32))
+    col = Collision(top, base, 0.0045, stiffness=50.0, eliminator="line", check_radius=False)
+    return ImplicitSimulator([base, top], [col], dt=0.01, gravity=(0.0, 0.0, -9.81), **kw)
+
+
+def test_incremental_potential_gradient_is_the_step_residual(device):
+    """d/dx [inertia + U - g^T M x] = -b / h with b = h (f + m g - beta m v) - m (v - v0)
+    on the free vertices, v = (x - x0)/h: the step's equation is the potential's
+    stationarity (gravity, inertia and global damping included)."""
+    sim = _pressed(device, damping=5.0)
+    h, beta = sim.dt, sim.damping
+    nb = sim._newton_buffers()
+    m = sim.model
+    x0 = m.positions.numpy().astype(np.float64)
+    rng = np.random.default_rng(2)
+    free = (m.inv_masses.numpy() > 0)[:, None]
+    v0 = rng.normal(scale=0.02, size=x0.shape) * free
+    nb["x0"].assign(x0.astype(np.float32))
+    nb["v0"].assign(v0.astype(np.float32))
+    sim.operator.update_mask()
+    # an iterate away from x0: inertia's gradient is loaded too
+    x = x0 + rng.normal(scale=0.02 * H, size=x0.shape) * free
+
+    def state(xs):
+        m.positions.assign(xs.astype(np.float32))
+        m.velocities.assign(((xs - x0) / h).astype(np.float32))
+
+    state(x)
+    residual = sim.newton_residual(h, beta, inertia=True)
+    b = nb["r"].numpy().astype(np.float64) * free
+    assert residual > 0.0 and np.abs(b).max() > 0.0
+    p = rng.normal(size=x0.shape) * free
+    p /= np.abs(p).max()
+    eps = 2e-6  # [m]: no contact switches over +-eps; float32 positions round to ~1e-9 m
+    merits = []
+    for s in (eps, -eps):
+        state(x + s * p)
+        u, _ = sim.potential()
+        merits.append(u + sim.inertia_potential(h, beta))
+    slope = (merits[0] - merits[1]) / (2 * eps)
+    want = -float(np.sum(b * p)) / h
+    # Measured |slope - want| / |want| = 1.1e-4 (float32 energies over a 4e-6 m step, as
+    # in test_terms.py); 3e-3 as there.
+    assert slope == pytest.approx(want, rel=3e-3)
+
+
+def _direction(sim):
+    """The quasi-static Newton direction at the current state: (pred, phi0)."""
+    h = 1.0
+    sim._newton_buffers()
+    sim._nb["v0"].zero_()
+    sim.save_iterate()
+    sim.implicit_step(h, quasi_static=True, integrate=False)
+    sim.descent_direction(sim.b)
+    sim.cap_step(h)
+    return sim._free_dot(sim.b, sim.dv), sim.potential()[0]
+
+
+def test_the_line_search_never_accepts_an_energy_increase(device):
+    """Along -dv (an ascent direction) with the descent's positive predicted decrease,
+    every trial raises the energy: nothing is accepted and the state is restored.
+    Along dv the first trial lowers it and is kept. A search that accepted a trial
+    without comparing energies (or a force-norm test, as the old backtracking)
+    fails the first half."""
+    sim = _pressed(device)
+    pred, phi0 = _direction(sim)
+    assert pred > 0.0
+    start = sim.model.positions.numpy().copy()
+    wp.launch(newton_module.cgk.scale_vectors, dim=sim.num_dofs, inputs=[sim.dv, -1.0], device=sim.device)
+    seen = []
+
+    def merit(alpha):
+        phi, scale = sim.potential()
+        seen.append(phi)
+        return phi, scale
+
+    out = sim.line_search(merit, phi0, pred, 1.0, move_velocity=False)
+    assert not out.accepted and out.alpha == 0.0 and out.trials == newton_module.MAX_HALVINGS + 1
+    assert min(seen) > phi0  # every trial was an increase (the control: the test's premise holds)
+    np.testing.assert_array_equal(sim.model.positions.numpy(), start)
+    wp.launch(newton_module.cgk.scale_vectors, dim=sim.num_dofs, inputs=[sim.dv, -1.0], device=sim.device)
+    out = sim.line_search(merit, phi0, pred, 1.0, move_velocity=False)
+    assert out.accepted and out.merit < phi0 - newton_module.ARMIJO * out.alpha * pred
+
+
+def test_a_load_step_lowers_the_energy_at_every_accepted_iterate(device, monkeypatch):
+    """The load step's accepted iterates: Phi never rises outside the rounding noise
+    (and only within it on a lower net force), and the step converges."""
+    sim = _pressed(device)
+    log = []
+    original = sim.line_search
+
+    def recording(merit, phi0, pred, h, **kw):
+        out = original(merit, phi0, pred, h, **kw)
+        log.append((phi0, out))
+        return out
+
+    monkeypatch.setattr(sim, "line_search", recording)
+    info = sim.solve_equilibrium(1e-5, 40)
+    assert info["converged"] and not info["stalled"] and len(log) >= 2
+    for phi0, out in log:
+        assert out.accepted
+        if out.by_force:
+            assert abs(out.merit - phi0) <= newton_module.ENERGY_NOISE * abs(phi0) * 10
+        else:
+            assert out.merit < phi0
+    assert info["residual_history_N"][-1] < 1e-5
+
+
+def test_a_stalled_load_step_is_reported(device, monkeypatch):
+    """A line search that finds no lower energy ends the load step: not converged,
+    ``stalled``, and the state is the last accepted one."""
+    sim = _pressed(device)
+    start = sim.model.positions.numpy().copy()
+    monkeypatch.setattr(sim, "line_search", lambda *a, **k: newton_module.LineSearchResult(False, 0.0, 0.0, 11, False))
+    info = sim.solve_equilibrium(1e-6, 10)
+    assert info["stalled"] and not info["converged"] and info["steps"] == 1
+    np.testing.assert_array_equal(sim.model.positions.numpy(), start)
+
+
+def test_newton_iterations_settle_the_time_step(device):
+    """With newton_iterations > 1 a time step ends with its equation's net force below
+    newton_tolerance; the linearly implicit step (one iteration) leaves more."""
+    tol = 1e-4  # [N]
+    lin, newt = _pressed(device), _pressed(device, newton_iterations=8, newton_tolerance=tol)
+    lin.substep()
+    newt.substep()
+    # the residual of the step just taken, from the step's own start: rebuild it
+    one = _pressed(device, newton_iterations=8, newton_tolerance=tol)
+    h = one.dt
+    nb = one._newton_buffers()
+    wp.copy(nb["x0"], one.model.positions)
+    wp.copy(nb["v0"], one.model.velocities)
+    x_lin, x_newt = lin.model.positions.numpy(), newt.model.positions.numpy()
+    residuals = []
+    for x in (x_lin, x_newt):
+        one.model.positions.assign(x)
+        one.model.velocities.assign(((x.astype(np.float64) - nb["x0"].numpy()) / h).astype(np.float32))
+        residuals.append(one.newton_residual(h, 0.0, inertia=True))
+    assert newt.newton_max_in_frame >= 2 and newt.stalls_in_frame == 0
+    assert residuals[1] <= tol < residuals[0]

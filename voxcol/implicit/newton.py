@@ -1,0 +1,182 @@
+"""Newton iterations on the incremental potential, with a backtracking Armijo line search.
+
+Backward Euler's end-of-step positions x = x0 + h v minimise (Kane et al. 2000;
+Gast et al. 2015, "Optimization integrator")
+
+    Phi(x) = (1 + h beta) / (2 h^2) |x - x0|_M^2 - (1/h) v0^T M (x - x0)
+             + U(x) - g^T M x + D(x),
+
+U every term's potential energy (``ForceTerm.energy``: springs, cells, contacts,
+walls, fill), beta the global damping and D the viscous terms' dissipation, held as
+the quadratic (1/(2h)) (x - x0)^T C (x - x0) of the damping matrix C assembled at the
+iterate (Kelvin-Voigt springs, contact and wall damping: C is their exact
+-df/dv, so dD/dx at the iterate is minus their force). A quasi-static load step
+minimises U - g^T M x alone.
+
+One iteration: forces and PSD-projected Jacobian blocks at the iterate (the
+operator's ``psd``), b = -h grad Phi on the free vertices, (M (1 + h beta) + h C +
+h^2 K) dv = b by PCG (for a load step the mass stays as a proximal term, M/h^2
+beside K with h = 1 s), the step capped so that no vertex moves more than the step
+limit (half the smallest contact radius, or the surface rule's detection margin:
+a vertex cannot pass a contact between two detections), then the line search:
+alpha = 1, 1/2, 1/4, ... until
+
+    Phi(x + alpha h dv) <= Phi(x) - c alpha b . dv     (Armijo, c = 1e-4).
+
+Every evaluation of Phi evaluates every term's energy at the trial positions, and
+the contact terms detect their contacts there anew: a contact that a trial move
+creates is in the energy that judges it. Where CG's direction is not a descent
+direction (b . dv <= 0: a failed solve), block Jacobi's P^-1 b is taken instead.
+
+Float32 rounding: Phi is a float64 sum of float32 element energies, so it carries
+a rounding noise of about 1e-6 of the summed magnitudes (``ENERGY_NOISE``); close to
+equilibrium the decrease of a Newton step is far below it. A trial whose change of
+Phi is within that noise is accepted only when it lowers the largest net force;
+outside the noise, never an increase. When no trial is accepted the iterate stays
+where it was and the solve reports a stall.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import warp as wp
+
+from ..kernels import cg as cgk
+
+ARMIJO = 1.0e-4  # sufficient decrease c
+MAX_HALVINGS = 10  # alpha down to 1/1024
+ENERGY_NOISE = 1.0e-6  # relative float32 rounding of Phi's summed magnitudes
+
+
+class LineSearchResult:
+    """One line search: ``accepted``, ``alpha``, ``merit`` (Phi at the point kept),
+    ``trials`` (evaluations of Phi), ``by_force`` (accepted within the noise on a
+    lower net force)."""
+
+    __slots__ = ("accepted", "alpha", "merit", "trials", "by_force")
+
+    def __init__(self, accepted, alpha, merit, trials, by_force):
+        self.accepted, self.alpha, self.merit, self.trials, self.by_force = accepted, alpha, merit, trials, by_force
+
+
+class Newton:
+    """The pieces of the energy-based solve (a mixin of ``ImplicitSimulator``: it uses
+    the simulator's model, operator, PCG, ``compute_forces`` and terms)."""
+
+    def _newton_buffers(self):
+        if getattr(self, "_nb", None) is None:
+            d, n = self.device, self.num_dofs
+            f3 = lambda: wp.zeros(n, dtype=wp.vec3, device=d)  # noqa: E731
+            # iterate x, v at the line's start; the step's x0, v0; a residual; C dv
+            self._nb = {"x": f3(), "v": f3(), "x0": f3(), "v0": f3(), "r": f3(), "cdv": f3(),
+                        "dots": wp.zeros(4, dtype=float, device=d)}
+        return self._nb
+
+    # -- the potential -----------------------------------------------------------------
+    def potential(self) -> tuple[float, float]:
+        """(U - g^T M x, sum of the magnitudes of its parts) [J] at the current
+        positions: every term's energy (contacts detected anew) plus gravity's."""
+        m = self.model
+        x = m.positions.numpy().astype(np.float64)
+        parts = [-float(np.dot(m.masses.numpy().astype(np.float64) @ x, np.asarray(self.gravity)))]
+        parts += [term.energy() for term in self.terms]
+        return float(sum(parts)), float(sum(abs(p) for p in parts))
+
+    def inertia_potential(self, h: float, beta: float) -> float:
+        """(1 + h beta)/(2 h^2) |x - x0|_M^2 - (1/h) v0^T M (x - x0) [J] over the free
+        vertices, x0 and v0 the step's start (``_newton_buffers``)."""
+        nb = self._nb
+        free = self.operator.mask.numpy() > 0
+        m = self.model.masses.numpy().astype(np.float64)[free]
+        dx = self.model.positions.numpy().astype(np.float64)[free] - nb["x0"].numpy().astype(np.float64)[free]
+        v0 = nb["v0"].numpy().astype(np.float64)[free]
+        return float((1.0 + h * beta) / (2.0 * h * h) * np.dot(m, np.einsum("ij,ij->i", dx, dx))
+                     - np.dot(m, np.einsum("ij,ij->i", v0, dx)) / h)
+
+    def _free_dot(self, a, b) -> float:
+        dots = self._nb["dots"]
+        dots.zero_()
+        wp.launch(cgk.free_dot, dim=self.num_dofs, inputs=[a, b, self.operator.mask, dots, 0], device=self.device)
+        return float(dots.numpy()[0])
+
+    def _max_free(self, a) -> float:
+        self._norms.zero_()
+        wp.launch(cgk.max_free_length, dim=self.num_dofs, inputs=[a, self.operator.mask, self._norms],
+                  device=self.device)
+        return float(self._norms.numpy()[0])
+
+    def newton_residual(self, h: float, beta: float, inertia: bool) -> float:
+        """Largest |b| / h [N] over free vertices at the current state: the net force
+        of the step's equation (a load step's: the net force with gravity)."""
+        nb = self._newton_buffers()
+        self.compute_forces()
+        m = self.model
+        wp.launch(cgk.newton_rhs, dim=self.num_dofs, device=self.device,
+                  inputs=[m.forces, m.masses, m.velocities, nb["v0"], wp.vec3(*self.gravity), beta,
+                          1.0 if inertia else 0.0, h, nb["r"]])
+        return self._max_free(nb["r"]) / h
+
+    def step_limit(self) -> float:
+        """Largest vertex move [m] of one Newton step: half the smallest contact radius
+        of a vertex rule, the detection margin of a surface rule (a vertex that
+        moves farther could pass its partner unseen), else half the smallest lattice
+        spacing."""
+        lengths = []
+        for c in self.collisions:
+            margin = getattr(c.eliminator, "margin", None)
+            lengths.append(float(margin) if margin else 0.5 * c.radius)
+        return min(lengths) if lengths else 0.5 * min(float(b.spacing) for b in self.bodies)
+
+    def cap_step(self, h: float) -> float:
+        """Scale the free part of ``dv`` so that no vertex moves more than the step
+        limit; returns the largest move [m] kept."""
+        move = h * self._max_free(self.dv)
+        limit = self.step_limit()
+        if move > limit:
+            wp.launch(cgk.scale_vectors, dim=self.num_dofs, inputs=[self.dv, limit / move], device=self.device)
+            return limit
+        return move
+
+    # -- the line search ---------------------------------------------------------------
+    def line_search(self, merit, phi0: float, pred: float, h: float, *, move_velocity: bool,
+                    residual=None, residual0: float = math.inf) -> LineSearchResult:
+        """From the iterate saved in the Newton buffers ("x", "v") along ``self.dv``:
+        the first alpha in 1, 1/2, ... with merit(alpha) <= phi0 - ARMIJO alpha pred
+        (pred = b . dv > 0, the predicted decrease). ``merit(alpha)`` -> (Phi, scale)
+        at the positions already set; ``residual()`` -> the net force there, for a
+        change within the rounding noise (accepted only when below ``residual0``).
+        The state is left at the point accepted, or at the start when none is."""
+        nb = self._nb
+        m, d, n = self.model, self.device, self.num_dofs
+        alpha = 1.0
+        for trial in range(1, MAX_HALVINGS + 2):
+            wp.launch(cgk.line_point, dim=n, device=d,
+                      inputs=[m.positions, m.velocities, nb["x"], nb["v"], self.dv, self.operator.mask, alpha, h,
+                              1 if move_velocity else 0])
+            phi, scale = merit(alpha)
+            if phi <= phi0 - ARMIJO * alpha * pred:
+                return LineSearchResult(True, alpha, phi, trial, False)
+            if residual is not None and abs(phi - phi0) <= ENERGY_NOISE * scale and residual() < residual0:
+                return LineSearchResult(True, alpha, phi, trial, True)
+            alpha *= 0.5
+        wp.copy(m.positions, nb["x"])
+        if move_velocity:
+            wp.copy(m.velocities, nb["v"])
+        return LineSearchResult(False, 0.0, phi0, MAX_HALVINGS + 1, False)
+
+    def save_iterate(self):
+        nb = self._newton_buffers()
+        wp.copy(nb["x"], self.model.positions)
+        wp.copy(nb["v"], self.model.velocities)
+
+    def descent_direction(self, b) -> float:
+        """pred = b . dv over free vertices; where it is not positive (CG failed to
+        give a descent direction), dv becomes block Jacobi's S P^-1 b."""
+        pred = self._free_dot(b, self.dv)
+        if pred > 0.0:
+            return pred
+        wp.launch(cgk.precondition, dim=self.num_dofs, inputs=[self.operator.pinv, b, self.operator.mask, self.dv],
+                  device=self.device)
+        return self._free_dot(b, self.dv)
