@@ -17,8 +17,8 @@ One iteration: forces and PSD-projected Jacobian blocks at the iterate (the
 operator's ``psd``), b = -h grad Phi on the free vertices, (M (1 + h beta) + h C +
 h^2 K) dv = b by PCG (for a load step the mass stays as a proximal term, M/h^2
 beside K with h = 1 s), the step capped so that no vertex moves more than the step
-limit (half the smallest contact radius, or the surface rule's detection margin:
-a vertex cannot pass a contact between two detections), then the line search:
+limit (half the smallest contact radius, or half the surface rule's detection
+margin: a vertex cannot pass a contact between two detections), then the line search:
 alpha = 1, 1/2, 1/4, ... until
 
     Phi(x + alpha h dv) <= Phi(x) - c alpha b . dv     (Armijo, c = 1e-4).
@@ -120,13 +120,14 @@ class Newton:
 
     def step_limit(self) -> float:
         """Largest vertex move [m] of one Newton step: half the smallest contact radius
-        of a vertex rule, the detection margin of a surface rule (a vertex that
-        moves farther could pass its partner unseen), else half the smallest lattice
-        spacing."""
+        of a vertex rule, half the detection margin of a surface rule (a vertex that
+        moves farther could pass its partner unseen; the two bodies' moves together
+        stay within the margin, so the rule never has to grow it), else half the
+        smallest lattice spacing."""
         lengths = []
         for c in self.collisions:
             margin = getattr(c.eliminator, "margin", None)
-            lengths.append(float(margin) if margin else 0.5 * c.radius)
+            lengths.append(0.5 * float(margin if margin else c.radius))
         return min(lengths) if lengths else 0.5 * min(float(b.spacing) for b in self.bodies)
 
     def cap_step(self, h: float) -> float:
