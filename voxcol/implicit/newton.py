@@ -15,7 +15,8 @@ minimises U - g^T M x alone.
 
 One iteration: forces and PSD-projected Jacobian blocks at the iterate (the
 operator's ``psd``), b = -h grad Phi on the free vertices, (M (1 + h beta) + h C +
-h^2 K) dv = b by PCG (for a load step the mass stays as a proximal term, M/h^2
+h^2 K) dv = b by PCG to a relative residual that tightens as the iterations
+converge (``forcing``; for a load step the mass stays as a proximal term, M/h^2
 beside K with h = 1 s), the step capped so that no vertex moves more than the step
 limit (half the smallest contact radius, or half the surface rule's detection
 margin: a vertex cannot pass a contact between two detections), then the line search:
@@ -28,17 +29,18 @@ the contact terms detect their contacts there anew: a contact that a trial move
 creates is in the energy that judges it. Where CG's direction is not a descent
 direction (b . dv <= 0: a failed solve), block Jacobi's P^-1 b is taken instead.
 
-Float32 rounding: Phi is a float64 sum of float32 element energies, so it carries
-a rounding noise of about 1e-6 of the summed magnitudes (``ENERGY_NOISE``); close to
-equilibrium the decrease of a Newton step is far below it. A trial whose change of
-Phi is within that noise is accepted only when it lowers the largest net force;
-outside the noise, never an increase. When no trial is accepted the iterate stays
-where it was and the solve reports a stall.
+Float32 rounding: Phi is a float64 sum of float32 element energies of float32
+positions, so it carries a rounding noise of up to about 1e-3 of the summed
+magnitudes (``ENERGY_NOISE``); close to equilibrium the decrease of a Newton step
+is far below it. A trial whose change of
+Phi is within that noise is judged by the slope instead, which the forces give
+without cancellation: it is accepted only while Phi still descends there
+(b(alpha) . dv > 0, so Phi fell all along the segment where it is convex along
+the line). Outside the noise, never an increase. When no trial is accepted the
+iterate stays where it was and the solve reports a stall.
 """
 
 from __future__ import annotations
-
-import math
 
 import numpy as np
 import warp as wp
@@ -46,19 +48,24 @@ import warp as wp
 from ..kernels import cg as cgk
 
 ARMIJO = 1.0e-4  # sufficient decrease c
+FORCING_MAX = 0.1  # loosest relative CG residual of a Newton direction (Eisenstat & Walker 1996)
 MAX_HALVINGS = 10  # alpha down to 1/1024
-ENERGY_NOISE = 1.0e-6  # relative float32 rounding of Phi's summed magnitudes
+# Rounding noise of Phi relative to its summed magnitudes: measured 6e-4 on
+# implant_inflate near equilibrium (Phi 3.5e-6 J jumping by 0.7-3e-9 J between trials
+# 1e-6 of a spacing apart: the float32 positions' rounding times the springs' tensions,
+# which do not cancel in the energy as they do in the net force).
+ENERGY_NOISE = 1.0e-3
 
 
 class LineSearchResult:
     """One line search: ``accepted``, ``alpha``, ``merit`` (Phi at the point kept),
-    ``trials`` (evaluations of Phi), ``by_force`` (accepted within the noise on a
-    lower net force)."""
+    ``trials`` (evaluations of Phi), ``by_slope`` (accepted within the noise on a
+    still descending slope)."""
 
-    __slots__ = ("accepted", "alpha", "merit", "trials", "by_force")
+    __slots__ = ("accepted", "alpha", "merit", "trials", "by_slope")
 
-    def __init__(self, accepted, alpha, merit, trials, by_force):
-        self.accepted, self.alpha, self.merit, self.trials, self.by_force = accepted, alpha, merit, trials, by_force
+    def __init__(self, accepted, alpha, merit, trials, by_slope):
+        self.accepted, self.alpha, self.merit, self.trials, self.by_slope = accepted, alpha, merit, trials, by_slope
 
 
 class Newton:
@@ -118,6 +125,12 @@ class Newton:
                           1.0 if inertia else 0.0, h, nb["r"]])
         return self._max_free(nb["r"]) / h
 
+    def line_slope(self, h: float, beta: float, inertia: bool) -> float:
+        """b . dv over free vertices at the current state (b in the "r" buffer): > 0
+        while the potential still descends along dv."""
+        self.newton_residual(h, beta, inertia)
+        return self._free_dot(self._nb["r"], self.dv)
+
     def step_limit(self) -> float:
         """Largest vertex move [m] of one Newton step: half the smallest contact radius
         of a vertex rule, half the detection margin of a surface rule (a vertex that
@@ -142,12 +155,12 @@ class Newton:
 
     # -- the line search ---------------------------------------------------------------
     def line_search(self, merit, phi0: float, pred: float, h: float, *, move_velocity: bool,
-                    residual=None, residual0: float = math.inf) -> LineSearchResult:
+                    slope=None) -> LineSearchResult:
         """From the iterate saved in the Newton buffers ("x", "v") along ``self.dv``:
         the first alpha in 1, 1/2, ... with merit(alpha) <= phi0 - ARMIJO alpha pred
         (pred = b . dv > 0, the predicted decrease). ``merit(alpha)`` -> (Phi, scale)
-        at the positions already set; ``residual()`` -> the net force there, for a
-        change within the rounding noise (accepted only when below ``residual0``).
+        at the positions already set; ``slope()`` -> b . dv there (minus h times
+        Phi's slope), for a change within the rounding noise (accepted when > 0).
         The state is left at the point accepted, or at the start when none is."""
         nb = self._nb
         m, d, n = self.model, self.device, self.num_dofs
@@ -159,13 +172,22 @@ class Newton:
             phi, scale = merit(alpha)
             if phi <= phi0 - ARMIJO * alpha * pred:
                 return LineSearchResult(True, alpha, phi, trial, False)
-            if residual is not None and abs(phi - phi0) <= ENERGY_NOISE * scale and residual() < residual0:
+            if slope is not None and abs(phi - phi0) <= ENERGY_NOISE * scale and slope() > 0.0:
                 return LineSearchResult(True, alpha, phi, trial, True)
             alpha *= 0.5
         wp.copy(m.positions, nb["x"])
         if move_velocity:
             wp.copy(m.velocities, nb["v"])
         return LineSearchResult(False, 0.0, phi0, MAX_HALVINGS + 1, False)
+
+    def forcing(self, residual: float, previous: float | None) -> float:
+        """Relative CG tolerance of the next direction (inexact Newton; Eisenstat &
+        Walker's choice 2): (residual / previous)^2, within [the simulator's
+        tolerance, FORCING_MAX]; FORCING_MAX for the first. A direction need not be
+        more accurate than the step's own progress."""
+        if previous is None or not previous > 0.0:
+            return max(self.tolerance, FORCING_MAX)
+        return min(FORCING_MAX, max(self.tolerance, (residual / previous) ** 2))
 
     def save_iterate(self):
         nb = self._newton_buffers()

@@ -42,7 +42,7 @@ class QuasiStatic:
         a proximal term that keeps a free-floating part solvable). Velocities are
         zero at the end. Returns {"steps", "iterations" (CG, summed), "residual_N",
         "residual_history_N", "converged", "cg_converged", "stalled",
-        "line_search_trials", "accepted_within_noise"}.
+        "line_search_trials", "accepted_by_slope"}.
         """
         tol = _checks.positive("tol", tol)
         max_steps = _checks.positive_int("max_steps", max_steps)
@@ -57,19 +57,23 @@ class QuasiStatic:
         for b in self.bodies:  # from rest: the drivers' move leaves their velocities set
             b.velocities.zero_()
         history = []
-        iterations = trials = by_force = 0
+        iterations = trials = by_slope = 0
         cg_ok, stalled = True, False
         self._newton_buffers()
         self._nb["v0"].zero_()
         res = self.newton_residual(h, 0.0, inertia=False)
         history.append(res)
         steps = 0
-        phi = None
+        phi = previous = None
         while res > tol and steps < max_steps:
             if phi is None:
                 phi, _ = self.potential()
             self.save_iterate()
-            it, cg_res, ok = self.implicit_step(h, quasi_static=True, integrate=False)
+            self.pcg.tolerance = self.forcing(res, previous)
+            try:
+                it, cg_res, ok = self.implicit_step(h, quasi_static=True, integrate=False)
+            finally:
+                self.pcg.tolerance = self.tolerance
             self._record(it, cg_res, ok)
             iterations += it
             cg_ok = cg_ok and ok
@@ -78,16 +82,16 @@ class QuasiStatic:
             self.cap_step(h)
             pred = self._free_dot(self.b, self.dv)
             search = self.line_search(lambda alpha: self.potential(), phi, pred, h, move_velocity=False,
-                                      residual=lambda: self.newton_residual(h, 0.0, inertia=False), residual0=res)
+                                      slope=lambda: self.line_slope(h, 0.0, inertia=False))
             trials += search.trials
-            by_force += search.by_force
+            by_slope += search.by_slope
             if not search.accepted:
                 stalled = True
                 res = self.newton_residual(h, 0.0, inertia=False)
                 history.append(res)
                 break
             phi = search.merit
-            res = self.newton_residual(h, 0.0, inertia=False)
+            previous, res = res, self.newton_residual(h, 0.0, inertia=False)
             history.append(res)
         for b in self.bodies:
             b.velocities.zero_()
@@ -95,5 +99,5 @@ class QuasiStatic:
         self.last_iterations = iterations
         return {"steps": steps, "iterations": iterations, "residual_N": res, "residual_history_N": history,
                 "converged": res <= tol, "cg_converged": cg_ok,
-                "stalled": stalled, "line_search_trials": trials, "accepted_within_noise": by_force}
+                "stalled": stalled, "line_search_trials": trials, "accepted_by_slope": by_slope}
 

@@ -227,10 +227,9 @@ class ImplicitSimulator(QuasiStatic, Newton, Simulator):
             for drv in self.drivers:
                 drv.prescribe(self.dv, t0, t1)
         it, res, ok = self.pcg.solve(self.b, self.dv, cm, ck, cc, warm=self.warm_start and not quasi_static)
-        if not integrate:
-            return it, res, ok
-        wp.launch(cgk.integrate, dim=n, inputs=[m.positions, m.velocities, self.dv, op.mask, h], device=d)
         wp.copy(self.dv_prev, self.dv)
+        if integrate:
+            wp.launch(cgk.integrate, dim=n, inputs=[m.positions, m.velocities, self.dv, op.mask, h], device=d)
         return it, res, ok
 
     def _record(self, it: int, res: float, ok: bool):
@@ -283,7 +282,8 @@ class ImplicitSimulator(QuasiStatic, Newton, Simulator):
                 phi, scale = self._conservative_merit(h, beta)
                 return phi + h * (alpha * a1 + 0.5 * alpha * alpha * a2), scale
 
-            search = self.line_search(merit, phi0, pred, h, move_velocity=True)
+            search = self.line_search(merit, phi0, pred, h, move_velocity=True,
+                                      slope=lambda: self.line_slope(h, beta, inertia=True))
             if not search.accepted:
                 stalls += 1
                 break
