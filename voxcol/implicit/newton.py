@@ -143,6 +143,23 @@ class Newton:
             lengths.append(0.5 * float(margin if margin else c.radius))
         return min(lengths) if lengths else 0.5 * min(float(b.spacing) for b in self.bodies)
 
+    def widen_surface_margins(self):
+        """A load step's Newton steps move vertices millimetres, the surface rule's
+        default margin (its thickness) would cap them at a tenth of a millimetre:
+        widen each surface rule's margin (never narrow it) to half the pair's radius,
+        as far as the grid still covers the search band plus B's triangles
+        (``face_size.check_surface_radius``: at 90 % of that room)."""
+        from ..collision.face_size import triangle_reach
+
+        for c in self.collisions:
+            el = c.eliminator
+            if getattr(el, "margin", None) is None:
+                continue
+            room = 0.9 * (c.radius - triangle_reach(c.body_b)) - el.thickness
+            wanted = min(0.5 * c.radius, room)
+            if wanted > el.margin:
+                el.margin = wanted
+
     def cap_step(self, h: float) -> float:
         """Scale the free part of ``dv`` so that no vertex moves more than the step
         limit; returns the largest move [m] kept."""

@@ -61,6 +61,7 @@ class QuasiStatic:
         cg_ok, stalled = True, False
         self._newton_buffers()
         self._nb["v0"].zero_()
+        self.widen_surface_margins()
         res = self.newton_residual(h, 0.0, inertia=False)
         history.append(res)
         steps = 0
