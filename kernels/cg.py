@@ -41,15 +41,22 @@ def rhs(
     mass: wp.array(dtype=float),
     v: wp.array(dtype=wp.vec3),
     kv: wp.array(dtype=wp.vec3),
+    v0: wp.array(dtype=wp.vec3),
     gravity: wp.vec3,
     beta: float,
+    inertia: float,
     h: float,
     b: wp.array(dtype=wp.vec3),
 ):
-    """b = h (f + m g - beta m v) - h^2 K v (K v in ``kv``)."""
+    """b = h (f + m g - beta m v) - h^2 K v - inertia m (v - v0) (K v in ``kv``).
+
+    The linearly implicit step: inertia 0, v = v0 the velocity at the step's start.
+    A Newton iteration at x = x0 + h v (``voxcol.implicit.newton``): kv = 0, inertia 1,
+    b is minus h times the incremental potential's gradient (inertia 0: a load step's
+    potential energy alone)."""
     i = wp.tid()
     m = mass[i]
-    b[i] = h * (f[i] + m * gravity - (beta * m) * v[i]) - (h * h) * kv[i]
+    b[i] = h * (f[i] + m * gravity - (beta * m) * v[i]) - (h * h) * kv[i] - (inertia * m) * (v[i] - v0[i])
 
 
 @wp.kernel
@@ -257,26 +264,6 @@ def block_axpby(m: wp.array(dtype=wp.mat33), x: wp.array(dtype=wp.vec3), y: wp.a
 
 
 # -- Newton iterations on the incremental potential (voxcol.implicit.newton) ---------------
-@wp.kernel
-def newton_rhs(
-    f: wp.array(dtype=wp.vec3),
-    mass: wp.array(dtype=float),
-    v: wp.array(dtype=wp.vec3),
-    v0: wp.array(dtype=wp.vec3),
-    gravity: wp.vec3,
-    beta: float,
-    inertia: float,
-    h: float,
-    b: wp.array(dtype=wp.vec3),
-):
-    """b = h (f + m g - beta m v) - inertia m (v - v0): minus h times the gradient of
-    the incremental potential at the iterate x = x0 + h v (inertia 0: the potential
-    energy alone, the quasi-static load step)."""
-    i = wp.tid()
-    m = mass[i]
-    b[i] = h * (f[i] + m * gravity - (beta * m) * v[i]) - (inertia * m) * (v[i] - v0[i])
-
-
 @wp.kernel
 def line_point(
     x: wp.array(dtype=wp.vec3),

@@ -1,7 +1,7 @@
 """The energy-based Newton solve (voxcol.implicit.newton).
 
 * the incremental potential's gradient is the step's residual: a central difference
-  of inertia + every term's energy + gravity against -b/h from ``newton_rhs``
+  of inertia + every term's energy + gravity against -b/h from ``kernels.cg.rhs``
   (the per-term checks are in test_terms.py; this covers gravity, inertia and global
   damping, and their sum with the terms);
 * the line search never accepts an energy increase: an ascent direction with a

@@ -77,7 +77,7 @@ class Newton:
             d, n = self.device, self.num_dofs
             f3 = lambda: wp.zeros(n, dtype=wp.vec3, device=d)  # noqa: E731
             # iterate x, v at the line's start; the step's x0, v0; a residual; C dv
-            self._nb = {"x": f3(), "v": f3(), "x0": f3(), "v0": f3(), "r": f3(), "cdv": f3(),
+            self._nb = {"x": f3(), "v": f3(), "x0": f3(), "v0": f3(), "r": f3(), "cdv": f3(), "zero": f3(),
                         "dots": wp.zeros(4, dtype=float, device=d)}
         return self._nb
 
@@ -120,8 +120,8 @@ class Newton:
         nb = self._newton_buffers()
         self.compute_forces()
         m = self.model
-        wp.launch(cgk.newton_rhs, dim=self.num_dofs, device=self.device,
-                  inputs=[m.forces, m.masses, m.velocities, nb["v0"], wp.vec3(*self.gravity), beta,
+        wp.launch(cgk.rhs, dim=self.num_dofs, device=self.device,
+                  inputs=[m.forces, m.masses, m.velocities, nb["zero"], nb["v0"], wp.vec3(*self.gravity), beta,
                           1.0 if inertia else 0.0, h, nb["r"]])
         return self._max_free(nb["r"]) / h
 

@@ -216,7 +216,8 @@ class ImplicitSimulator(QuasiStatic, Newton, Simulator):
         ws = self.pcg.ws  # K v0 for the right-hand side, in the CG's product vector
         self.product(m.velocities, ws.ap, 0.0, 1.0, 0.0)
         wp.launch(cgk.rhs, dim=n, device=d,
-                  inputs=[m.forces, m.masses, m.velocities, ws.ap, wp.vec3(*self.gravity), beta, h, self.b])
+                  inputs=[m.forces, m.masses, m.velocities, ws.ap, m.velocities, wp.vec3(*self.gravity), beta, 0.0, h,
+                          self.b])
         # Start values: prescribed dv on constrained vertices, previous dv on free ones.
         if self.warm_start and not quasi_static:
             wp.copy(self.dv, self.dv_prev)
