@@ -15,6 +15,9 @@ Jacobi plus a coarse solve over aggregates' translations (kernels in
   and its threaded product;
 * ``coarse.TwoLevel``: the preconditioner's coarse level;
 * ``pcg.PCG``: conjugate gradients with a named workspace;
+* ``newton.Newton``: Newton iterations on the incremental potential with a
+  backtracking Armijo line search on every term's energy (the load step's solve,
+  and the time step's when ``newton_iterations`` > 1);
 * ``quasi_static.QuasiStatic``: the equilibrium load step;
 * ``simulator.ImplicitSimulator``: the time step, built from those.
 
