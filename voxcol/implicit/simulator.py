@@ -258,8 +258,13 @@ class ImplicitSimulator(QuasiStatic, Newton, Simulator):
         cm, ck, cc = 1.0 + h * beta, h * h, h
         wp.copy(nb["x0"], m.positions)
         wp.copy(nb["v0"], m.velocities)
-        it, res, ok = self.implicit_step(h, t0=t0, t1=t1, integrate=False)
-        self._record(it, res, ok)
+        self.pcg.tolerance = self.forcing(0.0, None)
+        try:
+            it, cg_res, ok = self.implicit_step(h, t0=t0, t1=t1, integrate=False)
+        finally:
+            self.pcg.tolerance = self.tolerance
+        self._record(it, cg_res, ok)
+        res = None  # the step equation's net force [N] at the iterate
         # The first line: from x0 at rest velocity along v1 = v0 + dv (free vertices).
         wp.launch(cgk.mask_vector, dim=n, inputs=[self.dv, mask, 1], device=d)
         wp.launch(cgk.add_masked, dim=n, inputs=[self.dv, nb["v0"], mask], device=d)
@@ -288,13 +293,17 @@ class ImplicitSimulator(QuasiStatic, Newton, Simulator):
             if not search.accepted:
                 stalls += 1
                 break
-            res = self.newton_residual(h, beta, inertia=True)  # forces at the iterate, b in nb["r"]
+            previous, res = res, self.newton_residual(h, beta, inertia=True)  # b in nb["r"]
             if res <= self.newton_tolerance or newton >= self.newton_iterations or search.alpha * move <= 1e-12:
                 break
             self.assemble(cm, ck, cc, spring_forces=False)
             b = nb["r"]
             self.dv.zero_()
-            it, cg_res, ok = self.pcg.solve(b, self.dv, cm, ck, cc, warm=False)
+            self.pcg.tolerance = self.forcing(res, previous)
+            try:
+                it, cg_res, ok = self.pcg.solve(b, self.dv, cm, ck, cc, warm=False)
+            finally:
+                self.pcg.tolerance = self.tolerance
             self._record(it, cg_res, ok)
             self.descent_direction(b)
             newton += 1
