@@ -114,7 +114,7 @@ SIMULATION = {
                           "frame's time) solved to equilibrium, not time-stepped; substeps are not used"),
     "equilibrium_tolerance": Field("float", 1.0e-4, "N", "quasi-static: largest net force on a free vertex at "
                                    "equilibrium", low=0.0, low_open=True),
-    "equilibrium_max_steps": Field("int", 50, "-", "quasi-static: implicit steps per load step at most", low=1),
+    "equilibrium_max_steps": Field("int", 50, "-", "quasi-static: Newton iterations per load step at most", low=1),
     "equilibrium_step": Field("float", 1.0, "s", "quasi-static: the implicit step h; large: near Newton steps on "
                               "the elastic energy, smaller: more mass regularisation (slower, steadier)",
                               low=0.0, low_open=True),

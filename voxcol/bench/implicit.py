@@ -224,7 +224,7 @@ def run(frames: int | None = None, substeps=(3, 2), explicit_substeps=None, tole
         out["quasi_static"] = [quasi_static_run(name) for name in ("cylinder_press", "implant_inflate")]
         print()
         print("quasi-static: every frame a load step, solved to equilibrium")
-        print("| scene | load steps | wall to the final equilibrium [s] | implicit steps per load step, mean (max) | "
+        print("| scene | load steps | wall to the final equilibrium [s] | Newton iterations per load step, mean (max) | "
               "load steps unsettled | worst final residual [N] (tolerance) |")
         print("|---|---|---|---|---|---|")
         for q in out["quasi_static"]:
