@@ -143,7 +143,7 @@ class RunResult:
                          f"at most {max(steps)}; largest final residual force "
                          f"{max(r['equilibrium_residual_N'] for r in rows):.3g} N (tolerance {tol:g} N); "
                          f"median wall time per load step {float(np.median([r['wall_time_s'] for r in rows])):.3g} s")
-            unsettled = [r["frame"] for r in rows if not r["equilibrium_converged"]]
+            unsettled = [r["frame"] for r in rows if not r["equilibrium_converged"] and not r.get("equilibrium_stalled")]
             stalled = [r["frame"] for r in rows if r.get("equilibrium_stalled")]
             if stalled:
                 lines.append(f"  WARNING       the line search found no lower energy in {len(stalled)} of {len(rows)} "
