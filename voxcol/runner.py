@@ -28,6 +28,7 @@ import warp as wp
 from . import __version__
 from .collision import GridOverflowError
 from .metrics import ContactForceMeter, PairProbe, max_displacement, vertex_areas
+from . import planning
 from .scene import Scene, SceneError, World, load_scene
 from .output import MetricsFile, OutputLock
 from .usd_writer import USD_EXTENSIONS, OutputError, UsdWriter
@@ -147,6 +148,7 @@ class RunResult:
                 lines.append(f"  WARNING       no equilibrium within {result.scene.simulation['equilibrium_max_steps']} "
                              f"steps in {len(unsettled)} of {len(rows)} load steps (frames {_frame_list(unsettled)}): raise "
                              "simulation.equilibrium_max_steps or equilibrium_tolerance")
+        lines.extend(planning.summary_lines(rows))
         lines.append(f"  wrote         {result.usd_path}")
         lines.append(f"                {result.metrics_path}")
         return "\n".join(lines)
@@ -239,6 +241,7 @@ class _Frames:
         world.simulator.observers.extend(self.meters.values())
         self.areas = {name: vertex_areas(b.rest_positions.numpy().astype(np.float64), b.surface_triangles_np,
                                          b.num_vertices) for name, b in world.bodies.items()}
+        self.planning = planning.PlanningMeter(world)
 
     def contact_pressure(self) -> dict[str, np.ndarray]:
         """Per-vertex contact pressure [Pa]: |contact force| over the vertex's area."""
@@ -269,6 +272,7 @@ class _Frames:
         for name, b in w.bodies.items():
             row[f"{name}.max_displacement_m"] = max_displacement(b)
         row.update(w.simulator.frame_metrics())  # the implicit integrator's CG figures
+        row.update(self.planning.row())
         return row
 
 
