@@ -20,6 +20,11 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a scene key by its dotted path, e.g. --set simulation.frames=10 (repeatable)")
     r.add_argument("--plot", metavar="OUT.png", help="plot the metrics over time (needs matplotlib: pip install voxcol[plot])")
+    r.add_argument("--render", metavar="OUT.png", help="draw a frame: the deformed surfaces cut at the mid-plane, "
+                   "coloured, and the mid-plane section of every body (needs matplotlib)")
+    r.add_argument("--render-frame", type=int, metavar="N", help="the frame --render draws (default: the last written)")
+    r.add_argument("--render-color", choices=["pressure", "displacement"], default="pressure",
+                   help="what --render colours the surfaces by (default: contact pressure)")
     r.add_argument("-q", "--quiet", action="store_true", help="no progress bar and no summary")
 
     sub.add_parser("scenes", help="list the bundled scenes")
@@ -105,11 +110,29 @@ def cmd_run(args) -> int:
 
     if args.frames is not None and args.frames < 1:
         return _error(f"--frames: must be a positive integer, got {args.frames}")
-    if args.plot:
+    for option, wanted in (("--plot", args.plot), ("--render", args.render)):
+        if wanted:
+            try:
+                import matplotlib  # noqa: F401
+            except ImportError:
+                return _error(f"{option} needs matplotlib: pip install 'voxcol[plot]'")
+    if args.render_frame is not None and args.render_frame < 0:
+        return _error(f"--render-frame: must be 0 or a positive integer, got {args.render_frame}")
+    if args.render:
+        from pathlib import Path
+
+        from .runner import check_writable
+
         try:
-            import matplotlib  # noqa: F401
-        except ImportError:
-            return _error("--plot needs matplotlib: pip install 'voxcol[plot]'")
+            check_writable(Path(args.render), "--render")
+            if args.render_frame is not None:  # a frame the run will not reach is refused before it starts
+                from .scene import load_scene
+
+                frames = args.frames or load_scene(args.scene, args.overrides).simulation["frames"]
+                if args.render_frame > frames:
+                    return _error(f"--render-frame: the run writes frames 0..{frames}, got {args.render_frame}")
+        except SceneError as e:
+            return _error(str(e))
     try:
         result = run_scene(args.scene, usd=args.output, metrics=args.metrics, frames=args.frames, device=args.device,
                            overrides=args.overrides, progress=not args.quiet and sys.stderr.isatty())
@@ -119,6 +142,19 @@ def cmd_run(args) -> int:
         from .plot import plot_metrics
 
         plot_metrics(result.metrics, args.plot, title=result.scene.name)
+    if args.render:
+        frame = args.render_frame
+        if frame is not None and frame > result.frames:  # it stopped early
+            print(f"voxcol: warning: --render-frame {frame}: the run ({result.status}) wrote frames 0..{result.frames};"
+                  f" drawing frame {result.frames}", file=sys.stderr)
+            frame = result.frames
+        from .render import render
+
+        try:
+            render(result.usd_path, args.render, frame=frame, color=args.render_color,
+                   title=result.scene.name)
+        except OSError as e:
+            return _error(f"cannot write --render {args.render!r}: {e.strerror or e}")
     if not args.quiet or result.exit_code:
         print(result.summary(), file=sys.stderr if result.exit_code else sys.stdout)
     return result.exit_code
