@@ -27,6 +27,23 @@ def _parser() -> argparse.ArgumentParser:
                    help="what --render colours the surfaces by (default: contact pressure)")
     r.add_argument("-q", "--quiet", action="store_true", help="no progress bar and no summary")
 
+    sw = sub.add_parser("sweep", help="run a scene over a grid of scene keys on Dask, with results tables and a "
+                                      "comparison plot (pip install 'voxcol[sweep]')")
+    sw.add_argument("scene", help="a scene file (.toml) or the name of a bundled scene")
+    sw.add_argument("--grid", action="append", default=[], metavar="KEY=V1,V2,...",
+                    help="a scene key (dotted path, as --set) and its values; repeat for a product of grids")
+    sw.add_argument("--out", default="sweep", metavar="DIR", help="output folder (default: ./sweep)")
+    sw.add_argument("--scheduler", metavar="ADDRESS", help="an existing Dask scheduler, e.g. tcp://host:8786 "
+                                                           "(default: a LocalCluster on this machine)")
+    sw.add_argument("--workers", type=int, metavar="N", help="local workers (default: the cores, at most the cases)")
+    sw.add_argument("--threads", type=int, metavar="N", help="threads of each run (default: the cores over the "
+                                                             "local workers; 1 on a --scheduler cluster)")
+    sw.add_argument("--frames", type=int, metavar="N", help="frames of each case (default: the scene's)")
+    sw.add_argument("--device", metavar="DEVICE", help="Warp device of the runs, e.g. cuda (default: the scene's)")
+    sw.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                    help="override a scene key in every case (repeatable)")
+    sw.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+
     sub.add_parser("scenes", help="list the bundled scenes")
 
     v = sub.add_parser("validate", help="compare the lattice with a published solution")
@@ -160,6 +177,41 @@ def cmd_run(args) -> int:
     return result.exit_code
 
 
+def cmd_sweep(args) -> int:
+    import signal
+
+    from .schema import SceneError
+
+    try:
+        from .sweep import SweepError, run_sweep
+        import distributed, pandas, pyarrow  # noqa: F401,E401
+    except ImportError as e:
+        return _error(f"sweep needs dask[distributed], pandas and pyarrow ({e.name} is missing): "
+                      "pip install 'voxcol[sweep]'")
+    if args.frames is not None and args.frames < 1:
+        return _error(f"--frames: must be a positive integer, got {args.frames}")
+
+    def on_term(signum, _frame):
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, on_term)
+    try:
+        result = run_sweep(args.scene, args.grid, out=args.out, scheduler=args.scheduler, workers=args.workers,
+                           threads=args.threads, frames=args.frames, device=args.device, overrides=args.overrides,
+                           progress=not args.quiet and sys.stderr.isatty(),
+                           log=None if args.quiet else lambda line: print(f"voxcol sweep: {line}", flush=True))
+    except (SceneError, SweepError) as e:
+        return _error(str(e))
+    except KeyboardInterrupt:
+        print(f"voxcol sweep: interrupted; run it again to resume ({args.out}/manifest.json)", file=sys.stderr)
+        return 130
+    ok = sum(r["status"] == "completed" for r in result.results.values())
+    print(f"voxcol sweep: {ok} of {len(result.cases)} cases completed ({len(result.skipped)} already), wall time "
+          f"{result.wall_time:.1f} s; tables {result.out}/results.parquet, {result.out}/summary.parquet, plot "
+          f"{result.out}/comparison.png")
+    return result.exit_code
+
+
 def cmd_bench(args) -> int:
     _quiet_warp()
     sizes = None
@@ -254,6 +306,8 @@ def main(argv=None) -> int:
         return 0
     if args.command == "run":
         return cmd_run(args)
+    if args.command == "sweep":
+        return cmd_sweep(args)
     if args.command == "scenes":
         return cmd_scenes()
     if args.command == "bench":
