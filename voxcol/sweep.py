@@ -380,7 +380,9 @@ def write_tables(out: Path, cases: list[Case], results: dict, grid) -> None:
         r = results.get(c.id)
         if r is None:
             continue
-        head = {"case": c.id, **{k: c.values[k] for k in keys}, "status": r["status"]}
+        # An array or table value goes in as its JSON text: a table cell holds one scalar.
+        head = {"case": c.id, **{k: c.values[k] if isinstance(c.values[k], (bool, int, float, str))
+                                 else json.dumps(c.values[k]) for k in keys}, "status": r["status"]}
         csv = out / "cases" / c.id / f"{c.id}.csv"
         rows = pd.read_csv(csv) if _csv_frames(csv) else pd.DataFrame({"frame": [math.nan]})
         for i, (k, v) in enumerate(head.items()):
