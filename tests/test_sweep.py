@@ -2,7 +2,6 @@
 an existing scheduler, and bad input refused for every case before any runs."""
 
 import json
-import os
 import signal
 import subprocess
 import sys

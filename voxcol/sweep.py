@@ -46,7 +46,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from .scene import bundled_scenes, load_scene, parse_override, resolve
-from .schema import SceneError
 
 # Summary columns: (metric column suffix, how it is reduced over the frames).
 PLANNING_SUMMARY = (
@@ -303,17 +302,15 @@ def run_sweep(scene: str, grid_items, *, out: str | Path = "sweep", scheduler: s
     _manifest(out, scene, grid, cases, results)
     if skipped:
         log(f"{len(skipped)} of {len(cases)} cases already complete (same scene sha256), skipped")
-    code = 0
     if todo:
-        code = _dispatch(todo, scene, out, grid, cases, results, scheduler, workers, threads, progress, log)
+        _dispatch(todo, scene, out, grid, cases, results, scheduler, workers, threads, progress, log)
     write_tables(out, cases, results, grid)
     wall = time.perf_counter() - start
-    if code == 0 and any(r["status"] != "completed" for r in results.values()):
-        code = 1
+    code = 1 if any(r["status"] != "completed" for r in results.values()) else 0
     return SweepResult(out, cases, results, skipped, wall, code)
 
 
-def _dispatch(todo, scene, out, grid, cases, results, scheduler, workers, threads, progress, log) -> int:
+def _dispatch(todo, scene, out, grid, cases, results, scheduler, workers, threads, progress, log) -> None:
     from distributed import Client, LocalCluster, as_completed
     from tqdm import tqdm
 
@@ -342,6 +339,7 @@ def _dispatch(todo, scene, out, grid, cases, results, scheduler, workers, thread
                   "scene_sha256": c.scene_sha256, "threads": threads} for c in todo]
         futures = client.map(run_case, specs, key=[f"voxcol-case-{s['id']}-{time.time_ns()}" for s in specs],
                              pure=False)
+        started = time.perf_counter()
         bar = tqdm(total=len(todo), unit="case", desc="sweep", disable=not progress, file=sys.stderr,
                    dynamic_ncols=True)
         try:
@@ -355,7 +353,10 @@ def _dispatch(todo, scene, out, grid, cases, results, scheduler, workers, thread
                 results[r["id"]] = r
                 _manifest(out, scene, grid, cases, results)
                 bar.update(1)
-                line = f"{r['id']}: {r['status']}" + (f" ({r['error']})" if r["error"] else "")
+                done, elapsed = bar.n, time.perf_counter() - started
+                left = elapsed / done * (len(todo) - done)
+                line = (f"{r['id']}: {r['status']}" + (f" ({r['error']})" if r["error"] else "")
+                        + f" [{done}/{len(todo)} done, about {left:.0f} s left]")
                 if progress:
                     bar.write(line, file=sys.stderr)
                 log(line)
@@ -367,7 +368,6 @@ def _dispatch(todo, scene, out, grid, cases, results, scheduler, workers, thread
     finally:
         if cluster is not None:
             cluster.close()
-    return 0
 
 
 def write_tables(out: Path, cases: list[Case], results: dict, grid) -> None:
