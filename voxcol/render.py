@@ -4,7 +4,7 @@ Left: the deformed surfaces in 3D, cut away at the mid-plane (the half toward th
 viewer left out, so an implant inside its pocket shows), each triangle coloured by the
 frame's contact pressure [Pa] or displacement [mm] (the mean of its corners'
 ``contactPressure`` / ``displacementMagnitude`` primvars) on one colour scale for all
-bodies, with a colour bar and a little shading by the facet's normal. Right: the
+bodies (its top the 98th percentile of the nonzero values), with a colour bar and a little shading by the facet's normal. Right: the
 section of every body's surface by that mid-plane (y = the middle of the bodies' box at
 the frame), one outline colour per body: the view that shows a gap or a penetration at
 a glance. Reads the USD only, so any finished (or interrupted) run can be drawn later.
@@ -91,7 +91,11 @@ def render(usd_path: str | Path, out: str | Path, *, frame: int | None = None, c
     lo, hi = allpts.min(axis=0), allpts.max(axis=0)
     y0 = 0.5 * (lo[1] + hi[1])
     scale = 1.0 if color == "pressure" else 1e3  # [Pa] or [mm]
-    vmax = max(float(max((b[2] if color == "pressure" else b[3]).max() for b in bodies.values())) * scale, 1e-12)
+    # The top of the scale: the 98th percentile of the nonzero values, so that one
+    # vertex's penalty spike does not wash out the rest (the colour bar marks the clip).
+    values = np.concatenate([b[2] if color == "pressure" else b[3] for b in bodies.values()]) * scale
+    nonzero = values[values > 0.0]
+    vmax = max(float(np.percentile(nonzero, 98.0)) if len(nonzero) else 0.0, 1e-12)
     cmap = plt.get_cmap("YlOrRd" if color == "pressure" else "viridis")  # light at 0: unloaded surfaces stay visible
     norm = matplotlib.colors.Normalize(0.0, vmax)
     light = np.array([0.3, -0.6, 0.75])
@@ -128,7 +132,7 @@ def render(usd_path: str | Path, out: str | Path, *, frame: int | None = None, c
     ax3.set_zlabel("z [mm]")
     ax3.set_title(f"frame {frame}, cut at y = {y0 * 1e3:.1f} mm")
     mappable = matplotlib.cm.ScalarMappable(norm=norm, cmap=cmap)
-    fig.colorbar(mappable, ax=ax3, shrink=0.7, pad=0.1,
+    fig.colorbar(mappable, ax=ax3, shrink=0.7, pad=0.1, extend="max" if values.max() > vmax else "neither",
                  label="contact pressure [Pa]" if color == "pressure" else "displacement [mm]")
 
     ax2 = fig.add_subplot(1, 2, 2)
