@@ -339,7 +339,7 @@ def _dispatch(todo, scene, out, grid, cases, results, scheduler, workers, thread
                   "scene_sha256": c.scene_sha256, "threads": threads} for c in todo]
         futures = client.map(run_case, specs, key=[f"voxcol-case-{s['id']}-{time.time_ns()}" for s in specs],
                              pure=False)
-        started = time.perf_counter()
+        started, n_before = time.perf_counter(), len(results)
         bar = tqdm(total=len(todo), unit="case", desc="sweep", disable=not progress, file=sys.stderr,
                    dynamic_ncols=True)
         try:
@@ -353,7 +353,7 @@ def _dispatch(todo, scene, out, grid, cases, results, scheduler, workers, thread
                 results[r["id"]] = r
                 _manifest(out, scene, grid, cases, results)
                 bar.update(1)
-                done, elapsed = bar.n, time.perf_counter() - started
+                done, elapsed = len(results) - n_before, time.perf_counter() - started  # bar.n stays 0 when disabled
                 left = elapsed / done * (len(todo) - done)
                 line = (f"{r['id']}: {r['status']}" + (f" ({r['error']})" if r["error"] else "")
                         + f" [{done}/{len(todo)} done, about {left:.0f} s left]")
