@@ -20,7 +20,29 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a scene key by its dotted path, e.g. --set simulation.frames=10 (repeatable)")
     r.add_argument("--plot", metavar="OUT.png", help="plot the metrics over time (needs matplotlib: pip install voxcol[plot])")
+    r.add_argument("--render", metavar="OUT.png", help="draw a frame: the deformed surfaces cut at the mid-plane, "
+                   "coloured, and the mid-plane section of every body (needs matplotlib)")
+    r.add_argument("--render-frame", type=int, metavar="N", help="the frame --render draws (default: the last written)")
+    r.add_argument("--render-color", choices=["pressure", "displacement"], default="pressure",
+                   help="what --render colours the surfaces by (default: contact pressure)")
     r.add_argument("-q", "--quiet", action="store_true", help="no progress bar and no summary")
+
+    sw = sub.add_parser("sweep", help="run a scene over a grid of scene keys on Dask, with results tables and a "
+                                      "comparison plot (pip install 'voxcol[sweep]')")
+    sw.add_argument("scene", help="a scene file (.toml) or the name of a bundled scene")
+    sw.add_argument("--grid", action="append", default=[], metavar="KEY=V1,V2,...",
+                    help="a scene key (dotted path, as --set) and its values; repeat for a product of grids")
+    sw.add_argument("--out", default="sweep", metavar="DIR", help="output folder (default: ./sweep)")
+    sw.add_argument("--scheduler", metavar="ADDRESS", help="an existing Dask scheduler, e.g. tcp://host:8786 "
+                                                           "(default: a LocalCluster on this machine)")
+    sw.add_argument("--workers", type=int, metavar="N", help="local workers (default: the cores, at most the cases)")
+    sw.add_argument("--threads", type=int, metavar="N", help="threads of each run (default: the cores over the "
+                                                             "local workers; 1 on a --scheduler cluster)")
+    sw.add_argument("--frames", type=int, metavar="N", help="frames of each case (default: the scene's)")
+    sw.add_argument("--device", metavar="DEVICE", help="Warp device of the runs, e.g. cuda (default: the scene's)")
+    sw.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                    help="override a scene key in every case (repeatable)")
+    sw.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
 
     sub.add_parser("scenes", help="list the bundled scenes")
 
@@ -105,11 +127,29 @@ def cmd_run(args) -> int:
 
     if args.frames is not None and args.frames < 1:
         return _error(f"--frames: must be a positive integer, got {args.frames}")
-    if args.plot:
+    for option, wanted in (("--plot", args.plot), ("--render", args.render)):
+        if wanted:
+            try:
+                import matplotlib  # noqa: F401
+            except ImportError:
+                return _error(f"{option} needs matplotlib: pip install 'voxcol[plot]'")
+    if args.render_frame is not None and args.render_frame < 0:
+        return _error(f"--render-frame: must be 0 or a positive integer, got {args.render_frame}")
+    if args.render:
+        from pathlib import Path
+
+        from .runner import check_writable
+
         try:
-            import matplotlib  # noqa: F401
-        except ImportError:
-            return _error("--plot needs matplotlib: pip install 'voxcol[plot]'")
+            check_writable(Path(args.render), "--render")
+            if args.render_frame is not None:  # a frame the run will not reach is refused before it starts
+                from .scene import load_scene
+
+                frames = args.frames or load_scene(args.scene, args.overrides).simulation["frames"]
+                if args.render_frame > frames:
+                    return _error(f"--render-frame: the run writes frames 0..{frames}, got {args.render_frame}")
+        except SceneError as e:
+            return _error(str(e))
     try:
         result = run_scene(args.scene, usd=args.output, metrics=args.metrics, frames=args.frames, device=args.device,
                            overrides=args.overrides, progress=not args.quiet and sys.stderr.isatty())
@@ -119,8 +159,56 @@ def cmd_run(args) -> int:
         from .plot import plot_metrics
 
         plot_metrics(result.metrics, args.plot, title=result.scene.name)
+    if args.render:
+        frame = args.render_frame
+        if frame is not None and frame > result.frames:  # it stopped early
+            print(f"voxcol: warning: --render-frame {frame}: the run ({result.status}) wrote frames 0..{result.frames};"
+                  f" drawing frame {result.frames}", file=sys.stderr)
+            frame = result.frames
+        from .render import render
+
+        try:
+            render(result.usd_path, args.render, frame=frame, color=args.render_color,
+                   title=result.scene.name)
+        except OSError as e:
+            return _error(f"cannot write --render {args.render!r}: {e.strerror or e}")
     if not args.quiet or result.exit_code:
         print(result.summary(), file=sys.stderr if result.exit_code else sys.stdout)
+    return result.exit_code
+
+
+def cmd_sweep(args) -> int:
+    import signal
+
+    from .schema import SceneError
+
+    try:
+        from .sweep import SweepError, run_sweep
+        import distributed, pandas, pyarrow  # noqa: F401,E401
+    except ImportError as e:
+        return _error(f"sweep needs dask[distributed], pandas and pyarrow ({e.name} is missing): "
+                      "pip install 'voxcol[sweep]'")
+    if args.frames is not None and args.frames < 1:
+        return _error(f"--frames: must be a positive integer, got {args.frames}")
+
+    def on_term(signum, _frame):
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, on_term)
+    try:
+        result = run_sweep(args.scene, args.grid, out=args.out, scheduler=args.scheduler, workers=args.workers,
+                           threads=args.threads, frames=args.frames, device=args.device, overrides=args.overrides,
+                           progress=not args.quiet and sys.stderr.isatty(),
+                           log=None if args.quiet else lambda line: print(f"voxcol sweep: {line}", flush=True))
+    except (SceneError, SweepError) as e:
+        return _error(str(e))
+    except KeyboardInterrupt:
+        print(f"voxcol sweep: interrupted; run it again to resume ({args.out}/manifest.json)", file=sys.stderr)
+        return 130
+    ok = sum(r["status"] == "completed" for r in result.results.values())
+    print(f"voxcol sweep: {ok} of {len(result.cases)} cases completed ({len(result.skipped)} already), wall time "
+          f"{result.wall_time:.1f} s; tables {result.out}/results.parquet, {result.out}/summary.parquet, plot "
+          f"{result.out}/comparison.png")
     return result.exit_code
 
 
@@ -218,6 +306,8 @@ def main(argv=None) -> int:
         return 0
     if args.command == "run":
         return cmd_run(args)
+    if args.command == "sweep":
+        return cmd_sweep(args)
     if args.command == "scenes":
         return cmd_scenes()
     if args.command == "bench":
