@@ -4,7 +4,8 @@ A query vertex x (of one body) is tested against the surface triangles of the ot
 body, found through the pair's voxel grid: the triangle body's surface vertices are
 counting-sorted into it, and every triangle incident to a vertex within the reach
 
-    rho = band + R,   R = max over triangles of min(circumradius, 2/3 longest edge)
+    rho = band + R,   R = max over the triangles with a corner in the grid (the only
+                      ones a query can find) of min(circumradius, 2/3 longest edge)
 
 of x is a candidate. R bounds how far a point of a triangle can be from the nearest
 of its corners (the circumradius for any triangle; 2/3 of the longest edge from the
@@ -135,12 +136,10 @@ def reset_reach(reach: wp.array(dtype=float), band: float):
     reach[0] = band
 
 
-@wp.kernel
-def accumulate_reach(side: TriangleSide, x: wp.array(dtype=wp.vec3), band: float, reach: wp.array(dtype=float)):
-    """reach[0] = max(reach[0], band + R_t): R_t = min(circumradius, 2/3 longest edge)
-    of triangle t at the current positions, the farthest a point of it can be from
-    its nearest corner."""
-    t = wp.tid()
+@wp.func
+def triangle_reach(side: TriangleSide, x: wp.array(dtype=wp.vec3), t: int) -> float:
+    """R_t = min(circumradius, 2/3 longest edge) of triangle t at the current
+    positions [m]: the farthest a point of it can be from its nearest corner."""
     tri = side.triangles[t]
     a = x[tri[1]] - x[tri[0]]
     b = x[tri[2]] - x[tri[1]]
@@ -152,6 +151,35 @@ def accumulate_reach(side: TriangleSide, x: wp.array(dtype=wp.vec3), band: float
     area2 = wp.length(wp.cross(a, c))
     if area2 > 0.0:
         r = wp.min(r, la * lb * lc / (2.0 * area2))
+    return r
+
+
+@wp.kernel
+def accumulate_reach(side: TriangleSide, x: wp.array(dtype=wp.vec3), band: float, reach: wp.array(dtype=float)):
+    """reach[0] = max(reach[0], band + R_t) over every triangle t."""
+    t = wp.tid()
+    wp.atomic_max(reach, 0, band + triangle_reach(side, x, t))
+
+
+@wp.kernel
+def accumulate_reach_in_grid(
+    side: TriangleSide,
+    x: wp.array(dtype=wp.vec3),
+    cell_of: wp.array(dtype=wp.int32),
+    vertices: wp.array(dtype=wp.int32),
+    band: float,
+    reach: wp.array(dtype=float),
+):
+    """reach[0] = max(reach[0], band + R_t) over the triangles incident to a listed
+    vertex that was sorted into the grid (``cell_of`` >= 0): the only triangles a query
+    can find, since it finds them through such corners."""
+    t = wp.tid()
+    if cell_of[t] < 0:
+        return
+    v = vertices[t]
+    r = float(0.0)
+    for e in range(side.incident_offsets[v], side.incident_offsets[v + 1]):
+        r = wp.max(r, triangle_reach(side, x, side.incident[e]))
     wp.atomic_max(reach, 0, band + r)
 
 
@@ -418,3 +446,11 @@ def copy_listed(positions: wp.array(dtype=wp.vec3), vertices: wp.array(dtype=wp.
                 out: wp.array(dtype=wp.vec3)):
     t = wp.tid()
     out[t] = positions[vertices[t]]
+
+
+@wp.kernel
+def count_within(hits: Hits, thickness: float, count: wp.array(dtype=wp.int32)):
+    """count[0] += 1 for each query vertex closer than ``thickness`` [m] to the surface."""
+    t = wp.tid()
+    if hits.triangle[t] >= 0 and hits.d[t] < thickness:
+        wp.atomic_add(count, 0, 1)

@@ -110,7 +110,10 @@ def deep_press(nu, device):
     from voxcol.runner import advance_frame, frame_snapshot
     from voxcol.scene import load_scene
 
+    from voxcol.bench.common import VERTEX_RULE
+
     scene = load_scene("cylinder_press", overrides=[
+        *VERTEX_RULE["cylinder_press"],  # the line rule, as measured (the cells are the subject)
         "bodies.tissue.size=[0.05, 0.05, 0.03]", "materials.fat.law=\"linear\"",
         f"materials.skin.poisson_ratio={nu}", f"materials.fat.poisson_ratio={nu}"])
     world = scene.build(device)

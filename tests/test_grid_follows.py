@@ -16,6 +16,7 @@ import pytest
 
 import voxcol
 from voxcol import Material
+from voxcol.bench.common import VERTEX_RULE
 from voxcol.cli import main as cli_main
 from voxcol.collision import Collision, Initializer
 from voxcol.lattice import slab
@@ -27,7 +28,8 @@ SOFT = Material(youngs_modulus=3e3, density=1000.0)
 MINI = Path(__file__).parent / "data" / "mini.toml"
 # implant_inflate at 8 mm (a shell 8 mm thick), 5 implicit steps a frame, filled in
 # 0.33 s: a frame takes about 1.5 s on 2 busy cores.
-COARSE = ["bodies.expander.spacing=0.008", "bodies.tissue.spacing=0.008", "simulation.substeps=5",
+COARSE = [*VERTEX_RULE["implant_inflate"],  # plane3, as measured: the grid is the subject
+          "bodies.expander.spacing=0.008", "bodies.tissue.spacing=0.008", "simulation.substeps=5",
           "drivers.fill.times=[0.0, 0.02, 0.35]",
           "collisions.pocket.check_radius=false"]  # the 8 mm shell's faces reach 6.44 mm > r: a grid test
 

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import warp as wp
 
+from voxcol.bench.common import VERTEX_RULE
 from voxcol.kernels import integrate as ik
 from voxcol.parallel import WorkerPool, resolve_threads, split_range
 from voxcol.scene import load_scene
@@ -16,7 +17,9 @@ from voxcol.simulator import Simulator
 # A small press already in contact: the tissue's springs (~40k) are split over the
 # threads, the indenter's go whole to one thread, and the collision runs from the first
 # substep, so every path of the threaded substep is exercised.
-SMALL_PRESS = ["bodies.tissue.spacing=0.005", "bodies.tissue.size=[0.06, 0.06, 0.03]",
+# The paper's line rule, as the scene had it when these were measured (the threading is
+# the subject, not the contact rule).
+SMALL_PRESS = [*VERTEX_RULE["cylinder_press"], "bodies.tissue.spacing=0.005", "bodies.tissue.size=[0.06, 0.06, 0.03]",
                "bodies.tissue.layers=[{thickness = 0.005, material = \"skin\"}, {thickness = 0.025, material = \"fat\"}]",
                "bodies.indenter.spacing=0.005", "collisions.press.radius=0.005",
                "bodies.indenter.center=[0.0, 0.0, 0.0135]", "simulation.integrator=explicit", "simulation.substeps=600",

@@ -466,3 +466,42 @@ def test_the_margin_sees_motion_across_frames_of_one_step(device):
         sim.substep()
         grew.append(col.check_overflow())
     assert any(grew) and col.eliminator.margin >= 3 * col.eliminator.thickness > margin0
+
+
+def test_own_contacts_are_the_vertices_within_the_thickness_by_brute_force(device):
+    """``own_contacts`` marks exactly the surface vertices of either body whose own
+    closest-point distance to the other surface is under the thickness (numpy brute
+    force, outside the other body); the triangle corners that only take a share of a
+    reaction carry force but are not marked; ``num_contacts`` (a device count) is the
+    number marked."""
+    a, b, col = _pressed_pair(device)
+    col.apply()
+    own_a, own_b = col.own_contacts()
+    delta = col.eliminator.thickness
+    for body, other, own, force in ((b, a, own_b, col.contact_force_b), (a, b, own_a, col.contact_force_a)):
+        sv = body.surface_vertices_np
+        x = body.positions_np().astype(np.float64)
+        xo = other.positions_np().astype(np.float64)
+        _, dist, _ = brute_force(x[sv], xo, other.surface_triangles_np, np.inf)
+        inside = winding_inside(x[sv], xo, other.surface_triangles_np)
+        # Signed: inside the other body a vertex is past the surface, within the band.
+        expect = np.zeros(body.num_vertices, dtype=bool)
+        expect[sv] = inside | (dist < delta)
+        clear = np.abs(dist - delta) > 5e-8  # float32: as _check_against_brute_force
+        assert np.array_equal(own[sv][clear], expect[sv][clear])
+        assert not own[np.setdiff1d(np.arange(body.num_vertices), sv)].any()
+        carrying = np.linalg.norm(force.numpy(), axis=1) > 0
+        assert np.all(carrying[own])  # every own contact carries force ...
+        assert (carrying & ~own).any()  # ... and some corners carry a share only
+    assert own_a.sum() > 3 and own_b.sum() > 3
+    assert col.num_contacts == int(own_a.sum() + own_b.sum())
+
+
+def test_a_thickness_below_float32_resolution_is_refused(device):
+    """At 10 m from the origin float32 steps are 9.5e-7 m: a thickness of 1e-6 m is
+    within rounding of the distances the rule measures, and is refused by name."""
+    a = _block((2, 2, 2), origin=(10.0, 0.0, 0.0), device=device, name="far_a")
+    b = _block((2, 2, 2), origin=(10.0, 0.0, 0.021), device=device, name="far_b")
+    with pytest.raises(ValueError, match=r"thickness 1e-06 m is below the float32 resolution"):
+        Collision(a, b, H, stiffness=100.0, eliminator="surface", thickness=1e-6)
+    Collision(a, b, H, stiffness=100.0, eliminator="surface", thickness=2e-5)  # 21 steps: accepted

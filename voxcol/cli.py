@@ -28,6 +28,8 @@ def _parser() -> argparse.ArgumentParser:
     v.add_argument("what", choices=["indentation"],
                    help="indentation: a flat punch on a bonded layer against Sneddon with Hayes' correction")
     v.add_argument("--spacings", default="0.005,0.0033,0.0025", help="lattice spacings [m], comma separated")
+    v.add_argument("--rule", choices=["line", "surface"], default="line",
+                   help="the punch's contact rule: line (the paper's, r = h) or surface (vertex-triangle, 0.2 mm)")
 
     b = sub.add_parser("bench", help="benchmarks that print their numbers and ratios")
     b.add_argument("what", choices=["collision", "step", "scaling", "peer", "implicit", "soak"],
@@ -203,7 +205,7 @@ def cmd_validate(args) -> int:
         return _error(f"--spacings: expected comma-separated numbers [m], got {args.spacings!r}")
     if not all(0.0 < h <= 0.005 for h in spacings):
         return _error(f"--spacings: each must be in (0, 0.005] m (the punch radius is 10 mm), got {args.spacings!r}")
-    validation.run(spacings=spacings)
+    validation.run(spacings=spacings, rule=args.rule)
     return 0
 
 

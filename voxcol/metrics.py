@@ -4,7 +4,17 @@ Penetration is judged independently of the voxel grid and of the contact rule: a
 vertex of one body is inside the other when that body's closed outer surface winds
 around it (generalised winding number, ``wp.Mesh``), and its depth is its distance to
 that surface; both directions are measured (``PairProbe``). The contact gap is the
-exact distance from each vertex carrying contact force to the other body's surface.
+exact distance from each contacting vertex to the other body's surface, with two
+meanings of "contacting" reported side by side:
+
+- carrying contact force (``gap_*``): the vertices the USD shows with contact
+  pressure, including triangle corners that take only a barycentric share of another
+  vertex's reaction (e.g. tissue draped over an indenter's rim, up to a spacing off
+  it);
+- found in contact by its own query (``own_gap_*``): the vertex itself is within the
+  rule's contact band of the other surface (the surface rule: within the thickness;
+  the vertex rules: B's vertices with a partner within the radius, A's none, since
+  A's vertices only take reactions there).
 """
 
 from __future__ import annotations
@@ -100,23 +110,42 @@ class PairProbe:
 
     COLUMNS = ("inside", "inside_fraction", "max_penetration_m", "a_inside", "a_inside_fraction",
                "a_max_penetration_m", "contacting_vertices", "gap_median_m", "gap_p95_m", "b_gap_median_m",
-               "b_gap_p95_m", "a_gap_median_m", "a_gap_p95_m")
+               "b_gap_p95_m", "a_gap_median_m", "a_gap_p95_m", "own_contacting_vertices", "own_gap_median_m",
+               "own_gap_p95_m", "b_own_gap_median_m", "b_own_gap_p95_m", "a_own_gap_median_m", "a_own_gap_p95_m")
 
     def __init__(self, body_a: Body, body_b: Body):
         self.b_in_a = PenetrationProbe(body_a, body_b)
         self.a_in_b = PenetrationProbe(body_b, body_a)
 
-    def measure(self, force_a=None, force_b=None) -> dict:
+    def measure(self, force_a=None, force_b=None, own_a=None, own_b=None) -> dict:
         """{column: value} at the current positions. force_a, force_b: (N,) vec3 contact
         forces [N] on all of A's and B's vertices (e.g. ``Collision.contact_force_a``);
         a surface vertex is contacting when its force is nonzero. The gap [m] of both
         bodies' contacting vertices pooled, then of B's and of A's alone (``b_gap_*``,
-        ``a_gap_*``); without contacting vertices a gap is NaN ("no contact")."""
+        ``a_gap_*``); without contacting vertices a gap is NaN ("no contact").
+        own_a, own_b: (N,) bool over A's and B's vertices, those whose own query found
+        contact (``Collision.own_contacts``): the ``own_*`` columns, the same figures
+        over those vertices (NaN and 0 when not given)."""
         depth_b, gaps_b = self.b_in_a.probe(force_b)
         depth_a, gaps_a = self.a_in_b.probe(force_a)
         gaps = np.concatenate([gaps_b, gaps_a])
         values = (*_inside(depth_b), *_inside(depth_a), len(gaps), *_spread(gaps), *_spread(gaps_b), *_spread(gaps_a))
+        own_b_gaps = self.b_in_a.probe(_as_forces(own_b, self.b_in_a.body_b))[1] if own_b is not None else _NONE
+        own_a_gaps = self.a_in_b.probe(_as_forces(own_a, self.a_in_b.body_b))[1] if own_a is not None else _NONE
+        own = np.concatenate([own_b_gaps, own_a_gaps])
+        values += (len(own), *_spread(own), *_spread(own_b_gaps), *_spread(own_a_gaps))
         return dict(zip(self.COLUMNS, values))
+
+
+_NONE = np.zeros(0)
+
+
+def _as_forces(mask: np.ndarray, body: Body) -> wp.array:
+    """A (N,) vec3 array, nonzero where ``mask`` is: what ``PenetrationProbe.probe``
+    selects its gap vertices by."""
+    f = np.zeros((body.num_vertices, 3), dtype=np.float32)
+    f[np.asarray(mask, dtype=bool), 0] = 1.0
+    return wp.array(f, dtype=wp.vec3, device=body.device)
 
 
 def _spread(gaps: np.ndarray) -> tuple[float, float]:

@@ -76,20 +76,25 @@ class RunResult:
     def _gap_lines(self, name: str) -> list[str]:
         """The contact gap over the frames in contact: the median of the frames' medians and
         of their 95th percentiles, and the worst frame's 95th percentile; then each body's
-        contacting vertices alone."""
+        contacting vertices alone. First the vertices in contact by their own query, then
+        all vertices carrying contact force (with triangle corners that take only a share
+        of a reaction)."""
         touching = [r for r in self.metrics if r[f"{name}.contacting_vertices"] > 0]
         if not touching:
             return [f"  contact gap   {name}: no contact in any frame"]
         c = self.world.collisions[name]
         lines = [f"  contact gap   {name}: over the {len(touching)} frames in contact (medians of the frames' figures)"]
-        for side, who in (("", "both bodies"), ("b_", f"{c.body_b.name}'s vertices"),
-                          ("a_", f"{c.body_a.name}'s vertices")):
-            frames = [r for r in touching if not math.isnan(r[f"{name}.{side}gap_median_m"])]
-            if frames:
-                med = float(np.median([r[f"{name}.{side}gap_median_m"] for r in frames]))
-                p95 = [r[f"{name}.{side}gap_p95_m"] for r in frames]
-                lines.append(f"                {who}: median {med * 1e3:.3f} mm, p95 {float(np.median(p95)) * 1e3:.3f} "
-                             f"mm (worst frame p95 {max(p95) * 1e3:.3f} mm)")
+        for kind, what in (("own_", "within the contact band by their own query"), ("", "carrying contact force")):
+            lines.append(f"                vertices {what}:")
+            for side, who in (("", "both bodies"), ("b_", f"{c.body_b.name}'s vertices"),
+                              ("a_", f"{c.body_a.name}'s vertices")):
+                key = f"{name}.{side}{kind}gap"
+                frames = [r for r in touching if not math.isnan(r.get(f"{key}_median_m", math.nan))]
+                if frames:
+                    med = float(np.median([r[f"{key}_median_m"] for r in frames]))
+                    p95 = [r[f"{key}_p95_m"] for r in frames]
+                    lines.append(f"                  {who}: median {med * 1e3:.3f} mm, p95 {float(np.median(p95)) * 1e3:.3f} "
+                                 f"mm (worst frame p95 {max(p95) * 1e3:.3f} mm)")
         return lines
 
     def summary(self) -> str:
@@ -259,7 +264,7 @@ class _Frames:
             row[f"{name}.a_outside_grid"] = c.a_outside_grid  # before the frame's regrowth, if any
             # Contacting = nonzero force in the frame's last substep: the vertices the
             # USD shows with contact pressure.
-            probe = self.probes[name].measure(c.contact_force_a, c.contact_force_b)
+            probe = self.probes[name].measure(c.contact_force_a, c.contact_force_b, *c.own_contacts())
             row.update({f"{name}.{key}": value for key, value in probe.items()})
             row[f"{name}.force_on_a_x_N"], row[f"{name}.force_on_a_y_N"], row[f"{name}.force_on_a_z_N"] = map(float, fa)
         for name, d in w.drivers.items():

@@ -10,31 +10,51 @@ import time
 
 import warp as wp
 
-# The indenter starts at the contact radius and is driven 2 mm down in the first 10 ms
-# (then on at the scene's 20 mm/s), so after the warm-up the collision has contacts.
-IN_CONTACT = ["bodies.indenter.center=[0.0, 0.0, 0.0125]", "drivers.press.times=[0.0, 0.01, 0.6]",
-              "drivers.press.displacements=[[0.0, 0.0, 0.0], [0.0, 0.0, -0.002], [0.0, 0.0, -0.0125]]"]
+# The indenter starts at its rest distance from the tissue (the contact radius for the
+# vertex rule, touching for the surface rule) and is driven 2 mm down in the first
+# 10 ms (then on at the scene's 20 mm/s), so after the warm-up the collision has contacts.
+_PRESS_PATH = ["drivers.press.times=[0.0, 0.01, 0.6]",
+               "drivers.press.displacements=[[0.0, 0.0, 0.0], [0.0, 0.0, -0.002], [0.0, 0.0, -0.0125]]"]
+IN_CONTACT = {"vertex": ["bodies.indenter.center=[0.0, 0.0, 0.0125]", *_PRESS_PATH],
+              "scene": ["bodies.indenter.center=[0.0, 0.0, 0.01]", *_PRESS_PATH]}
+# The benchmarks time the contact rule they were measured with (README), the paper's
+# vertex rules as the bundled scenes had them before the surface rule became their
+# default; rule="scene" takes the scene as it is.
+VERTEX_RULE = {
+    "cylinder_press": ["collisions.press.eliminator=line", "collisions.press.stiffness=500.0",
+                       "collisions.press.check_radius=false", "bodies.indenter.center=[0.0, 0.0, 0.013]"],
+    "implant_inflate": ["collisions.pocket.eliminator=plane3", "collisions.pocket.stiffness=500.0",
+                        "bodies.tissue.pocket_clearance=0.0065"],
+}
+RULES = ("vertex", "scene")
 # The explicit substep is what bench step, scaling and peer time. The finer tissue of
 # the ~50k case binds the step below the scene's dt, so they take a dt every size accepts.
 STEP_WORLD = dict(integrator="explicit", substeps=2000, in_contact=True, device="cpu")
+# The surface rule's 2000 N/m contacts bind the explicit step lower (1.41e-5 s at the
+# scene's spacing, about 0.9e-5 s at the ~50k case's): its step world takes 4000.
+SURFACE_STEP_SUBSTEPS = 4000
 WARM_SUBSTEPS = 250
 SPACING_20K = 0.0025  # the scene's own tissue spacing [m]: 21853 + 729 vertices
 
 
 def press_world(overrides=(), *, integrator: str | None = "explicit", substeps: int | None = None,
                 threads: int | None = None, in_contact: bool = False, scene: str = "cylinder_press", device=None,
-                **simulation):
+                rule: str = "vertex", **simulation):
     """The World a user gets from ``voxcol.load_scene(scene, overrides=...).build(device)``.
 
     overrides: ``--set``-style "key=value" strings; integrator: "explicit" or
     "implicit" (None: the scene's); substeps: per frame (None: the scene's);
     threads: ``simulation.threads`` (None: the scene's); in_contact: cylinder_press
-    with the indenter starting at the contact radius (``IN_CONTACT``); simulation:
+    with the indenter starting at its rest distance (``IN_CONTACT``); rule: "vertex"
+    (the paper's vertex rule, ``VERTEX_RULE``) or "scene" (the scene's own, the
+    surface rule); simulation:
     further ``simulation.*`` keys by name (tolerance=1e-4, max_iterations=500, ...).
     The keyword arguments are applied after ``overrides``, so they win."""
     from ..scene import load_scene
 
-    ov = [*(IN_CONTACT if in_contact else ()), *overrides]
+    if rule not in RULES:
+        raise ValueError(f"rule must be one of {RULES}, got {rule!r}")
+    ov = [*(VERTEX_RULE.get(scene, ()) if rule == "vertex" else ()), *(IN_CONTACT[rule] if in_contact else ()), *overrides]
     if integrator is not None:
         ov.append(f"simulation.integrator={integrator}")
     if substeps is not None:

@@ -2,7 +2,7 @@
 
 A homogeneous slab on a rigid base (bottom fixed) is pressed by a rigid flat-ended
 cylindrical punch of radius a (every punch vertex driven), through the voxel
-collision and the "line" penalty rule. Sneddon's half-space solution,
+collision and the "line" penalty rule (or the "surface" rule, ``rule=``). Sneddon's half-space solution,
 
     F = 2 a E delta / (1 - nu^2),
 
@@ -59,9 +59,37 @@ class IndentationPoint:
         return self.force / self.reference
 
 
+RULES = ("line", "surface")
+SURFACE_THICKNESS = 2.0e-4  # [m]: the surface rule's contact thickness at every spacing
+
+
+def contact_setup(rule: str, spacing: float, youngs_modulus: float) -> dict:
+    """The contact of the punch for ``rule``: the Collision's arguments and the distance
+    [m] at which the punch's bottom face comes to rest over the slab (the standoff).
+
+    Also the height [m] the punch starts at (``start``, 5 % of h beyond the standoff).
+    line: r = h, k = 5 E h, standoff r (vertices repel within r). surface: the
+    thickness 0.2 mm at every spacing, standoff 0; the stiffness from the rule k >=
+    2 F / delta (``voxcol.collision.surface``), F the load of one slab vertex, p h^2:
+    at the deepest point (2 mm) the mean pressure is p = 0.16 E and the flat punch's rim
+    carries about 3x the mean, so k = 4 (3 * 0.16 E h^2) / delta ~ 2 E h^2 / delta keeps
+    every loaded vertex at least 0.29 delta off the punch (d = delta - sqrt(2 delta F / k)). r = h sizes the grid (it must
+    exceed the band plus the slab triangles' reach, h / sqrt 2).
+    """
+    if rule == "line":
+        return dict(radius=spacing, stiffness=5.0 * youngs_modulus * spacing, eliminator="line", standoff=spacing,
+                    start=1.05 * spacing)
+    if rule == "surface":
+        k = 2.0 * youngs_modulus * spacing ** 2 / SURFACE_THICKNESS
+        return dict(radius=spacing, stiffness=k, eliminator="surface", thickness=SURFACE_THICKNESS, standoff=0.0,
+                    start=0.05 * spacing)
+    raise ValueError(f"rule must be one of {RULES}, got {rule!r}")
+
+
 def indentation(spacing: float, depths=(0.0005, 0.001, 0.002), *, radius: float = 0.01,
-                youngs_modulus: float = 1.0e4, device=None) -> list[IndentationPoint]:
-    """Press the punch to each depth [m] in turn, hold, and measure force and depth."""
+                youngs_modulus: float = 1.0e4, rule: str = "line", device=None) -> list[IndentationPoint]:
+    """Press the punch to each depth [m] in turn, hold, and measure force and depth,
+    through the contact ``rule`` ("line" or "surface", see ``contact_setup``)."""
     from .. import lattice
     from ..collision import Collision
     from ..drivers import KinematicDriver, TranslationPath
@@ -77,8 +105,8 @@ def indentation(spacing: float, depths=(0.0005, 0.001, 0.002), *, radius: float 
     # The punch is driven whole, so its lattice costs nothing but contact queries: a
     # finer one leaves no gap for a slab vertex to slip between its vertices.
     punch_spacing = 0.5 * spacing
-    contact_radius = spacing
-    gap = 1.05 * contact_radius
+    contact = contact_setup(rule, spacing, youngs_modulus)
+    standoff, gap = contact.pop("standoff"), contact.pop("start")  # the punch starts 5 % of h beyond the standoff
     punch_height = 2.0 * spacing
     punch = lattice.cylinder(radius, punch_height, punch_spacing, Material("rigid", youngs_modulus=youngs_modulus),
                              center=(0.0, 0.0, gap + 0.5 * punch_height), name="punch", device=device)
@@ -91,13 +119,12 @@ def indentation(spacing: float, depths=(0.0005, 0.001, 0.002), *, radius: float 
     for d in depths:
         t += ramp
         times.append(t)
-        disp.append([0.0, 0.0, -(gap - contact_radius + d)])
+        disp.append([0.0, 0.0, -(gap - standoff + d)])
         t += hold
         times.append(t)
-        disp.append([0.0, 0.0, -(gap - contact_radius + d)])
+        disp.append([0.0, 0.0, -(gap - standoff + d)])
     driver = KinematicDriver(punch, np.arange(punch.num_vertices), TranslationPath(times, disp), name="punch")
-    k_contact = 5.0 * youngs_modulus * spacing
-    col = Collision(punch, slab, contact_radius, stiffness=k_contact, damping=0.0, eliminator="line")
+    col = Collision(punch, slab, contact.pop("radius"), damping=0.0, **contact)
 
     probe = Simulator([slab, punch], [col], [driver], dt=1.0, gravity=(0, 0, 0), check_stability=False)
     dt = 0.8 * probe.stability_limit().dt_max
@@ -124,14 +151,14 @@ def indentation(spacing: float, depths=(0.0005, 0.001, 0.002), *, radius: float 
     return points
 
 
-def run(spacings=(0.005, 0.0033, 0.0025), out=print, device=None) -> list[IndentationPoint]:
+def run(spacings=(0.005, 0.0033, 0.0025), out=print, device=None, rule: str = "line") -> list[IndentationPoint]:
     """Print the reaction against Sneddon + Hayes at three depths and three spacings."""
     out(f"flat punch a = 10 mm on a bonded layer, a/H = {A_OVER_H}, E = 10 kPa, lattice nu = {NU}, "
-        f"kappa = {hayes_kappa():.3f}")
+        f"kappa = {hayes_kappa():.3f}, contact rule {rule!r}")
     out(f"{'spacing [mm]':>12} {'a/spacing':>9} {'depth [mm]':>10} {'force [N]':>10} {'reference [N]':>13} {'ratio':>7}")
     results = []
     for h in spacings:
-        for p in indentation(h, device=device):
+        for p in indentation(h, device=device, rule=rule):
             results.append(p)
             out(f"{h * 1e3:12.2f} {0.01 / h:9.1f} {p.depth * 1e3:10.3f} {p.force:10.4f} {p.reference:13.4f} "
                 f"{p.ratio:7.3f}")

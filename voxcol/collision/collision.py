@@ -24,6 +24,22 @@ class GridOverflowError(RuntimeError):
     """Body A left its voxel grid and a grid that holds it would pass the voxel budget."""
 
 
+FLOAT32_ULPS = 10  # the least thickness, in float32 spacings of the bodies' coordinates
+
+
+def check_thickness(thickness: float, body_a, body_b) -> None:
+    """ValueError when the surface rule's thickness [m] is under FLOAT32_ULPS float32
+    spacings at the largest coordinate of either body: a signed distance the rule
+    measures there carries a rounding error of a few spacings, so a thinner band is
+    noise (vertices flicker in and out of contact, or pass through)."""
+    largest = max(float(np.abs(b.positions.numpy()).max(initial=0.0)) for b in (body_a, body_b))
+    least = FLOAT32_ULPS * float(np.spacing(np.float32(largest)))
+    if thickness < least:
+        raise ValueError(f"thickness {thickness:g} m is below the float32 resolution of the bodies' coordinates "
+                         f"({FLOAT32_ULPS} x {least / FLOAT32_ULPS:.3g} m at |x| up to {largest:.3g} m): take at "
+                         f"least {least:.3g} m")
+
+
 class Collision(ForceTerm):
     """Contact between two bodies: A owns the voxel grid, B's vertices are tested.
 
@@ -98,6 +114,8 @@ class Collision(ForceTerm):
         self.eliminator = make_eliminator(eliminator, stiffness, damping=damping, friction=friction,
                                           slip_speed=slip_speed, reach=self.reach, thickness=thickness,
                                           margin=margin)
+        if eliminator == "surface":
+            check_thickness(self.eliminator.thickness, body_a, body_b)
         if check_radius:  # after the arguments' own checks, so that their errors come first
             face_size.check_radius(self.radius, eliminator, body_a, mode)
             if eliminator == "surface":  # below it the rule misses B's triangles, silently
@@ -200,6 +218,11 @@ class Collision(ForceTerm):
         """Pairs found in the last substep (the surface rule: vertices of either body
         within the thickness of the other surface)."""
         return self.eliminator.num_contacts(self.detector)
+
+    def own_contacts(self) -> tuple[np.ndarray, np.ndarray]:
+        """(A's, B's) vertices found in contact by their own query in the last
+        detection, (N,) bool each (the rule's ``own_contacts``)."""
+        return self.eliminator.own_contacts(self.detector, self.body_a, self.body_b)
 
     def contacts(self) -> tuple[np.ndarray, np.ndarray]:
         """(pairs (K, 2) int64 rows (index in A, index in B), distances (K,) [m])."""

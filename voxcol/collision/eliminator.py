@@ -49,6 +49,7 @@ from __future__ import annotations
 import math
 from typing import Protocol, runtime_checkable
 
+import numpy as np
 import warp as wp
 
 from .. import _checks
@@ -85,6 +86,8 @@ class CollisionEliminator(Protocol):
     def energy(self, collision) -> float: ...
 
     def num_contacts(self, detector) -> int: ...
+
+    def own_contacts(self, detector, body_a, body_b) -> tuple[np.ndarray, np.ndarray]: ...
 
     def check(self) -> bool: ...
 
@@ -173,6 +176,14 @@ class _Penalty:
 
     def num_contacts(self, detector) -> int:
         return detector.num_contacts
+
+    def own_contacts(self, detector, body_a, body_b) -> tuple[np.ndarray, np.ndarray]:
+        """(A's vertices, B's vertices) found in contact by their own query, as (N,)
+        bool: B's vertices with an A partner within the radius; none of A's (its
+        vertices only take the reactions)."""
+        own_b = np.zeros(body_b.num_vertices, dtype=bool)
+        own_b[detector.pairs()[:, 1]] = True
+        return np.zeros(body_a.num_vertices, dtype=bool), own_b
 
     def check(self) -> bool:
         return False

@@ -95,10 +95,20 @@ class _Side:
         self.hits = h
         self.reach = wp.zeros(1, dtype=float, device=d)
 
-    def query(self, data, sorted_side, band: float):
+    def query(self, data, sorted_side, band: float, cell_of=None):
+        """The query body's surface vertices against the triangles found through the
+        triangle body's vertices in ``sorted_side``; ``cell_of`` (per triangle-body
+        surface vertex, -1 outside the grid) limits the reach to the triangles at
+        corners inside the grid (what a query can find) instead of all of them."""
         d = self.tri_body.device
         wp.launch(surface_kernels.reset_reach, dim=1, inputs=[self.reach, band], device=d)
-        if self.num_triangles:
+        if cell_of is not None:
+            n = self.tri_body.surface_vertices.shape[0]
+            if n:
+                wp.launch(surface_kernels.accumulate_reach_in_grid, dim=n, device=d,
+                          inputs=[self.side, self.tri_body.positions, cell_of, self.tri_body.surface_vertices, band,
+                                  self.reach])
+        elif self.num_triangles:
             wp.launch(surface_kernels.accumulate_reach, dim=self.num_triangles, device=d,
                       inputs=[self.side, self.tri_body.positions, band, self.reach])
         if self.num_queries:
@@ -168,14 +178,15 @@ class SurfaceEliminator:
         for v, prev, body in zip(verts, previous, (body_a, body_b)):
             if v.shape[0]:
                 wp.launch(surface_kernels.copy_listed, dim=v.shape[0], inputs=[body.positions, v, prev], device=d)
-        self._pair = (detector, grid_b, to_b, to_a, previous, wp.zeros(2, dtype=float, device=d))
+        self._pair = (detector, grid_b, to_b, to_a, previous, wp.zeros(2, dtype=float, device=d),
+                      wp.zeros(1, dtype=wp.int32, device=d))
         self._fresh = False
         return self._pair
 
     def detect(self, detector, body_a, body_b):
         """Both directions' closest triangles at the current positions (A's sort is
         the detector's, run just before)."""
-        det, grid_b, to_b, to_a, previous, moved = self._bind(detector, body_a, body_b)
+        det, grid_b, to_b, to_a, previous, moved = self._bind(detector, body_a, body_b)[:6]
         data, d = detector.data, body_a.device
         for k, body in enumerate((body_a, body_b)):
             n = len(body.surface_vertices_np)
@@ -199,12 +210,14 @@ class SurfaceEliminator:
                               grid_b.offsets, 1],
                       outputs=[grid_b.sorted_index, grid_b.sorted_positions])
         to_b.query(data, data.sorted, self.band)
-        to_a.query(data, grid_b.sorted, self.band)
+        # B's triangles: the reach of those at corners in the grid only (B is the large
+        # body; A's few triangles are all measured).
+        to_a.query(data, grid_b.sorted, self.band, cell_of=grid_b.cell_of if nb else None)
 
     # -- the eliminator interface -----------------------------------------------------
     def apply(self, detector, body_a, body_b, record_a, record_b):
         self.detect(detector, body_a, body_b)
-        _, _, to_b, to_a, _, _ = self._pair
+        _, _, to_b, to_a = self._pair[:4]
         for side, rec_q, rec_t in ((to_b, record_b, record_a), (to_a, record_a, record_b)):
             if side.num_queries:
                 q, t = side.query_body, side.tri_body
@@ -217,7 +230,7 @@ class SurfaceEliminator:
         return detector.num_b + detector.num_a  # one slot per surface vertex of either body
 
     def assemble(self, op, collision, base, ck, cc):
-        _, _, to_b, to_a, _, _ = self._bind(collision.detector, collision.body_a, collision.body_b)
+        _, _, to_b, to_a = self._bind(collision.detector, collision.body_a, collision.body_b)[:4]
         for side in (to_b, to_a):
             if side.num_queries:
                 q, t = side.query_body, side.tri_body
@@ -228,10 +241,26 @@ class SurfaceEliminator:
 
     def num_contacts(self, detector) -> int:
         """Surface vertices of either body closer than the thickness to the other
-        surface in the last detection (reads the device)."""
+        surface in the last detection (counted on the device, one int read)."""
         if self._pair is None:
             return 0
-        return sum(int(np.count_nonzero((tri >= 0) & (d < self.thickness))) for tri, d, _, _ in self._hit_arrays())
+        count = self._pair[6]
+        count.zero_()
+        for side in self._pair[2:4]:
+            if side.num_queries:
+                wp.launch(surface_kernels.count_within, dim=side.num_queries, device=count.device,
+                          inputs=[side.hits, self.law.thickness, count])
+        return int(count.numpy()[0])
+
+    def own_contacts(self, detector, body_a, body_b) -> tuple[np.ndarray, np.ndarray]:
+        """(A's vertices, B's vertices) closer than the thickness to the other surface
+        in the last detection, as (N,) bool: the vertices in contact by their own
+        query (a triangle corner that only takes a share of a reaction is not)."""
+        own = [np.zeros(body_a.num_vertices, dtype=bool), np.zeros(body_b.num_vertices, dtype=bool)]
+        if self._pair is not None:
+            for mask, (verts, _, d, _, _) in zip(own[::-1], self.hits().values()):
+                mask[verts[d < self.thickness]] = True
+        return own[0], own[1]
 
     def energy(self, collision) -> float:
         """Penalty energy [J] of the last detection, both directions (float64 sum)."""
