@@ -94,7 +94,7 @@ def test_a_run_with_contacts_too_weak_to_stop_the_indenter_reports_its_penetrati
     spec.loader.exec_module(test_run)  # its coarse press (importlib mode puts no test module on sys.path)
 
     result = run_scene("cylinder_press", usd=tmp_path / "weak.usda", frames=5,
-                       overrides=test_run.FAST_PRESS + [
+                       overrides=test_run.FAST_PRESS_LINE + [
                            "collisions.press.stiffness=0.001",  # 5e5 times weaker than the scene's
                            # 10.5 mm down instead of 3.5: the bottom face ends 5 mm inside the tissue
                            "drivers.press.displacements=[[0.0, 0.0, 0.0], [0.0, 0.0, -0.0005], [0.0, 0.0, -0.0105]]"])

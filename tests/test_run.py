@@ -12,25 +12,31 @@ import pytest
 from pxr import Usd, UsdGeom
 
 from voxcol.body import signed_volume
+from voxcol.bench.common import VERTEX_RULE
 from voxcol.runner import run_scene
 from voxcol.usd_writer import validate_stage
 
 ROOT = Path(__file__).resolve().parents[1]
 # Coarse and short versions of the bundled scenes, so the suite stays quick; the
 # physics checked is the same as at full resolution.
-FAST_PRESS = ["bodies.tissue.spacing=0.005", "bodies.indenter.spacing=0.005", "bodies.tissue.size=[0.06, 0.06, 0.03]",
-              "bodies.tissue.layers=[{thickness = 0.005, material = \"skin\"}, {thickness = 0.025, material = \"fat\"}]",
-              "collisions.press.radius=0.005", "bodies.indenter.center=[0.0, 0.0, 0.0155]",
-              "drivers.press.times=[0.0, 0.05, 0.15]",
-              "drivers.press.displacements=[[0.0, 0.0, 0.0], [0.0, 0.0, -0.0005], [0.0, 0.0, -0.0035]]"]
+_COARSE_PRESS = ["bodies.tissue.spacing=0.005", "bodies.indenter.spacing=0.005", "bodies.tissue.size=[0.06, 0.06, 0.03]",
+                 "bodies.tissue.layers=[{thickness = 0.005, material = \"skin\"}, {thickness = 0.025, material = \"fat\"}]",
+                 "collisions.press.radius=0.005", "drivers.press.times=[0.0, 0.05, 0.15]",
+                 "drivers.press.displacements=[[0.0, 0.0, 0.0], [0.0, 0.0, -0.0005], [0.0, 0.0, -0.0035]]"]
+# The scene's surface rule: the indenter starts 0.5 mm above the skin and ends 3 mm
+# past touching.
+FAST_PRESS = _COARSE_PRESS + ["bodies.indenter.center=[0.0, 0.0, 0.0105]"]
+# The paper's line rule as the scene had it, for tests whose subject is not the contact
+# rule: the indenter starts 0.5 mm beyond the 5 mm radius.
+FAST_PRESS_LINE = [*VERTEX_RULE["cylinder_press"], *_COARSE_PRESS, "bodies.indenter.center=[0.0, 0.0, 0.0155]"]
 FAST_FILL = ["bodies.expander.spacing=0.006", "bodies.tissue.spacing=0.006", "collisions.pocket.radius=0.006",
-             "collisions.pocket.check_radius=false",  # the 6 mm shell's faces reach 6.11 mm > r: not a contact test
-             "bodies.tissue.pocket_clearance=0.0065", "simulation.frames=6",
+             "simulation.frames=6",
              "drivers.fill.times=[0.0, 0.3]", "drivers.fill.volumes_ml=[180.0, 250.0]"]
 # The scenes run implicit by default; the explicit path at the coarse test resolution.
-# 620 substeps: the fill pressure's collective mode is in the explicit bound (8.29e-5 s at
-# FAST_FILL; 600 substeps, 8.33e-5 s, is refused).
-INTEGRATORS = {"implicit": [], "explicit": ["simulation.integrator=explicit", "simulation.substeps=620"]}
+# 2000 substeps (16.7 us at 30 Hz, 25 us at 20 Hz): the surface rule's stiff contacts
+# bind the explicit step (measured bounds 1.92e-5 s for FAST_PRESS at 10 000 N/m and
+# 3.96e-5 s for FAST_FILL at 2000 N/m).
+INTEGRATORS = {"implicit": [], "explicit": ["simulation.integrator=explicit", "simulation.substeps=2000"]}
 
 
 def voxcol(*args, **kw):
@@ -82,23 +88,28 @@ def test_cylinder_indents_the_tissue(press):
     far = top & (r > 0.025)
     sink_under = (rest[under, 2] - now[under, 2]).mean()
     sink_far = np.abs(rest[far, 2] - now[far, 2]).mean()
-    # The indenter went 3.0 mm past touching; measured 2.963 mm (explicit) and 2.960 mm
-    # (implicit) under it: the penalty shell and the indenter's own give take the rest.
-    assert sink_under == pytest.approx(2.96e-3, abs=0.05e-3)
-    assert sink_far < 0.1 * sink_under  # measured 0.083-0.085: the dent is local
-    # Measured 0.636 N (explicit) and 0.660 N (implicit) at frame 5, the two paths'
+    # The indenter went 3.0 mm past touching (its bottom at -2.98 mm at frame 5, implicit);
+    # measured 3.414 mm (explicit) and 3.405 mm (implicit) under it: with the surface
+    # rule's 0.2 mm contact the tissue under the decelerating indenter runs about 0.35 mm
+    # ahead of it on its own momentum at frame 5 (the line rule's 5 mm standoff, 2.96 mm,
+    # hid that). The band holds both paths with 0.04 mm to spare.
+    assert sink_under == pytest.approx(3.41e-3, abs=0.05e-3)
+    assert sink_far < 0.1 * sink_under  # measured 0.087-0.089: the dent is local
+    # Measured 0.748 N (explicit) and 0.774 N (implicit) at frame 5, the two paths'
     # difference; the band holds both with 3 % to spare.
-    assert 0.615 < result.metrics[-1]["press.force_on_a_z_N"] < 0.68  # the tissue pushes the indenter up
-    assert tissue.positions.numpy()[:, 2].max() < 0.7e-3  # the bulge beside the indenter: measured 0.49-0.50 mm
+    assert 0.725 < result.metrics[-1]["press.force_on_a_z_N"] < 0.80  # the tissue pushes the indenter up
+    assert tissue.positions.numpy()[:, 2].max() < 0.7e-3  # the bulge beside the indenter: measured 0.55-0.58 mm
 
 
 def test_press_penetration_by_winding_number_is_zero(press):
-    # Measured: no tissue vertex inside the indenter in any frame, either integrator
-    # (tests/test_metrics.py shows the probe reports vertices that are inside).
+    # Measured: no tissue vertex inside the indenter, nor indenter vertex inside the
+    # tissue, in any frame, either integrator (tests/test_metrics.py shows the probe
+    # reports vertices that are inside).
     result, _ = press
     for row in result.metrics:
         assert row["press.inside"] == 0 and row["press.inside_fraction"] == 0.0
         assert row["press.max_penetration_m"] == 0.0
+        assert row["press.a_inside"] == 0 and row["press.a_max_penetration_m"] == 0.0
 
 
 @pytest.mark.slow

@@ -18,11 +18,12 @@ H = 0.01  # [m] lattice spacing of the test blocks
 
 
 def _fast_press():
-    """test_run's coarse cylinder_press (the tests run in importlib mode: no sibling imports)."""
+    """test_run's coarse cylinder_press with the line rule it was measured with (the tests
+    run in importlib mode: no sibling imports)."""
     spec = importlib.util.spec_from_file_location("_test_run", Path(__file__).with_name("test_run.py"))
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
-    return module.FAST_PRESS
+    return module.FAST_PRESS_LINE
 
 
 def vertex_at(body, point) -> int:
@@ -253,7 +254,9 @@ def press(tmp_path_factory):
 
 
 NEW_KEYS = ("a_inside", "a_inside_fraction", "a_max_penetration_m", "contacting_vertices", "gap_median_m", "gap_p95_m",
-            "b_gap_median_m", "b_gap_p95_m", "a_gap_median_m", "a_gap_p95_m")
+            "b_gap_median_m", "b_gap_p95_m", "a_gap_median_m", "a_gap_p95_m", "own_contacting_vertices",
+            "own_gap_median_m", "own_gap_p95_m", "b_own_gap_median_m", "b_own_gap_p95_m", "a_own_gap_median_m",
+            "a_own_gap_p95_m")
 
 
 def test_scene_rows_and_csv_carry_both_sides_and_the_gap(press):
@@ -271,6 +274,14 @@ def test_scene_rows_and_csv_carry_both_sides_and_the_gap(press):
     assert "of tissue's surface inside" in text and "of indenter's surface inside" in text
     assert "contact gap   press: over the 4 frames in contact" in text  # frames 2..5
     assert "tissue's vertices: median" in text and "indenter's vertices: median" in text
+    assert "vertices within the contact band by their own query:" in text and "vertices carrying contact force:" in text
+    # The line rule's own contacts are B's vertices with a partner within r, exactly the
+    # tissue vertices it pushes: the own-query gap is the tissue's force-carrying gap.
+    for row in result.metrics:
+        for stat in ("median", "p95"):
+            own, b = row[f"press.own_gap_{stat}_m"], row[f"press.b_gap_{stat}_m"]
+            assert (math.isnan(own) and math.isnan(b)) or own == b, row["frame"]
+        assert math.isnan(row["press.a_own_gap_median_m"])  # A's vertices only take reactions
 
 
 def test_scene_pressure_on_both_bodies_and_gap_from_the_usd(press):

@@ -10,13 +10,13 @@ import time
 
 import warp as wp
 
-# The indenter starts at its rest distance from the tissue (the contact radius for the
-# vertex rule, touching for the surface rule) and is driven 2 mm down in the first
+# The indenter starts where contact begins, with no force yet (the contact radius above
+# the tissue for the vertex rule, the thickness for the surface rule) and is driven 2 mm down in the first
 # 10 ms (then on at the scene's 20 mm/s), so after the warm-up the collision has contacts.
 _PRESS_PATH = ["drivers.press.times=[0.0, 0.01, 0.6]",
                "drivers.press.displacements=[[0.0, 0.0, 0.0], [0.0, 0.0, -0.002], [0.0, 0.0, -0.0125]]"]
 IN_CONTACT = {"vertex": ["bodies.indenter.center=[0.0, 0.0, 0.0125]", *_PRESS_PATH],
-              "scene": ["bodies.indenter.center=[0.0, 0.0, 0.01]", *_PRESS_PATH]}
+              "scene": ["bodies.indenter.center=[0.0, 0.0, 0.0102]", *_PRESS_PATH]}
 # The benchmarks time the contact rule they were measured with (README), the paper's
 # vertex rules as the bundled scenes had them before the surface rule became their
 # default; rule="scene" takes the scene as it is.
@@ -30,9 +30,9 @@ RULES = ("vertex", "scene")
 # The explicit substep is what bench step, scaling and peer time. The finer tissue of
 # the ~50k case binds the step below the scene's dt, so they take a dt every size accepts.
 STEP_WORLD = dict(integrator="explicit", substeps=2000, in_contact=True, device="cpu")
-# The surface rule's 2000 N/m contacts bind the explicit step lower (1.41e-5 s at the
-# scene's spacing, about 0.9e-5 s at the ~50k case's): its step world takes 4000.
-SURFACE_STEP_SUBSTEPS = 4000
+# The surface rule's 10 000 N/m contacts bind the explicit step lower (6.9e-6 s at the
+# scene's spacing, less at the ~50k case's): its step world takes 10 000 (3.3e-6 s).
+SURFACE_STEP_SUBSTEPS = 10000
 WARM_SUBSTEPS = 250
 SPACING_20K = 0.0025  # the scene's own tissue spacing [m]: 21853 + 729 vertices
 
