@@ -68,3 +68,19 @@ def test_flat_punch_at_three_depths_reproduces_the_readme_table(device):
 @pytest.mark.parametrize("spacing", [0.0033, 0.0025])
 def test_flat_punch_on_the_finer_lattices_reproduces_the_readme_table(device, spacing):
     check_against_readme(spacing, validation.indentation(spacing, device=device))
+
+
+def test_surface_rule_setup_follows_the_stiffness_rule_and_rests_the_punch_on_the_slab():
+    """The surface rule's punch starts 5 % of a spacing above the slab (it rests on it,
+    not a radius above: driving it as the line rule's left it short of contact, zero
+    force), with k = 2 E h^2 / delta, so the most loaded vertex (about 3x the mean
+    pressure at 2 mm, 0.16 E) stays outside: 3 * 0.16 E h^2 < k delta / 2."""
+    h, e = 0.005, 1.0e4
+    s = validation.contact_setup("surface", h, e)
+    assert (s["eliminator"], s["standoff"], s["start"], s["radius"]) == ("surface", 0.0, 0.05 * h, h)
+    assert s["stiffness"] == pytest.approx(2 * e * h * h / s["thickness"], rel=1e-12)
+    assert 3 * 0.16 * e * h * h < s["stiffness"] * s["thickness"] / 2
+    line = validation.contact_setup("line", h, e)  # as before the option: r = h, 5 E h, 1.05 r
+    assert (line["radius"], line["stiffness"], line["start"], line["standoff"]) == (h, 5 * e * h, 1.05 * h, h)
+    with pytest.raises(ValueError, match="rule must be one of"):
+        validation.contact_setup("plane3", h, e)
