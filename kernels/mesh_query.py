@@ -9,6 +9,31 @@ import warp as wp
 wp.set_module_options({"enable_backward": False})
 
 
+@wp.func
+def store_closest(
+    mesh: wp.uint64,
+    t: int,
+    x: wp.vec3,
+    hit: bool,
+    f: int,
+    u: float,
+    v: float,
+    closest: wp.array(dtype=wp.vec3),
+    face: wp.array(dtype=wp.int32),
+    bary: wp.array(dtype=wp.vec2),
+):
+    """Writes point t's closest point, face and barycentric (u, v); with no hit, the
+    point itself, face -1 and (0, 0)."""
+    if hit:
+        closest[t] = wp.mesh_eval_position(mesh, f, u, v)
+        face[t] = f
+        bary[t] = wp.vec2(u, v)
+    else:
+        closest[t] = x
+        face[t] = -1
+        bary[t] = wp.vec2(0.0, 0.0)
+
+
 @wp.kernel
 def closest_and_winding(
     mesh: wp.uint64,
@@ -25,14 +50,7 @@ def closest_and_winding(
     t = wp.tid()
     x = points[t]
     q = wp.mesh_query_point_sign_winding_number(mesh, x, max_distance)
-    if q.result:
-        closest[t] = wp.mesh_eval_position(mesh, q.face, q.u, q.v)
-        face[t] = q.face
-        bary[t] = wp.vec2(q.u, q.v)
-    else:
-        closest[t] = x
-        face[t] = -1
-        bary[t] = wp.vec2(0.0, 0.0)
+    store_closest(mesh, t, x, q.result, q.face, q.u, q.v, closest, face, bary)
     inside[t] = wp.where(q.sign < 0.0, 1, 0)
 
 
@@ -50,14 +68,7 @@ def closest_unsigned(
     t = wp.tid()
     x = points[t]
     q = wp.mesh_query_point_no_sign(mesh, x, max_distance)
-    if q.result:
-        closest[t] = wp.mesh_eval_position(mesh, q.face, q.u, q.v)
-        face[t] = q.face
-        bary[t] = wp.vec2(q.u, q.v)
-    else:
-        closest[t] = x
-        face[t] = -1
-        bary[t] = wp.vec2(0.0, 0.0)
+    store_closest(mesh, t, x, q.result, q.face, q.u, q.v, closest, face, bary)
 
 
 @wp.kernel
