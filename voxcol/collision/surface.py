@@ -44,6 +44,7 @@ previous one; when two of them together exceed m (the pair's relative motion can
 from __future__ import annotations
 
 import logging
+from dataclasses import dataclass
 
 import numpy as np
 import warp as wp
@@ -117,6 +118,25 @@ class _Side:
                               self.query_body.positions, self.queries, self.reach, band, self.hits])
 
 
+@dataclass
+class _Binding:
+    """What a surface rule builds on its first detection with a detector: B's sort into
+    A's grid (replaced when A's grid regrows), both directions, the motion baseline
+    and its device scratch."""
+
+    detector: object
+    grid_b: VoxelData
+    to_b: "_Side"  # B's vertices against A's triangles
+    to_a: "_Side"  # A's vertices against B's triangles
+    previous: list  # [A's, B's] surface positions at the last detection
+    moved: wp.array  # (2,) largest motion of each body's surface since then [m]
+    count: wp.array  # (1,) scratch of num_contacts
+
+    @property
+    def sides(self) -> tuple:
+        return (self.to_b, self.to_a)
+
+
 class SurfaceEliminator:
     """Vertex-triangle penalty both ways (see the module docstring).
 
@@ -158,14 +178,14 @@ class SurfaceEliminator:
 
     def _bind(self, detector, body_a, body_b):
         """Built on first use: B's sort into A's grid, both directions' data."""
-        if self._pair is not None and self._pair[0] is detector:
-            if self._pair[1].dims == detector.data.dims and self._pair[1].shift == detector.data.shift:
+        if self._pair is not None and self._pair.detector is detector:
+            if self._pair.grid_b.dims == detector.data.dims and self._pair.grid_b.shift == detector.data.shift:
                 return self._pair
             # A's grid was regrown: B's sort follows it (the rest is kept)
             data = detector.data
             grid_b = VoxelData(data.dims, data.shift, data.voxel_size, len(body_b.surface_vertices_np),
                                copy_positions=True, device=body_a.device)
-            self._pair = (self._pair[0], grid_b) + self._pair[2:]
+            self._pair.grid_b = grid_b
             return self._pair
         data = detector.data
         grid_b = VoxelData(data.dims, data.shift, data.voxel_size, len(body_b.surface_vertices_np),
@@ -178,15 +198,16 @@ class SurfaceEliminator:
         for v, prev, body in zip(verts, previous, (body_a, body_b)):
             if v.shape[0]:
                 wp.launch(surface_kernels.copy_listed, dim=v.shape[0], inputs=[body.positions, v, prev], device=d)
-        self._pair = (detector, grid_b, to_b, to_a, previous, wp.zeros(2, dtype=float, device=d),
-                      wp.zeros(1, dtype=wp.int32, device=d))
+        self._pair = _Binding(detector, grid_b, to_b, to_a, previous, wp.zeros(2, dtype=float, device=d),
+                              wp.zeros(1, dtype=wp.int32, device=d))
         self._fresh = False
         return self._pair
 
     def detect(self, detector, body_a, body_b):
         """Both directions' closest triangles at the current positions (A's sort is
         the detector's, run just before)."""
-        det, grid_b, to_b, to_a, previous, moved = self._bind(detector, body_a, body_b)[:6]
+        p = self._bind(detector, body_a, body_b)
+        grid_b, to_b, to_a, previous, moved = p.grid_b, p.to_b, p.to_a, p.previous, p.moved
         data, d = detector.data, body_a.device
         for k, body in enumerate((body_a, body_b)):
             n = len(body.surface_vertices_np)
@@ -217,7 +238,7 @@ class SurfaceEliminator:
     # -- the eliminator interface -----------------------------------------------------
     def apply(self, detector, body_a, body_b, record_a, record_b):
         self.detect(detector, body_a, body_b)
-        _, _, to_b, to_a = self._pair[:4]
+        to_b, to_a = self._pair.to_b, self._pair.to_a
         for side, rec_q, rec_t in ((to_b, record_b, record_a), (to_a, record_a, record_b)):
             if side.num_queries:
                 q, t = side.query_body, side.tri_body
@@ -230,8 +251,7 @@ class SurfaceEliminator:
         return detector.num_b + detector.num_a  # one slot per surface vertex of either body
 
     def assemble(self, op, collision, base, ck, cc):
-        _, _, to_b, to_a = self._bind(collision.detector, collision.body_a, collision.body_b)[:4]
-        for side in (to_b, to_a):
+        for side in self._bind(collision.detector, collision.body_a, collision.body_b).sides:
             if side.num_queries:
                 q, t = side.query_body, side.tri_body
                 wp.launch(surface_kernels.surface_jacobians, dim=side.num_queries, device=op.device,
@@ -244,9 +264,9 @@ class SurfaceEliminator:
         surface in the last detection (counted on the device, one int read)."""
         if self._pair is None:
             return 0
-        count = self._pair[6]
+        count = self._pair.count
         count.zero_()
-        for side in self._pair[2:4]:
+        for side in self._pair.sides:
             if side.num_queries:
                 wp.launch(surface_kernels.count_within, dim=side.num_queries, device=count.device,
                           inputs=[side.hits, self.law.thickness, count])
@@ -267,7 +287,7 @@ class SurfaceEliminator:
         if self._pair is None:
             return 0.0
         total = 0.0
-        for side in self._pair[2:4]:
+        for side in self._pair.sides:
             if side.num_queries:
                 out = wp.zeros(side.num_queries, dtype=float, device=collision.body_a.device)
                 wp.launch(surface_kernels.surface_energies, dim=side.num_queries,
@@ -286,7 +306,7 @@ class SurfaceEliminator:
         the frame must be recomputed)."""
         if self._pair is None:
             return False
-        moved = self._pair[5]
+        moved = self._pair.moved
         largest = moved.numpy().astype(np.float64)
         moved.zero_()
         relative = float(largest.sum())
@@ -303,14 +323,14 @@ class SurfaceEliminator:
     # -- host views ----------------------------------------------------------------------
     def _hit_arrays(self):
         return [(s.hits.triangle.numpy()[: s.num_queries], s.hits.d.numpy()[: s.num_queries],
-                 s.hits.w.numpy()[: s.num_queries], s.hits.n.numpy()[: s.num_queries]) for s in self._pair[2:4]]
+                 s.hits.w.numpy()[: s.num_queries], s.hits.n.numpy()[: s.num_queries]) for s in self._pair.sides]
 
     def hits(self) -> dict:
         """{"b_on_a", "a_on_b": (query vertex ids (body numbering), triangle ids,
         signed distances d [m], weights (K, 3), normals (K, 3))} of the last detection,
         rows with a triangle within the band only."""
         out = {}
-        for key, side, h in zip(("b_on_a", "a_on_b"), self._pair[2:4], self._hit_arrays()):
+        for key, side, h in zip(("b_on_a", "a_on_b"), self._pair.sides, self._hit_arrays()):
             tri, dist, w, n = h
             keep = tri >= 0
             verts = side.query_body.surface_vertices_np[: side.num_queries]
