@@ -147,3 +147,17 @@ def test_planning_row_finds_the_stretched_place_and_the_pressure():
     assert row["press.mean_contact_pressure_Pa"] == pytest.approx(0.05 / 25e-6, rel=1e-5)
     lines = summary_lines([dict(row, frame=1)])
     assert "largest skin stretch 1.250" in lines[0] and "peak contact pressure 2000 Pa" in lines[1]
+
+
+def test_the_stretched_place_is_reported_in_world_coordinates():
+    """The arrays hold offsets from the scene's origin (README: coordinates); the
+    stretch's place is where the user put the tissue. At rest every skin triangle has
+    stretch 1, so both worlds report the same triangle, moved by exactly the shift."""
+    from voxcol.scene import load_scene
+
+    base = PlanningMeter(load_scene("cylinder_press").build()).row()
+    moved = PlanningMeter(load_scene("cylinder_press", overrides=["translate=[1, 1, 1]"]).build()).row()
+    for axis in "xyz":
+        key = f"tissue.max_skin_stretch_at_{axis}_m"
+        # 1 m plus float64 rounding of the sum (the local values are the same bits).
+        assert moved[key] - base[key] == pytest.approx(1.0, abs=1e-12)

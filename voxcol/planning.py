@@ -120,22 +120,24 @@ class PlanningMeter:
             n = chest_wall_normal(world, t)
             skin = skin_triangles(t, n)
             rest = t.rest_positions.numpy().astype(np.float64)
-            self.tissues[t.name] = (t, n, skin, np.unique(skin), volume_under(rest, skin, n))
+            # The rest shape is read once: it never changes during a run.
+            self.tissues[t.name] = (t, n, skin, np.unique(skin), rest, volume_under(rest, skin, n))
         self.outer = {c.body_b.name: outer_triangles(c.body_b) for c in world.collisions.values()}
 
     def row(self) -> dict:
         row = {}
         current = {}
-        for name, (t, n, skin, skin_vertices, rest_volume) in self.tissues.items():
+        for name, (t, n, skin, skin_vertices, rest, rest_volume) in self.tissues.items():
             x = current[name] = t.positions.numpy().astype(np.float64)
-            rest = t.rest_positions.numpy().astype(np.float64)
             u = (x[skin_vertices] - rest[skin_vertices]) @ n
             row[f"{name}.projection_change_m"] = float(u.max()) if len(u) else 0.0
             row[f"{name}.displaced_volume_ml"] = (volume_under(x, skin, n) - rest_volume) / ML
             if len(skin):
                 stretch = principal_stretches(rest[skin], x[skin])[:, 0]
                 worst = int(np.argmax(stretch))
-                where = rest[skin[worst]].mean(axis=0)
+                # In world coordinates, as the user gave the scene (the arrays hold
+                # offsets from the body's origin).
+                where = rest[skin[worst]].mean(axis=0) + t.origin
                 row[f"{name}.max_skin_stretch"] = float(stretch[worst])
             else:
                 where = np.full(3, np.nan)
