@@ -95,6 +95,7 @@ class _Side:
         h.d = wp.zeros(n, dtype=float, device=d)
         self.hits = h
         self.reach = wp.zeros(1, dtype=float, device=d)
+        self.energies = wp.zeros(n, dtype=float, device=d)  # energy()'s per-vertex scratch [J]
 
     def query(self, data, sorted_side, band: float, cell_of=None):
         """The query body's surface vertices against the triangles found through the
@@ -289,10 +290,12 @@ class SurfaceEliminator:
         total = 0.0
         for side in self._pair.sides:
             if side.num_queries:
-                out = wp.zeros(side.num_queries, dtype=float, device=collision.body_a.device)
+                # Every entry is written (the kernel stores, not adds), so the scratch
+                # needs no zeroing; called at every line-search trial of a Newton solve.
+                out = side.energies
                 wp.launch(surface_kernels.surface_energies, dim=side.num_queries,
                           inputs=[side.hits, self.law, out], device=collision.body_a.device)
-                total += float(out.numpy().astype(np.float64).sum())
+                total += float(out.numpy()[: side.num_queries].astype(np.float64).sum())
         return total
 
     def restored(self) -> None:
