@@ -34,6 +34,7 @@ BUILDERS = {
     "slab_layered": lambda d: lattice.slab((0.03, 0.02, 0.03), 0.01, [(0.002, SKIN), (0.028, FAT)], device=d),
     "cylinder": lambda d: lattice.cylinder(0.03, 0.02, 0.01, MAT, device=d),
     "cylinder_elliptical": lambda d: lattice.cylinder(0.03, 0.02, 0.01, MAT, mapping="elliptical", device=d),
+    "cylinder_rounded": lambda d: lattice.cylinder(0.03, 0.02, 0.005, MAT, edge_radius=0.01, device=d),
     "ellipsoid": lambda d: lattice.ellipsoid(AXES, 0.01, MAT, device=d),
     "ellipsoid_elliptical": lambda d: lattice.ellipsoid(AXES, 0.01, MAT, mapping="elliptical", device=d),
     "shell1": lambda d: lattice.ellipsoid(AXES, 0.01, MAT, shell_layers=1, device=d),
@@ -165,6 +166,32 @@ def test_cylinder_volume_converges(device, mapping):
     assert all(e < 0.0 for e in errs)  # an inscribed polygon
     assert abs(errs[0]) < 0.005  # measured 0.41 % (concentric), 0.42 % (elliptical) at h = 10 mm
     assert_converges(errs)
+
+
+def test_rounded_cylinder_volume_converges_to_the_filleted_solid(device):
+    """Both rims rounded to e: each loses (1 - pi/4) e^2 of its (rho, z) section, whose
+    centroid lies 0.2234 e inside the radius (Pappus: the corner square less the
+    quarter disk has its centroid e / (6 (1 - pi/4)) = 0.7766 e from the fillet's
+    centre)."""
+    r, length, e = 0.03, 0.02, 0.01
+    corner = 1.0 - math.pi / 4.0
+    exact = math.pi * r * r * length - 2.0 * corner * e * e * 2.0 * math.pi * (r - e + e / (6.0 * corner))
+    make = lambda h: lattice.cylinder(r, length, h, MAT, edge_radius=e, device=device)  # noqa: E731
+    errs = relative_errors(make, exact, (0.005, 0.0025, 0.00125))
+    assert all(e < 0.0 for e in errs)  # inscribed in the circle and in the arcs
+    assert abs(errs[0]) < 0.025  # measured -1.81 % at h = 5 mm (two cells across the fillet)
+    for coarse, fine in zip(errs, errs[1:]):
+        assert 3.7 < coarse / fine < 4.3, errs  # O(h^2), measured 3.92 and 3.98
+    body = make(0.005)
+    x = rest(body)
+    rho = np.hypot(x[:, 0], x[:, 1])
+    on_arc = (rho > r - e + 1e-9) & (np.abs(x[:, 2]) > length / 2 - e + 1e-9)
+    dist = np.hypot(rho[on_arc] - (r - e), np.abs(x[on_arc, 2]) - (length / 2 - e))
+    assert on_arc.sum() > 0 and dist.max() <= e * (1 + 1e-6)  # nothing outside the fillet
+    assert rho.max() == pytest.approx(r, rel=1e-6) and np.abs(x[:, 2]).max() == pytest.approx(length / 2, rel=1e-6)
+    assert hex_volumes(x, body.cells_np).min() > 0.3 * np.median(hex_volumes(x, body.cells_np))
+    with pytest.raises(ValueError, match="edge_radius must not exceed"):
+        lattice.cylinder(r, length, 0.005, MAT, edge_radius=0.011, device=device)
 
 
 @pytest.mark.parametrize("mapping", lattice.MAPPINGS)

@@ -144,3 +144,13 @@ def test_readme_prose_states_the_schema_defaults():
         found = re.search(pattern, text)
         assert found, f"README no longer states {key} as {pattern!r}"
         assert float(found.group(1)) == SIMULATION[key].default, (key, found.group(1), SIMULATION[key].default)
+
+
+def test_a_cylinder_edge_radius_beyond_its_radius_is_refused_naming_the_body():
+    scene = load_scene("cylinder_press", overrides=["bodies.indenter.edge_radius=0.011", "bodies.tissue.size=[0.03, 0.03, 0.01]",
+                                                    "bodies.tissue.layers=[{thickness = 0.01, material = \"fat\"}]"])
+    with pytest.raises(SceneError, match="edge_radius must not exceed the radius") as info:
+        scene.build()
+    assert info.value.key == "bodies.indenter"
+    with pytest.raises(SceneError, match="must be >= 0"):
+        load_scene("cylinder_press", overrides=["bodies.indenter.edge_radius=-0.001"])

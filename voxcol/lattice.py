@@ -230,6 +230,7 @@ def cylinder(
     *,
     center=(0.0, 0.0, 0.0),
     mapping: str = "concentric",
+    edge_radius: float = 0.0,
     name: str = "cylinder",
     device=None,
     neighbourhood: int = DEFAULT_NEIGHBOURHOOD,
@@ -241,6 +242,10 @@ def cylinder(
     material: its Material
     center: (cx, cy, cz) [m], the centre of the cylinder
     mapping: "concentric" (default) or "elliptical", see ``square_to_disk``
+    edge_radius: [m] the rims of both end faces rounded to a quarter circle of this
+        radius (0: sharp rims; at most the radius and half the height), see
+        ``round_rims``: a real indenter's edge, which spreads the load a sharp rim
+        puts on the few vertices at its corner
 
     The cross-section is a 2n x 2n grid (n = radius / spacing, rounded) on [-1, 1]^2
     sent onto the disk, so the lateral surface is a faceted cylinder with 8n vertices
@@ -259,6 +264,10 @@ def cylinder(
     c = _checks.vector3(f"{name}: center", center)
     _check_mapping(name, mapping)
     h = _check_spacing(name, spacing, {"radius": r, "height": length})
+    e = _checks.non_negative(f"{name}: edge_radius", edge_radius)
+    if e > min(r, 0.5 * length) * (1.0 + 1e-12):
+        raise ValueError(f"{name}: edge_radius must not exceed the radius ({r!r} m) or half the height "
+                         f"({0.5 * length!r} m), got {edge_radius!r}")
 
     n = cells_along(r, h)
     nz = cells_along(length, h)
@@ -273,6 +282,8 @@ def cylinder(
     vertices[:, 2] = np.repeat(z, m)
     vertices[:, 2][: m] = c[2] - 0.5 * length  # ends exactly where asked
     vertices[:, 2][-m:] = c[2] + 0.5 * length
+    if e > 0.0:
+        vertices = round_rims(vertices, c, r, length, e)
     cells = _grid_cells((2 * n, 2 * n, nz))
 
     ids = _grid_ids((2 * n, 2 * n, nz))
@@ -281,6 +292,34 @@ def cylinder(
     vertex_sets = {"top": ids[-1].ravel(), "bottom": ids[0].ravel(), "side": side}
     return _build(vertices, cells, [material], None, vertex_sets=vertex_sets, spacing=min(r / n, length / nz),
                   name=name, device=device, neighbourhood=neighbourhood)
+
+
+def round_rims(vertices: np.ndarray, center, radius: float, height: float, edge_radius: float) -> np.ndarray:
+    """The vertices of a cylinder along z with both rims rounded: in each rim's corner
+    square of side e = edge_radius [m] (within e of the side and of the end face, in
+    the (distance from the axis, height) plane), a point at (s, t) from the fillet's
+    centre is moved along that line to max(s, t) / |(s, t)| of its distance, which
+    sends the square onto the quarter disk of radius e: its two inner sides stay put
+    (the fillet meets the side and the end face tangentially) and the outer two, the
+    sharp corner's, land on the arc. Everywhere else the vertices are unchanged."""
+    x = np.array(vertices, dtype=np.float64)
+    c = np.asarray(center, dtype=np.float64)
+    rho = np.hypot(x[:, 0] - c[0], x[:, 1] - c[1])
+    s = rho - (radius - edge_radius)
+    for end, toward in ((c[2] - 0.5 * height, 1.0), (c[2] + 0.5 * height, -1.0)):
+        t = edge_radius - toward * (x[:, 2] - end)  # how far into the rim's band along z
+        corner = (s > 0.0) & (t > 0.0)
+        if not corner.any():
+            continue
+        sc, tc = s[corner], t[corner]
+        shrink = np.maximum(sc, tc) / np.hypot(sc, tc)
+        new_rho = radius - edge_radius + sc * shrink
+        scale = new_rho / rho[corner]
+        x[corner, 0] = c[0] + (x[corner, 0] - c[0]) * scale
+        x[corner, 1] = c[1] + (x[corner, 1] - c[1]) * scale
+        x[corner, 2] = end + toward * (edge_radius - tc * shrink)
+        rho[corner], s[corner] = new_rho, new_rho - (radius - edge_radius)
+    return x
 
 
 # -- ellipsoid ---------------------------------------------------------------------

@@ -501,7 +501,8 @@ def build_world(scene: Scene, device: str | None = None) -> World:
             body = build(key, lattice.slab, b["size"], b["spacing"], layers, fix_bottom=False, pocket=pocket_of(b),
                          **common)
         elif b["shape"] == "cylinder":
-            body = build(key, lattice.cylinder, b["radius"], b["height"], b["spacing"], mats[b["material"]], **common)
+            body = build(key, lattice.cylinder, b["radius"], b["height"], b["spacing"], mats[b["material"]],
+                         edge_radius=b["edge_radius"], **common)
         elif b["shape"] == "mesh":
             layers = [(layer["thickness"], mats[layer["material"]]) for layer in b["layers"]]
             regions = {}

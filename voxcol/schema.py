@@ -148,6 +148,8 @@ BODY_SHAPES = {
         "radius": Field("float", REQUIRED, "m", "radius", low=0.0, low_open=True),
         "height": Field("float", REQUIRED, "m", "height along z", low=0.0, low_open=True),
         "material": Field("str", REQUIRED, "", "name of a [materials] table"),
+        "edge_radius": Field("float", 0.0, "m", "both end faces' rims rounded to this radius (0: sharp); at most "
+                             "the radius and half the height", low=0.0),
     },
     "ellipsoid": {
         "semi_axes": Field("vec3", REQUIRED, "m", "semi-axes (a, b, c)"),
