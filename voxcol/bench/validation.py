@@ -86,10 +86,24 @@ def contact_setup(rule: str, spacing: float, youngs_modulus: float) -> dict:
     raise ValueError(f"rule must be one of {RULES}, got {rule!r}")
 
 
+INTEGRATORS = ("explicit", "implicit")
+IMPLICIT_DT = 2.0e-3  # [s]: 175 steps a hold; at 5 mm it gives the explicit run's force and depth to 4 digits
+
+
 def indentation(spacing: float, depths=(0.0005, 0.001, 0.002), *, radius: float = 0.01,
-                youngs_modulus: float = 1.0e4, rule: str = "line", device=None) -> list[IndentationPoint]:
+                youngs_modulus: float = 1.0e4, rule: str = "line", integrator: str | None = None,
+                device=None) -> list[IndentationPoint]:
     """Press the punch to each depth [m] in turn, hold, and measure force and depth,
-    through the contact ``rule`` ("line" or "surface", see ``contact_setup``)."""
+    through the contact ``rule`` ("line" or "surface", see ``contact_setup``).
+
+    integrator: "explicit" (0.8 of the stability limit) or "implicit" (backward
+    Euler, ``IMPLICIT_DT``); default explicit for "line" (the README's table) and
+    implicit for "surface", whose stiff thin band needs 3.2x the line rule's
+    explicit substeps (measured at 5 mm, 1 mm deep: 0.3717 N and 1.184 mm both ways)."""
+    if integrator is None:
+        integrator = "implicit" if rule == "surface" else "explicit"
+    if integrator not in INTEGRATORS:
+        raise ValueError(f"integrator must be one of {INTEGRATORS}, got {integrator!r}")
     from .. import lattice
     from ..collision import Collision
     from ..drivers import KinematicDriver, TranslationPath
@@ -126,10 +140,16 @@ def indentation(spacing: float, depths=(0.0005, 0.001, 0.002), *, radius: float 
     driver = KinematicDriver(punch, np.arange(punch.num_vertices), TranslationPath(times, disp), name="punch")
     col = Collision(punch, slab, contact.pop("radius"), damping=0.0, **contact)
 
-    probe = Simulator([slab, punch], [col], [driver], dt=1.0, gravity=(0, 0, 0), check_stability=False)
-    dt = 0.8 * probe.stability_limit().dt_max
     meter = ContactForceMeter(col)  # the force on the punch, averaged over substeps
-    sim = Simulator([slab, punch], [col], [driver], observers=[meter], dt=dt, gravity=(0, 0, 0), damping=60.0)
+    if integrator == "implicit":
+        from ..implicit import ImplicitSimulator
+
+        sim = ImplicitSimulator([slab, punch], [col], [driver], observers=[meter], dt=IMPLICIT_DT, gravity=(0, 0, 0),
+                                damping=60.0)
+    else:
+        probe = Simulator([slab, punch], [col], [driver], dt=1.0, gravity=(0, 0, 0), check_stability=False)
+        dt = 0.8 * probe.stability_limit().dt_max
+        sim = Simulator([slab, punch], [col], [driver], observers=[meter], dt=dt, gravity=(0, 0, 0), damping=60.0)
 
     rest = slab.rest_positions.numpy().astype(np.float64)
     top = slab.vertex_sets["top"]
@@ -154,7 +174,7 @@ def indentation(spacing: float, depths=(0.0005, 0.001, 0.002), *, radius: float 
 def run(spacings=(0.005, 0.0033, 0.0025), out=print, device=None, rule: str = "line") -> list[IndentationPoint]:
     """Print the reaction against Sneddon + Hayes at three depths and three spacings."""
     out(f"flat punch a = 10 mm on a bonded layer, a/H = {A_OVER_H}, E = 10 kPa, lattice nu = {NU}, "
-        f"kappa = {hayes_kappa():.3f}, contact rule {rule!r}")
+        f"kappa = {hayes_kappa():.3f}, contact rule {rule!r}, {'implicit' if rule == 'surface' else 'explicit'} steps")
     out(f"{'spacing [mm]':>12} {'a/spacing':>9} {'depth [mm]':>10} {'force [N]':>10} {'reference [N]':>13} {'ratio':>7}")
     results = []
     for h in spacings:
