@@ -84,3 +84,16 @@ def test_surface_rule_setup_follows_the_stiffness_rule_and_rests_the_punch_on_th
     assert (line["radius"], line["stiffness"], line["start"], line["standoff"]) == (h, 5 * e * h, 1.05 * h, h)
     with pytest.raises(ValueError, match="rule must be one of"):
         validation.contact_setup("plane3", h, e)
+
+
+@pytest.mark.slow
+def test_surface_rule_punch_at_the_coarsest_lattice_reproduces_the_readme_row(device):
+    """The surface rule at 5 mm, 1 mm deep (implicit, about 25 s of CPU): the README's
+    1.230 over Sneddon + Hayes, at the depth the slab has under the punch (the travel
+    plus the 0.18 mm it rests below the punch face, inside the 0.2 mm band). The
+    excess is the first ring of slab vertices outside the rim (r = 1.12 a), dragged
+    to the punch's depth by the punch's rim vertices pressing their triangles; it
+    shrinks with the spacing (README: 1.137 at 3.3 mm, 1.098 at 2.5 mm)."""
+    (point,) = validation.indentation(0.005, depths=(0.001,), rule="surface", device=device)
+    assert point.depth == pytest.approx(1.184e-3, rel=2e-3)  # measured 1.1844 mm
+    assert point.ratio == pytest.approx(1.230, abs=0.003)  # measured 1.2301 (explicit: 1.2300)

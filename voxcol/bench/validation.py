@@ -18,6 +18,12 @@ nu = 0.5 column, 1.281, agrees with public implementations of the correction);
 linear extrapolation gives 1.196 at nu = 0.25. At this a/H kappa changes by under
 1 % over nu = 0.25-0.30, so the extrapolation is not what decides the comparison.
 
+Through the surface rule the lattice reads high in proportion to the spacing (1.24,
+1.14, 1.11 at 5, 3.3, 2.5 mm, the shallowest depth; README, "Validation"): the first
+ring of slab vertices outside the rim is dragged to the punch's depth by the punch's
+rim vertices pressing the slab triangles that straddle the rim, a contact about
+0.43 h wider in radius. No factor is applied for it.
+
 The depth delta is measured, not prescribed: the mean sinking of the slab's top
 vertices under the punch (radius < 0.7 a), so the penalty shell's small overlap
 does not enter. The force is the contact force on the punch averaged over the end
