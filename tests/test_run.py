@@ -22,7 +22,10 @@ ROOT = Path(__file__).resolve().parents[1]
 _COARSE_PRESS = ["bodies.tissue.spacing=0.005", "bodies.indenter.spacing=0.005", "bodies.tissue.size=[0.06, 0.06, 0.03]",
                  "bodies.tissue.layers=[{thickness = 0.005, material = \"skin\"}, {thickness = 0.025, material = \"fat\"}]",
                  "collisions.press.radius=0.005", "drivers.press.times=[0.0, 0.05, 0.15]",
-                 "drivers.press.displacements=[[0.0, 0.0, 0.0], [0.0, 0.0, -0.0005], [0.0, 0.0, -0.0035]]"]
+                 "drivers.press.displacements=[[0.0, 0.0, 0.0], [0.0, 0.0, -0.0005], [0.0, 0.0, -0.0035]]",
+                 # the sharp rim these tests were measured with (the bundled one is rounded to 5 mm, one
+                 # cell of this 5 mm indenter); their subjects are the run, the output and the metrics
+                 "bodies.indenter.edge_radius=0.0"]
 # The scene's surface rule: the indenter starts 0.5 mm above the skin and ends 3 mm
 # past touching.
 FAST_PRESS = _COARSE_PRESS + ["bodies.indenter.center=[0.0, 0.0, 0.0105]"]

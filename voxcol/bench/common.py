@@ -19,10 +19,11 @@ IN_CONTACT = {"vertex": ["bodies.indenter.center=[0.0, 0.0, 0.0125]", *_PRESS_PA
               "scene": ["bodies.indenter.center=[0.0, 0.0, 0.0102]", *_PRESS_PATH]}
 # The benchmarks time the contact rule they were measured with (README), the paper's
 # vertex rules as the bundled scenes had them before the surface rule became their
-# default; rule="scene" takes the scene as it is.
+# default (and the sharp-rimmed indenter they had then); rule="scene" takes the scene as it is.
 VERTEX_RULE = {
     "cylinder_press": ["collisions.press.eliminator=line", "collisions.press.stiffness=500.0",
-                       "collisions.press.check_radius=false", "bodies.indenter.center=[0.0, 0.0, 0.013]"],
+                       "collisions.press.check_radius=false", "bodies.indenter.center=[0.0, 0.0, 0.013]",
+                       "bodies.indenter.edge_radius=0.0"],
     "implant_inflate": ["collisions.pocket.eliminator=plane3", "collisions.pocket.stiffness=500.0",
                         "bodies.tissue.pocket_clearance=0.0065"],
 }
