@@ -241,6 +241,8 @@ def cmd_bench(args) -> int:
     if args.what == "soak":
         return _bench_soak(args)
     if args.what == "collision":
+        if args.repeats < 5:  # bench_collision.run's own bound, refused here in one line
+            return _error(f"--repeats: bench collision shows the median of at least 5 runs, got {args.repeats}")
         from .bench import collision as bench_collision
 
         bench_collision.run(sizes=sizes or (10_000, 100_000, 1_000_000), repeats=args.repeats, device=args.device)
