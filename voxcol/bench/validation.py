@@ -105,7 +105,8 @@ def indentation(spacing: float, depths=(0.0005, 0.001, 0.002), *, radius: float 
     integrator: "explicit" (0.8 of the stability limit) or "implicit" (backward
     Euler, ``IMPLICIT_DT``); default explicit for "line" (the README's table) and
     implicit for "surface", whose stiff thin band needs 3.2x the line rule's
-    explicit substeps (measured at 5 mm, 1 mm deep: 0.3717 N and 1.184 mm both ways)."""
+    explicit substeps (measured at 5 mm, 1 mm deep: 0.3716 N implicit, 0.3717 N explicit,
+    1.184 mm both)."""
     if integrator is None:
         integrator = "implicit" if rule == "surface" else "explicit"
     if integrator not in INTEGRATORS:
