@@ -88,7 +88,7 @@ def test_surface_rule_setup_follows_the_stiffness_rule_and_rests_the_punch_on_th
 
 @pytest.mark.slow
 def test_surface_rule_punch_at_the_coarsest_lattice_reproduces_the_readme_row(device):
-    """The surface rule at 5 mm, 1 mm deep (implicit, about 25 s of CPU): the README's
+    """The surface rule at 5 mm, 1 mm deep (implicit, about 50 s here): the README's
     1.230 over Sneddon + Hayes, at the depth the slab has under the punch (the travel
     plus the 0.18 mm it rests below the punch face, inside the 0.2 mm band). The
     excess is the first ring of slab vertices outside the rim (r = 1.12 a), dragged
