@@ -235,9 +235,9 @@ def cell_quality(x: np.ndarray, cells: np.ndarray, h: float) -> np.ndarray:
     Kuhn tetrahedron over a regular one's (h^3/6): 1 for a cube, <= 0 when inverted."""
     p = x[cells]  # (C, 8, 3)
     q = np.full(len(cells), np.inf)
-    for c in range(8):
-        e = np.stack([(p[:, c ^ (1 << a)] - p[:, c]) * _CORNER_SIGNS[c, a] for a in range(3)], axis=1)
-        q = np.minimum(q, np.linalg.det(e) / h ** 3)
+    for c in range(8):  # the corner's three edges' triple product (np.linalg.det took half a bunny's build)
+        e = [(p[:, c ^ (1 << a)] - p[:, c]) * _CORNER_SIGNS[c, a] for a in range(3)]
+        q = np.minimum(q, np.einsum("ij,ij->i", e[0], np.cross(e[1], e[2])) / h ** 3)
     for tet in KUHN_TETS:
         a, b, c, d = (p[:, i] for i in tet)
         vol = np.einsum("ij,ij->i", b - a, np.cross(c - a, d - a)) / 6.0
@@ -521,8 +521,6 @@ def body_from_surface(
     cells_all = _grid_cells((ni, nj, nk))
     closest_g, _, _, inside_g = q_in.query(grid)
     depth_g = np.where(inside_g, 1.0, -1.0) * np.linalg.norm(grid - closest_g, axis=1)  # signed, + inside
-    centres = grid[cells_all[:, 0]] + 0.5 * h
-    depth_c = q_in.distance(centres).reshape(nk, nj, ni)
     # The core: cells whose every corner lies DEEP inside, so that the layer of cells
     # between it and the surface (the pillow) is nowhere thinner than DEEP.
     labels = np.where((depth_g[cells_all] >= DEEP * h).all(axis=1), KEPT, OUTSIDE).reshape(nk, nj, ni)
@@ -534,6 +532,7 @@ def body_from_surface(
         labels[cut] = POCKET
         pocket_cells = int(cut.sum())
     if shell_layers:
+        depth_c = q_in.distance(grid[cells_all[:, 0]] + 0.5 * h).reshape(nk, nj, ni)  # of each cell's centre
         labels[(labels == KEPT) & (depth_c >= (shell_layers + DEEP + 0.5) * h)] = CAVITY
         # A cavity cell touching the outside (or the pocket) by a face, edge or corner
         # would open the shell there or pinch it to nothing: it becomes shell.
@@ -575,7 +574,7 @@ def body_from_surface(
         pillow = np.concatenate([inner, slot[inner]], axis=1)
         cells = np.concatenate([core, pillow])
         vertices = np.concatenate([grid, target])
-        bad = cell_quality(vertices, cells, h)[len(core):] < ERODE_BELOW
+        bad = cell_quality(vertices, pillow, h) < ERODE_BELOW
         if not bad.any() or erosion == EROSION_ROUNDS:
             break
         flat = labels.reshape(-1)
@@ -586,16 +585,16 @@ def body_from_surface(
     alpha = np.ones(len(stair))
     for _ in range(30):  # the quality guard: pull a bad pillow cell's outer corners back halfway
         vertices[len(grid):] = grid[stair] + alpha[:, None] * (target - grid[stair])
-        bad = cell_quality(vertices, cells, h) < quality
+        bad = cell_quality(vertices, pillow, h) < quality  # the core's cells are cubes
         if not bad.any():
             break
-        s = cells[bad][:, 4:].ravel() - len(grid)
+        s = pillow[bad][:, 4:].ravel() - len(grid)
         s = np.unique(s[s >= 0])
         alpha[s] = np.maximum(0.5 * alpha[s], 0.5 ** 8)
     held_back = int((alpha < 1.0).sum())
     # A pillow cell still folded (where the surface comes back within a few cells of
     # itself, or meets the pocket) goes: the core face under it becomes surface there.
-    final_quality = cell_quality(vertices, cells, h)
+    final_quality = np.r_[np.ones(len(core)), cell_quality(vertices, pillow, h)]  # the core's cells are cubes
     folded = final_quality <= 0.0
     # A sliver (a pillow cell flattened to a few per cent of a cube) is light and stiff:
     # it would bound the step and blow an implicit run up; it goes with the folded ones.
