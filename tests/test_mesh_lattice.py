@@ -142,3 +142,21 @@ def test_usd_shows_the_imported_surface_moving_with_the_lattice(tmp_path):
     pv = UsdGeom.PrimvarsAPI(mesh.GetPrim())
     assert np.allclose(np.asarray(pv.GetPrimvar("displacement").Get(1)), shift, atol=1e-8)
     assert np.allclose(np.asarray(pv.GetPrimvar("contactPressure").Get(1)), 250.0, rtol=1e-6)
+
+
+@pytest.mark.slow
+def test_a_rim_within_a_cell_or_two_is_followed():
+    # The teardrop's rim turns within about two cells at 4 mm: closest points alone put
+    # neighbouring outer vertices on its two flanks and the face between them spanned
+    # it, 0.649 h off the surface (before _fit_rims); re-choosing those vertices'
+    # points measured 0.215 h. 0.3 h fails the old builder and leaves room for rounding.
+    import os
+
+    from voxcol.mesh_input import read_surface
+
+    s = read_surface(os.path.join(os.path.dirname(__file__), "..", "scenes", "meshes", "teardrop_implant.ply"),
+                     units="mm")
+    r = body_from_surface(s, 0.004, SOFT, shell_layers=1, name="teardrop", embed=False).mesh_report
+    assert r.hausdorff <= 0.3 * 0.004
+    assert r.inverted_cells == 0
+    assert abs(r.volume_error) < 0.02  # measured -0.84 %

@@ -7,7 +7,11 @@ deep; it is made manifold at every vertex and kept to its largest face-connected
 piece. A *pillow* then joins it to the surface: every outer face of the core is
 extruded to the surface, each core corner to its closest surface point (one new
 vertex per corner, so pillow cells share their sides), every pillow cell having
-exactly one face on the surface. Quality (``cell_quality``: smallest corner Jacobian
+exactly one face on the surface. Where a rim or a fillet turns within a cell or two,
+the outer vertices whose faces cut a chord across it get their surface point
+re-chosen (``_fit_rims``: closest point, the hit along the core's normal, or the
+point between their neighbours, by cell quality and then chord). Quality
+(``cell_quality``: smallest corner Jacobian
 or Kuhn tetrahedron against a cube's): a pillow cell at most ``ERODE_BELOW`` has the
 core cell under it taken out and the pillow rebuilt (``EROSION_ROUNDS``); what is still
 below ``quality`` has its outer corners pulled back halfway, repeatedly; a pillow cell
@@ -56,6 +60,9 @@ EROSION_ROUNDS = 4
 KEEP_ABOVE = 0.02  # pillow cells of a lower quality at the end are left out
 ERODE_BELOW = 1e-3  # pillow cell quality under which the core cell beneath goes (more eroded the teardrop into folding)
 DEEP = 0.35  # [h] the core's corners lie at least this deep: the pillow's thinnest
+CHORD_REFIT = 0.1  # [h] outer vertices with a chord farther than this off the surface get their point re-chosen
+QUALITY_ENOUGH = 0.05  # pillow cell quality above which the re-choice looks only at the chords
+RIM_SWEEPS = 4
 KUHN_TETS = ((0, 1, 3, 7), (0, 1, 7, 5), (0, 2, 7, 3), (0, 2, 6, 7), (0, 4, 5, 7), (0, 4, 7, 6))
 
 
@@ -423,18 +430,25 @@ def _core_faces(labels: np.ndarray, cells_all: np.ndarray) -> tuple[dict, np.nda
     return quads, (np.concatenate(owner) if owner else np.zeros(0, dtype=np.int64))
 
 
-def _surface_targets(q_in: SurfaceQuery, grid: np.ndarray, q: np.ndarray, stair: np.ndarray, h: float) -> np.ndarray:
-    """Where each core vertex on the outer faces ``q`` goes: its closest surface point,
-    or, where that lies behind the core's face (a thin wall's other side, which would
-    fold the pillow), the surface along the core's outward vertex normal."""
-    target, _, _, _ = q_in.query(grid[stair])
+def _core_vertex_normals(grid: np.ndarray, q: np.ndarray, stair: np.ndarray) -> np.ndarray:
+    """The core's outward unit normal at each vertex ``stair`` of its outer faces ``q``
+    (the sum of the faces' normals: a staircase's, along an axis, an edge's bisector or
+    a corner's diagonal)."""
     qx = grid[q]
     face_normal = np.cross(qx[:, 2] - qx[:, 0], qx[:, 3] - qx[:, 1])
     vertex_normal = np.zeros((len(grid), 3))
     for c in range(4):
         np.add.at(vertex_normal, q[:, c], face_normal)
     vertex_normal = vertex_normal[stair]
-    vertex_normal /= np.linalg.norm(vertex_normal, axis=1, keepdims=True)
+    return vertex_normal / np.linalg.norm(vertex_normal, axis=1, keepdims=True)
+
+
+def _surface_targets(q_in: SurfaceQuery, grid: np.ndarray, q: np.ndarray, stair: np.ndarray, h: float) -> np.ndarray:
+    """Where each core vertex on the outer faces ``q`` goes: its closest surface point,
+    or, where that lies behind the core's face (a thin wall's other side, which would
+    fold the pillow), the surface along the core's outward vertex normal."""
+    target, _, _, _ = q_in.query(grid[stair])
+    vertex_normal = _core_vertex_normals(grid, q, stair)
     step = target - grid[stair]
     behind = np.einsum("ij,ij->i", step, vertex_normal) < 0.3 * np.linalg.norm(step, axis=1)
     if behind.any():
@@ -443,6 +457,92 @@ def _surface_targets(q_in: SurfaceQuery, grid: np.ndarray, q: np.ndarray, stair:
         fixed = target[behind]
         fixed[hit] = grid[stair][behind][hit] + t_hit[hit, None] * vertex_normal[behind][hit]
         target[behind] = fixed
+    return target
+
+
+def _fit_rims(q_in: SurfaceQuery, grid: np.ndarray, q: np.ndarray, stair: np.ndarray, pillow: np.ndarray,
+              target: np.ndarray, h: float) -> np.ndarray:
+    """Re-chooses the surface point of the outer vertices where the pillow's outer faces
+    cut a chord (an edge's midpoint or a face's centre) more than ``CHORD_REFIT`` h from
+    the surface, and of their neighbours: where a rim or a fillet turns within a cell or
+    two, neighbouring core vertices' closest points fall on the two flanks and the face
+    between them spans the rim (0.65 h off on the teardrop at 4 mm).
+
+    Each such vertex takes, of its candidates on the surface (the current target, its
+    closest point, the hit along the core's vertex normal, and the closest point to the
+    mean of its neighbours on the outer faces, which lands on the rim between them),
+    the one that keeps its pillow cells' smallest quality highest up to ``QUALITY_ENOUGH``
+    and then makes its chords shortest. Vertices move one colour at a time (grid
+    parity: a face's four corners have four colours), so each trial is measured on
+    exactly the cells and faces it changes."""
+    local = np.full(len(grid), -1, dtype=np.int64)
+    local[stair] = np.arange(len(stair))
+    ql = local[q]
+    edges = np.unique(np.sort(np.concatenate([ql[:, [0, 1]], ql[:, [1, 2]], ql[:, [2, 3]], ql[:, [3, 0]]]), axis=1),
+                      axis=0)
+    degree = np.bincount(edges.ravel(), minlength=len(stair)).astype(np.float64)
+    outer = pillow[:, 4:] - len(grid)
+    ijk = np.rint((grid[stair] - grid[0]) / h).astype(np.int64)
+    colour = (ijk[:, 0] % 2) + 2 * (ijk[:, 1] % 2) + 4 * (ijk[:, 2] % 2)
+
+    def measures(t, cell_rows, e, f):
+        """Per vertex: the smallest quality of its pillow cells among ``cell_rows`` and
+        the largest chord [m] of its edges ``e`` and faces ``f``."""
+        worst = np.full(len(stair), np.inf)
+        cq = cell_quality(np.concatenate([grid, t]), pillow[cell_rows], h)
+        for c in range(4):
+            np.minimum.at(worst, outer[cell_rows, c], cq)
+        mid = np.concatenate([0.5 * (t[e[:, 0]] + t[e[:, 1]]), t[f].mean(axis=1)])
+        closest, face, _, _ = q_in.query(mid, max_distance=h)
+        d = np.where(face >= 0, np.linalg.norm(mid - closest, axis=1), h)
+        chord = np.zeros(len(stair))
+        np.maximum.at(chord, e[:, 0], d[:len(e)])
+        np.maximum.at(chord, e[:, 1], d[:len(e)])
+        for c in range(4):
+            np.maximum.at(chord, f[:, c], d[len(e):])
+        return worst, chord
+
+    _, chord = measures(target, np.zeros(0, dtype=np.int64), edges, ql)
+    seed = chord > CHORD_REFIT * h
+    active = seed.copy()
+    active[edges[:, 0]] |= seed[edges[:, 1]]
+    active[edges[:, 1]] |= seed[edges[:, 0]]
+    if not active.any():
+        return target
+    cell_rows = np.flatnonzero(active[outer].any(axis=1))
+    e_near, f_near = edges[active[edges].any(axis=1)], ql[active[ql].any(axis=1)]
+    closest, _, _, _ = q_in.query(grid[stair])
+    normal = _core_vertex_normals(grid, q, stair)
+    t_hit = q_in.rays(grid[stair], normal, 3.0 * h)
+    along = np.where((t_hit < 3.0 * h)[:, None], grid[stair] + t_hit[:, None] * normal, closest)
+    target = target.copy()
+    worst, chord = measures(target, cell_rows, e_near, f_near)
+    for _ in range(RIM_SWEEPS):
+        mean = np.zeros_like(target)
+        np.add.at(mean, edges[:, 0], target[edges[:, 1]])
+        np.add.at(mean, edges[:, 1], target[edges[:, 0]])
+        mean /= degree[:, None]
+        between, _, _, _ = q_in.query(mean)
+        far = np.linalg.norm(between - mean, axis=1) > 0.5 * h  # not across a thin part to its far side
+        between[far] = target[far]
+        changed = 0
+        for col in range(8):
+            m = (colour == col) & active
+            best, best_worst, best_chord = target[m], worst[m], chord[m]
+            for candidate in (closest, along, between):
+                trial = target.copy()
+                trial[m] = candidate[m]
+                w, c = measures(trial, cell_rows, e_near, f_near)
+                w, c = w[m], c[m]
+                a, b = np.minimum(w, QUALITY_ENOUGH), np.minimum(best_worst, QUALITY_ENOUGH)
+                better = (a > b + 1e-9) | ((a >= b - 1e-9) & (c < best_chord - 1e-3 * h))
+                best, best_worst, best_chord = (np.where(better[:, None], candidate[m], best),
+                                                np.where(better, w, best_worst), np.where(better, c, best_chord))
+                changed += int(better.sum())
+            target[m] = best
+            worst, chord = measures(target, cell_rows, e_near, f_near)
+        if not changed:
+            break
     return target
 
 
@@ -582,6 +682,7 @@ def body_from_surface(
         eroded += int(bad.sum()) + _make_manifold(labels, np.zeros(labels.shape, dtype=bool))
         if not (labels == KEPT).any():
             raise MeshError(surface.source, f"spacing {h * 1e3:.4g} mm is too coarse for this surface: no core left")
+    target = _fit_rims(q_in, grid, q, stair, pillow, target, h)
     alpha = np.ones(len(stair))
     for _ in range(30):  # the quality guard: pull a bad pillow cell's outer corners back halfway
         vertices[len(grid):] = grid[stair] + alpha[:, None] * (target - grid[stair])
