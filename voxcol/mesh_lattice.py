@@ -62,6 +62,7 @@ ERODE_BELOW = 1e-3  # pillow cell quality under which the core cell beneath goes
 DEEP = 0.35  # [h] the core's corners lie at least this deep: the pillow's thinnest
 CHORD_REFIT = 0.1  # [h] outer vertices with a chord farther than this off the surface get their point re-chosen
 QUALITY_ENOUGH = 0.05  # pillow cell quality above which the re-choice looks only at the chords
+TRIANGLE_FLOOR = 0.1  # (triangle_quality) the re-choice keeps outer triangles above this, or as they were
 RIM_SWEEPS = 4
 KUHN_TETS = ((0, 1, 3, 7), (0, 1, 7, 5), (0, 2, 7, 3), (0, 2, 6, 7), (0, 4, 5, 7), (0, 4, 7, 6))
 
@@ -83,8 +84,9 @@ class SurfaceQuery:
                             support_winding_number=winding)
         self.winding = winding
 
-    def query(self, points: np.ndarray, max_distance: float = 1.0e6):
-        """(closest (N, 3) [m], face (N,), bary (N, 2), inside (N,) bool or None)."""
+    def query(self, points: np.ndarray, max_distance: float = 1.0e6, signed: bool = True):
+        """(closest (N, 3) [m], face (N,), bary (N, 2), inside (N,) bool or None; None
+        also with ``signed=False``, which skips the winding number, the costly part)."""
         import warp as wp
 
         from .kernels import mesh_query as mq
@@ -98,7 +100,7 @@ class SurfaceQuery:
         inside = None
         if n == 0:
             return np.zeros((0, 3)), np.zeros(0, dtype=np.int64), np.zeros((0, 2)), np.zeros(0, dtype=bool)
-        if self.winding:
+        if self.winding and signed:
             inside_dev = wp.empty(n, dtype=wp.int32, device=d)
             wp.launch(mq.closest_and_winding, dim=n, inputs=[self.mesh.id, x, float(max_distance)],
                       outputs=[closest, face, bary, inside_dev], device=d)
@@ -250,6 +252,13 @@ def cell_quality(x: np.ndarray, cells: np.ndarray, h: float) -> np.ndarray:
         vol = np.einsum("ij,ij->i", b - a, np.cross(c - a, d - a)) / 6.0
         q = np.minimum(q, vol / (h ** 3 / 6.0))
     return q
+
+
+def triangle_quality(p: np.ndarray) -> np.ndarray:
+    """Per triangle (T, 3, 3): 4 sqrt(3) area / (sum of squared edges), 1 equilateral, 0 flat."""
+    e2 = sum(((p[:, (i + 1) % 3] - p[:, i]) ** 2).sum(axis=1) for i in range(3))
+    area = 0.5 * np.linalg.norm(np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), axis=1)
+    return 4.0 * np.sqrt(3.0) * area / np.maximum(e2, 1e-300)
 
 
 def _trilinear(ref: np.ndarray, corners: np.ndarray, iterations: int = 12) -> tuple[np.ndarray, np.ndarray]:
@@ -486,23 +495,29 @@ def _fit_rims(q_in: SurfaceQuery, grid: np.ndarray, q: np.ndarray, stair: np.nda
     colour = (ijk[:, 0] % 2) + 2 * (ijk[:, 1] % 2) + 4 * (ijk[:, 2] % 2)
 
     def measures(t, cell_rows, e, f):
-        """Per vertex: the smallest quality of its pillow cells among ``cell_rows`` and
-        the largest chord [m] of its edges ``e`` and faces ``f``."""
+        """Per vertex: the smallest quality of its pillow cells among ``cell_rows``, that
+        of the triangles of its faces ``f`` (the body's outer triangles; a skinny one
+        skews the skin's stretch), and the largest chord [m] of its edges ``e`` and ``f``."""
         worst = np.full(len(stair), np.inf)
         cq = cell_quality(np.concatenate([grid, t]), pillow[cell_rows], h)
         for c in range(4):
             np.minimum.at(worst, outer[cell_rows, c], cq)
+        tri = np.full(len(stair), np.inf)
+        for corners in ((0, 1, 2), (0, 2, 3)):
+            tq = triangle_quality(t[f[:, list(corners)]])
+            for c in corners:
+                np.minimum.at(tri, f[:, c], tq)
         mid = np.concatenate([0.5 * (t[e[:, 0]] + t[e[:, 1]]), t[f].mean(axis=1)])
-        closest, face, _, _ = q_in.query(mid, max_distance=h)
+        closest, face, _, _ = q_in.query(mid, max_distance=h, signed=False)
         d = np.where(face >= 0, np.linalg.norm(mid - closest, axis=1), h)
         chord = np.zeros(len(stair))
         np.maximum.at(chord, e[:, 0], d[:len(e)])
         np.maximum.at(chord, e[:, 1], d[:len(e)])
         for c in range(4):
             np.maximum.at(chord, f[:, c], d[len(e):])
-        return worst, chord
+        return worst, tri, chord
 
-    _, chord = measures(target, np.zeros(0, dtype=np.int64), edges, ql)
+    _, _, chord = measures(target, np.zeros(0, dtype=np.int64), edges, ql)
     seed = chord > CHORD_REFIT * h
     active = seed.copy()
     active[edges[:, 0]] |= seed[edges[:, 1]]
@@ -511,36 +526,41 @@ def _fit_rims(q_in: SurfaceQuery, grid: np.ndarray, q: np.ndarray, stair: np.nda
         return target
     cell_rows = np.flatnonzero(active[outer].any(axis=1))
     e_near, f_near = edges[active[edges].any(axis=1)], ql[active[ql].any(axis=1)]
-    closest, _, _, _ = q_in.query(grid[stair])
+    closest, _, _, _ = q_in.query(grid[stair], signed=False)
     normal = _core_vertex_normals(grid, q, stair)
     t_hit = q_in.rays(grid[stair], normal, 3.0 * h)
     along = np.where((t_hit < 3.0 * h)[:, None], grid[stair] + t_hit[:, None] * normal, closest)
     target = target.copy()
-    worst, chord = measures(target, cell_rows, e_near, f_near)
+    worst, tri, chord = measures(target, cell_rows, e_near, f_near)
+    tri_floor = np.minimum(tri, TRIANGLE_FLOOR)  # no re-choice makes a face's triangle skinnier than this
+    by_colour = []  # each colour's vertices, and the cells, edges and faces they touch
+    for col in range(8):
+        m = (colour == col) & active
+        by_colour.append((m, (cell_rows[m[outer[cell_rows]].any(axis=1)], e_near[m[e_near].any(axis=1)],
+                              f_near[m[f_near].any(axis=1)])))
     for _ in range(RIM_SWEEPS):
         mean = np.zeros_like(target)
         np.add.at(mean, edges[:, 0], target[edges[:, 1]])
         np.add.at(mean, edges[:, 1], target[edges[:, 0]])
         mean /= degree[:, None]
-        between, _, _, _ = q_in.query(mean)
+        between, _, _, _ = q_in.query(mean, signed=False)
         far = np.linalg.norm(between - mean, axis=1) > 0.5 * h  # not across a thin part to its far side
         between[far] = target[far]
         changed = 0
-        for col in range(8):
-            m = (colour == col) & active
+        for col, (m, near) in enumerate(by_colour):
             best, best_worst, best_chord = target[m], worst[m], chord[m]
             for candidate in (closest, along, between):
                 trial = target.copy()
                 trial[m] = candidate[m]
-                w, c = measures(trial, cell_rows, e_near, f_near)
-                w, c = w[m], c[m]
+                w, tq, c = measures(trial, *near)
+                w, tq, c = w[m], tq[m], c[m]
                 a, b = np.minimum(w, QUALITY_ENOUGH), np.minimum(best_worst, QUALITY_ENOUGH)
-                better = (a > b + 1e-9) | ((a >= b - 1e-9) & (c < best_chord - 1e-3 * h))
+                better = ((a > b + 1e-9) | ((a >= b - 1e-9) & (c < best_chord - 1e-3 * h))) & (tq >= tri_floor[m])
                 best, best_worst, best_chord = (np.where(better[:, None], candidate[m], best),
                                                 np.where(better, w, best_worst), np.where(better, c, best_chord))
                 changed += int(better.sum())
             target[m] = best
-            worst, chord = measures(target, cell_rows, e_near, f_near)
+            worst, _, chord = measures(target, cell_rows, e_near, f_near)
         if not changed:
             break
     return target
