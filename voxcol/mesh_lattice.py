@@ -7,7 +7,11 @@ deep; it is made manifold at every vertex and kept to its largest face-connected
 piece. A *pillow* then joins it to the surface: every outer face of the core is
 extruded to the surface, each core corner to its closest surface point (one new
 vertex per corner, so pillow cells share their sides), every pillow cell having
-exactly one face on the surface. Quality (``cell_quality``: smallest corner Jacobian
+exactly one face on the surface. Where a rim or a fillet turns within a cell or two,
+the outer vertices whose faces cut a chord across it get their surface point
+re-chosen (``_fit_rims``: closest point, the hit along the core's normal, or the
+point between their neighbours, by cell quality and then chord). Quality
+(``cell_quality``: smallest corner Jacobian
 or Kuhn tetrahedron against a cube's): a pillow cell at most ``ERODE_BELOW`` has the
 core cell under it taken out and the pillow rebuilt (``EROSION_ROUNDS``); what is still
 below ``quality`` has its outer corners pulled back halfway, repeatedly; a pillow cell
@@ -56,6 +60,10 @@ EROSION_ROUNDS = 4
 KEEP_ABOVE = 0.02  # pillow cells of a lower quality at the end are left out
 ERODE_BELOW = 1e-3  # pillow cell quality under which the core cell beneath goes (more eroded the teardrop into folding)
 DEEP = 0.35  # [h] the core's corners lie at least this deep: the pillow's thinnest
+CHORD_REFIT = 0.1  # [h] outer vertices with a chord farther than this off the surface get their point re-chosen
+QUALITY_ENOUGH = 0.05  # pillow cell quality above which the re-choice looks only at the chords
+TRIANGLE_FLOOR = 0.1  # (triangle_quality) the re-choice keeps outer triangles above this, or as they were
+RIM_SWEEPS = 4
 KUHN_TETS = ((0, 1, 3, 7), (0, 1, 7, 5), (0, 2, 7, 3), (0, 2, 6, 7), (0, 4, 5, 7), (0, 4, 7, 6))
 
 
@@ -76,8 +84,9 @@ class SurfaceQuery:
                             support_winding_number=winding)
         self.winding = winding
 
-    def query(self, points: np.ndarray, max_distance: float = 1.0e6):
-        """(closest (N, 3) [m], face (N,), bary (N, 2), inside (N,) bool or None)."""
+    def query(self, points: np.ndarray, max_distance: float = 1.0e6, signed: bool = True):
+        """(closest (N, 3) [m], face (N,), bary (N, 2), inside (N,) bool or None; None
+        also with ``signed=False``, which skips the winding number, the costly part)."""
         import warp as wp
 
         from .kernels import mesh_query as mq
@@ -91,7 +100,7 @@ class SurfaceQuery:
         inside = None
         if n == 0:
             return np.zeros((0, 3)), np.zeros(0, dtype=np.int64), np.zeros((0, 2)), np.zeros(0, dtype=bool)
-        if self.winding:
+        if self.winding and signed:
             inside_dev = wp.empty(n, dtype=wp.int32, device=d)
             wp.launch(mq.closest_and_winding, dim=n, inputs=[self.mesh.id, x, float(max_distance)],
                       outputs=[closest, face, bary, inside_dev], device=d)
@@ -235,14 +244,21 @@ def cell_quality(x: np.ndarray, cells: np.ndarray, h: float) -> np.ndarray:
     Kuhn tetrahedron over a regular one's (h^3/6): 1 for a cube, <= 0 when inverted."""
     p = x[cells]  # (C, 8, 3)
     q = np.full(len(cells), np.inf)
-    for c in range(8):
-        e = np.stack([(p[:, c ^ (1 << a)] - p[:, c]) * _CORNER_SIGNS[c, a] for a in range(3)], axis=1)
-        q = np.minimum(q, np.linalg.det(e) / h ** 3)
+    for c in range(8):  # the corner's three edges' triple product (np.linalg.det took half a bunny's build)
+        e = [(p[:, c ^ (1 << a)] - p[:, c]) * _CORNER_SIGNS[c, a] for a in range(3)]
+        q = np.minimum(q, np.einsum("ij,ij->i", e[0], np.cross(e[1], e[2])) / h ** 3)
     for tet in KUHN_TETS:
         a, b, c, d = (p[:, i] for i in tet)
         vol = np.einsum("ij,ij->i", b - a, np.cross(c - a, d - a)) / 6.0
         q = np.minimum(q, vol / (h ** 3 / 6.0))
     return q
+
+
+def triangle_quality(p: np.ndarray) -> np.ndarray:
+    """Per triangle (T, 3, 3): 4 sqrt(3) area / (sum of squared edges), 1 equilateral, 0 flat."""
+    e2 = sum(((p[:, (i + 1) % 3] - p[:, i]) ** 2).sum(axis=1) for i in range(3))
+    area = 0.5 * np.linalg.norm(np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), axis=1)
+    return 4.0 * np.sqrt(3.0) * area / np.maximum(e2, 1e-300)
 
 
 def _trilinear(ref: np.ndarray, corners: np.ndarray, iterations: int = 12) -> tuple[np.ndarray, np.ndarray]:
@@ -423,18 +439,25 @@ def _core_faces(labels: np.ndarray, cells_all: np.ndarray) -> tuple[dict, np.nda
     return quads, (np.concatenate(owner) if owner else np.zeros(0, dtype=np.int64))
 
 
-def _surface_targets(q_in: SurfaceQuery, grid: np.ndarray, q: np.ndarray, stair: np.ndarray, h: float) -> np.ndarray:
-    """Where each core vertex on the outer faces ``q`` goes: its closest surface point,
-    or, where that lies behind the core's face (a thin wall's other side, which would
-    fold the pillow), the surface along the core's outward vertex normal."""
-    target, _, _, _ = q_in.query(grid[stair])
+def _core_vertex_normals(grid: np.ndarray, q: np.ndarray, stair: np.ndarray) -> np.ndarray:
+    """The core's outward unit normal at each vertex ``stair`` of its outer faces ``q``
+    (the sum of the faces' normals: a staircase's, along an axis, an edge's bisector or
+    a corner's diagonal)."""
     qx = grid[q]
     face_normal = np.cross(qx[:, 2] - qx[:, 0], qx[:, 3] - qx[:, 1])
     vertex_normal = np.zeros((len(grid), 3))
     for c in range(4):
         np.add.at(vertex_normal, q[:, c], face_normal)
     vertex_normal = vertex_normal[stair]
-    vertex_normal /= np.linalg.norm(vertex_normal, axis=1, keepdims=True)
+    return vertex_normal / np.linalg.norm(vertex_normal, axis=1, keepdims=True)
+
+
+def _surface_targets(q_in: SurfaceQuery, grid: np.ndarray, q: np.ndarray, stair: np.ndarray, h: float) -> np.ndarray:
+    """Where each core vertex on the outer faces ``q`` goes: its closest surface point,
+    or, where that lies behind the core's face (a thin wall's other side, which would
+    fold the pillow), the surface along the core's outward vertex normal."""
+    target, _, _, _ = q_in.query(grid[stair])
+    vertex_normal = _core_vertex_normals(grid, q, stair)
     step = target - grid[stair]
     behind = np.einsum("ij,ij->i", step, vertex_normal) < 0.3 * np.linalg.norm(step, axis=1)
     if behind.any():
@@ -443,6 +466,103 @@ def _surface_targets(q_in: SurfaceQuery, grid: np.ndarray, q: np.ndarray, stair:
         fixed = target[behind]
         fixed[hit] = grid[stair][behind][hit] + t_hit[hit, None] * vertex_normal[behind][hit]
         target[behind] = fixed
+    return target
+
+
+def _fit_rims(q_in: SurfaceQuery, grid: np.ndarray, q: np.ndarray, stair: np.ndarray, pillow: np.ndarray,
+              target: np.ndarray, h: float) -> np.ndarray:
+    """Re-chooses the surface point of the outer vertices where the pillow's outer faces
+    cut a chord (an edge's midpoint or a face's centre) more than ``CHORD_REFIT`` h from
+    the surface, and of their neighbours: where a rim or a fillet turns within a cell or
+    two, neighbouring core vertices' closest points fall on the two flanks and the face
+    between them spans the rim (0.65 h off on the teardrop at 4 mm).
+
+    Each such vertex takes, of its candidates on the surface (the current target, its
+    closest point, the hit along the core's vertex normal, and the closest point to the
+    mean of its neighbours on the outer faces, which lands on the rim between them),
+    the one that keeps its pillow cells' smallest quality highest up to ``QUALITY_ENOUGH``
+    and then makes its chords shortest. Vertices move one colour at a time (grid
+    parity: a face's four corners have four colours), so each trial is measured on
+    exactly the cells and faces it changes."""
+    local = np.full(len(grid), -1, dtype=np.int64)
+    local[stair] = np.arange(len(stair))
+    ql = local[q]
+    edges = np.unique(np.sort(np.concatenate([ql[:, [0, 1]], ql[:, [1, 2]], ql[:, [2, 3]], ql[:, [3, 0]]]), axis=1),
+                      axis=0)
+    degree = np.bincount(edges.ravel(), minlength=len(stair)).astype(np.float64)
+    outer = pillow[:, 4:] - len(grid)
+    ijk = np.rint((grid[stair] - grid[0]) / h).astype(np.int64)
+    colour = (ijk[:, 0] % 2) + 2 * (ijk[:, 1] % 2) + 4 * (ijk[:, 2] % 2)
+
+    def measures(t, cell_rows, e, f):
+        """Per vertex: the smallest quality of its pillow cells among ``cell_rows``, that
+        of the triangles of its faces ``f`` (the body's outer triangles; a skinny one
+        skews the skin's stretch), and the largest chord [m] of its edges ``e`` and ``f``."""
+        worst = np.full(len(stair), np.inf)
+        cq = cell_quality(np.concatenate([grid, t]), pillow[cell_rows], h)
+        for c in range(4):
+            np.minimum.at(worst, outer[cell_rows, c], cq)
+        tri = np.full(len(stair), np.inf)
+        for corners in ((0, 1, 2), (0, 2, 3)):
+            tq = triangle_quality(t[f[:, list(corners)]])
+            for c in corners:
+                np.minimum.at(tri, f[:, c], tq)
+        mid = np.concatenate([0.5 * (t[e[:, 0]] + t[e[:, 1]]), t[f].mean(axis=1)])
+        closest, face, _, _ = q_in.query(mid, max_distance=h, signed=False)
+        d = np.where(face >= 0, np.linalg.norm(mid - closest, axis=1), h)
+        chord = np.zeros(len(stair))
+        np.maximum.at(chord, e[:, 0], d[:len(e)])
+        np.maximum.at(chord, e[:, 1], d[:len(e)])
+        for c in range(4):
+            np.maximum.at(chord, f[:, c], d[len(e):])
+        return worst, tri, chord
+
+    _, _, chord = measures(target, np.zeros(0, dtype=np.int64), edges, ql)
+    seed = chord > CHORD_REFIT * h
+    active = seed.copy()
+    active[edges[:, 0]] |= seed[edges[:, 1]]
+    active[edges[:, 1]] |= seed[edges[:, 0]]
+    if not active.any():
+        return target
+    cell_rows = np.flatnonzero(active[outer].any(axis=1))
+    e_near, f_near = edges[active[edges].any(axis=1)], ql[active[ql].any(axis=1)]
+    closest, _, _, _ = q_in.query(grid[stair], signed=False)
+    normal = _core_vertex_normals(grid, q, stair)
+    t_hit = q_in.rays(grid[stair], normal, 3.0 * h)
+    along = np.where((t_hit < 3.0 * h)[:, None], grid[stair] + t_hit[:, None] * normal, closest)
+    target = target.copy()
+    worst, tri, chord = measures(target, cell_rows, e_near, f_near)
+    tri_floor = np.minimum(tri, TRIANGLE_FLOOR)  # no re-choice makes a face's triangle skinnier than this
+    by_colour = []  # each colour's vertices, and the cells, edges and faces they touch
+    for col in range(8):
+        m = (colour == col) & active
+        by_colour.append((m, (cell_rows[m[outer[cell_rows]].any(axis=1)], e_near[m[e_near].any(axis=1)],
+                              f_near[m[f_near].any(axis=1)])))
+    for _ in range(RIM_SWEEPS):
+        mean = np.zeros_like(target)
+        np.add.at(mean, edges[:, 0], target[edges[:, 1]])
+        np.add.at(mean, edges[:, 1], target[edges[:, 0]])
+        mean /= degree[:, None]
+        between, _, _, _ = q_in.query(mean, signed=False)
+        far = np.linalg.norm(between - mean, axis=1) > 0.5 * h  # not across a thin part to its far side
+        between[far] = target[far]
+        changed = 0
+        for col, (m, near) in enumerate(by_colour):
+            best, best_worst, best_chord = target[m], worst[m], chord[m]
+            for candidate in (closest, along, between):
+                trial = target.copy()
+                trial[m] = candidate[m]
+                w, tq, c = measures(trial, *near)
+                w, tq, c = w[m], tq[m], c[m]
+                a, b = np.minimum(w, QUALITY_ENOUGH), np.minimum(best_worst, QUALITY_ENOUGH)
+                better = ((a > b + 1e-9) | ((a >= b - 1e-9) & (c < best_chord - 1e-3 * h))) & (tq >= tri_floor[m])
+                best, best_worst, best_chord = (np.where(better[:, None], candidate[m], best),
+                                                np.where(better, w, best_worst), np.where(better, c, best_chord))
+                changed += int(better.sum())
+            target[m] = best
+            worst, _, chord = measures(target, cell_rows, e_near, f_near)
+        if not changed:
+            break
     return target
 
 
@@ -521,8 +641,6 @@ def body_from_surface(
     cells_all = _grid_cells((ni, nj, nk))
     closest_g, _, _, inside_g = q_in.query(grid)
     depth_g = np.where(inside_g, 1.0, -1.0) * np.linalg.norm(grid - closest_g, axis=1)  # signed, + inside
-    centres = grid[cells_all[:, 0]] + 0.5 * h
-    depth_c = q_in.distance(centres).reshape(nk, nj, ni)
     # The core: cells whose every corner lies DEEP inside, so that the layer of cells
     # between it and the surface (the pillow) is nowhere thinner than DEEP.
     labels = np.where((depth_g[cells_all] >= DEEP * h).all(axis=1), KEPT, OUTSIDE).reshape(nk, nj, ni)
@@ -534,6 +652,7 @@ def body_from_surface(
         labels[cut] = POCKET
         pocket_cells = int(cut.sum())
     if shell_layers:
+        depth_c = q_in.distance(grid[cells_all[:, 0]] + 0.5 * h).reshape(nk, nj, ni)  # of each cell's centre
         labels[(labels == KEPT) & (depth_c >= (shell_layers + DEEP + 0.5) * h)] = CAVITY
         # A cavity cell touching the outside (or the pocket) by a face, edge or corner
         # would open the shell there or pinch it to nothing: it becomes shell.
@@ -575,7 +694,7 @@ def body_from_surface(
         pillow = np.concatenate([inner, slot[inner]], axis=1)
         cells = np.concatenate([core, pillow])
         vertices = np.concatenate([grid, target])
-        bad = cell_quality(vertices, cells, h)[len(core):] < ERODE_BELOW
+        bad = cell_quality(vertices, pillow, h) < ERODE_BELOW
         if not bad.any() or erosion == EROSION_ROUNDS:
             break
         flat = labels.reshape(-1)
@@ -583,19 +702,20 @@ def body_from_surface(
         eroded += int(bad.sum()) + _make_manifold(labels, np.zeros(labels.shape, dtype=bool))
         if not (labels == KEPT).any():
             raise MeshError(surface.source, f"spacing {h * 1e3:.4g} mm is too coarse for this surface: no core left")
+    target = _fit_rims(q_in, grid, q, stair, pillow, target, h)
     alpha = np.ones(len(stair))
     for _ in range(30):  # the quality guard: pull a bad pillow cell's outer corners back halfway
         vertices[len(grid):] = grid[stair] + alpha[:, None] * (target - grid[stair])
-        bad = cell_quality(vertices, cells, h) < quality
+        bad = cell_quality(vertices, pillow, h) < quality  # the core's cells are cubes
         if not bad.any():
             break
-        s = cells[bad][:, 4:].ravel() - len(grid)
+        s = pillow[bad][:, 4:].ravel() - len(grid)
         s = np.unique(s[s >= 0])
         alpha[s] = np.maximum(0.5 * alpha[s], 0.5 ** 8)
     held_back = int((alpha < 1.0).sum())
     # A pillow cell still folded (where the surface comes back within a few cells of
     # itself, or meets the pocket) goes: the core face under it becomes surface there.
-    final_quality = cell_quality(vertices, cells, h)
+    final_quality = np.r_[np.ones(len(core)), cell_quality(vertices, pillow, h)]  # the core's cells are cubes
     folded = final_quality <= 0.0
     # A sliver (a pillow cell flattened to a few per cent of a cube) is light and stiff:
     # it would bound the step and blow an implicit run up; it goes with the folded ones.
