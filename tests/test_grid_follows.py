@@ -1,8 +1,8 @@
 """The voxel grid follows body A: sized for A's reach in the run, regrown when A leaves it.
 
 References: a numpy brute-force pair search, formula (1) evaluated in numpy for the
-count of A vertices outside a grid, the expander's cavity volume 4/3 pi (W/2 - t)^3
-worked out by hand, and a run on a grid that had to regrow against the same run on
+count of A vertices outside a grid, the expander's capacity V W / P (the ordered
+cavity stretched to a sphere on its base) worked out by hand, and a run on a grid that had to regrow against the same run on
 a grid sized up front (the same trajectory, to the bit, when no contact is missed).
 """
 
@@ -58,12 +58,12 @@ def _brute(xa, xb, sa, sb, r) -> set:
 
 
 # -- (a) the bundled expander filled past its nominal volume ------------------------
-def test_schedule_to_900_ml_is_refused_at_load():
-    # 4/3 pi (60 mm - 4 mm)^3 = 735.6 ml: the most a 4 mm shell on a 120 mm base holds.
+def test_schedule_beyond_the_sphere_is_refused_at_load():
+    # 450 ml * 120 mm / 60 mm = 900 ml: the ordered cavity stretched on its base to a sphere.
     with pytest.raises(SceneError) as e:
-        voxcol.load_scene("implant_inflate", overrides=[_schedule(900.0)])
+        voxcol.load_scene("implant_inflate", overrides=[_schedule(950.0)])
     assert e.value.key == "drivers.fill.volumes_ml"
-    assert "900" in e.value.problem and "735.6 ml" in e.value.problem and "\n" not in str(e.value)
+    assert "950" in e.value.problem and "900.0 ml" in e.value.problem and "\n" not in str(e.value)
 
 
 def _frames(world, n: int, substeps: int) -> list[int]:
@@ -78,8 +78,9 @@ def _frames(world, n: int, substeps: int) -> list[int]:
 
 
 def test_fill_to_near_capacity_never_leaves_the_grid_sized_at_load(device):
-    # The coarse shell (t = 8 mm) holds 4/3 pi (52 mm)^3 = 589.0 ml; fill it to 95 %.
-    capacity = 4.0 / 3.0 * math.pi * (0.060 - 0.008) ** 3 * 1e6
+    # The ordered cavity stretched to a sphere on its base holds V W / P = 900 ml (the
+    # shell's thickness lies outside it); fill it to 95 %.
+    capacity = 450.0 * 120.0 / 60.0
     top = float(round(0.95 * capacity))
     scene = voxcol.load_scene("implant_inflate", overrides=COARSE + [_schedule(top)])
     substeps = scene.simulation["substeps"]
@@ -87,13 +88,13 @@ def test_fill_to_near_capacity_never_leaves_the_grid_sized_at_load(device):
     col = world.collisions["pocket"]
     lo, hi = col.body_a.bounds()
     h0 = hi[2] - lo[2]
-    # The shape model's height at 560 ml is 114.9 mm (the old sizing, from
-    # fill_volume_ml = 450 ml: 95.5 mm); the base width is kept.
-    assert col.data.extent[2] > 0.110 and col.data.extent[0] < 0.121
+    # The shape model's outer height at 855 ml is 129.8 mm (2 (29.95 mm * 855 / 450
+    # + 8 mm)); the base, 135.8 mm (2 (59.9 + 8) mm), is kept.
+    assert col.data.extent[2] > 0.125 and col.data.extent[0] < 0.137
     assert _frames(world, 8, substeps) == [0] * 8 and col.grid_growths == 0
-    # Measured: 555.0 ml of 560 after 8 frames (the fill lags its target by p/K and the
-    # tissue's push), the height 47.8 -> 97.8 mm and the base 120 -> 123 mm: 3 % on the
-    # volume leaves room for the integrator and still proves the shell got near its
+    # Measured: 846.6 ml of 855 after 8 frames (the fill lags its target by p/K and the
+    # tissue's push), the height 40.0 -> 105.2 mm and the base 135.8 -> 139.8 mm: 3 % on
+    # the volume leaves room for the integrator and still proves the shell got near its
     # capacity, where the base starts to widen.
     assert world.expanders["expander"].volume * 1e6 > 0.97 * top
     lo, hi = col.body_a.bounds()
@@ -203,9 +204,9 @@ def test_a_grid_over_the_budget_is_an_error_not_a_missed_contact(device):
 
 # -- (c) the refusal message -------------------------------------------------------------
 def test_refusal_names_the_key_and_the_volumes(capsys):
-    capacity = 4.0 / 3.0 * math.pi * (0.060 - 0.004) ** 3 * 1e6  # 735.6 ml
-    voxcol.load_scene("implant_inflate", overrides=[_schedule(math.floor(capacity * 10) / 10)])  # just fits
-    over = math.ceil(capacity * 10) / 10
+    capacity = 450.0 * 120.0 / 60.0  # V W / P = 900 ml
+    voxcol.load_scene("implant_inflate", overrides=[_schedule(capacity)])  # just fits
+    over = capacity + 0.1
     with pytest.raises(SceneError) as e:
         voxcol.load_scene("implant_inflate", overrides=[_schedule(over)])
     assert e.value.key == "drivers.fill.volumes_ml"
@@ -216,11 +217,11 @@ def test_refusal_names_the_key_and_the_volumes(capsys):
     err = capsys.readouterr().err.strip()
     assert code == 2 and len(err.splitlines()) == 1 and "drivers.fill.volumes_ml" in err
     assert "Traceback" not in err
-    # An initial fill beyond the shape is the body's key.
+    # An initial fill cannot go beyond the shape (it is at most the nominal fill, at
+    # most the capacity); an order W x P x V that is not one shell is the body's key.
     with pytest.raises(SceneError) as e:
-        voxcol.load_scene("implant_inflate", overrides=["bodies.expander.initial_fill_ml=800.0",
-                                                        "bodies.expander.fill_volume_ml=900.0"])
-    assert e.value.key == "bodies.expander.initial_fill_ml" and "800 ml" in e.value.problem
+        voxcol.load_scene("implant_inflate", overrides=["bodies.expander.projection_mm=30.0"])
+    assert e.value.key == "bodies.expander.fill_volume_ml" and "226.2 ml" in e.value.problem
 
 
 # -- (d) a path-driven A ----------------------------------------------------------------------

@@ -218,6 +218,8 @@ def validate(raw: dict, source: str, default_name: str = "scene", overrides=()) 
                     raise SceneError(source, f"{prefix}.size", f"must be positive, got {list(body['size'])}")
         if shape == "ellipsoid" and any(v <= 0.0 for v in body["semi_axes"]):
             raise SceneError(source, f"{prefix}.semi_axes", f"must be positive, got {list(body['semi_axes'])}")
+        if shape == "expander":
+            _check_order(source, prefix, body)
         if shape == "expander" and body["initial_fill_ml"] > body["fill_volume_ml"]:
             raise SceneError(source, f"{prefix}.initial_fill_ml",
                              f"must not exceed fill_volume_ml ({body['fill_volume_ml']:g}), got {body['initial_fill_ml']:g}")
@@ -305,43 +307,70 @@ class World:
     origin: np.ndarray = field(default_factory=lambda: np.zeros(3))  # [m] what the bodies' arrays measure from
 
 
-def expander_shape(body_cfg: dict, volume_ml: float | None = None) -> tuple[np.ndarray, float]:
-    """Semi-axes [m] and shell thickness [m] of an ordered expander holding ``volume_ml``
-    [ml] (default: its initial fill, the shape it is built at).
+# An order W x P x V is built when V is within these factors of the volume a thin shell
+# W wide and P tall holds (``expander_order_volume_ml``): the uniform scale that makes
+# it hold V then moves W and P by at most 0.8^(1/3) = 0.928 and 1.25^(1/3) = 1.077.
+EXPANDER_ORDER_RANGE = (0.8, 1.25)
 
-    The shell is a flattened ellipsoid of base width W (semi-axes W/2, W/2, c, resting
-    on its base) whose cavity, the semi-axes less the thickness t, holds the volume
-    with the base width kept: c = t + 3 V / (4 pi (W/2 - t)^2). That holds up to
-    c = W/2, a sphere (``expander_capacity_ml``). At its nominal fill the shell stands
-    at least its ordered projection P (c >= P/2).
-    """
+
+def expander_order_volume_ml(body_cfg: dict) -> float:
+    """What a thin shell W wide and P tall holds [ml]: 2/3 pi (W/2)^2 P, the volume of the
+    flattened ellipsoid of semi-axes (W/2, W/2, P/2) and of the dome (half-ellipsoid of
+    height P on a flat base) alike (120 mm x 60 mm: 452.4 ml)."""
     a = 0.5 * body_cfg["base_width_mm"] * MM
+    return 2.0 / 3.0 * math.pi * a * a * body_cfg["projection_mm"] * MM / ML
+
+
+def expander_shape(body_cfg: dict, volume_ml: float | None = None) -> tuple[np.ndarray, float]:
+    """Outer semi-axes [m] and shell thickness [m] of an ordered expander holding
+    ``volume_ml`` [ml] (default: its initial fill, the shape it is built at).
+
+    The order (base width W, projection P, nominal fill V) is the fluid's shape at the
+    nominal fill: a flattened ellipsoid of semi-axes (W/2, W/2, P/2) resting on the
+    chest wall, scaled by s = (V / (2/3 pi (W/2)^2 P))^(1/3) so that it holds V with
+    the order's aspect W : P kept (s = 0.998 for 120 / 60 / 450; ``load_scene`` refuses
+    an order whose s^3 is outside ``EXPANDER_ORDER_RANGE``). Below the nominal fill
+    the shell deflates, above it stretches, with its base kept: the cavity's semi-axes
+    are (A, A, C v / V), A = s W/2, C = s P/2, up to a sphere on the base at
+    v = V W / P (``expander_capacity_ml``). The lattice's shell, t thick (a cell, where
+    a real shell is about 1 mm), lies outside the cavity: the outer semi-axes are the
+    cavity's plus t.
+    """
     t = body_cfg["shell_layers"] * body_cfg["spacing"]
-    if a <= 2.0 * t:
-        raise SceneError("expander", "base_width_mm", f"too small for a shell {t * 1e3:g} mm thick")
+    nominal = body_cfg["fill_volume_ml"]
+    s = (nominal / expander_order_volume_ml(body_cfg)) ** (1.0 / 3.0)
+    a = s * 0.5 * body_cfg["base_width_mm"] * MM
     v = body_cfg["initial_fill_ml"] if volume_ml is None else volume_ml
-    c = t + 3.0 * v * ML / (4.0 * math.pi * (a - t) ** 2)
-    if volume_ml is not None and volume_ml >= body_cfg["fill_volume_ml"]:
-        c = max(c, 0.5 * body_cfg["projection_mm"] * MM)
-    return np.array([a, a, c]), t
+    c = s * 0.5 * body_cfg["projection_mm"] * MM * v / nominal
+    return np.array([a + t, a + t, c + t]), t
 
 
 def expander_capacity_ml(body_cfg: dict) -> float:
-    """The largest fill [ml] the shape model reaches: a cavity of the base width less
-    the shell, 4/3 pi (W/2 - t)^3, a sphere. More would have to stand taller than
-    wide on the kept base, which the model (a flattened ellipsoid) is not; a real
-    shell would widen its base, which the model keeps (inf when the base is too
-    small for the shell, which ``expander_shape`` refuses)."""
-    a = 0.5 * body_cfg["base_width_mm"] * MM
-    t = body_cfg["shell_layers"] * body_cfg["spacing"]
-    return 4.0 / 3.0 * math.pi * (a - t) ** 3 / ML if a > 2.0 * t else math.inf
+    """The largest fill [ml] the shape model reaches: the cavity stretched on its kept
+    base to a sphere, V W / P (900 ml for 120 / 60 / 450). More would have to stand
+    taller than wide on the kept base, which the model (a flattened ellipsoid) is
+    not; a real shell would widen its base."""
+    return body_cfg["fill_volume_ml"] * body_cfg["base_width_mm"] / body_cfg["projection_mm"]
+
+
+def _check_order(source: str, prefix: str, b: dict) -> None:
+    """SceneError when W, P and V do not describe one shell (``expander_shape``)."""
+    if b["projection_mm"] > b["base_width_mm"]:
+        raise SceneError(source, f"{prefix}.projection_mm", f"must not exceed base_width_mm ({b['base_width_mm']:g}): "
+                         f"the model stands at most as tall as wide on its base, got {b['projection_mm']:g}")
+    held = expander_order_volume_ml(b)
+    lo, hi = EXPANDER_ORDER_RANGE
+    if not lo * held <= b["fill_volume_ml"] <= hi * held:
+        raise SceneError(source, f"{prefix}.fill_volume_ml",
+                         f"{b['fill_volume_ml']:g} ml does not fit base_width_mm = {b['base_width_mm']:g} and "
+                         f"projection_mm = {b['projection_mm']:g}: a shell that wide and tall holds {held:.1f} ml "
+                         f"(2/3 pi (W/2)^2 P), and an order between {lo:g} and {hi:g} times that "
+                         f"({lo * held:.1f} to {hi * held:.1f} ml) is built")
 
 
 def _check_fill_reach(source: str, cfg: dict) -> None:
-    """SceneError for an expander's initial fill or fill schedule beyond the shape model."""
-    for name, b in cfg["bodies"].items():
-        if b["shape"] == "expander" and b["initial_fill_ml"] > expander_capacity_ml(b):
-            raise SceneError(source, f"bodies.{name}.initial_fill_ml", _beyond(name, b, [b["initial_fill_ml"]]))
+    """SceneError for an expander's fill schedule beyond the shape model (the initial
+    fill cannot be: it is at most the nominal fill, which is at most the capacity)."""
     for name, d in cfg["drivers"].items():
         b = cfg["bodies"][d["body"]]
         if d["type"] == "inflation" and b["shape"] == "expander" and max(d["volumes_ml"]) > expander_capacity_ml(b):
@@ -349,10 +378,9 @@ def _check_fill_reach(source: str, cfg: dict) -> None:
 
 
 def _beyond(name: str, b: dict, volumes) -> str:
-    t = b["shell_layers"] * b["spacing"]
-    return (f"{max(volumes):g} ml is more than expander {name!r} can reach: with its base width "
-            f"{b['base_width_mm']:g} mm kept and a {t * 1e3:g} mm shell it holds at most "
-            f"{expander_capacity_ml(b):.1f} ml, as a sphere (got {', '.join(f'{v:g}' for v in volumes)} ml)")
+    return (f"{max(volumes):g} ml is more than expander {name!r} can reach: stretched on its kept base it "
+            f"holds at most {expander_capacity_ml(b):.1f} ml (V W / P), as a sphere "
+            f"(got {', '.join(f'{v:g}' for v in volumes)} ml)")
 
 
 def reach_extent(scene: Scene, name: str, body) -> np.ndarray | None:
@@ -522,10 +550,7 @@ def build_world(scene: Scene, device: str | None = None) -> World:
             body = build(key, lattice.ellipsoid, b["semi_axes"], b["spacing"], mats[b["material"]],
                          shell_layers=shell, shell_thickness=b["shell_thickness"] or None, **common)
         else:  # expander: centre is the middle of its base, on the chest wall
-            try:
-                axes, thickness = expander_shape(b)
-            except SceneError as e:
-                raise SceneError(src, f"{key}.{e.key}", e.problem) from None
+            axes, thickness = expander_shape(b)
             common["center"] = tuple(local(b["center"]) + np.array([0.0, 0.0, axes[2]]))
             body = build(key, lattice.ellipsoid, tuple(axes), b["spacing"], mats[b["material"]],
                          shell_layers=b["shell_layers"], shell_thickness=thickness, **common)
