@@ -51,6 +51,10 @@ def test_plan_checks_every_case_and_hashes_each():
     (["simulation.substepz=1,2"], 'simulation.substepz: unknown key (did you mean "substeps"?)'),
     (["collisions.touch.stiffness=50,-1"], "collisions.touch.stiffness: must be > 0, got -1"),
     (["collisions.touch.stiffness"], "--grid: expected KEY=V1,V2,..., got 'collisions.touch.stiffness'"),
+    # Checks made when the world is built, without running it: the explicit stability
+    # limit (50 Hz at 2 substeps is dt = 10 ms) and the vertex rule's radius bound.
+    (["simulation.substeps=100,2"], "simulation.substeps: dt=0.01 s is above the explicit stability limit"),
+    (["collisions.touch.check_radius=false,true"], "collisions.touch.radius: "),
 ])
 def test_bad_input_is_refused_before_any_case_runs(tmp_path, grid, said):
     out = tmp_path / "sweep"
@@ -59,6 +63,18 @@ def test_bad_input_is_refused_before_any_case_runs(tmp_path, grid, said):
     line = one_line(proc)
     assert line.startswith("voxcol: error: ") and said in line, line
     assert not out.exists()  # nothing written, not even the folder
+    if "case " in line:  # a build-time refusal names the case
+        assert line.endswith("_substeps-2)") or line.endswith("_check_radius-true)"), line
+
+
+def test_an_unreachable_scheduler_is_refused_before_anything_is_written(tmp_path):
+    out = tmp_path / "sweep"
+    proc = voxcol("sweep", str(MINI), "--grid", "collisions.touch.stiffness=50,60", "--out", str(out),
+                  "--scheduler", "tcp://127.0.0.1:9")  # the discard port: nothing listens
+    assert proc.returncode == 2
+    line = one_line(proc)
+    assert line.startswith("voxcol: error: --scheduler: cannot connect to 'tcp://127.0.0.1:9'"), line
+    assert not out.exists()  # no folder, no manifest
 
 
 def usd_points(path):

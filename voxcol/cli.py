@@ -197,6 +197,7 @@ def cmd_sweep(args) -> int:
         raise KeyboardInterrupt
 
     signal.signal(signal.SIGTERM, on_term)
+    _quiet_warp()  # every case's world is built here once, unrun, for the checks made at build time
     try:
         result = run_sweep(args.scene, args.grid, out=args.out, scheduler=args.scheduler, workers=args.workers,
                            threads=args.threads, frames=args.frames, device=args.device, overrides=args.overrides,

@@ -46,6 +46,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from .scene import bundled_scenes, load_scene, parse_override, resolve
+from .schema import SceneError
 
 # Summary columns: (metric column suffix, how it is reduced over the frames).
 PLANNING_SUMMARY = (
@@ -142,6 +143,23 @@ def plan(scene: str, grid, *, overrides=(), threads: int = 1, frames: int | None
         name = "_".join(f"{key.rsplit('.', 1)[-1]}-{_label(v)}" for (key, _), v in zip(grid, combo))
         cases.append(Case(f"{i:03d}_{name}", values, common + sets, s.content_hash, s.simulation["frames"]))
     return cases
+
+
+def check_builds(scene: str, cases: list[Case]) -> None:
+    """Build every case's world on the CPU, without running it, so that the checks made
+    at build time (the explicit stability limit, a radius the contact rule refuses, a
+    mesh that cannot be read or meshed, a vertex set or region that holds nothing) refuse
+    the sweep before any case runs: SceneError naming the first refused case. A case's
+    device is not checked here (a cluster's GPU workers have what this machine may not)."""
+    import gc
+
+    for c in cases:
+        s = load_scene(scene, c.overrides)
+        try:
+            s.build("cpu")
+        except SceneError as e:
+            raise SceneError(e.source, e.key, f"{e.problem} (case {c.id})") from None
+        gc.collect()  # one case's world at a time
 
 
 def scene_argument(scene: str) -> str:
@@ -265,9 +283,11 @@ def _manifest(out: Path, scene: str, grid, cases: list[Case], results: dict) -> 
 
 def run_sweep(scene: str, grid_items, *, out: str | Path = "sweep", scheduler: str | None = None,
               workers: int | None = None, threads: int | None = None, frames: int | None = None,
-              device: str | None = None, overrides=(), progress: bool = True, log=None) -> SweepResult:
+              device: str | None = None, overrides=(), progress: bool = True, log=None,
+              check: bool = True) -> SweepResult:
     """Run the sweep (see the module's text). Raises SweepError or SceneError for bad
-    input before any case runs; ``log`` (a callable) gets one line per event."""
+    input before any case runs (``check``: every case's world built once, see
+    ``check_builds``); ``log`` (a callable) gets one line per event."""
     log = log or (lambda line: None)
     grid = parse_grid(grid_items)
     out = Path(out)
@@ -287,6 +307,29 @@ def run_sweep(scene: str, grid_items, *, out: str | Path = "sweep", scheduler: s
         workers = workers or min(cores, n_combos)
         threads = threads or max(1, cores // workers)
     cases = plan(scene, grid, overrides=overrides, threads=threads, frames=frames, device=device)
+    if check:
+        check_builds(scene, cases)
+    # An existing cluster is reached before anything is written: an unreachable one
+    # leaves no output folder and no manifest.
+    client = connect(scheduler) if scheduler else None
+    try:
+        return _run(scene, grid, cases, out, client, scheduler, workers, threads, progress, log)
+    finally:
+        if client is not None:
+            client.close()
+
+
+def connect(scheduler: str):
+    """A distributed Client of the cluster at ``scheduler``; SweepError if it cannot be reached."""
+    from distributed import Client
+
+    try:
+        return Client(scheduler, timeout="10s")
+    except (OSError, TimeoutError, ValueError) as e:
+        raise SweepError(f"--scheduler: cannot connect to {scheduler!r}: {e}") from None
+
+
+def _run(scene, grid, cases, out, client, scheduler, workers, threads, progress, log) -> SweepResult:
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as e:
@@ -303,26 +346,21 @@ def run_sweep(scene: str, grid_items, *, out: str | Path = "sweep", scheduler: s
     if skipped:
         log(f"{len(skipped)} of {len(cases)} cases already complete (same scene sha256), skipped")
     if todo:
-        _dispatch(todo, scene, out, grid, cases, results, scheduler, workers, threads, progress, log)
+        _dispatch(todo, scene, out, grid, cases, results, client, scheduler, workers, threads, progress, log)
     write_tables(out, cases, results, grid)
     wall = time.perf_counter() - start
     code = 1 if any(r["status"] != "completed" for r in results.values()) else 0
     return SweepResult(out, cases, results, skipped, wall, code)
 
 
-def _dispatch(todo, scene, out, grid, cases, results, scheduler, workers, threads, progress, log) -> None:
+def _dispatch(todo, scene, out, grid, cases, results, client, scheduler, workers, threads, progress, log) -> None:
     from distributed import Client, LocalCluster, as_completed
     from tqdm import tqdm
 
     arg = scene_argument(scene)
     cluster = None
     try:
-        if scheduler:
-            try:
-                client = Client(scheduler, timeout="10s")
-            except (OSError, TimeoutError) as e:
-                raise SweepError(f"--scheduler: cannot connect to {scheduler!r}: {e}") from None
-        else:
+        if client is None:
             # Spawned worker processes (distributed's default start method), one task
             # thread each: a worker runs one case at a time, with ``threads`` threads.
             import logging
@@ -364,7 +402,8 @@ def _dispatch(todo, scene, out, grid, cases, results, scheduler, workers, thread
             bar.close()
             for fut in futures:
                 fut.cancel()
-        client.close()
+        if cluster is not None:
+            client.close()
     finally:
         if cluster is not None:
             cluster.close()
