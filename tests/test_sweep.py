@@ -206,3 +206,15 @@ def test_an_interrupted_sweep_resumes_without_redoing_finished_cases(tmp_path):
     assert {d: (out / "cases" / d / f"{d}.usdc").stat().st_mtime_ns for d in done} == stamps
     assert all(json.loads(p.read_text())["status"] == "completed" for p in out.glob("cases/*/result.json"))
     assert len(list(out.glob("cases/*/result.json"))) == 3
+
+
+@pytest.mark.slow  # two cases run twice: about 3 min on 2 busy cores
+def test_bench_sweep_times_both_sides_and_prints_the_ratio():
+    from voxcol.bench.sweep import bench_sweep
+
+    lines = []
+    got = bench_sweep(str(MINI), ["collisions.touch.stiffness=50,80"], frames=2, log=lines.append)
+    assert got["cases"] == ["000_stiffness-50", "001_stiffness-80"]
+    assert got["serial_s"] > 0 and got["sweep_s"] > 0 and got["ratio"] == got["serial_s"] / got["sweep_s"]
+    assert lines[-1] == f"ratio serial / sweep: {got['ratio']:.2f}x"
+    assert any(line.startswith("000_stiffness-50 ") for line in lines)

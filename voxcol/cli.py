@@ -54,14 +54,16 @@ def _parser() -> argparse.ArgumentParser:
                    help="the punch's contact rule: line (the paper's, r = h) or surface (vertex-triangle, 0.2 mm)")
 
     b = sub.add_parser("bench", help="benchmarks that print their numbers and ratios")
-    b.add_argument("what", choices=["collision", "step", "scaling", "peer", "implicit", "soak"],
+    b.add_argument("what", choices=["collision", "step", "scaling", "peer", "implicit", "soak", "sweep"],
                    help="collision: VoxelDetector vs HashGrid vs brute force; step: the full cylinder_press substep "
                         "per stage at ~20k and ~50k vertices, 1 thread and all cores; scaling: ~10k to ~300k "
                         "vertices (add 1000000 to --sizes); peer: the same press in Newton; implicit: explicit vs "
                         "implicit on both scenes and the quasi-static mode (reaction force, fill volume, CG "
                         "iterations, real-time factors; "
                         "--frames, --substeps); soak: a long run of a small scene, memory, handles and output "
-                        "size every --every frames, fails unless memory stays flat (--frames, --scene)")
+                        "size every --every frames, fails unless memory stays flat (--frames, --scene); sweep: the --grid "
+                        "cases of --scene run one after another and through voxcol sweep on a LocalCluster, both "
+                        "wall times and the ratio (--frames, --set, --workers, --threads of the serial runs)")
     b.add_argument("--frames", type=int, default=None, help="implicit: cylinder_press frames (default: its whole "
                                                             "run); soak: frames to run (default 10000)")
     b.add_argument("--scene", default=None, help="soak: a scene file or bundled name (default: a small press, "
@@ -72,7 +74,12 @@ def _parser() -> argparse.ArgumentParser:
     b.add_argument("--sizes", default=None,
                    help="comma separated: point counts (collision, default 10000,100000,1000000) or vertex "
                         "counts (scaling, default 10000,30000,100000,300000)")
-    b.add_argument("--repeats", type=int, default=5, help="timed runs per case (the median is shown)")
+    b.add_argument("--repeats", type=int, default=None, help="timed runs per case (the median is shown; "
+                                                                 "default 5, sweep 1)")
+    b.add_argument("--grid", action="append", default=[], metavar="KEY=V1,V2,...", help="sweep: as voxcol sweep")
+    b.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="sweep: override a scene key in every case")
+    b.add_argument("--workers", type=int, default=None, help="sweep: local workers (default as voxcol sweep)")
     b.add_argument("--threads", type=int, default=0, help="threads of the threaded runs (step, scaling, peer); "
                                                           "0 = all cores")
     b.add_argument("--no-fill", action="store_true", help="implicit: skip implant_inflate's comparison")
@@ -241,6 +248,10 @@ def cmd_bench(args) -> int:
         return 0
     if args.what == "soak":
         return _bench_soak(args)
+    if args.what == "sweep":
+        return _bench_sweep(args)
+    if args.repeats is None:
+        args.repeats = 5
     if args.what == "collision":
         from .bench import collision as bench_collision
 
@@ -264,6 +275,32 @@ def cmd_bench(args) -> int:
         from .bench.peer import bench_peer
 
         bench_peer(repeats=args.repeats, threads=args.threads)
+    return 0
+
+
+def _bench_sweep(args) -> int:
+    from .schema import SceneError
+
+    try:
+        from .bench.sweep import bench_sweep
+        from .sweep import SweepError
+        import distributed, pandas, pyarrow  # noqa: F401,E401
+    except ImportError as e:
+        return _error(f"bench sweep needs dask[distributed], pandas and pyarrow ({e.name} is missing): "
+                      "pip install 'voxcol[sweep]'")
+    if not args.scene:
+        return _error("--scene: bench sweep needs a scene file or bundled name")
+    for name, value, low in (("--frames", args.frames, 1), ("--repeats", args.repeats, 1), ("--workers", args.workers, 1),
+                             ("--threads", args.threads, 0)):
+        if value is not None and value < low:
+            return _error(f"{name}: must be at least {low}, got {value}")
+    try:
+        bench_sweep(args.scene, args.grid, overrides=args.overrides, frames=args.frames, workers=args.workers,
+                    threads=args.threads, repeats=args.repeats or 1)
+    except (SceneError, SweepError) as e:
+        return _error(str(e))
+    except RuntimeError as e:
+        return _error(f"bench sweep: {e}") - 1  # a case failed: exit 1
     return 0
 
 
