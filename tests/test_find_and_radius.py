@@ -311,13 +311,14 @@ def test_scene_refuses_a_radius_below_the_measured_face():
     """cylinder_press with its former line rule (its mapped indenter's largest faces
     need 3.04 mm for "line" against its 2.5 mm): with the check on, the loader refuses
     it, naming the numbers; implant_inflate's former plane3 at 6 mm passes its shell's
-    measured 4.68 mm and is refused at 4.5 mm."""
+    measured 4.88 mm (4.68 mm before the shell was shaped by its projection, issue 15:
+    wider and flatter at 180 ml, so larger faces) and is refused at 4.5 mm."""
     from voxcol.bench.common import VERTEX_RULE
 
     with pytest.raises(SceneError, match=r"collisions\.press\.radius.*0\.0025 m.*0\.00214991 m.*0\.00304043 m"):
         load_scene("cylinder_press", [*VERTEX_RULE["cylinder_press"], "collisions.press.check_radius=true"]).build(
             device="cpu")
-    with pytest.raises(SceneError, match=r"collisions\.pocket\.radius.*'plane3'.*0\.00467"):
+    with pytest.raises(SceneError, match=r"collisions\.pocket\.radius.*'plane3'.*0\.00488"):
         load_scene("implant_inflate", [*VERTEX_RULE["implant_inflate"], "collisions.pocket.radius=0.0045"]).build(
             device="cpu")
     world = load_scene("implant_inflate", VERTEX_RULE["implant_inflate"]).build(device="cpu")
