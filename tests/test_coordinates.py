@@ -86,9 +86,10 @@ def test_cavity_volume_far_from_the_origin(tmp_path):
     v_origin, p_origin, exact = fill_at_rest(world_at(tmp_path, EXPANDER, "expander", 0.0))
     v_far, p_far, _ = fill_at_rest(world_at(tmp_path, EXPANDER, "expander", SHIFT))
     p_exact = 2.0e6 * 0.01 / 1.01  # K (V_t - V) / V_t [Pa]
-    # The reference: the float64 volume of the lattice at the origin (178.846 ml),
-    # whose float32 positions are within 4e-9 m of the built ones. Measured at the
-    # origin, and now at (1, 1, 1) m, 1.7e-7: float32's rounding of the sum.
+    # The reference: the float64 volume of the lattice at the origin (178.846 ml;
+    # 178.864 ml since issue 15 shaped the shell by its projection), whose float32
+    # positions are within 4e-9 m of the built ones. Measured at the origin, and now
+    # at (1, 1, 1) m, 1.7e-7 (3.0e-6 on the new shell): float32's rounding of the sum.
     assert v_origin == pytest.approx(exact, rel=1e-5)
     # The code before local coordinates read 178.564 ml at (1, 1, 1) m (-1.6e-3) and a
     # fill pressure of 22.93 kPa instead of 19.80 kPa (+16 %).
