@@ -51,6 +51,10 @@ def test_plan_checks_every_case_and_hashes_each():
     (["simulation.substepz=1,2"], 'simulation.substepz: unknown key (did you mean "substeps"?)'),
     (["collisions.touch.stiffness=50,-1"], "collisions.touch.stiffness: must be > 0, got -1"),
     (["collisions.touch.stiffness"], "--grid: expected KEY=V1,V2,..., got 'collisions.touch.stiffness'"),
+    # Checks made when the world is built, without running it: the explicit stability
+    # limit (50 Hz at 2 substeps is dt = 10 ms) and the vertex rule's radius bound.
+    (["simulation.substeps=100,2"], "simulation.substeps: dt=0.01 s is above the explicit stability limit"),
+    (["collisions.touch.check_radius=false,true"], "collisions.touch.radius: "),
 ])
 def test_bad_input_is_refused_before_any_case_runs(tmp_path, grid, said):
     out = tmp_path / "sweep"
@@ -59,6 +63,18 @@ def test_bad_input_is_refused_before_any_case_runs(tmp_path, grid, said):
     line = one_line(proc)
     assert line.startswith("voxcol: error: ") and said in line, line
     assert not out.exists()  # nothing written, not even the folder
+    if "case " in line:  # a build-time refusal names the case
+        assert line.endswith("_substeps-2)") or line.endswith("_check_radius-true)"), line
+
+
+def test_an_unreachable_scheduler_is_refused_before_anything_is_written(tmp_path):
+    out = tmp_path / "sweep"
+    proc = voxcol("sweep", str(MINI), "--grid", "collisions.touch.stiffness=50,60", "--out", str(out),
+                  "--scheduler", "tcp://127.0.0.1:9")  # the discard port: nothing listens
+    assert proc.returncode == 2
+    line = one_line(proc)
+    assert line.startswith("voxcol: error: --scheduler: cannot connect to 'tcp://127.0.0.1:9'"), line
+    assert not out.exists()  # no folder, no manifest
 
 
 def usd_points(path):
@@ -190,3 +206,15 @@ def test_an_interrupted_sweep_resumes_without_redoing_finished_cases(tmp_path):
     assert {d: (out / "cases" / d / f"{d}.usdc").stat().st_mtime_ns for d in done} == stamps
     assert all(json.loads(p.read_text())["status"] == "completed" for p in out.glob("cases/*/result.json"))
     assert len(list(out.glob("cases/*/result.json"))) == 3
+
+
+@pytest.mark.slow  # two cases run twice: about 3 min on 2 busy cores
+def test_bench_sweep_times_both_sides_and_prints_the_ratio():
+    from voxcol.bench.sweep import bench_sweep
+
+    lines = []
+    got = bench_sweep(str(MINI), ["collisions.touch.stiffness=50,80"], frames=2, log=lines.append)
+    assert got["cases"] == ["000_stiffness-50", "001_stiffness-80"]
+    assert got["serial_s"] > 0 and got["sweep_s"] > 0 and got["ratio"] == got["serial_s"] / got["sweep_s"]
+    assert lines[-1] == f"ratio serial / sweep: {got['ratio']:.2f}x"
+    assert any(line.startswith("000_stiffness-50 ") for line in lines)
