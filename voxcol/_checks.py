@@ -79,3 +79,10 @@ def array(name: str, value, *, shape: tuple, kind: str) -> np.ndarray:
         bad = a[~np.isfinite(a)].flat[0]
         raise ValueError(f"{name} must be finite, got {bad}")
     return a
+
+
+def choice(name: str, value, choices: tuple) -> str:
+    """``value`` if it is one of ``choices``, else ValueError naming them."""
+    if value not in choices:
+        raise ValueError(f"{name} must be one of {', '.join(map(repr, choices))}, got {value!r}")
+    return value

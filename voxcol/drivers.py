@@ -7,7 +7,6 @@ import warp as wp
 
 from . import _checks
 from .body import Body, reference_point, signed_volume
-from .kernels import coarse as coarse_kernels
 from .kernels import implicit as ik
 from .kernels import integrate as integrate_kernels
 from .kernels import pressure as pressure_kernels
@@ -273,10 +272,7 @@ class InflationDriver(ForceTerm):
     def coarse(self, op, cm, ck, cc):
         """k (P^T g)(P^T g)^T, dense on the host: added to the coarse matrix there."""
         level = op.coarse_level
-        level.rc.zero_()
-        wp.launch(coarse_kernels.restrict, dim=op.num_dofs, inputs=[self._grad, level.aggregate, level.rc],
-                  device=op.device)
-        gc = level.rc.numpy().astype(np.float64)
+        gc = level.restricted(self._grad)
         level.host_updates.append((ck * float(self._coefficient.numpy()[0])) * np.outer(gc, gc))
 
 

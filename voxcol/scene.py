@@ -584,6 +584,7 @@ def build_world(scene: Scene, device: str | None = None) -> World:
                     damping=sim_cfg["damping"], tolerance=sim_cfg["tolerance"],
                     max_iterations=sim_cfg["max_iterations"], threads=sim_cfg["threads"],
                     coarse=sim_cfg["coarse"], coarse_refresh=sim_cfg["coarse_refresh"],
+                    preconditioner=sim_cfg["preconditioner"],
                     newton_iterations=sim_cfg["newton_iterations"], newton_tolerance=sim_cfg["newton_tolerance"])
     else:
         try:

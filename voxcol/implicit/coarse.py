@@ -122,6 +122,17 @@ class TwoLevel:
         return lambda: wp.launch(coarse_kernels.coarse_solve, dim=rc.shape[0], inputs=[self.inverse, rc, ec],
                                  device=d)
 
+    def start(self, ws):
+        """The first direction's correction (``PCG.solve``: z is block Jacobi's)."""
+        self.correct(ws.r, ws.z, ws.sc)
+
+    def restricted(self, g) -> np.ndarray:
+        """P^T g (a (num_dofs,) vec3 device array), flat (float64)."""
+        self.rc.zero_()
+        wp.launch(coarse_kernels.restrict, dim=self.op.num_dofs, inputs=[g, self.aggregate, self.rc],
+                  device=self.op.device)
+        return self.rc.numpy().astype(np.float64)
+
     def correct(self, r, z, sc, scale: float = 1.0):
         """z += scale P A_c^-1 P^T r, and its part of r.z into the CG scalars ``sc``.
         The CG loop runs the same steps fused into its update and direction kernels

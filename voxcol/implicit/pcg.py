@@ -84,7 +84,7 @@ class PCG:
         self._start(b, dv if warm else None, 0, cm, ck, cc)
         level = op.coarse_level
         if level is not None:
-            level.correct(ws.r, ws.z, ws.sc)
+            level.start(ws)
             wp.copy(ws.p, ws.z)
         tol_sq = max(self.tolerance ** 2 * ref_sq, self.atol ** 2)
         rr = ws.scalar(CGScalar.RR)

@@ -13,12 +13,15 @@ from ..body import Body
 from ..kernels import cg as cgk
 from ..simulator import Simulator
 from .coarse import TwoLevel
+from .multigrid import Multigrid
 from .operator import Operator
 from .pcg import PCG
 from .newton import Newton
 from .quasi_static import QuasiStatic
 
 log = logging.getLogger("voxcol.implicit")
+
+PRECONDITIONERS = ("two_level", "jacobi", "multigrid")
 
 
 class ImplicitSimulator(QuasiStatic, Newton, Simulator):
@@ -46,7 +49,11 @@ class ImplicitSimulator(QuasiStatic, Newton, Simulator):
         (``voxcol.implicit.coarse.TwoLevel``), in lattice spacings of each body (0:
         block Jacobi alone), grown by half until at most ``max_coarse_unknowns``;
     coarse_refresh: ``step()`` calls (frames, in the runner) between rebuilds of the
-        coarse matrix;
+        coarse matrix (the multigrid's matrices too);
+    preconditioner: "two_level" (block Jacobi plus the aggregates' coarse solve,
+        ``coarse`` 0 leaves the Jacobi alone), "jacobi", or "multigrid" (the V-cycle
+        of ``voxcol.implicit.multigrid.Multigrid``, coarsest level at most
+        ``multigrid_coarse_unknowns``, ``multigrid_sweeps`` smoothing sweeps each way);
     newton_iterations: Newton iterations per time step at most (1: the linearly
         implicit step; more: ``voxcol.implicit.newton``, the incremental potential
         minimised with the Armijo line search, every iteration's direction from PCG);
@@ -85,6 +92,9 @@ class ImplicitSimulator(QuasiStatic, Newton, Simulator):
         max_coarse_unknowns: int = 1500,
         newton_iterations: int = 1,
         newton_tolerance: float = 1.0e-3,
+        preconditioner: str = "two_level",
+        multigrid_coarse_unknowns: int = 600,
+        multigrid_sweeps: int = 1,
         observers: Sequence = (),
     ):
         super().__init__(bodies, collisions, drivers, force_terms, dt=dt, gravity=gravity, damping=damping,
@@ -104,7 +114,15 @@ class ImplicitSimulator(QuasiStatic, Newton, Simulator):
                 check_every = 1 if d.is_cpu else 8
             self.check_every = _checks.positive_int("check_every", check_every)
             self.operator = op = Operator(self.model, self.terms, threads=self.threads, psd=psd)
-            if self.coarse:
+            self.preconditioner = _checks.choice("preconditioner", preconditioner, PRECONDITIONERS)
+            if self.preconditioner == "multigrid":
+                if solver != "pcg":
+                    raise ValueError(f"preconditioner 'multigrid' needs solver 'pcg', got {solver!r}")
+                op.coarse_level = Multigrid(op, _checks.positive_int("multigrid_coarse_unknowns",
+                                                                     multigrid_coarse_unknowns),
+                                            self.coarse_refresh, _checks.positive_int("multigrid_sweeps",
+                                                                                      multigrid_sweeps))
+            elif self.preconditioner == "two_level" and self.coarse:
                 op.coarse_level = TwoLevel(op, self.coarse, self.max_coarse_unknowns, self.coarse_refresh)
             self.pcg = PCG(op, tolerance=self.tolerance, atol=self.atol, max_iterations=self.max_iterations,
                            check_every=self.check_every, solver=solver)

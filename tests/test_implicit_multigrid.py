@@ -1,0 +1,152 @@
+"""The implicit solver's multigrid preconditioner (``voxcol/implicit/multigrid.py``,
+``kernels/multigrid.py``): trilinear prolongation against linear fields, the fine
+matrix against the matrix-free product, the V-cycle symmetric positive definite, and
+CG with it against numpy's dense solve and against block Jacobi."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import warp as wp
+
+from voxcol.implicit import ImplicitSimulator
+from voxcol.implicit.multigrid import Multigrid, trilinear_prolongation
+from voxcol.scene import load_scene
+
+SCENE = (Path(__file__).parent / "data" / "mini.toml").read_text().replace(
+    "viscosity = 0.05\n", "viscosity = 0.05\npoisson_ratio = 0.45\n")
+
+
+def _in_contact(tmp_path, device="cpu", spacing=0.005):
+    p = tmp_path / "mini.toml"
+    p.write_text(SCENE)
+    world = load_scene(p, ["simulation.integrator=implicit", "simulation.substeps=5",
+                           f"simulation.device={device}", f"bodies.block.spacing={spacing}"]).build()
+    for _ in range(12):  # the pusher presses into the block
+        world.simulator.step(5)
+    assert world.collisions["touch"].num_contacts > 0
+    return world.simulator
+
+
+def _multigrid(sim, h=None, **kw) -> ImplicitSimulator:
+    """A simulator on the same bodies and contacts with the V-cycle, levels down to
+    30 unknowns (the mini scene would otherwise fit one dense level)."""
+    mg = ImplicitSimulator(sim.bodies, sim.collisions, sim.drivers, dt=sim.dt, preconditioner="multigrid",
+                           multigrid_coarse_unknowns=30, **kw)
+    h = mg.dt if h is None else h
+    mg.compute_forces(with_springs=False)
+    mg.assemble(1.0, h * h, h)
+    return mg
+
+
+def test_trilinear_prolongation_reproduces_linear_fields():
+    """Rigid motions and uniform strains are in the coarse space exactly: P applied to
+    a linear field's nodal values gives the field at the points; a point on a node
+    takes that node alone."""
+    rng = np.random.default_rng(0)
+    points = rng.uniform(-0.02, 0.03, size=(500, 3))
+    lattice = np.stack(np.meshgrid(*[np.arange(5) * 0.0025] * 3, indexing="ij"), -1).reshape(-1, 3)
+    lattice = lattice.astype(np.float32).astype(np.float64) - 0.05  # float32 rest positions, off the grid by ~1e-9 m
+    # exact for general points; on the lattice within the snapping of its float32
+    # positions to the grid (measured 4.7e-10 m for offsets of ~1e-9 m)
+    for x, origin, atol in ((points, points.min(axis=0), 1e-12), (lattice, lattice.min(axis=0), 1e-8)):
+        rows, cols, w, nodes = trilinear_prolongation(x, 0.005, origin)
+        field = np.array([[0.3, -1.2, 0.5], [2.0, 0.1, -0.7], [-0.4, 0.9, 1.1]])
+        u_nodes = nodes @ field.T + 0.01
+        u = np.zeros_like(x)
+        np.add.at(u, rows, w[:, None] * u_nodes[cols])
+        np.testing.assert_allclose(u, x @ field.T + 0.01, rtol=0, atol=atol)
+    counts = np.bincount(rows, minlength=len(lattice)).reshape(5, 5, 5)
+    assert counts[0, 0, 0] == 1 and counts[1, 0, 0] == 2 and counts[1, 1, 1] == 8  # on a node, edge, cell centre
+
+
+def test_fine_matrix_is_the_operator(tmp_path):
+    """The levels' fine matrix, built from triplets, against the matrix-free product on
+    random vectors (free block: S A S; constrained rows the identity)."""
+    mg = _multigrid(_in_contact(tmp_path))
+    level = mg.operator.coarse_level
+    assert isinstance(level, Multigrid) and len(level.levels) >= 3 and mg.num_slots > 0
+    a = Multigrid._dense(level.levels[0].a)
+    free = np.repeat(mg.mask.numpy() > 0, 3)
+    rng = np.random.default_rng(1)
+    y = wp.zeros(mg.num_dofs, dtype=wp.vec3)
+    for _ in range(3):
+        x = rng.normal(size=3 * mg.num_dofs) * free
+        mg.product(wp.array(x.reshape(-1, 3).astype(np.float32), dtype=wp.vec3), y, 1.0, mg.dt ** 2, mg.dt)
+        ref = y.numpy().reshape(-1).astype(np.float64) * free
+        # float32 blocks summed in another order: measured 3e-7 of the largest entry
+        np.testing.assert_allclose((a @ x) * free, ref, rtol=0, atol=1e-5 * np.abs(ref).max())
+
+
+def test_vcycle_is_symmetric_positive_definite(tmp_path, device):
+    """x . V y = y . V x and V positive definite on the free unknowns (CG needs both),
+    checked on the dense V built column by column."""
+    mg = _multigrid(_in_contact(tmp_path, device))
+    level = mg.operator.coarse_level
+    free = np.flatnonzero(np.repeat(mg.mask.numpy() > 0, 3))
+    r = wp.zeros(mg.num_dofs, dtype=wp.vec3, device=mg.device)
+    z = wp.zeros_like(r)
+    v = np.zeros((len(free), len(free)))
+    for k, dof in enumerate(free):
+        e = np.zeros(3 * mg.num_dofs, np.float32)
+        e[dof] = 1.0
+        r.assign(e.reshape(-1, 3))
+        level.apply(r, z)
+        v[:, k] = z.numpy().reshape(-1)[free]
+    scale = np.abs(v).max()
+    # float32 cycle: asymmetry measured at 2e-7 of the largest entry
+    np.testing.assert_allclose(v, v.T, rtol=0, atol=1e-5 * scale)
+    eig = np.linalg.eigvalsh(0.5 * (v + v.T))
+    assert eig.min() > 1e-4 * eig.max(), (eig.min(), eig.max())
+    # constrained unknowns get nothing
+    r.assign(np.random.default_rng(2).normal(size=(mg.num_dofs, 3)).astype(np.float32)
+             * mg.mask.numpy()[:, None].astype(np.float32))
+    level.apply(r, z)
+    assert np.all(z.numpy()[mg.mask.numpy() == 0] == 0.0)
+
+
+@pytest.mark.parametrize("sweeps", [1, 2])
+def test_cg_with_multigrid_solves_the_step_in_fewer_iterations(tmp_path, sweeps):
+    """A load step's system in contact, solved to 1e-6 with the V-cycle, equals numpy's
+    dense solve, in fewer iterations than block Jacobi and the two-level method (on
+    the block at half the mini scene's spacing, 845 vertices)."""
+    sim = _in_contact(tmp_path, spacing=0.0025)
+    runs = {}
+    for name in ("jacobi", "two_level", "multigrid"):
+        kw = {"multigrid_sweeps": sweeps} if name == "multigrid" else {}
+        s = (_multigrid(sim, 1.0, tolerance=1e-6, max_iterations=2000, **kw) if name == "multigrid" else
+             ImplicitSimulator(sim.bodies, sim.collisions, sim.drivers, dt=sim.dt, preconditioner=name,
+                               tolerance=1e-6, max_iterations=2000, coarse=2))
+        h = 1.0  # a load step's (equilibrium_step): stiffness-dominated, where block Jacobi is slow
+        s.compute_forces(with_springs=False)
+        s.assemble(1.0 + h * s.damping, h * h, h)
+        rng = np.random.default_rng(4)
+        b_np = rng.normal(size=(s.num_dofs, 3)).astype(np.float32) * s.mask.numpy()[:, None]
+        b = wp.array(b_np, dtype=wp.vec3)
+        dv = wp.zeros_like(b)
+        it, res, ok = s.pcg.solve(b, dv, 1.0 + h * s.damping, h * h, h, warm=False)
+        assert ok, (name, it, res)
+        runs[name] = (it, dv.numpy().reshape(-1).astype(np.float64))
+        if name == "multigrid":
+            a = Multigrid._dense(s.operator.coarse_level.levels[0].a)
+            free = np.flatnonzero(np.repeat(s.mask.numpy() > 0, 3))
+            ref = np.zeros(3 * s.num_dofs)
+            ref[free] = np.linalg.solve(a[np.ix_(free, free)], b_np.reshape(-1)[free].astype(np.float64))
+            # relative residual 1e-6, float32 products: measured 2e-6 of the largest component
+            np.testing.assert_allclose(runs[name][1], ref, rtol=0, atol=1e-4 * np.abs(ref).max())
+    it = {name: run[0] for name, run in runs.items()}
+    assert it["multigrid"] < 0.5 * it["jacobi"] and it["multigrid"] < it["two_level"], it
+
+
+def test_preconditioner_key_is_checked(tmp_path):
+    p = tmp_path / "mini.toml"
+    p.write_text(SCENE)
+    from voxcol.scene import SceneError
+
+    with pytest.raises(SceneError, match="preconditioner"):
+        load_scene(p, ["simulation.integrator=implicit", "simulation.preconditioner=amg"])
+    sim = load_scene(p, ["simulation.integrator=implicit", "simulation.preconditioner=jacobi"]).build().simulator
+    assert sim.operator.coarse_level is None
+    with pytest.raises(ValueError, match="needs solver 'pcg'"):
+        ImplicitSimulator(sim.bodies, sim.collisions, sim.drivers, dt=sim.dt, preconditioner="multigrid",
+                          solver="warp")

@@ -1,0 +1,311 @@
+"""A geometric multigrid V-cycle as the CG's preconditioner.
+
+Levels (built once from the rest shape, again when a vertex is freed or constrained):
+level 0 is the lattice's vertices; level l + 1 the nodes of a background grid of
+spacing 2^(l+1) h per body (h the body's lattice spacing, one origin for all levels,
+so the grids nest), and P_l interpolates trilinearly from level l + 1 to level l at
+the rest positions of level l's nodes. Trilinear interpolation reproduces every
+linear displacement field, so the six rigid modes (and the uniform strains) are in
+every coarse space exactly, with three unknowns a node: rotations come for free
+rather than as three more unknowns an aggregate. Built on rest positions alone, it
+takes the slabs, the mapped shells (cube -> ball) and the meshes' lattices alike.
+Constrained vertices have empty rows of P_0.
+
+Galerkin operators A_{l+1} = R_l A_l P_l (R_l = P_l^T, stored) with ``warp.sparse``
+products, from the fine matrix written as block triplets of the operator's Jacobian
+data (``voxcol.kernels.multigrid``); down to at most ``max_coarse_unknowns``, where
+the matrix (with the rank-one fill terms' k (R g)(R g)^T added) is inverted densely.
+Smoother: l1 block Jacobi (SPD and convergent with no eigenvalue estimate), ``sweeps``
+before and as many after, so the V-cycle is a symmetric positive definite operator,
+as CG needs. The numbers are rebuilt when the system's coefficients change and every
+``refresh`` ``step()`` calls (a load step always: ``stale``); a stale hierarchy is
+still an SPD preconditioner, a weaker one.
+
+Left out of the levels (each keeps the preconditioner SPD): the fill pressure's
+rank-one part below the coarsest level, and the cells' indefinite part when the
+operator is not ``psd``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import warp as wp
+import warp.sparse as wps
+
+from ..kernels import cg as cgk
+from ..kernels import multigrid as mgk
+
+
+def trilinear_prolongation(positions: np.ndarray, spacing: float, origin: np.ndarray):
+    """(rows, cols, weights, coarse positions) of the trilinear interpolation from the
+    nodes of a grid of ``spacing`` [m] at ``origin`` [m] to ``positions`` (k, 3) [m]:
+    the 8 corners of each point's grid cell, zero weights left out."""
+    q = (positions - origin) / spacing
+    # float32 rest positions sit up to ~1e-6 of a spacing off the grid: snapped, a
+    # lattice vertex on a coarse node takes that node alone (a stray 1e-7 weight on
+    # its neighbours would widen every coarse stencil).
+    q = np.where(np.abs(q - np.round(q)) < 1e-4, np.round(q), q)
+    cell = np.floor(q).astype(np.int64)
+    t = np.clip(q - cell, 0.0, 1.0)
+    rows, keys, weights = [], [], []
+    for corner in np.ndindex(2, 2, 2):
+        d = np.array(corner)
+        w = np.prod(np.where(d == 1, t, 1.0 - t), axis=1)
+        keep = w > 0.0
+        rows.append(np.flatnonzero(keep))
+        keys.append(cell[keep] + d)
+        weights.append(w[keep])
+    rows, keys, weights = np.concatenate(rows), np.concatenate(keys), np.concatenate(weights)
+    nodes, cols = np.unique(keys, axis=0, return_inverse=True)
+    return rows, cols.reshape(-1), weights, origin + nodes * spacing
+
+
+class _Level:
+    """One level: its matrix ``a`` (BSR of 3x3 blocks), smoother ``dinv``, the
+    prolongation ``p`` from the next level and restriction ``r`` (None at the
+    coarsest), and its vectors: right-hand side ``b``, iterates ``x``, ``y``."""
+
+    def __init__(self, size: int, device):
+        self.size = size
+        self.a = wps.bsr_zeros(size, size, wp.mat33, device=device)
+        self.dinv = wp.zeros(size, dtype=wp.mat33, device=device)
+        self.b = wp.zeros(size, dtype=wp.vec3, device=device)
+        self.x = wp.zeros(size, dtype=wp.vec3, device=device)
+        self.y = wp.zeros(size, dtype=wp.vec3, device=device)
+        self.p = self.r = None
+
+
+class Multigrid:
+    """The V-cycle preconditioner of an ``Operator`` (its ``coarse_level``).
+
+    max_unknowns: coarsest level's unknowns at most (a dense inverse); refresh:
+    ``step()`` calls between rebuilds of the levels' matrices; sweeps: smoothing
+    sweeps before and after the coarse correction.
+    After ``update``: ``levels`` (``_Level``), ``sizes`` (nodes a level),
+    ``inverse`` (the coarsest matrix's), ``rebuilds`` (numeric rebuilds so far).
+    """
+
+    replaces_jacobi = True
+
+    def __init__(self, op, max_unknowns: int, refresh: int, sweeps: int = 1, max_levels: int = 8):
+        self.op = op
+        self.max_unknowns = int(max_unknowns)
+        self.refresh = int(refresh)
+        self.sweeps = int(sweeps)
+        self.max_levels = int(max_levels)
+        self.stale = True
+        self.key = None
+        self.frames_since_rebuild = 0
+        self.levels: list[_Level] = []
+        self.mask = None
+        self.rebuilds = 0
+        self.host_updates: list[np.ndarray] = []
+        self._triplets = None
+
+    # -- when to rebuild ----------------------------------------------------------------
+    def start_frame(self):
+        """A ``step()`` call: every ``refresh`` of them the matrices are rebuilt."""
+        self.frames_since_rebuild += 1
+        if self.frames_since_rebuild >= self.refresh:
+            self.stale = True
+            self.frames_since_rebuild = 0
+
+    def update(self, cm: float, ck: float, cc: float):
+        """After the operator's assembly: new levels when a vertex was freed or
+        constrained, new matrices when stale or the coefficients changed."""
+        free = self.op.mask.numpy() > 0
+        if not self.levels or not np.array_equal(free, self.mask):
+            self.build_levels(free)
+            self.stale = True
+        if self.stale or self.key != (cm, ck, cc):
+            self.assemble(cm, ck, cc)
+            self.stale, self.key = False, (cm, ck, cc)
+
+    # -- topology -------------------------------------------------------------------------
+    def build_levels(self, free: np.ndarray):
+        """Grids of 2, 4, 8 ... lattice spacings per body until the unknowns fit."""
+        op, d = self.op, self.op.device
+        self.mask = free.copy()
+        self.levels = [_Level(op.num_dofs, d)]
+        # Per body: its level-l node positions and their global index at that level.
+        bodies = []
+        for b in op.model.bodies:
+            xr = b.rest_positions.numpy().astype(np.float64)
+            ids = b.offset + np.arange(b.num_vertices)
+            keep = free[ids]
+            bodies.append((xr[keep], ids[keep], float(b.spacing), xr.min(axis=0)))
+        for level in range(1, self.max_levels):
+            rows, cols, weights, nodes, grown = [], [], [], [], []
+            count = 0
+            for k, (x, ids, spacing, origin) in enumerate(bodies):
+                if not len(x):
+                    grown.append((x, ids, spacing, origin))
+                    continue
+                r, c, w, xc = trilinear_prolongation(x, spacing * 2 ** level, origin)
+                rows.append(ids[r])
+                cols.append(count + c)
+                weights.append(w)
+                grown.append((xc, count + np.arange(len(xc)), spacing, origin))
+                count += len(xc)
+            fine = self.levels[-1].size
+            if not count or count >= 0.8 * (np.sum([len(b[0]) for b in bodies])):
+                break  # no longer coarsening
+            coarse = _Level(count, d)
+            fine_level = self.levels[-1]
+            fine_level.p = wps.bsr_from_triplets(
+                fine, count, wp.array(np.concatenate(rows).astype(np.int32), device=d),
+                wp.array(np.concatenate(cols).astype(np.int32), device=d),
+                wp.array((np.concatenate(weights)[:, None, None] * np.eye(3)).astype(np.float32), dtype=wp.mat33,
+                         device=d))
+            fine_level.r = wps.bsr_transposed(fine_level.p)
+            self.levels.append(coarse)
+            bodies = grown
+            if 3 * count <= self.max_unknowns:
+                break
+        self.sizes = [lv.size for lv in self.levels]
+        m = 3 * self.levels[-1].size
+        self.inverse = wp.zeros((m, m), dtype=float, device=d)
+
+    # -- numbers ----------------------------------------------------------------------------
+    def fine_triplets(self, cm, ck, cc):
+        """The fine matrix as (rows, cols, blocks) device arrays."""
+        op, d, n = self.op, self.op.device, self.op.num_dofs
+        m = op.model
+        counts = [n, 4 * m.num_springs, 64 * m.num_cells, 16 * op.num_slots]
+        total = sum(counts)
+        if self._triplets is None or self._triplets[0].shape[0] != total:
+            self._triplets = (wp.zeros(total, dtype=wp.int32, device=d), wp.zeros(total, dtype=wp.int32, device=d),
+                              wp.zeros(total, dtype=wp.mat33, device=d))
+        rows, cols, vals = self._triplets
+        wp.launch(mgk.mass_triplets, dim=n, inputs=[op.mass, op.mask, cm, rows, cols, vals], device=d)
+        base = n
+        sj = op.spring_jac
+        if m.num_springs:
+            wp.launch(mgk.spring_triplets, dim=m.num_springs, device=d,
+                      inputs=[m.springs.pairs, sj.n, sj.ks, sj.kg, sj.c, op.mask, ck, cc, base, rows, cols, vals])
+        base += counts[1]
+        if m.num_cells:
+            wp.launch(mgk.cell_triplets, dim=m.num_cells, device=d,
+                      inputs=[m.cells.corners, op.cell_grad, op.cell_kv, op.mask, ck, base, rows, cols, vals])
+        base += counts[2]
+        if op.num_slots:
+            wp.launch(mgk.contact_triplets, dim=op.num_slots, device=d,
+                      inputs=[op.contact_jac, op.mask, ck, cc, base, rows, cols, vals])
+        return rows, cols, vals
+
+    def assemble(self, cm, ck, cc):
+        """Every level's matrix and smoother, and the coarsest inverse."""
+        d = self.op.device
+        fine = self.levels[0]
+        wps.bsr_set_from_triplets(fine.a, *self.fine_triplets(cm, ck, cc), prune_numerical_zeros=True)
+        # The host's block count is an upper bound (the triplets'); a product over it
+        # would read the unused tail of the arrays.
+        fine.a.nnz_sync()
+        for level, coarse in zip(self.levels[:-1], self.levels[1:]):
+            # The product comes with padded rows (zero slack blocks past each row's
+            # count); the cycle's kernels read whole rows, so it is compacted.
+            coarse.a = wps.bsr_compress(wps.bsr_mm(level.r, wps.bsr_mm(level.a, level.p)), inplace=True)
+            coarse.a.nnz_sync()
+        for level in self.levels:
+            wp.launch(mgk.l1_inverse, dim=level.size, inputs=[level.a.offsets, level.a.columns, level.a.values,
+                                                               level.dinv], device=d)
+        self.host_updates = []
+        for term in self.op.rank_one_terms:
+            term.coarse(self.op, cm, ck, cc)
+        a = self._dense(self.levels[-1].a)
+        for update in self.host_updates:
+            a += update
+        self.inverse.assign(np.linalg.inv(0.5 * (a + a.T)).astype(np.float32))
+        self.rebuilds += 1
+
+    @staticmethod
+    def _dense(a) -> np.ndarray:
+        """A BSR matrix of 3x3 blocks as a dense float64 array."""
+        n = a.nrow
+        offsets, columns = a.offsets.numpy()[: n + 1], a.columns.numpy()
+        values = a.values.numpy()
+        out = np.zeros((n, 3, n, 3))
+        rows = np.repeat(np.arange(n), np.diff(offsets))
+        nnz = len(rows)
+        out[rows, :, columns[:nnz], :] = values[:nnz].astype(np.float64)
+        return out.reshape(3 * n, 3 * n)
+
+    def restricted(self, g) -> np.ndarray:
+        """R g (a (num_dofs,) vec3 device array) down to the coarsest level, flat (float64)."""
+        d, x = self.op.device, g
+        for level in self.levels[:-1]:
+            nxt = wp.zeros(level.r.nrow, dtype=wp.vec3, device=d)
+            wp.launch(mgk.bsr_product, dim=level.r.nrow,
+                      inputs=[level.r.offsets, level.r.columns, level.r.values, x, nxt], device=d)
+            x = nxt
+        return x.numpy().astype(np.float64).reshape(-1)
+
+    # -- the cycle ----------------------------------------------------------------------------
+    def _coarse_solve_op(self, level: _Level):
+        d = self.op.device
+        if d.is_cpu:  # zero-copy views; einsum's loop, not BLAS, whose spinning threads would take the second core
+            inverse, rc, ec = self.inverse.numpy(), level.b.numpy().reshape(-1), level.x.numpy().reshape(-1)
+            return lambda: np.einsum("ij,j->i", inverse, rc, out=ec)
+        return wp.launch(mgk.dense_solve, dim=level.size, inputs=[self.inverse, level.b, level.x], device=d,
+                         record_cmd=True).launch
+
+    def cycle_ops(self, r, z) -> list:
+        """z = V r: the recorded launches of one V-cycle from the fine residual r.
+        ``sweeps`` Jacobi sweeps down (the first from zero: D^-1 b) and as many up, so
+        the cycle is symmetric; each level ping-pongs between its ``x`` and ``y``."""
+        op, levels = self.op, self.levels
+        ops = []
+
+        def launch(kernel, dim, args):
+            ops.append(op.op(kernel, dim, args, True))
+
+        def bsr(m):
+            return [m.offsets, m.columns, m.values]
+
+        bs = [r] + [lv.b for lv in levels[1:]]
+        current, spare = [lv.x for lv in levels], [lv.y for lv in levels]
+        for k, level in enumerate(levels[:-1]):
+            b, x, y = bs[k], current[k], spare[k]
+            launch(mgk.jacobi_start, level.size, [level.dinv, b, x])
+            for _ in range(self.sweeps - 1):
+                launch(mgk.jacobi_sweep, level.size, bsr(level.a) + [level.dinv, b, x, y])
+                x, y = y, x
+            launch(mgk.bsr_residual, level.size, bsr(level.a) + [x, b, y])
+            launch(mgk.bsr_product, level.r.nrow, bsr(level.r) + [y, bs[k + 1]])
+            current[k], spare[k] = x, y
+        ops.append(self._coarse_solve_op(levels[-1]))
+        for k in range(len(levels) - 2, -1, -1):
+            level, b, x, y = levels[k], bs[k], current[k], spare[k]
+            launch(mgk.bsr_product_add, level.size, bsr(level.p) + [current[k + 1], x])
+            for sweep in range(self.sweeps):
+                out = z if (k == 0 and sweep == self.sweeps - 1) else y
+                launch(mgk.jacobi_sweep, level.size, bsr(level.a) + [level.dinv, b, x, out])
+                x, y = out, x
+            current[k] = x
+        return ops
+
+    def _ops(self, r, z) -> list:
+        if len(self.levels) == 1:  # nothing coarser: the dense solve is the whole cycle
+            only = self.levels[0]
+            return [lambda: wp.copy(only.b, r), self._coarse_solve_op(only), lambda: wp.copy(z, only.x)]
+        return self.cycle_ops(r, z)
+
+    def apply(self, r, z):
+        """z = V r, now (tests, and the Newton fallback's checks)."""
+        for step in self._ops(r, z):
+            step()
+
+    def start(self, ws):
+        """z = V r for the first direction, and sc[RZ_NEW] = r.z (``PCG.solve``)."""
+        d, n = self.op.device, self.op.num_dofs
+        self.apply(ws.r, ws.z)
+        wp.launch(mgk.clear_rz, dim=1, inputs=[ws.sc], device=d)
+        wp.launch(mgk.rz_dot, dim=n, inputs=[ws.r, ws.z, ws.sc], device=d)
+
+    def iteration_ops(self, ws, dv) -> list:
+        """The recorded update and direction of one CG iteration with z = V r."""
+        op, n = self.op, self.op.num_dofs
+        return ([op.op(mgk.cg_update_residual, n, [ws.p, ws.ap, ws.sc, dv, ws.r], True)]
+                + self._ops(ws.r, ws.z)
+                + [op.op(mgk.rz_dot, n, [ws.r, ws.z, ws.sc], True),
+                   op.op(cgk.cg_direction, n, [ws.z, ws.sc, ws.p], True)])
