@@ -17,9 +17,10 @@ data (``voxcol.kernels.multigrid``); down to at most ``max_coarse_unknowns``, wh
 the matrix (with the rank-one fill terms' k (R g)(R g)^T added) is inverted densely.
 Smoother: l1 block Jacobi (SPD and convergent with no eigenvalue estimate), ``sweeps``
 before and as many after, so the V-cycle is a symmetric positive definite operator,
-as CG needs. The numbers are rebuilt when the system's coefficients change and every
-``refresh`` ``step()`` calls (a load step always: ``stale``); a stale hierarchy is
-still an SPD preconditioner, a weaker one.
+as CG needs. The numbers are rebuilt when the system's coefficients change, every
+``refresh`` ``step()`` calls, and at every Newton iterate of a quasi-static load step
+(``rebuild_each_iterate``); the coarsest level's rank-one fill part at every
+assembly. A stale hierarchy is still an SPD preconditioner, a weaker one.
 
 Left out of the levels (each keeps the preconditioner SPD): the fill pressure's
 rank-one part below the coarsest level, and the cells' indefinite part when the
@@ -27,6 +28,8 @@ operator is not ``psd``.
 """
 
 from __future__ import annotations
+
+import time
 
 import numpy as np
 import warp as wp
@@ -82,10 +85,16 @@ class Multigrid:
     ``step()`` calls between rebuilds of the levels' matrices; sweeps: smoothing
     sweeps before and after the coarse correction.
     After ``update``: ``levels`` (``_Level``), ``sizes`` (nodes a level),
-    ``inverse`` (the coarsest matrix's), ``rebuilds`` (numeric rebuilds so far).
+    ``inverse`` (the coarsest matrix's), ``rebuilds`` (numeric rebuilds so far) and
+    ``rebuild_seconds`` (their wall time [s], summed).
     """
 
     replaces_jacobi = True
+    # A load step rebuilds the levels at every Newton iterate: between iterates its
+    # contacts come and go (2000 N/m each against a fat spring's ~8 N/m), and a V-cycle
+    # built one iterate earlier left CG at its 200-iteration cap on implant_inflate
+    # (1, 3, 6, 33 iterations rebuilt each time).
+    rebuild_each_iterate = True
 
     def __init__(self, op, max_unknowns: int, refresh: int, sweeps: int = 1, max_levels: int = 8):
         self.op = op
@@ -99,6 +108,7 @@ class Multigrid:
         self.levels: list[_Level] = []
         self.mask = None
         self.rebuilds = 0
+        self.rebuild_seconds = 0.0
         self.host_updates: list[np.ndarray] = []
         self._triplets = None
 
@@ -120,6 +130,8 @@ class Multigrid:
         if self.stale or self.key != (cm, ck, cc):
             self.assemble(cm, ck, cc)
             self.stale, self.key = False, (cm, ck, cc)
+        elif self.op.rank_one_terms:  # the fill's coefficient moves with every iterate: its coarse part is cheap
+            self.assemble_coarsest(cm, ck, cc)
 
     # -- topology -------------------------------------------------------------------------
     def build_levels(self, free: np.ndarray):
@@ -195,6 +207,7 @@ class Multigrid:
 
     def assemble(self, cm, ck, cc):
         """Every level's matrix and smoother, and the coarsest inverse."""
+        start = time.perf_counter()
         d = self.op.device
         fine = self.levels[0]
         wps.bsr_set_from_triplets(fine.a, *self.fine_triplets(cm, ck, cc), prune_numerical_zeros=True)
@@ -209,14 +222,21 @@ class Multigrid:
         for level in self.levels:
             wp.launch(mgk.l1_inverse, dim=level.size, inputs=[level.a.offsets, level.a.columns, level.a.values,
                                                                level.dinv], device=d)
+        self._coarsest = self._dense(self.levels[-1].a)
+        self.assemble_coarsest(cm, ck, cc)
+        self.rebuilds += 1
+        self.rebuild_seconds += time.perf_counter() - start
+
+    def assemble_coarsest(self, cm, ck, cc):
+        """The coarsest inverse, with the rank-one terms' k (R g)(R g)^T at the current
+        state added to the last sparse rebuild's matrix."""
         self.host_updates = []
         for term in self.op.rank_one_terms:
             term.coarse(self.op, cm, ck, cc)
-        a = self._dense(self.levels[-1].a)
+        a = self._coarsest.copy()
         for update in self.host_updates:
             a += update
         self.inverse.assign(np.linalg.inv(0.5 * (a + a.T)).astype(np.float32))
-        self.rebuilds += 1
 
     @staticmethod
     def _dense(a) -> np.ndarray:

@@ -71,6 +71,9 @@ class QuasiStatic:
                 phi, _ = self.potential()
             self.save_iterate()
             self.pcg.tolerance = self.forcing(res, previous)
+            level = self.operator.coarse_level
+            if getattr(level, "rebuild_each_iterate", False):
+                level.stale = True
             try:
                 it, cg_res, ok = self.implicit_step(h, quasi_static=True, integrate=False)
             finally:
