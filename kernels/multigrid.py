@@ -102,6 +102,13 @@ def contact_triplets(jac: ContactJac, mask: wp.array(dtype=float), ck: float, cc
             put(base + 16 * t + 4 * a + b, r, c, m, keep, rows, cols, vals)
 
 
+@wp.kernel
+def scatter_blocks(index: wp.array(dtype=wp.int32), vals: wp.array(dtype=wp.mat33), out: wp.array(dtype=wp.mat33)):
+    """out[index[k]] += vals[k]: triplets summed into their compacted blocks."""
+    k = wp.tid()
+    wp.atomic_add(out, index[k], vals[k])
+
+
 # -- per-level work on block-sparse rows -------------------------------------------------
 @wp.kernel
 def l1_inverse(offsets: wp.array(dtype=wp.int32), columns: wp.array(dtype=wp.int32),

@@ -111,6 +111,7 @@ class Multigrid:
         self.rebuild_seconds = 0.0
         self.host_updates: list[np.ndarray] = []
         self._triplets = None
+        self._elastic = None
 
     # -- when to rebuild ----------------------------------------------------------------
     def start_frame(self):
@@ -179,30 +180,55 @@ class Multigrid:
         self.inverse = wp.zeros((m, m), dtype=float, device=d)
 
     # -- numbers ----------------------------------------------------------------------------
-    def fine_triplets(self, cm, ck, cc):
-        """The fine matrix as (rows, cols, blocks) device arrays."""
+    def _elastic_map(self):
+        """The mass, spring and cell triplets' layout is fixed: each one's block in
+        their compacted sum, found once, so a rebuild sorts those blocks (a quarter
+        of the triplets: a cell's 64 fall on its springs' blocks) with the contacts'."""
         op, d, n = self.op, self.op.device, self.op.num_dofs
         m = op.model
-        counts = [n, 4 * m.num_springs, 64 * m.num_cells, 16 * op.num_slots]
-        total = sum(counts)
-        if self._triplets is None or self._triplets[0].shape[0] != total:
-            self._triplets = (wp.zeros(total, dtype=wp.int32, device=d), wp.zeros(total, dtype=wp.int32, device=d),
-                              wp.zeros(total, dtype=wp.mat33, device=d))
-        rows, cols, vals = self._triplets
+        total = n + 4 * m.num_springs + 64 * m.num_cells
+        rows, cols = wp.zeros(total, dtype=wp.int32, device=d), wp.zeros(total, dtype=wp.int32, device=d)
+        vals = wp.zeros(total, dtype=wp.mat33, device=d)
+        self._launch_elastic(1.0, 1.0, 1.0, rows, cols, vals)
+        keys = rows.numpy().astype(np.int64) * n + cols.numpy()
+        unique, index = np.unique(keys, return_inverse=True)
+        self._elastic = (rows, cols, vals, wp.array(index.reshape(-1).astype(np.int32), dtype=wp.int32, device=d),
+                         (unique // n).astype(np.int32), (unique % n).astype(np.int32))
+
+    def _launch_elastic(self, cm, ck, cc, rows, cols, vals):
+        op, d, n = self.op, self.op.device, self.op.num_dofs
+        m, sj = op.model, op.spring_jac
         wp.launch(mgk.mass_triplets, dim=n, inputs=[op.mass, op.mask, cm, rows, cols, vals], device=d)
-        base = n
-        sj = op.spring_jac
         if m.num_springs:
             wp.launch(mgk.spring_triplets, dim=m.num_springs, device=d,
-                      inputs=[m.springs.pairs, sj.n, sj.ks, sj.kg, sj.c, op.mask, ck, cc, base, rows, cols, vals])
-        base += counts[1]
+                      inputs=[m.springs.pairs, sj.n, sj.ks, sj.kg, sj.c, op.mask, ck, cc, n, rows, cols, vals])
         if m.num_cells:
             wp.launch(mgk.cell_triplets, dim=m.num_cells, device=d,
-                      inputs=[m.cells.corners, op.cell_grad, op.cell_kv, op.mask, ck, base, rows, cols, vals])
-        base += counts[2]
+                      inputs=[m.cells.corners, op.cell_grad, op.cell_kv, op.mask, ck, n + 4 * m.num_springs,
+                              rows, cols, vals])
+
+    def fine_triplets(self, cm, ck, cc):
+        """The fine matrix as (rows, cols, blocks) device arrays: the elastic blocks
+        summed through the fixed map, then 16 blocks per contact slot."""
+        op, d = self.op, self.op.device
+        if self._elastic is None:
+            self._elastic_map()
+        rows_e, cols_e, vals_e, index, unique_rows, unique_cols = self._elastic
+        u = len(unique_rows)
+        total = u + 16 * op.num_slots
+        if self._triplets is None or self._triplets[0].shape[0] != total:
+            rows = np.zeros(total, np.int32)
+            cols = np.zeros(total, np.int32)
+            rows[:u], cols[:u] = unique_rows, unique_cols
+            self._triplets = (wp.array(rows, dtype=wp.int32, device=d), wp.array(cols, dtype=wp.int32, device=d),
+                              wp.zeros(total, dtype=wp.mat33, device=d))
+        rows, cols, vals = self._triplets
+        self._launch_elastic(cm, ck, cc, rows_e, cols_e, vals_e)
+        vals.zero_()
+        wp.launch(mgk.scatter_blocks, dim=index.shape[0], inputs=[index, vals_e, vals], device=d)
         if op.num_slots:
             wp.launch(mgk.contact_triplets, dim=op.num_slots, device=d,
-                      inputs=[op.contact_jac, op.mask, ck, cc, base, rows, cols, vals])
+                      inputs=[op.contact_jac, op.mask, ck, cc, u, rows, cols, vals])
         return rows, cols, vals
 
     def assemble(self, cm, ck, cc):
