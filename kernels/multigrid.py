@@ -109,6 +109,14 @@ def scatter_blocks(index: wp.array(dtype=wp.int32), vals: wp.array(dtype=wp.mat3
     wp.atomic_add(out, index[k], vals[k])
 
 
+@wp.kernel
+def galerkin_scatter(src: wp.array(dtype=wp.int32), dst: wp.array(dtype=wp.int32), weight: wp.array(dtype=float),
+                     vals: wp.array(dtype=wp.mat33), out: wp.array(dtype=wp.mat33)):
+    """out[dst[e]] += weight[e] vals[src[e]]: a Galerkin product through its fixed map."""
+    e = wp.tid()
+    wp.atomic_add(out, dst[e], weight[e] * vals[src[e]])
+
+
 # -- per-level work on block-sparse rows -------------------------------------------------
 @wp.kernel
 def l1_inverse(offsets: wp.array(dtype=wp.int32), columns: wp.array(dtype=wp.int32),

@@ -78,6 +78,18 @@ def test_fine_matrix_is_the_operator(tmp_path):
         np.testing.assert_allclose((a @ x) * free, ref, rtol=0, atol=1e-5 * np.abs(ref).max())
 
 
+def test_coarse_matrices_are_galerkin_products(tmp_path):
+    """Each level's matrix is R A P of the one above (level 1 through the elastic map
+    plus the contacts' product, the others by warp.sparse), against numpy."""
+    mg = _multigrid(_in_contact(tmp_path))
+    levels = mg.operator.coarse_level.levels
+    for fine, coarse in zip(levels[:-1], levels[1:]):
+        a, p = Multigrid._dense(fine.a), Multigrid._dense_rect(fine.p)
+        ref = p.T @ a @ p
+        # float32 sums in another order: measured 1e-7 of the largest entry
+        np.testing.assert_allclose(Multigrid._dense(coarse.a), ref, rtol=0, atol=1e-5 * np.abs(ref).max())
+
+
 def test_vcycle_is_symmetric_positive_definite(tmp_path, device):
     """x . V y = y . V x and V positive definite on the free unknowns (CG needs both),
     checked on the dense V built column by column."""

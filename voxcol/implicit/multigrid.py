@@ -112,6 +112,8 @@ class Multigrid:
         self.host_updates: list[np.ndarray] = []
         self._triplets = None
         self._elastic = None
+        self._galerkin = None
+        self._p0 = None
 
     # -- when to rebuild ----------------------------------------------------------------
     def start_frame(self):
@@ -140,6 +142,7 @@ class Multigrid:
         op, d = self.op, self.op.device
         self.mask = free.copy()
         self.levels = [_Level(op.num_dofs, d)]
+        self._galerkin = None
         # Per body: its level-l node positions and their global index at that level.
         bodies = []
         for b in op.model.bodies:
@@ -165,6 +168,8 @@ class Multigrid:
                 break  # no longer coarsening
             coarse = _Level(count, d)
             fine_level = self.levels[-1]
+            if level == 1:
+                self._p0 = (np.concatenate(rows), np.concatenate(cols), np.concatenate(weights))
             fine_level.p = wps.bsr_from_triplets(
                 fine, count, wp.array(np.concatenate(rows).astype(np.int32), device=d),
                 wp.array(np.concatenate(cols).astype(np.int32), device=d),
@@ -207,6 +212,66 @@ class Multigrid:
                       inputs=[m.cells.corners, op.cell_grad, op.cell_kv, op.mask, ck, n + 4 * m.num_springs,
                               rows, cols, vals])
 
+    def _galerkin_map(self):
+        """Level 1's elastic part R A_el P through a map found once: every elastic
+        block (i, j) times the weights of P's rows i and j lands on a fixed block (I, J)
+        (about 12 a block on a lattice), so a rebuild multiplies and adds instead of
+        forming the sparse product."""
+        d, n = self.op.device, self.op.num_dofs
+        unique_rows, unique_cols = self._elastic[4], self._elastic[5]
+        pr, pc, pw = self._p0
+        order = np.argsort(pr, kind="stable")
+        pr, pc, pw = pr[order], pc[order], pw[order]
+        off = np.concatenate([[0], np.cumsum(np.bincount(pr, minlength=n))])
+
+        def expand(r):
+            """(item, entry of P) for every P entry of each item's fine row r."""
+            lens = off[r + 1] - off[r]
+            item = np.repeat(np.arange(len(r)), lens)
+            within = np.arange(len(item)) - np.repeat(np.cumsum(lens) - lens, lens)
+            return item, np.repeat(off[r], lens) + within
+
+        e1, a = expand(unique_rows.astype(np.int64))
+        e2, b = expand(unique_cols.astype(np.int64)[e1])
+        src, a = e1[e2], a[e2]
+        nc = self.levels[1].size
+        keys = pc[a].astype(np.int64) * nc + pc[b]
+        unique, dst = np.unique(keys, return_inverse=True)
+        self._galerkin = (wp.array(src.astype(np.int32), dtype=wp.int32, device=d),
+                          wp.array(dst.reshape(-1).astype(np.int32), dtype=wp.int32, device=d),
+                          wp.array((pw[a] * pw[b]).astype(np.float32), dtype=float, device=d),
+                          (unique // nc).astype(np.int32), (unique % nc).astype(np.int32))
+
+    def _second_level(self, ck, cc):
+        """A_1 = R A_el P (the map) + R A_c P (the contacts' blocks, a small sparse
+        product), merged."""
+        d = self.op.device
+        if self._galerkin is None:
+            self._galerkin_map()
+        src, dst, weight, rows1, cols1 = self._galerkin
+        u = len(self._elastic[4])
+        rows, cols, vals = self._triplets
+        elastic1 = wp.zeros(len(rows1), dtype=wp.mat33, device=d)
+        wp.launch(mgk.galerkin_scatter, dim=src.shape[0], inputs=[src, dst, weight, vals, elastic1], device=d)
+        parts = [(rows1, cols1, elastic1.numpy())]
+        if rows.shape[0] > u:
+            level = self.levels[0]
+            contacts = wps.bsr_from_triplets(level.size, level.size, rows[u:], cols[u:], vals[u:],
+                                             prune_numerical_zeros=True)
+            contacts.nnz_sync()
+            if contacts.nnz:
+                c1 = wps.bsr_compress(wps.bsr_mm(level.r, wps.bsr_mm(contacts, level.p)), inplace=True)
+                nnz = c1.nnz_sync()
+                offsets = c1.offsets.numpy()[: c1.nrow + 1]
+                parts.append((np.repeat(np.arange(c1.nrow), np.diff(offsets)).astype(np.int32),
+                              c1.columns.numpy()[:nnz], c1.values.numpy()[:nnz]))
+        merged = [np.concatenate([part[k] for part in parts]) for k in range(3)]
+        second = self.levels[1]
+        wps.bsr_set_from_triplets(second.a, wp.array(merged[0], dtype=wp.int32, device=d),
+                                  wp.array(merged[1].astype(np.int32), dtype=wp.int32, device=d),
+                                  wp.array(merged[2], dtype=wp.mat33, device=d), prune_numerical_zeros=True)
+        second.a.nnz_sync()
+
     def fine_triplets(self, cm, ck, cc):
         """The fine matrix as (rows, cols, blocks) device arrays: the elastic blocks
         summed through the fixed map, then 16 blocks per contact slot."""
@@ -240,7 +305,9 @@ class Multigrid:
         # The host's block count is an upper bound (the triplets'); a product over it
         # would read the unused tail of the arrays.
         fine.a.nnz_sync()
-        for level, coarse in zip(self.levels[:-1], self.levels[1:]):
+        if len(self.levels) > 1:
+            self._second_level(ck, cc)
+        for level, coarse in zip(self.levels[1:-1], self.levels[2:]):
             # The product comes with padded rows (zero slack blocks past each row's
             # count); the cycle's kernels read whole rows, so it is compacted.
             coarse.a = wps.bsr_compress(wps.bsr_mm(level.r, wps.bsr_mm(level.a, level.p)), inplace=True)
@@ -266,15 +333,20 @@ class Multigrid:
 
     @staticmethod
     def _dense(a) -> np.ndarray:
+        """A square BSR matrix of 3x3 blocks as a dense float64 array."""
+        return Multigrid._dense_rect(a)
+
+    @staticmethod
+    def _dense_rect(a) -> np.ndarray:
         """A BSR matrix of 3x3 blocks as a dense float64 array."""
-        n = a.nrow
+        n, m = a.nrow, a.ncol
         offsets, columns = a.offsets.numpy()[: n + 1], a.columns.numpy()
         values = a.values.numpy()
-        out = np.zeros((n, 3, n, 3))
+        out = np.zeros((n, 3, m, 3))
         rows = np.repeat(np.arange(n), np.diff(offsets))
         nnz = len(rows)
         out[rows, :, columns[:nnz], :] = values[:nnz].astype(np.float64)
-        return out.reshape(3 * n, 3 * n)
+        return out.reshape(3 * n, 3 * m)
 
     def restricted(self, g) -> np.ndarray:
         """R g (a (num_dofs,) vec3 device array) down to the coarsest level, flat (float64)."""
