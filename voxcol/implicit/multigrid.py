@@ -151,9 +151,9 @@ class Multigrid:
             keep = free[ids]
             bodies.append((xr[keep], ids[keep], float(b.spacing), xr.min(axis=0)))
         for level in range(1, self.max_levels):
-            rows, cols, weights, nodes, grown = [], [], [], [], []
+            rows, cols, weights, grown = [], [], [], []
             count = 0
-            for k, (x, ids, spacing, origin) in enumerate(bodies):
+            for x, ids, spacing, origin in bodies:
                 if not len(x):
                     grown.append((x, ids, spacing, origin))
                     continue
@@ -242,7 +242,7 @@ class Multigrid:
                           wp.array((pw[a] * pw[b]).astype(np.float32), dtype=float, device=d),
                           (unique // nc).astype(np.int32), (unique % nc).astype(np.int32))
 
-    def _second_level(self, ck, cc):
+    def _second_level(self):
         """A_1 = R A_el P (the map) + R A_c P (the contacts' blocks, a small sparse
         product), merged."""
         d = self.op.device
@@ -306,7 +306,7 @@ class Multigrid:
         # would read the unused tail of the arrays.
         fine.a.nnz_sync()
         if len(self.levels) > 1:
-            self._second_level(ck, cc)
+            self._second_level()
         for level, coarse in zip(self.levels[1:-1], self.levels[2:]):
             # The product comes with padded rows (zero slack blocks past each row's
             # count); the cycle's kernels read whole rows, so it is compacted.
