@@ -1,0 +1,429 @@
+"""A geometric multigrid V-cycle as the CG's preconditioner.
+
+Levels (built once from the rest shape, again when a vertex is freed or constrained):
+level 0 is the lattice's vertices; level l + 1 the nodes of a background grid of
+spacing 2^(l+1) h per body (h the body's lattice spacing, one origin for all levels,
+so the grids nest), and P_l interpolates trilinearly from level l + 1 to level l at
+the rest positions of level l's nodes. Trilinear interpolation reproduces every
+linear displacement field, so the six rigid modes (and the uniform strains) are in
+every coarse space exactly, with three unknowns a node: rotations come for free
+rather than as three more unknowns an aggregate. Built on rest positions alone, it
+takes the slabs, the mapped shells (cube -> ball) and the meshes' lattices alike.
+Constrained vertices have empty rows of P_0.
+
+Galerkin operators A_{l+1} = R_l A_l P_l (R_l = P_l^T, stored) with ``warp.sparse``
+products, from the fine matrix written as block triplets of the operator's Jacobian
+data (``voxcol.kernels.multigrid``); down to at most ``max_coarse_unknowns``, where
+the matrix (with the rank-one fill terms' k (R g)(R g)^T added) is inverted densely.
+Smoother: l1 block Jacobi (SPD and convergent with no eigenvalue estimate), ``sweeps``
+before and as many after, so the V-cycle is a symmetric positive definite operator,
+as CG needs. The numbers are rebuilt when the system's coefficients change, every
+``refresh`` ``step()`` calls, and at every Newton iterate of a quasi-static load step
+(``rebuild_each_iterate``); the coarsest level's rank-one fill part at every
+assembly. A stale hierarchy is still an SPD preconditioner, a weaker one.
+
+Left out of the levels (each keeps the preconditioner SPD): the fill pressure's
+rank-one part below the coarsest level, and the cells' indefinite part when the
+operator is not ``psd``.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import warp as wp
+import warp.sparse as wps
+
+from ..kernels import cg as cgk
+from ..kernels import multigrid as mgk
+
+
+def trilinear_prolongation(positions: np.ndarray, spacing: float, origin: np.ndarray):
+    """(rows, cols, weights, coarse positions) of the trilinear interpolation from the
+    nodes of a grid of ``spacing`` [m] at ``origin`` [m] to ``positions`` (k, 3) [m]:
+    the 8 corners of each point's grid cell, zero weights left out."""
+    q = (positions - origin) / spacing
+    # float32 rest positions sit up to ~1e-6 of a spacing off the grid: snapped, a
+    # lattice vertex on a coarse node takes that node alone (a stray 1e-7 weight on
+    # its neighbours would widen every coarse stencil).
+    q = np.where(np.abs(q - np.round(q)) < 1e-4, np.round(q), q)
+    cell = np.floor(q).astype(np.int64)
+    t = np.clip(q - cell, 0.0, 1.0)
+    rows, keys, weights = [], [], []
+    for corner in np.ndindex(2, 2, 2):
+        d = np.array(corner)
+        w = np.prod(np.where(d == 1, t, 1.0 - t), axis=1)
+        keep = w > 0.0
+        rows.append(np.flatnonzero(keep))
+        keys.append(cell[keep] + d)
+        weights.append(w[keep])
+    rows, keys, weights = np.concatenate(rows), np.concatenate(keys), np.concatenate(weights)
+    nodes, cols = np.unique(keys, axis=0, return_inverse=True)
+    return rows, cols.reshape(-1), weights, origin + nodes * spacing
+
+
+class _Level:
+    """One level: its matrix ``a`` (BSR of 3x3 blocks), smoother ``dinv``, the
+    prolongation ``p`` from the next level and restriction ``r`` (None at the
+    coarsest), and its vectors: right-hand side ``b``, iterates ``x``, ``y``."""
+
+    def __init__(self, size: int, device):
+        self.size = size
+        self.a = wps.bsr_zeros(size, size, wp.mat33, device=device)
+        self.dinv = wp.zeros(size, dtype=wp.mat33, device=device)
+        self.b = wp.zeros(size, dtype=wp.vec3, device=device)
+        self.x = wp.zeros(size, dtype=wp.vec3, device=device)
+        self.y = wp.zeros(size, dtype=wp.vec3, device=device)
+        self.p = self.r = None
+
+
+class Multigrid:
+    """The V-cycle preconditioner of an ``Operator`` (its ``coarse_level``).
+
+    max_unknowns: coarsest level's unknowns at most (a dense inverse); refresh:
+    ``step()`` calls between rebuilds of the levels' matrices; sweeps: smoothing
+    sweeps before and after the coarse correction.
+    After ``update``: ``levels`` (``_Level``), ``sizes`` (nodes a level),
+    ``inverse`` (the coarsest matrix's), ``rebuilds`` (numeric rebuilds so far) and
+    ``rebuild_seconds`` (their wall time [s], summed).
+    """
+
+    replaces_jacobi = True
+    # A load step rebuilds the levels at every Newton iterate: between iterates its
+    # contacts come and go (2000 N/m each against a fat spring's ~8 N/m), and a V-cycle
+    # built one iterate earlier left CG at its 200-iteration cap on implant_inflate
+    # (1, 3, 6, 33 iterations rebuilt each time).
+    rebuild_each_iterate = True
+
+    def __init__(self, op, max_unknowns: int, refresh: int, sweeps: int = 1, max_levels: int = 8):
+        self.op = op
+        self.max_unknowns = int(max_unknowns)
+        self.refresh = int(refresh)
+        self.sweeps = int(sweeps)
+        self.max_levels = int(max_levels)
+        self.stale = True
+        self.key = None
+        self.frames_since_rebuild = 0
+        self.levels: list[_Level] = []
+        self.mask = None
+        self.rebuilds = 0
+        self.rebuild_seconds = 0.0
+        self.host_updates: list[np.ndarray] = []
+        self._triplets = None
+        self._elastic = None
+        self._galerkin = None
+        self._p0 = None
+
+    # -- when to rebuild ----------------------------------------------------------------
+    def start_frame(self):
+        """A ``step()`` call: every ``refresh`` of them the matrices are rebuilt."""
+        self.frames_since_rebuild += 1
+        if self.frames_since_rebuild >= self.refresh:
+            self.stale = True
+            self.frames_since_rebuild = 0
+
+    def update(self, cm: float, ck: float, cc: float):
+        """After the operator's assembly: new levels when a vertex was freed or
+        constrained, new matrices when stale or the coefficients changed."""
+        free = self.op.mask.numpy() > 0
+        if not self.levels or not np.array_equal(free, self.mask):
+            self.build_levels(free)
+            self.stale = True
+        if self.stale or self.key != (cm, ck, cc):
+            self.assemble(cm, ck, cc)
+            self.stale, self.key = False, (cm, ck, cc)
+        elif self.op.rank_one_terms:  # the fill's coefficient moves with every iterate: its coarse part is cheap
+            self.assemble_coarsest(cm, ck, cc)
+
+    # -- topology -------------------------------------------------------------------------
+    def build_levels(self, free: np.ndarray):
+        """Grids of 2, 4, 8 ... lattice spacings per body until the unknowns fit."""
+        op, d = self.op, self.op.device
+        self.mask = free.copy()
+        self.levels = [_Level(op.num_dofs, d)]
+        self._galerkin = None
+        # Per body: its level-l node positions and their global index at that level.
+        bodies = []
+        for b in op.model.bodies:
+            xr = b.rest_positions.numpy().astype(np.float64)
+            ids = b.offset + np.arange(b.num_vertices)
+            keep = free[ids]
+            bodies.append((xr[keep], ids[keep], float(b.spacing), xr.min(axis=0)))
+        for level in range(1, self.max_levels):
+            rows, cols, weights, grown = [], [], [], []
+            count = 0
+            for x, ids, spacing, origin in bodies:
+                if not len(x):
+                    grown.append((x, ids, spacing, origin))
+                    continue
+                r, c, w, xc = trilinear_prolongation(x, spacing * 2 ** level, origin)
+                rows.append(ids[r])
+                cols.append(count + c)
+                weights.append(w)
+                grown.append((xc, count + np.arange(len(xc)), spacing, origin))
+                count += len(xc)
+            fine = self.levels[-1].size
+            if not count or count >= 0.8 * (np.sum([len(b[0]) for b in bodies])):
+                break  # no longer coarsening
+            coarse = _Level(count, d)
+            fine_level = self.levels[-1]
+            if level == 1:
+                self._p0 = (np.concatenate(rows), np.concatenate(cols), np.concatenate(weights))
+            fine_level.p = wps.bsr_from_triplets(
+                fine, count, wp.array(np.concatenate(rows).astype(np.int32), device=d),
+                wp.array(np.concatenate(cols).astype(np.int32), device=d),
+                wp.array((np.concatenate(weights)[:, None, None] * np.eye(3)).astype(np.float32), dtype=wp.mat33,
+                         device=d))
+            fine_level.r = wps.bsr_transposed(fine_level.p)
+            self.levels.append(coarse)
+            bodies = grown
+            if 3 * count <= self.max_unknowns:
+                break
+        self.sizes = [lv.size for lv in self.levels]
+        m = 3 * self.levels[-1].size
+        self.inverse = wp.zeros((m, m), dtype=float, device=d)
+
+    # -- numbers ----------------------------------------------------------------------------
+    def _elastic_map(self):
+        """The mass, spring and cell triplets' layout is fixed: each one's block in
+        their compacted sum, found once, so a rebuild sorts those blocks (a quarter
+        of the triplets: a cell's 64 fall on its springs' blocks) with the contacts'."""
+        op, d, n = self.op, self.op.device, self.op.num_dofs
+        m = op.model
+        total = n + 4 * m.num_springs + 64 * m.num_cells
+        rows, cols = wp.zeros(total, dtype=wp.int32, device=d), wp.zeros(total, dtype=wp.int32, device=d)
+        vals = wp.zeros(total, dtype=wp.mat33, device=d)
+        self._launch_elastic(1.0, 1.0, 1.0, rows, cols, vals)
+        keys = rows.numpy().astype(np.int64) * n + cols.numpy()
+        unique, index = np.unique(keys, return_inverse=True)
+        self._elastic = (rows, cols, vals, wp.array(index.reshape(-1).astype(np.int32), dtype=wp.int32, device=d),
+                         (unique // n).astype(np.int32), (unique % n).astype(np.int32))
+
+    def _launch_elastic(self, cm, ck, cc, rows, cols, vals):
+        op, d, n = self.op, self.op.device, self.op.num_dofs
+        m, sj = op.model, op.spring_jac
+        wp.launch(mgk.mass_triplets, dim=n, inputs=[op.mass, op.mask, cm, rows, cols, vals], device=d)
+        if m.num_springs:
+            wp.launch(mgk.spring_triplets, dim=m.num_springs, device=d,
+                      inputs=[m.springs.pairs, sj.n, sj.ks, sj.kg, sj.c, op.mask, ck, cc, n, rows, cols, vals])
+        if m.num_cells:
+            wp.launch(mgk.cell_triplets, dim=m.num_cells, device=d,
+                      inputs=[m.cells.corners, op.cell_grad, op.cell_kv, op.mask, ck, n + 4 * m.num_springs,
+                              rows, cols, vals])
+
+    def _galerkin_map(self):
+        """Level 1's elastic part R A_el P through a map found once: every elastic
+        block (i, j) times the weights of P's rows i and j lands on a fixed block (I, J)
+        (about 12 a block on a lattice), so a rebuild multiplies and adds instead of
+        forming the sparse product."""
+        d, n = self.op.device, self.op.num_dofs
+        unique_rows, unique_cols = self._elastic[4], self._elastic[5]
+        pr, pc, pw = self._p0
+        order = np.argsort(pr, kind="stable")
+        pr, pc, pw = pr[order], pc[order], pw[order]
+        off = np.concatenate([[0], np.cumsum(np.bincount(pr, minlength=n))])
+
+        def expand(r):
+            """(item, entry of P) for every P entry of each item's fine row r."""
+            lens = off[r + 1] - off[r]
+            item = np.repeat(np.arange(len(r)), lens)
+            within = np.arange(len(item)) - np.repeat(np.cumsum(lens) - lens, lens)
+            return item, np.repeat(off[r], lens) + within
+
+        e1, a = expand(unique_rows.astype(np.int64))
+        e2, b = expand(unique_cols.astype(np.int64)[e1])
+        src, a = e1[e2], a[e2]
+        nc = self.levels[1].size
+        keys = pc[a].astype(np.int64) * nc + pc[b]
+        unique, dst = np.unique(keys, return_inverse=True)
+        self._galerkin = (wp.array(src.astype(np.int32), dtype=wp.int32, device=d),
+                          wp.array(dst.reshape(-1).astype(np.int32), dtype=wp.int32, device=d),
+                          wp.array((pw[a] * pw[b]).astype(np.float32), dtype=float, device=d),
+                          (unique // nc).astype(np.int32), (unique % nc).astype(np.int32))
+
+    def _second_level(self):
+        """A_1 = R A_el P (the map) + R A_c P (the contacts' blocks, a small sparse
+        product), merged."""
+        d = self.op.device
+        if self._galerkin is None:
+            self._galerkin_map()
+        src, dst, weight, rows1, cols1 = self._galerkin
+        u = len(self._elastic[4])
+        rows, cols, vals = self._triplets
+        elastic1 = wp.zeros(len(rows1), dtype=wp.mat33, device=d)
+        wp.launch(mgk.galerkin_scatter, dim=src.shape[0], inputs=[src, dst, weight, vals, elastic1], device=d)
+        parts = [(rows1, cols1, elastic1.numpy())]
+        if rows.shape[0] > u:
+            level = self.levels[0]
+            contacts = wps.bsr_from_triplets(level.size, level.size, rows[u:], cols[u:], vals[u:],
+                                             prune_numerical_zeros=True)
+            contacts.nnz_sync()
+            if contacts.nnz:
+                c1 = wps.bsr_compress(wps.bsr_mm(level.r, wps.bsr_mm(contacts, level.p)), inplace=True)
+                nnz = c1.nnz_sync()
+                offsets = c1.offsets.numpy()[: c1.nrow + 1]
+                parts.append((np.repeat(np.arange(c1.nrow), np.diff(offsets)).astype(np.int32),
+                              c1.columns.numpy()[:nnz], c1.values.numpy()[:nnz]))
+        merged = [np.concatenate([part[k] for part in parts]) for k in range(3)]
+        second = self.levels[1]
+        wps.bsr_set_from_triplets(second.a, wp.array(merged[0], dtype=wp.int32, device=d),
+                                  wp.array(merged[1].astype(np.int32), dtype=wp.int32, device=d),
+                                  wp.array(merged[2], dtype=wp.mat33, device=d), prune_numerical_zeros=True)
+        second.a.nnz_sync()
+
+    def fine_triplets(self, cm, ck, cc):
+        """The fine matrix as (rows, cols, blocks) device arrays: the elastic blocks
+        summed through the fixed map, then 16 blocks per contact slot."""
+        op, d = self.op, self.op.device
+        if self._elastic is None:
+            self._elastic_map()
+        rows_e, cols_e, vals_e, index, unique_rows, unique_cols = self._elastic
+        u = len(unique_rows)
+        total = u + 16 * op.num_slots
+        if self._triplets is None or self._triplets[0].shape[0] != total:
+            rows = np.zeros(total, np.int32)
+            cols = np.zeros(total, np.int32)
+            rows[:u], cols[:u] = unique_rows, unique_cols
+            self._triplets = (wp.array(rows, dtype=wp.int32, device=d), wp.array(cols, dtype=wp.int32, device=d),
+                              wp.zeros(total, dtype=wp.mat33, device=d))
+        rows, cols, vals = self._triplets
+        self._launch_elastic(cm, ck, cc, rows_e, cols_e, vals_e)
+        vals.zero_()
+        wp.launch(mgk.scatter_blocks, dim=index.shape[0], inputs=[index, vals_e, vals], device=d)
+        if op.num_slots:
+            wp.launch(mgk.contact_triplets, dim=op.num_slots, device=d,
+                      inputs=[op.contact_jac, op.mask, ck, cc, u, rows, cols, vals])
+        return rows, cols, vals
+
+    def assemble(self, cm, ck, cc):
+        """Every level's matrix and smoother, and the coarsest inverse."""
+        start = time.perf_counter()
+        d = self.op.device
+        fine = self.levels[0]
+        wps.bsr_set_from_triplets(fine.a, *self.fine_triplets(cm, ck, cc), prune_numerical_zeros=True)
+        # The host's block count is an upper bound (the triplets'); a product over it
+        # would read the unused tail of the arrays.
+        fine.a.nnz_sync()
+        if len(self.levels) > 1:
+            self._second_level()
+        for level, coarse in zip(self.levels[1:-1], self.levels[2:]):
+            # The product comes with padded rows (zero slack blocks past each row's
+            # count); the cycle's kernels read whole rows, so it is compacted.
+            coarse.a = wps.bsr_compress(wps.bsr_mm(level.r, wps.bsr_mm(level.a, level.p)), inplace=True)
+            coarse.a.nnz_sync()
+        for level in self.levels:
+            wp.launch(mgk.l1_inverse, dim=level.size, inputs=[level.a.offsets, level.a.columns, level.a.values,
+                                                               level.dinv], device=d)
+        self._coarsest = self._dense(self.levels[-1].a)
+        self.assemble_coarsest(cm, ck, cc)
+        self.rebuilds += 1
+        self.rebuild_seconds += time.perf_counter() - start
+
+    def assemble_coarsest(self, cm, ck, cc):
+        """The coarsest inverse, with the rank-one terms' k (R g)(R g)^T at the current
+        state added to the last sparse rebuild's matrix."""
+        self.host_updates = []
+        for term in self.op.rank_one_terms:
+            term.coarse(self.op, cm, ck, cc)
+        a = self._coarsest.copy()
+        for update in self.host_updates:
+            a += update
+        self.inverse.assign(np.linalg.inv(0.5 * (a + a.T)).astype(np.float32))
+
+    @staticmethod
+    def _dense(a) -> np.ndarray:
+        """A square BSR matrix of 3x3 blocks as a dense float64 array."""
+        return Multigrid._dense_rect(a)
+
+    @staticmethod
+    def _dense_rect(a) -> np.ndarray:
+        """A BSR matrix of 3x3 blocks as a dense float64 array."""
+        n, m = a.nrow, a.ncol
+        offsets, columns = a.offsets.numpy()[: n + 1], a.columns.numpy()
+        values = a.values.numpy()
+        out = np.zeros((n, 3, m, 3))
+        rows = np.repeat(np.arange(n), np.diff(offsets))
+        nnz = len(rows)
+        out[rows, :, columns[:nnz], :] = values[:nnz].astype(np.float64)
+        return out.reshape(3 * n, 3 * m)
+
+    def restricted(self, g) -> np.ndarray:
+        """R g (a (num_dofs,) vec3 device array) down to the coarsest level, flat (float64)."""
+        d, x = self.op.device, g
+        for level in self.levels[:-1]:
+            nxt = wp.zeros(level.r.nrow, dtype=wp.vec3, device=d)
+            wp.launch(mgk.bsr_product, dim=level.r.nrow,
+                      inputs=[level.r.offsets, level.r.columns, level.r.values, x, nxt], device=d)
+            x = nxt
+        return x.numpy().astype(np.float64).reshape(-1)
+
+    # -- the cycle ----------------------------------------------------------------------------
+    def _coarse_solve_op(self, level: _Level):
+        d = self.op.device
+        if d.is_cpu:  # zero-copy views; einsum's loop, not BLAS, whose spinning threads would take the second core
+            inverse, rc, ec = self.inverse.numpy(), level.b.numpy().reshape(-1), level.x.numpy().reshape(-1)
+            return lambda: np.einsum("ij,j->i", inverse, rc, out=ec)
+        return wp.launch(mgk.dense_solve, dim=level.size, inputs=[self.inverse, level.b, level.x], device=d,
+                         record_cmd=True).launch
+
+    def cycle_ops(self, r, z) -> list:
+        """z = V r: the recorded launches of one V-cycle from the fine residual r.
+        ``sweeps`` Jacobi sweeps down (the first from zero: D^-1 b) and as many up, so
+        the cycle is symmetric; each level ping-pongs between its ``x`` and ``y``."""
+        op, levels = self.op, self.levels
+        ops = []
+
+        def launch(kernel, dim, args):
+            ops.append(op.op(kernel, dim, args, True))
+
+        def bsr(m):
+            return [m.offsets, m.columns, m.values]
+
+        bs = [r] + [lv.b for lv in levels[1:]]
+        current, spare = [lv.x for lv in levels], [lv.y for lv in levels]
+        for k, level in enumerate(levels[:-1]):
+            b, x, y = bs[k], current[k], spare[k]
+            launch(mgk.jacobi_start, level.size, [level.dinv, b, x])
+            for _ in range(self.sweeps - 1):
+                launch(mgk.jacobi_sweep, level.size, bsr(level.a) + [level.dinv, b, x, y])
+                x, y = y, x
+            launch(mgk.bsr_residual, level.size, bsr(level.a) + [x, b, y])
+            launch(mgk.bsr_product, level.r.nrow, bsr(level.r) + [y, bs[k + 1]])
+            current[k], spare[k] = x, y
+        ops.append(self._coarse_solve_op(levels[-1]))
+        for k in range(len(levels) - 2, -1, -1):
+            level, b, x, y = levels[k], bs[k], current[k], spare[k]
+            launch(mgk.bsr_product_add, level.size, bsr(level.p) + [current[k + 1], x])
+            for sweep in range(self.sweeps):
+                out = z if (k == 0 and sweep == self.sweeps - 1) else y
+                launch(mgk.jacobi_sweep, level.size, bsr(level.a) + [level.dinv, b, x, out])
+                x, y = out, x
+            current[k] = x
+        return ops
+
+    def _ops(self, r, z) -> list:
+        if len(self.levels) == 1:  # nothing coarser: the dense solve is the whole cycle
+            only = self.levels[0]
+            return [lambda: wp.copy(only.b, r), self._coarse_solve_op(only), lambda: wp.copy(z, only.x)]
+        return self.cycle_ops(r, z)
+
+    def apply(self, r, z):
+        """z = V r, now (tests, and the Newton fallback's checks)."""
+        for step in self._ops(r, z):
+            step()
+
+    def start(self, ws):
+        """z = V r for the first direction, and sc[RZ_NEW] = r.z (``PCG.solve``)."""
+        d, n = self.op.device, self.op.num_dofs
+        self.apply(ws.r, ws.z)
+        wp.launch(mgk.clear_rz, dim=1, inputs=[ws.sc], device=d)
+        wp.launch(mgk.rz_dot, dim=n, inputs=[ws.r, ws.z, ws.sc], device=d)
+
+    def iteration_ops(self, ws, dv) -> list:
+        """The recorded update and direction of one CG iteration with z = V r."""
+        op, n = self.op, self.op.num_dofs
+        return ([op.op(mgk.cg_update_residual, n, [ws.p, ws.ap, ws.sc, dv, ws.r], True)]
+                + self._ops(ws.r, ws.z)
+                + [op.op(mgk.rz_dot, n, [ws.r, ws.z, ws.sc], True),
+                   op.op(cgk.cg_direction, n, [ws.z, ws.sc, ws.p], True)])
