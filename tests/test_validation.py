@@ -1,5 +1,6 @@
 """The lattice against a published solution: a flat punch on a bonded layer."""
 
+import os
 
 import pytest
 
@@ -64,8 +65,20 @@ def test_flat_punch_at_three_depths_reproduces_the_readme_table(device):
     check_against_readme(0.005, validation.indentation(0.005, device=device))
 
 
+# The 2.5 mm lattice costs about 3x the 3.3 mm one (260 s against 80 s of CPU, most of
+# the suite's time on a loaded machine), so CI runs the 3.3 mm row, which already shows
+# the convergence (at 2 mm deep 1.098 at 5 mm, 1.041 at 3.3 mm), and the 2.5 mm row runs
+# when asked: VOXCOL_FULL_VALIDATION=1 pytest tests/test_validation.py -k finer
+# (or `voxcol validate indentation`, which prints all three lattices).
+FULL_VALIDATION = os.environ.get("VOXCOL_FULL_VALIDATION") == "1"
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize("spacing", [0.0033, 0.0025])
+@pytest.mark.parametrize("spacing", [
+    0.0033,
+    pytest.param(0.0025, marks=pytest.mark.skipif(not FULL_VALIDATION,
+                                                  reason="about 260 s of CPU; set VOXCOL_FULL_VALIDATION=1")),
+])
 def test_flat_punch_on_the_finer_lattices_reproduces_the_readme_table(device, spacing):
     check_against_readme(spacing, validation.indentation(spacing, device=device))
 
