@@ -208,32 +208,39 @@ def frame_values(result, keys):
     return {k: np.array([row[k] for row in result.metrics]) for k in keys}
 
 
+# implant_inflate at test_run's coarse 6 mm lattice: what is checked, the same local
+# float32 values wherever the scene sits, does not depend on the spacing, and the
+# bundled 4 mm lattice costs 140 s a run for 2 frames (its pocket touches only in
+# frame 2); at 6 mm the pocket touches in frame 1 (measured 12 contacts, -1.64 mN).
+COARSE_FILL = ["bodies.expander.spacing=0.006", "bodies.tissue.spacing=0.006", "collisions.pocket.radius=0.006"]
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize("scene, frames, keys", [
+@pytest.mark.parametrize("scene, frames, overrides, keys", [
     # 5 frames: the indenter touches in frame 3 (0.1 s) and presses 1.7 mm by frame 5.
-    ("cylinder_press", 5, ["press.force_on_a_x_N", "press.force_on_a_y_N", "press.force_on_a_z_N", "press.contacts"]),
-    # 2 frames: the fill pushes from the start (178.8 ml at rest, 180 ml targeted).
-    ("implant_inflate", 2, ["fill.volume_ml", "fill.pressure_Pa", "pocket.force_on_a_z_N", "chest.force_z_N",
-                            "pocket.contacts"]),
+    ("cylinder_press", 5, [],
+     ["press.force_on_a_z_N", "press.force_on_a_x_N", "press.force_on_a_y_N", "press.contacts"]),
+    # 1 frame: the fill pushes from the start (180 ml targeted) and the pocket touches.
+    ("implant_inflate", 1, COARSE_FILL,
+     ["pocket.contacts", "pocket.force_on_a_z_N", "fill.volume_ml", "fill.pressure_Pa", "chest.force_z_N"]),
 ])
-def test_shifted_bundled_scene_gives_the_same_results(tmp_path, scene, frames, keys):
+def test_shifted_bundled_scene_gives_the_same_results(tmp_path, scene, frames, overrides, keys):
     """Issue 14, done when: the copy moved by (1, 1, 1) m gives the same reaction
-    force and fill volume per frame, within 1e-4 relative (both scenes: about 2 min of
-    CPU, 5 min on the loaded 2-core machine)."""
+    force and fill volume per frame, within 1e-4 relative."""
     from pxr import Usd, UsdGeom
 
     from voxcol.runner import run_scene
 
-    base = run_scene(scene, usd=tmp_path / "base.usdc", frames=frames)
+    base = run_scene(scene, usd=tmp_path / "base.usdc", frames=frames, overrides=overrides)
     moved = run_scene(scene, usd=tmp_path / "moved.usdc", frames=frames,
-                      overrides=[f"translate=[{SHIFT}, {SHIFT}, {SHIFT}]"])
+                      overrides=[*overrides, f"translate=[{SHIFT}, {SHIFT}, {SHIFT}]"])
     a, b = frame_values(base, keys), frame_values(moved, keys)
     for k in keys:
         # Relative to the run's largest value (a force is 0 before contact). Measured:
         # identical (the local float32 values are the same, so is every operation).
         scale = max(np.abs(a[k]).max(), 1e-30)
         assert np.abs(b[k] - a[k]).max() <= 1e-4 * scale, (k, a[k], b[k])
-    assert a[keys[0]].any()  # a positive control: something to compare
+    assert a[keys[0]].any()  # a positive control: a contact to compare (a force, contacts)
     for name in base.world.bodies:
         stage_a = Usd.Stage.Open(str(tmp_path / "base.usdc"))
         stage_b = Usd.Stage.Open(str(tmp_path / "moved.usdc"))
