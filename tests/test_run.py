@@ -160,11 +160,11 @@ def test_scenes_lists_the_bundled_scenes():
 
 
 @pytest.mark.slow
-def test_plot_draws_the_metrics(tmp_path):
+def test_plot_draws_the_metrics(press, tmp_path):
     pytest.importorskip("matplotlib")
     from voxcol.plot import plot_metrics
 
-    result = run_scene("cylinder_press", usd=tmp_path / "p.usdc", frames=2, overrides=FAST_PRESS)
+    result, _ = press  # the module's run: plotting needs metrics, not a run of its own
     out = plot_metrics(result.metrics, tmp_path / "p.png", title="press")
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
