@@ -40,6 +40,9 @@ FAST_FILL = ["bodies.expander.spacing=0.006", "bodies.tissue.spacing=0.006", "co
 # bind the explicit step (measured bounds 1.92e-5 s for FAST_PRESS at 10 000 N/m and
 # 3.96e-5 s for FAST_FILL at 2000 N/m).
 INTEGRATORS = {"implicit": [], "explicit": ["simulation.integrator=explicit", "simulation.substeps=2000"]}
+# The fill's bound leaves room for fewer: 1500 substeps (33.3 us, 84 % of 3.96e-5 s), a
+# quarter less of the suite's costliest run.
+FILL_INTEGRATORS = {**INTEGRATORS, "explicit": [*INTEGRATORS["explicit"], "simulation.substeps=1500"]}
 
 
 def voxcol(*args, **kw):
@@ -118,7 +121,7 @@ def test_press_penetration_by_winding_number_is_zero(press):
 @pytest.mark.slow
 @pytest.mark.parametrize("integrator", sorted(INTEGRATORS))
 def test_implant_fills_on_schedule(tmp_path, integrator):
-    result = run_scene("implant_inflate", usd=tmp_path / "fill.usdc", overrides=FAST_FILL + INTEGRATORS[integrator])
+    result = run_scene("implant_inflate", usd=tmp_path / "fill.usdc", overrides=FAST_FILL + FILL_INTEGRATORS[integrator])
     assert result.world.scene.simulation["integrator"] == integrator
     assert result.status == "completed"
     stage = Usd.Stage.Open(str(result.usd_path))
@@ -132,9 +135,10 @@ def test_implant_fills_on_schedule(tmp_path, integrator):
     for row in result.metrics:
         frame = row["frame"]
         v = signed_volume(mesh_points(stage, "expander", frame), cavity)
-        # Measured |V - target| / target from the USD at most 0.093 % (explicit) and
-        # 0.33 % (implicit: backward Euler lags the fill); 0.5 % holds both with 50 % to
-        # spare. (The driver's own volume_ml is taken a step earlier, before the last move.)
+        # Measured |V - target| / target from the USD at most 0.102 % (explicit, 1500
+        # substeps; 0.093 % at 2000) and 0.33 % (implicit: backward Euler lags the fill);
+        # 0.5 % holds both with 50 % to spare. (The driver's own volume_ml is taken a step
+        # earlier, before the last move.)
         assert v * 1e6 == pytest.approx(row["fill.target_ml"], rel=0.005), frame
         # Measured: no tissue vertex inside the expander in any frame.
         assert row["pocket.inside"] == 0 and row["pocket.max_penetration_m"] == 0.0
