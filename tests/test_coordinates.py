@@ -210,8 +210,9 @@ def frame_values(result, keys):
 
 # implant_inflate at test_run's coarse 6 mm lattice: what is checked, the same local
 # float32 values wherever the scene sits, does not depend on the spacing, and the
-# bundled 4 mm lattice costs 140 s a run for 2 frames (its pocket touches only in
-# frame 2); at 6 mm the pocket touches in frame 1 (measured 12 contacts, -1.64 mN).
+# bundled 4 mm lattice cost 140 s a run for 2 frames on the loaded machine. At 6 mm the
+# pocket touches by frame 2 (measured with main's expander of 21 Dec: 8 contacts,
+# -3.4 mN; the scene before it touched from frame 1, 12 contacts).
 COARSE_FILL = ["bodies.expander.spacing=0.006", "bodies.tissue.spacing=0.006", "collisions.pocket.radius=0.006"]
 
 
@@ -220,8 +221,8 @@ COARSE_FILL = ["bodies.expander.spacing=0.006", "bodies.tissue.spacing=0.006", "
     # 5 frames: the indenter touches in frame 3 (0.1 s) and presses 1.7 mm by frame 5.
     ("cylinder_press", 5, [],
      ["press.force_on_a_z_N", "press.force_on_a_x_N", "press.force_on_a_y_N", "press.contacts"]),
-    # 1 frame: the fill pushes from the start (180 ml targeted) and the pocket touches.
-    ("implant_inflate", 1, COARSE_FILL,
+    # 2 frames: the fill pushes from the start (180 ml targeted) and the pocket touches.
+    ("implant_inflate", 2, COARSE_FILL,
      ["pocket.contacts", "pocket.force_on_a_z_N", "fill.volume_ml", "fill.pressure_Pa", "chest.force_z_N"]),
 ])
 def test_shifted_bundled_scene_gives_the_same_results(tmp_path, scene, frames, overrides, keys):
