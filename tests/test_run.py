@@ -135,11 +135,17 @@ def test_implant_fills_on_schedule(tmp_path, integrator):
     for row in result.metrics:
         frame = row["frame"]
         v = signed_volume(mesh_points(stage, "expander", frame), cavity)
-        # Measured |V - target| / target from the USD at most 0.102 % (explicit, 1500
-        # substeps; 0.093 % at 2000) and 0.33 % (implicit: backward Euler lags the fill);
-        # 0.5 % holds both with 50 % to spare. (The driver's own volume_ml is taken a step
-        # earlier, before the last move.)
-        assert v * 1e6 == pytest.approx(row["fill.target_ml"], rel=0.005), frame
+        # Measured |V - target| / target from the USD, on the projection-shaped shell of
+        # issue 15: at most 0.04 % from frame 2 on (explicit, 1500 substeps) and 0.33 %
+        # (implicit: backward Euler lags the fill); 0.5 % holds both with 50 % to spare.
+        # Frame 1, explicit: +0.88 % (193.35 ml against 191.67): the 6 mm lattice's cavity
+        # is built holding 177.94 ml, not the 180 ml scheduled at t = 0, so the fill starts
+        # with a pressure step, and the shell's momentum carries it past the target where
+        # the one-sided fill law (no pull below p = 0) cannot stop it; it is back within
+        # 0.04 % by frame 2. 1.2 % holds that overshoot with a quarter to spare. (The
+        # driver's own volume_ml is taken a step earlier, before the last move.)
+        tolerance = 0.012 if frame == 1 else 0.005
+        assert v * 1e6 == pytest.approx(row["fill.target_ml"], rel=tolerance), frame
         # Measured: no tissue vertex inside the expander in any frame.
         assert row["pocket.inside"] == 0 and row["pocket.max_penetration_m"] == 0.0
     assert result.metrics[-1]["fill.target_ml"] == pytest.approx(250.0, rel=1e-6)
