@@ -67,6 +67,22 @@ def test_bad_input_is_refused_before_any_case_runs(tmp_path, grid, said):
         assert line.endswith("_substeps-2)") or line.endswith("_check_radius-true)"), line
 
 
+def test_a_case_runs_the_installed_voxcol_from_a_folder_holding_another(tmp_path):
+    # A sweep started in a source checkout (the README's own example, run from the
+    # repository root after `pip install .`) ran the checkout's voxcol/, which has no
+    # kernels: every case failed with "No module named 'voxcol.kernels'". A decoy
+    # package in the working folder stands for that checkout; the case command must
+    # reach the installed voxcol, which refuses the unknown scene in one line.
+    from voxcol.sweep import _run_command
+
+    (tmp_path / "voxcol").mkdir()
+    (tmp_path / "voxcol" / "__init__.py").write_text("raise ImportError('the decoy voxcol was imported')\n")
+    (tmp_path / "voxcol" / "__main__.py").write_text("raise SystemExit('the decoy voxcol ran')\n")
+    proc = subprocess.run(_run_command("no_such_scene", []), cwd=tmp_path, capture_output=True, text=True)
+    assert "decoy" not in proc.stderr
+    assert proc.returncode == 2 and "no_such_scene" in proc.stderr
+
+
 def test_an_unreachable_scheduler_is_refused_before_anything_is_written(tmp_path):
     out = tmp_path / "sweep"
     proc = voxcol("sweep", str(MINI), "--grid", "collisions.touch.stiffness=50,60", "--out", str(out),

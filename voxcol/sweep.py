@@ -170,7 +170,10 @@ def scene_argument(scene: str) -> str:
 # -- on the workers ------------------------------------------------------------------
 
 def _run_command(scene: str, overrides, *extra) -> list[str]:
-    cmd = [sys.executable, "-m", "voxcol", "run", scene, "-q", *extra]
+    # -P: ``-m`` would put the working folder first on sys.path, so a sweep started in a
+    # source checkout ran that folder's voxcol/ (without its kernels) instead of the
+    # installed package.
+    cmd = [sys.executable, "-P", "-m", "voxcol", "run", scene, "-q", *extra]
     for item in overrides:
         cmd += ["--set", item]
     return cmd
