@@ -113,6 +113,26 @@ def filter_dot(y: wp.array(dtype=wp.vec3), p: wp.array(dtype=wp.vec3), mask: wp.
 
 
 @wp.func
+def cg_step_vertex(
+    i: int,
+    p: wp.array(dtype=wp.vec3),
+    ap: wp.array(dtype=wp.vec3),
+    sc: wp.array(dtype=float),
+    x: wp.array(dtype=wp.vec3),
+    r: wp.array(dtype=wp.vec3),
+) -> wp.vec3:
+    """alpha = r.z / p.Ap; x += alpha p; r -= alpha Ap; returns r_i."""
+    pap = sc[PAP]
+    alpha = float(0.0)
+    if pap > 0.0:
+        alpha = sc[RZ_OLD] / pap
+    x[i] = x[i] + alpha * p[i]
+    ri = r[i] - alpha * ap[i]
+    r[i] = ri
+    return ri
+
+
+@wp.func
 def cg_update_vertex(
     i: int,
     p: wp.array(dtype=wp.vec3),
@@ -123,14 +143,8 @@ def cg_update_vertex(
     r: wp.array(dtype=wp.vec3),
     z: wp.array(dtype=wp.vec3),
 ) -> wp.vec3:
-    """alpha = r.z / p.Ap; x += alpha p; r -= alpha Ap; z = P r; new r.z, r.r; returns r_i."""
-    pap = sc[PAP]
-    alpha = float(0.0)
-    if pap > 0.0:
-        alpha = sc[RZ_OLD] / pap
-    x[i] = x[i] + alpha * p[i]
-    ri = r[i] - alpha * ap[i]
-    r[i] = ri
+    """The step (``cg_step_vertex``), then z = P r; new r.z, r.r; returns r_i."""
+    ri = cg_step_vertex(i, p, ap, sc, x, r)
     zi = pinv[i] * ri
     z[i] = zi
     wp.atomic_add(sc, RZ_NEW, wp.dot(ri, zi))

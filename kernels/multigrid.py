@@ -12,7 +12,7 @@ module: only runs that ask for the multigrid compile them.
 
 import warp as wp
 
-from .cg import PAP, RR, RZ_NEW, RZ_OLD
+from .cg import RR, RZ_NEW, cg_step_vertex
 from .implicit import ContactJac, block
 
 wp.set_module_options({"enable_backward": False})
@@ -209,14 +209,7 @@ def cg_update_residual(p: wp.array(dtype=wp.vec3), ap: wp.array(dtype=wp.vec3), 
                        x: wp.array(dtype=wp.vec3), r: wp.array(dtype=wp.vec3)):
     """alpha = r.z / p.Ap; x += alpha p; r -= alpha Ap; r.r into sc[RR] (z comes from
     the V-cycle)."""
-    i = wp.tid()
-    pap = sc[PAP]
-    alpha = float(0.0)
-    if pap > 0.0:
-        alpha = sc[RZ_OLD] / pap
-    x[i] = x[i] + alpha * p[i]
-    ri = r[i] - alpha * ap[i]
-    r[i] = ri
+    ri = cg_step_vertex(wp.tid(), p, ap, sc, x, r)
     wp.atomic_add(sc, RR, wp.dot(ri, ri))
 
 
