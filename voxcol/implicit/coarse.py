@@ -19,7 +19,26 @@ import warp as wp
 from ..kernels import coarse as coarse_kernels
 
 
-class TwoLevel:
+class RebuildSchedule:
+    """When a preconditioner's matrices are rebuilt: at the next assembly after
+    ``stale`` is set, which every ``refresh`` ``step()`` calls do (``start_frame``);
+    ``key`` is the (cm, ck, cc) they were built for."""
+
+    def __init__(self, refresh: int):
+        self.refresh = int(refresh)
+        self.stale = True  # rebuild at the next assembly
+        self.key = None
+        self.frames_since_rebuild = 0
+
+    def start_frame(self):
+        """A ``step()`` call: every ``refresh`` of them the matrices are rebuilt."""
+        self.frames_since_rebuild += 1
+        if self.frames_since_rebuild >= self.refresh:
+            self.stale = True
+            self.frames_since_rebuild = 0
+
+
+class TwoLevel(RebuildSchedule):
     """The coarse level of an ``Operator``.
 
     edge: aggregate edge in lattice spacings, grown by half until 3 x aggregates <=
@@ -29,25 +48,15 @@ class TwoLevel:
     """
 
     def __init__(self, op, edge: float, max_unknowns: int, refresh: int):
+        super().__init__(refresh)
         self.op = op
         self.requested_edge = float(edge)
         self.edge = float(edge)
         self.max_unknowns = int(max_unknowns)
-        self.refresh = int(refresh)
-        self.stale = True  # rebuild the coarse matrix at the next assembly
-        self.key = None  # the (cm, ck, cc) it was built for
-        self.frames_since_rebuild = 0
         self.aggregate = None
         self.aggregate_mask = None
         self.num_aggregates = 0
         self.host_updates: list[np.ndarray] = []
-
-    def start_frame(self):
-        """A ``step()`` call: every ``refresh`` of them the matrix is rebuilt."""
-        self.frames_since_rebuild += 1
-        if self.frames_since_rebuild >= self.refresh:
-            self.stale = True
-            self.frames_since_rebuild = 0
 
     def update(self, cm: float, ck: float, cc: float):
         """After the operator's assembly: new aggregates when a vertex was freed or

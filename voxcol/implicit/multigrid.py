@@ -37,6 +37,7 @@ import warp.sparse as wps
 
 from ..kernels import cg as cgk
 from ..kernels import multigrid as mgk
+from .coarse import RebuildSchedule
 
 
 def trilinear_prolongation(positions: np.ndarray, spacing: float, origin: np.ndarray):
@@ -78,7 +79,7 @@ class _Level:
         self.p = self.r = None
 
 
-class Multigrid:
+class Multigrid(RebuildSchedule):
     """The V-cycle preconditioner of an ``Operator`` (its ``coarse_level``).
 
     max_unknowns: coarsest level's unknowns at most (a dense inverse); refresh:
@@ -97,14 +98,11 @@ class Multigrid:
     rebuild_each_iterate = True
 
     def __init__(self, op, max_unknowns: int, refresh: int, sweeps: int = 1, max_levels: int = 8):
+        super().__init__(refresh)
         self.op = op
         self.max_unknowns = int(max_unknowns)
-        self.refresh = int(refresh)
         self.sweeps = int(sweeps)
         self.max_levels = int(max_levels)
-        self.stale = True
-        self.key = None
-        self.frames_since_rebuild = 0
         self.levels: list[_Level] = []
         self.mask = None
         self.rebuilds = 0
@@ -116,13 +114,6 @@ class Multigrid:
         self._p0 = None
 
     # -- when to rebuild ----------------------------------------------------------------
-    def start_frame(self):
-        """A ``step()`` call: every ``refresh`` of them the matrices are rebuilt."""
-        self.frames_since_rebuild += 1
-        if self.frames_since_rebuild >= self.refresh:
-            self.stale = True
-            self.frames_since_rebuild = 0
-
     def update(self, cm: float, ck: float, cc: float):
         """After the operator's assembly: new levels when a vertex was freed or
         constrained, new matrices when stale or the coefficients changed."""
