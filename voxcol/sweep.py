@@ -222,6 +222,12 @@ def _write_json(path: Path, data) -> None:
     os.replace(tmp, path)
 
 
+def case_spec(case: Case, folder: Path, scene: str, threads: int) -> dict:
+    """What ``run_case`` is given for ``case``: its run goes into ``folder``/its id."""
+    return {"id": case.id, "dir": str((Path(folder) / case.id).resolve()), "scene": scene,
+            "overrides": case.overrides, "scene_sha256": case.scene_sha256, "threads": threads}
+
+
 def run_case(spec: dict) -> dict:
     """One case: ``python -m voxcol run`` into its folder; writes and returns its result."""
     case_dir = Path(spec["dir"])
@@ -376,8 +382,7 @@ def _dispatch(todo, scene, out, grid, cases, results, client, scheduler, workers
         hosts = _hosts_once(client)
         warmed = client.run(warm_kernels, arg, todo[0].overrides, threads, workers=hosts)
         log("kernel cache warmed: " + ", ".join(f"{w} {t:.1f} s" for w, t in warmed.items()))
-        specs = [{"id": c.id, "dir": str((out / "cases" / c.id).resolve()), "scene": arg, "overrides": c.overrides,
-                  "scene_sha256": c.scene_sha256, "threads": threads} for c in todo]
+        specs = [case_spec(c, out / "cases", arg, threads) for c in todo]
         futures = client.map(run_case, specs, key=[f"voxcol-case-{s['id']}-{time.time_ns()}" for s in specs],
                              pure=False)
         started, n_before = time.perf_counter(), len(results)

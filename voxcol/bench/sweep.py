@@ -1,9 +1,9 @@
 """``voxcol bench sweep``: the same cases run one after another and through ``voxcol
 sweep`` on a LocalCluster, in one invocation, with both wall times and their ratio.
 
-Serial: each case is one ``python -m voxcol run`` subprocess with every core's threads
-(``simulation.threads`` = the cores), writing its USD, CSV and picture as a sweep case
-does. Sweep: ``voxcol.sweep.run_sweep`` into a fresh folder, everything it does
+Serial: each case is one ``voxcol.sweep.run_case`` (a ``python -m voxcol run``
+subprocess) with every core's threads (``simulation.threads`` = the cores), writing its
+USD, CSV and picture as a sweep case does. Sweep: ``voxcol.sweep.run_sweep`` into a fresh folder, everything it does
 counted (the LocalCluster's start, its build checks, its kernel warm-up, the cases,
 the tables and the comparison plot). Warp's kernel cache is filled before either
 side is timed. With ``repeats`` > 1 the two sides alternate and the medians are
@@ -14,12 +14,11 @@ from __future__ import annotations
 
 import os
 import statistics
-import subprocess
 import tempfile
 import time
 from pathlib import Path
 
-from ..sweep import _child_env, _run_command, parse_grid, plan, run_sweep, scene_argument, warm_kernels
+from ..sweep import case_spec, parse_grid, plan, run_case, run_sweep, scene_argument, warm_kernels
 
 
 def bench_sweep(scene: str, grid_items, *, overrides=(), frames: int | None = None, workers: int | None = None,
@@ -39,16 +38,10 @@ def bench_sweep(scene: str, grid_items, *, overrides=(), frames: int | None = No
         for rep in range(repeats):
             t0 = time.perf_counter()
             for c in cases:
-                d = Path(tmp) / f"serial-{rep}" / c.id
-                d.mkdir(parents=True)
                 t1 = time.perf_counter()
-                proc = subprocess.run(_run_command(arg, c.overrides, "-o", str(d / f"{c.id}.usdc"), "--metrics",
-                                                   str(d / f"{c.id}.csv"), "--render", str(d / f"{c.id}.png")),
-                                      capture_output=True, text=True, env=_child_env(serial_threads))
-                if proc.returncode != 0:
-                    lines = [line for line in proc.stderr.splitlines() if line.strip()]
-                    raise RuntimeError(f"serial run of case {c.id} exited {proc.returncode}: "
-                                       f"{lines[-1] if lines else ''}")
+                r = run_case(case_spec(c, Path(tmp) / f"serial-{rep}", arg, serial_threads))
+                if r["status"] != "completed":
+                    raise RuntimeError(f"serial run of case {c.id} exited {r['exit_code']}: {r['error']}")
                 in_serial.setdefault(c.id, []).append(time.perf_counter() - t1)
             serial_times.append(time.perf_counter() - t0)
             log(f"serial {rep + 1}/{repeats}: {serial_times[-1]:.1f} s")
