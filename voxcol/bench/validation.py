@@ -93,6 +93,13 @@ def contact_setup(rule: str, spacing: float, youngs_modulus: float) -> dict:
 
 
 INTEGRATORS = ("explicit", "implicit")
+
+
+def default_integrator(rule: str) -> str:
+    """The integrator ``indentation`` uses for ``rule`` unless told (see there)."""
+    return "implicit" if rule == "surface" else "explicit"
+
+
 IMPLICIT_DT = 2.0e-3  # [s]: 175 steps a hold; at 5 mm it gives the explicit run's force and depth to 4 digits
 
 
@@ -108,7 +115,7 @@ def indentation(spacing: float, depths=(0.0005, 0.001, 0.002), *, radius: float 
     explicit substeps (measured at 5 mm, 1 mm deep: 0.3716 N implicit, 0.3717 N explicit,
     1.184 mm both)."""
     if integrator is None:
-        integrator = "implicit" if rule == "surface" else "explicit"
+        integrator = default_integrator(rule)
     if integrator not in INTEGRATORS:
         raise ValueError(f"integrator must be one of {INTEGRATORS}, got {integrator!r}")
     from .. import lattice
@@ -181,7 +188,7 @@ def indentation(spacing: float, depths=(0.0005, 0.001, 0.002), *, radius: float 
 def run(spacings=(0.005, 0.0033, 0.0025), out=print, device=None, rule: str = "line") -> list[IndentationPoint]:
     """Print the reaction against Sneddon + Hayes at three depths and three spacings."""
     out(f"flat punch a = 10 mm on a bonded layer, a/H = {A_OVER_H}, E = 10 kPa, lattice nu = {NU}, "
-        f"kappa = {hayes_kappa():.3f}, contact rule {rule!r}, {'implicit' if rule == 'surface' else 'explicit'} steps")
+        f"kappa = {hayes_kappa():.3f}, contact rule {rule!r}, {default_integrator(rule)} steps")
     out(f"{'spacing [mm]':>12} {'a/spacing':>9} {'depth [mm]':>10} {'force [N]':>10} {'reference [N]':>13} {'ratio':>7}")
     results = []
     for h in spacings:
