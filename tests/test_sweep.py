@@ -234,3 +234,16 @@ def test_bench_sweep_times_both_sides_and_prints_the_ratio():
     assert got["serial_s"] > 0 and got["sweep_s"] > 0 and got["ratio"] == got["serial_s"] / got["sweep_s"]
     assert lines[-1] == f"ratio serial / sweep: {got['ratio']:.2f}x"
     assert any(line.startswith("000_stiffness-50 ") for line in lines)
+
+
+def test_warm_up_reports_its_own_failure(tmp_path):
+    """The warm-up line says when the warm-up run failed and why, instead of claiming a
+    warm cache; a run that works is the control."""
+    from voxcol.sweep import warm_kernels, warm_report
+
+    ok_s, ok_err = warm_kernels(str(MINI), ["simulation.frames=1"], 1)
+    assert ok_err == ""
+    bad_s, bad_err = warm_kernels(str(MINI), ["simulation.dt=-1"], 1)
+    assert "simulation.dt" in bad_err and bad_err.startswith("voxcol: ")
+    line = warm_report({"w1": (ok_s, ok_err), "w2": (bad_s, bad_err)})
+    assert "w1: warmed in" in line and "w2: warm-up failed after" in line and "simulation.dt" in line

@@ -196,16 +196,35 @@ def _die_with_parent():  # pragma: no cover - runs in the child between fork and
         pass
 
 
-def warm_kernels(scene: str, overrides, threads: int) -> float:
+def warm_kernels(scene: str, overrides, threads: int) -> tuple[float, str]:
     """Run one frame of a case in a subprocess, in a temporary folder, so that Warp's
-    kernel cache holds every kernel the cases need. Returns its wall time [s]."""
+    kernel cache holds every kernel the cases need. Returns its wall time [s] and its
+    error line ("" when it ran): a failed warm-up leaves each case to compile for itself,
+    and to fail with its own error if the warm-up's cause is in every case."""
     import tempfile
 
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="voxcol-warm-") as tmp:
-        subprocess.run(_run_command(scene, overrides, "--frames", "1", "-o", str(Path(tmp) / "warm.usdc")),
-                       capture_output=True, text=True, env=_child_env(threads), preexec_fn=_die_with_parent)
-    return time.perf_counter() - t0
+        proc = subprocess.run(_run_command(scene, overrides, "--frames", "1", "-o", str(Path(tmp) / "warm.usdc")),
+                              capture_output=True, text=True, env=_child_env(threads), preexec_fn=_die_with_parent)
+    return time.perf_counter() - t0, _error_line(proc)
+
+
+def warm_report(warmed: dict) -> str:
+    """One line for the log from ``{host or worker: warm_kernels(...)}``."""
+    return "kernel cache " + ", ".join(
+        f"{w}: warmed in {t:.1f} s" if not err else f"{w}: warm-up failed after {t:.1f} s ({err})"
+        for w, (t, err) in warmed.items())
+
+
+def _error_line(proc: subprocess.CompletedProcess) -> str:
+    """The line that says why a ``voxcol`` subprocess failed ("" when it exited 0):
+    its own one-line error when it printed one, else its last line of stderr."""
+    if proc.returncode == 0:
+        return ""
+    lines = [line for line in proc.stderr.splitlines() if line.strip()]
+    said = [line for line in lines if line.startswith("voxcol: ")]
+    return said[0] if said else (lines[-1] if lines else f"exit {proc.returncode}")
 
 
 def _csv_frames(path: Path) -> int:
@@ -240,9 +259,7 @@ def run_case(spec: dict) -> dict:
                           preexec_fn=_die_with_parent)
     wall = time.perf_counter() - t0
     (case_dir / "run.log").write_text(f"$ {' '.join(cmd)}\n{proc.stdout}{proc.stderr}")
-    lines = [line for line in proc.stderr.splitlines() if line.strip()]
-    said = [line for line in lines if line.startswith("voxcol: ")]
-    error = "" if proc.returncode == 0 else (said[0] if said else (lines[-1] if lines else f"exit {proc.returncode}"))
+    error = _error_line(proc)
     try:
         from distributed import get_worker
 
@@ -381,7 +398,7 @@ def _dispatch(todo, scene, out, grid, cases, results, client, scheduler, workers
             f"{threads} thread{'s' if threads > 1 else ''} a run")
         hosts = _hosts_once(client)
         warmed = client.run(warm_kernels, arg, todo[0].overrides, threads, workers=hosts)
-        log("kernel cache warmed: " + ", ".join(f"{w} {t:.1f} s" for w, t in warmed.items()))
+        log(warm_report(warmed))
         specs = [case_spec(c, out / "cases", arg, threads) for c in todo]
         futures = client.map(run_case, specs, key=[f"voxcol-case-{s['id']}-{time.time_ns()}" for s in specs],
                              pure=False)

@@ -18,7 +18,9 @@ import tempfile
 import time
 from pathlib import Path
 
-from ..sweep import case_spec, parse_grid, plan, run_case, run_sweep, scene_argument, warm_kernels
+from ..sweep import (
+    case_spec, parse_grid, plan, run_case, run_sweep, scene_argument, warm_kernels, warm_report,
+)
 
 
 def bench_sweep(scene: str, grid_items, *, overrides=(), frames: int | None = None, workers: int | None = None,
@@ -32,7 +34,7 @@ def bench_sweep(scene: str, grid_items, *, overrides=(), frames: int | None = No
     log(f"bench sweep: {len(cases)} cases of {scene}, {cores} cores; serial runs {serial_threads} thread"
         f"{'s' if serial_threads > 1 else ''} each, the sweep {workers or min(cores, len(cases))} local workers")
     warm = warm_kernels(arg, cases[0].overrides, serial_threads)
-    log(f"kernel cache warmed in {warm:.1f} s (not counted)")
+    log(warm_report({"this host": warm}) + " (not counted)")
     serial_times, sweep_times, in_serial, in_sweep = [], [], {}, {}
     with tempfile.TemporaryDirectory(prefix="voxcol-bench-sweep-") as tmp:
         for rep in range(repeats):
