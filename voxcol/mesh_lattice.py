@@ -64,6 +64,14 @@ CHORD_REFIT = 0.1  # [h] outer vertices with a chord farther than this off the s
 QUALITY_ENOUGH = 0.05  # pillow cell quality above which the re-choice looks only at the chords
 TRIANGLE_FLOOR = 0.1  # (triangle_quality) the re-choice keeps outer triangles above this, or as they were
 RIM_SWEEPS = 4
+RELAX_BELOW = 0.2  # pillow cell quality under which its vertices (and RELAX_RINGS rings round them) are relaxed
+RELAX_RINGS = 2
+RELAX_ROUNDS = 8  # tangential smoothing rounds of the outer vertices on the surface
+PILLOW_DEPTH = 0.75  # [h] the relaxed inner vertices lie this far below their outer vertex's surface point
+CORE_RINGS = 2  # core vertices this many edges from a moved inner vertex are relaxed (Jacobi)
+CORE_ROUNDS = 4
+RELAX_FLOOR = 0.05  # no relaxed cell (core or pillow) is left below this quality (or below what it was)
+_HEX_EDGES = np.array([(c, c | (1 << a)) for c in range(8) for a in range(3) if not (c >> a) & 1])
 KUHN_TETS = ((0, 1, 3, 7), (0, 1, 7, 5), (0, 2, 7, 3), (0, 2, 6, 7), (0, 4, 5, 7), (0, 4, 7, 6))
 
 
@@ -110,6 +118,23 @@ class SurfaceQuery:
                       outputs=[closest, face, bary], device=d)
         return (closest.numpy().astype(np.float64) + self.reference, face.numpy().astype(np.int64),
                 bary.numpy().astype(np.float64), inside)
+
+    def normals(self, face: np.ndarray, bary: np.ndarray) -> np.ndarray:
+        """Unit outward normals (N, 3) at surface points given by face and barycentric
+        (u, v) (``query``'s): the blend of the corners' area-weighted normals, smooth
+        across the triangles (a scan's own facets are noisy)."""
+        if not hasattr(self, "_vertex_normals"):
+            p = self.vertices[self.triangles]
+            area_normal = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+            vn = np.zeros_like(self.vertices)
+            for c in range(3):
+                np.add.at(vn, self.triangles[:, c], area_normal)
+            self._vertex_normals = vn / np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-300)
+        f = np.maximum(face, 0)
+        vn = self._vertex_normals[self.triangles[f]]  # (N, 3 corners, 3)
+        w = np.stack([bary[:, 0], bary[:, 1], 1.0 - bary[:, 0] - bary[:, 1]], axis=1)  # wp.mesh_eval_position's
+        n = np.einsum("nc,nci->ni", w, vn)
+        return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
 
     def distance(self, points: np.ndarray) -> np.ndarray:
         """Unsigned distance [m] of each point to the surface."""
@@ -470,7 +495,7 @@ def _surface_targets(q_in: SurfaceQuery, grid: np.ndarray, q: np.ndarray, stair:
 
 
 def _fit_rims(q_in: SurfaceQuery, grid: np.ndarray, q: np.ndarray, stair: np.ndarray, pillow: np.ndarray,
-              target: np.ndarray, h: float) -> np.ndarray:
+              target: np.ndarray, h: float, ijk: np.ndarray) -> np.ndarray:
     """Re-chooses the surface point of the outer vertices where the pillow's outer faces
     cut a chord (an edge's midpoint or a face's centre) more than ``CHORD_REFIT`` h from
     the surface, and of their neighbours: where a rim or a fillet turns within a cell or
@@ -491,7 +516,6 @@ def _fit_rims(q_in: SurfaceQuery, grid: np.ndarray, q: np.ndarray, stair: np.nda
                       axis=0)
     degree = np.bincount(edges.ravel(), minlength=len(stair)).astype(np.float64)
     outer = pillow[:, 4:] - len(grid)
-    ijk = np.rint((grid[stair] - grid[0]) / h).astype(np.int64)
     colour = (ijk[:, 0] % 2) + 2 * (ijk[:, 1] % 2) + 4 * (ijk[:, 2] % 2)
 
     def measures(t, cell_rows, e, f):
@@ -564,6 +588,94 @@ def _fit_rims(q_in: SurfaceQuery, grid: np.ndarray, q: np.ndarray, stair: np.nda
         if not changed:
             break
     return target
+
+
+def _relax_pillow(q_in, grid, q, stair, core, pillow, target, h, floor):
+    """Where pillow cells come out thin (below ``RELAX_BELOW``: on a staircase riser under a
+    gently sloping surface the outer corners' closest points nearly coincide, so the
+    cell is a sliver), the staircase under them is taken off the grid: the outer
+    vertices there are smoothed along the surface (each to the closest surface point
+    of its neighbours' mean, ``RELAX_ROUNDS``), each inner vertex (a core corner) moved
+    to ``PILLOW_DEPTH`` h below its outer vertex along the surface normal, and the core
+    vertices within ``CORE_RINGS`` edges of them relaxed by Jacobi rounds: the pillow
+    cells then span two roughly parallel surfaces. A vertex whose move leaves any of
+    its cells (core or pillow) below ``floor`` is backed off, halving, then not moved.
+    Returns (positions of the grid vertices (N, 3) [m], targets (S, 3) [m])."""
+    n = len(grid)
+    local = np.full(n, -1, dtype=np.int64)
+    local[stair] = np.arange(len(stair))
+    ql = local[q]
+    edges = np.unique(np.sort(np.concatenate([ql[:, [0, 1]], ql[:, [1, 2]], ql[:, [2, 3]], ql[:, [3, 0]]]), axis=1),
+                      axis=0)
+    x = grid.copy()
+    x_all = np.concatenate([x, target])
+    thin = cell_quality(x_all, pillow, h) < RELAX_BELOW
+    if not thin.any():
+        return x, target
+    active = np.zeros(len(stair), dtype=bool)
+    active[local[pillow[thin][:, :4].ravel()]] = True
+    for _ in range(RELAX_RINGS):
+        grow = active.copy()
+        grow[edges[:, 0]] |= active[edges[:, 1]]
+        grow[edges[:, 1]] |= active[edges[:, 0]]
+        active = grow
+    degree = np.bincount(edges.ravel(), minlength=len(stair)).astype(np.float64)
+    new_target = target.copy()
+    for _ in range(RELAX_ROUNDS):
+        mean = np.zeros_like(new_target)
+        np.add.at(mean, edges[:, 0], new_target[edges[:, 1]])
+        np.add.at(mean, edges[:, 1], new_target[edges[:, 0]])
+        mean /= degree[:, None]
+        closest, _, _, _ = q_in.query(mean[active], max_distance=h, signed=False)
+        ok = np.linalg.norm(closest - mean[active], axis=1) < 0.5 * h  # not onto a thin part's far side
+        idx = np.flatnonzero(active)[ok]
+        new_target[idx] = closest[ok]
+    _, face, bary, _ = q_in.query(new_target[active], max_distance=h, signed=False)
+    normal = q_in.normals(face, bary)
+    inner = x[stair].copy()
+    inner[active] = new_target[active] - PILLOW_DEPTH * h * normal
+    # The core vertices near the moved ones, relaxed with the moved ones held.
+    core_edges = np.unique(np.sort(core[:, _HEX_EDGES].reshape(-1, 2), axis=1), axis=0)
+    moved = np.zeros(n, dtype=bool)
+    moved[stair[active]] = True
+    on_stair = np.zeros(n, dtype=bool)
+    on_stair[stair] = True
+    near = moved.copy()
+    for _ in range(CORE_RINGS):
+        grow = near.copy()
+        grow[core_edges[:, 0]] |= near[core_edges[:, 1]]
+        grow[core_edges[:, 1]] |= near[core_edges[:, 0]]
+        near = grow
+    free = near & ~on_stair
+    x[stair] = inner
+    core_degree = np.bincount(core_edges.ravel(), minlength=n).astype(np.float64)
+    for _ in range(CORE_ROUNDS):
+        mean = np.zeros_like(x)
+        np.add.at(mean, core_edges[:, 0], x[core_edges[:, 1]])
+        np.add.at(mean, core_edges[:, 1], x[core_edges[:, 0]])
+        x[free] = mean[free] / core_degree[free, None]
+    # The guard: back off the moves of the vertices of any cell left below ``floor``.
+    goal_x, goal_t = x.copy(), new_target
+    beta = np.ones(n)  # per grid vertex; an outer vertex follows its inner one
+    changed = free | moved
+    cells = np.concatenate([core, pillow])
+
+    def core_or_inner(v):  # an outer vertex's inner vertex (they move together), a grid vertex itself
+        return np.where(v >= n, stair[np.clip(v - n, 0, len(stair) - 1)], v)
+
+    rows = np.flatnonzero(changed[cells[:, :4]].any(axis=1) | changed[core_or_inner(cells[:, 4:])].any(axis=1))
+    before = cell_quality(np.concatenate([grid, target]), cells[rows], h)
+    for attempt in range(8):
+        x = grid + beta[:, None] * (goal_x - grid)
+        t = target + beta[stair][:, None] * (goal_t - target)
+        bad = cell_quality(np.concatenate([x, t]), cells[rows], h) < np.minimum(floor, before)
+        if not bad.any():
+            break
+        v = cells[rows[bad]].ravel()
+        v = core_or_inner(v)
+        v = v[changed[v]]
+        beta[v] = 0.0 if attempt >= 6 else 0.5 * beta[v]
+    return x, t
 
 
 # -- the builder ---------------------------------------------------------------------
@@ -693,7 +805,8 @@ def body_from_surface(
         inner = q[:, [0, 1, 3, 2]]  # bit order: (q0, q1, q3, q2) inside, then their targets
         pillow = np.concatenate([inner, slot[inner]], axis=1)
         cells = np.concatenate([core, pillow])
-        vertices = np.concatenate([grid, target])
+        positions, target = _relax_pillow(q_in, grid, q, stair, core, pillow, target, h, RELAX_FLOOR)
+        vertices = np.concatenate([positions, target])
         bad = cell_quality(vertices, pillow, h) < ERODE_BELOW
         if not bad.any() or erosion == EROSION_ROUNDS:
             break
@@ -702,11 +815,12 @@ def body_from_surface(
         eroded += int(bad.sum()) + _make_manifold(labels, np.zeros(labels.shape, dtype=bool))
         if not (labels == KEPT).any():
             raise MeshError(surface.source, f"spacing {h * 1e3:.4g} mm is too coarse for this surface: no core left")
-    target = _fit_rims(q_in, grid, q, stair, pillow, target, h)
+    ijk = np.rint((grid[stair] - grid[0]) / h).astype(np.int64)
+    target = _fit_rims(q_in, positions, q, stair, pillow, target, h, ijk)
     alpha = np.ones(len(stair))
     for _ in range(30):  # the quality guard: pull a bad pillow cell's outer corners back halfway
-        vertices[len(grid):] = grid[stair] + alpha[:, None] * (target - grid[stair])
-        bad = cell_quality(vertices, pillow, h) < quality  # the core's cells are cubes
+        vertices[len(grid):] = positions[stair] + alpha[:, None] * (target - positions[stair])
+        bad = cell_quality(vertices, pillow, h) < quality  # the core's cells are held above RELAX_FLOOR
         if not bad.any():
             break
         s = pillow[bad][:, 4:].ravel() - len(grid)
@@ -715,7 +829,7 @@ def body_from_surface(
     held_back = int((alpha < 1.0).sum())
     # A pillow cell still folded (where the surface comes back within a few cells of
     # itself, or meets the pocket) goes: the core face under it becomes surface there.
-    final_quality = np.r_[np.ones(len(core)), cell_quality(vertices, pillow, h)]  # the core's cells are cubes
+    final_quality = np.r_[cell_quality(vertices, core, h), cell_quality(vertices, pillow, h)]
     folded = final_quality <= 0.0
     # A sliver (a pillow cell flattened to a few per cent of a cube) is light and stiff:
     # it would bound the step and blow an implicit run up; it goes with the folded ones.
