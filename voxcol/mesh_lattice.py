@@ -317,6 +317,30 @@ def _sample_triangles(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray
                            0.5 * (p[:, 2] + p[:, 0]), p.mean(axis=1)])
 
 
+def _grid_depths(q_in: SurfaceQuery, grid: np.ndarray, shape: tuple[int, int, int], h: float) -> np.ndarray:
+    """Signed distance [m] (+ inside, by the winding number) of each grid vertex to the surface.
+
+    The winding number (the costly query: 27 of the bunny's 74 s when asked at every
+    vertex) is asked only within 2 h of the surface and at every second vertex along
+    each axis; a vertex farther than 2 h takes the sign of the coarse vertex below it
+    (at most sqrt(3) h away, so the segment between them cannot reach the surface)."""
+    ni, nj, nk = shape
+    closest, _, _, _ = q_in.query(grid, signed=False)
+    dist = np.linalg.norm(grid - closest, axis=1)
+    k, j, i = np.meshgrid(np.arange(nk + 1), np.arange(nj + 1), np.arange(ni + 1), indexing="ij")
+    k, j, i = k.ravel(), j.ravel(), i.ravel()
+    coarse = (k % 2 == 0) & (j % 2 == 0) & (i % 2 == 0)
+    ask = coarse | (dist <= 2.0 * h)
+    closest_ask, _, _, inside_ask = q_in.query(grid[ask])
+    dist[ask] = np.linalg.norm(grid[ask] - closest_ask, axis=1)
+    inside = np.zeros(len(grid), dtype=bool)
+    inside[ask] = inside_ask
+    far = ~ask
+    below = ((k[far] - k[far] % 2) * (nj + 1) + (j[far] - j[far] % 2)) * (ni + 1) + (i[far] - i[far] % 2)
+    inside[far] = inside[below]
+    return np.where(inside, dist, -dist)
+
+
 def _face_components(keep: np.ndarray) -> np.ndarray:
     """Labels (same shape) of the face-connected components of ``keep`` (-1 elsewhere)."""
     big = np.iinfo(np.int64).max
@@ -332,7 +356,14 @@ def _face_components(keep: np.ndarray) -> np.ndarray:
                 new = np.where(keep, np.minimum(new, rolled), big)
         if np.array_equal(new, label):
             return np.where(keep, label, -1)
-        label = new
+        # Pointer jumping: a cell's label is a cell of its own component, whose label is
+        # smaller still (the same fixed point, the component's smallest index, in a few
+        # rounds instead of one per cell along the component)
+        flat = new.reshape(-1)
+        for _ in range(4):
+            ok = flat != big
+            flat = np.where(ok, flat[np.where(ok, flat, 0)], big)
+        label = flat.reshape(keep.shape)
 
 
 def _block_groups(pattern: int, value: int) -> list[list[int]]:
@@ -751,8 +782,7 @@ def body_from_surface(
     zz, yy, xx = np.meshgrid(np.arange(nk + 1), np.arange(nj + 1), np.arange(ni + 1), indexing="ij")
     grid = origin + h * np.stack([xx.ravel(), yy.ravel(), zz.ravel()], axis=1).astype(np.float64)
     cells_all = _grid_cells((ni, nj, nk))
-    closest_g, _, _, inside_g = q_in.query(grid)
-    depth_g = np.where(inside_g, 1.0, -1.0) * np.linalg.norm(grid - closest_g, axis=1)  # signed, + inside
+    depth_g = _grid_depths(q_in, grid, (ni, nj, nk), h)
     # The core: cells whose every corner lies DEEP inside, so that the layer of cells
     # between it and the surface (the pillow) is nowhere thinner than DEEP.
     labels = np.where((depth_g[cells_all] >= DEEP * h).all(axis=1), KEPT, OUTSIDE).reshape(nk, nj, ni)
