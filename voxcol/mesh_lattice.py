@@ -56,10 +56,13 @@ __all__ = ["body_from_surface", "body_from_arrays", "MeshReport", "ImportedSurfa
            "Region", "thinnest_part"]
 
 OUTSIDE, KEPT, CAVITY, POCKET = 0, 1, 2, 3
-EROSION_ROUNDS = 4
+EROSION_ROUNDS = 4  # only next to a pocket (where its wall meets the surface); since _relax_pillow, erosion
+# elsewhere only ate the bunny's ears (12.0 h Hausdorff, -1.04 %, 117 s; without: 4.95 h, -0.65 %, 55 s)
 KEEP_ABOVE = 0.02  # pillow cells of a lower quality at the end are left out
 ERODE_BELOW = 1e-3  # pillow cell quality under which the core cell beneath goes (more eroded the teardrop into folding)
-DEEP = 0.35  # [h] the core's corners lie at least this deep: the pillow's thinnest
+DEEP = 0.2  # [h] the core's corners lie at least this deep: the pillow's thinnest before _relax_pillow (0.35 lost
+# more of the bunny's ears, whose tips are 2.4 h thick at 2.5 mm; 0.1 no better there)
+SHELL_EXTRA = 0.85  # [h] a shell keeps the cells whose centre lies less than (n + this) h deep
 CHORD_REFIT = 0.1  # [h] outer vertices with a chord farther than this off the surface get their point re-chosen
 QUALITY_ENOUGH = 0.05  # pillow cell quality above which the re-choice looks only at the chords
 TRIANGLE_FLOOR = 0.1  # (triangle_quality) the re-choice keeps outer triangles above this, or as they were
@@ -341,6 +344,19 @@ def _grid_depths(q_in: SurfaceQuery, grid: np.ndarray, shape: tuple[int, int, in
     return np.where(inside, dist, -dist)
 
 
+def _touching(mask: np.ndarray, outside: bool) -> np.ndarray:
+    """The cells that are in ``mask`` or touch a cell of it by a face, an edge or a
+    corner (past the grid counts as in ``mask`` when ``outside``)."""
+    nk, nj, ni = mask.shape
+    near = np.zeros(mask.shape, dtype=bool)
+    padded = np.pad(mask, 1, constant_values=outside)
+    for dk in (-1, 0, 1):
+        for dj in (-1, 0, 1):
+            for di in (-1, 0, 1):
+                near |= padded[1 + dk:1 + dk + nk, 1 + dj:1 + dj + nj, 1 + di:1 + di + ni]
+    return near
+
+
 def _face_components(keep: np.ndarray) -> np.ndarray:
     """Labels (same shape) of the face-connected components of ``keep`` (-1 elsewhere)."""
     big = np.iinfo(np.int64).max
@@ -505,7 +521,8 @@ def _core_vertex_normals(grid: np.ndarray, q: np.ndarray, stair: np.ndarray) -> 
     for c in range(4):
         np.add.at(vertex_normal, q[:, c], face_normal)
     vertex_normal = vertex_normal[stair]
-    return vertex_normal / np.linalg.norm(vertex_normal, axis=1, keepdims=True)
+    norm = np.linalg.norm(vertex_normal, axis=1, keepdims=True)  # 0 where a relaxed core's face normals cancel
+    return np.where(norm > 0.0, vertex_normal / np.maximum(norm, 1e-300), 0.0)
 
 
 def _surface_targets(q_in: SurfaceQuery, grid: np.ndarray, q: np.ndarray, stair: np.ndarray, h: float) -> np.ndarray:
@@ -734,7 +751,7 @@ def body_from_surface(
     layers: (thickness [m], Material) from the outer surface in (skin, then ...): a cell
         whose centre lies less deep than a layer's lower bound gets that layer
     shell_layers: 0 for a solid; n > 0 keeps only the cells whose centre lies less than
-        (n + DEEP + 1/2) h below the surface: a closed shell round a cavity (``inner_surface_triangles_np``)
+        (n + SHELL_EXTRA) h below the surface: a closed shell round a cavity (``inner_surface_triangles_np``)
     regions: {set name: Region}: vertex sets by position (after the surface fit)
     pocket: a function of points (N, 3) [m] -> bool (N,): cells with a corner where it
         is True are cut out (the cavity another body lies in)
@@ -795,16 +812,10 @@ def body_from_surface(
         pocket_cells = int(cut.sum())
     if shell_layers:
         depth_c = q_in.distance(grid[cells_all[:, 0]] + 0.5 * h).reshape(nk, nj, ni)  # of each cell's centre
-        labels[(labels == KEPT) & (depth_c >= (shell_layers + DEEP + 0.5) * h)] = CAVITY
+        labels[(labels == KEPT) & (depth_c >= (shell_layers + SHELL_EXTRA) * h)] = CAVITY
         # A cavity cell touching the outside (or the pocket) by a face, edge or corner
         # would open the shell there or pinch it to nothing: it becomes shell.
-        near = np.zeros(labels.shape, dtype=bool)
-        padded = np.pad((labels == OUTSIDE) | (labels == POCKET), 1, constant_values=True)
-        for dk in (-1, 0, 1):
-            for dj in (-1, 0, 1):
-                for di in (-1, 0, 1):
-                    near |= padded[1 + dk:1 + dk + nk, 1 + dj:1 + dj + nj, 1 + di:1 + di + ni]
-        labels[(labels == CAVITY) & near] = KEPT
+        labels[(labels == CAVITY) & _touching((labels == OUTSIDE) | (labels == POCKET), outside=True)] = KEPT
     may_add = (depth_g[cells_all] > 0.05 * h).all(axis=1).reshape(labels.shape)
     dropped = _make_manifold(labels, may_add)
     comp = _face_components(labels == KEPT)
@@ -823,6 +834,7 @@ def body_from_surface(
     # is what a tight curve needs) and the pillow made again; what remains bad after
     # that the guard pulls back towards the core.
     eroded = 0
+    near_pocket = _touching(labels == POCKET, outside=False).ravel()
     for erosion in range(EROSION_ROUNDS + 1):
         quads, owner = _core_faces(labels, cells_all)
         kept = np.flatnonzero(labels.ravel() == KEPT)
@@ -837,7 +849,7 @@ def body_from_surface(
         cells = np.concatenate([core, pillow])
         positions, target = _relax_pillow(q_in, grid, q, stair, core, pillow, target, h, RELAX_FLOOR)
         vertices = np.concatenate([positions, target])
-        bad = cell_quality(vertices, pillow, h) < ERODE_BELOW
+        bad = (cell_quality(vertices, pillow, h) < ERODE_BELOW) & near_pocket[owner]
         if not bad.any() or erosion == EROSION_ROUNDS:
             break
         flat = labels.reshape(-1)
@@ -901,7 +913,7 @@ def body_from_surface(
         cavity = np.ascontiguousarray(new_index[tris_of(quads[CAVITY])][:, ::-1]).astype(np.int32)
         body.inner_surface_triangles_np = cavity
         body.inner_surface_triangles = wp.array(cavity, dtype=wp.int32, device=body.device)
-        body.shell_thickness = (shell_layers + DEEP + 0.5) * h  # the depth the shell keeps cells to [m]
+        body.shell_thickness = (shell_layers + SHELL_EXTRA) * h  # the depth the shell keeps cells to [m]
         cavity_volume = signed_volume(x_body - q_in.reference, cavity)
     outer_quads = slot[q]  # the pillow's outer faces, outward
     quad_cell_row = len(core) + np.arange(len(q))  # row in ``cells`` of each outer face's pillow cell
