@@ -160,3 +160,28 @@ def test_a_rim_within_a_cell_or_two_is_followed():
     assert r.hausdorff <= 0.3 * 0.004
     assert r.inverted_cells == 0
     assert abs(r.volume_error) < 0.02  # measured -0.84 %
+
+
+@pytest.mark.slow
+def test_the_bunny_builds_at_two_spacings():
+    # Warp's own bunny.usd (a scan nobody here wrote), scaled to 200 mm across: its ears
+    # are 5 mm thick by thinnest_part, so 2.5 mm is the coarsest spacing allowed. Before
+    # _relax_pillow the builder refused it (4 780 pillow cells folded or flattened on
+    # staircase risers under gently sloping parts).
+    import os
+
+    import warp.examples
+
+    from voxcol.mesh_input import read_surface
+
+    s = read_surface(os.path.join(warp.examples.get_asset_directory(), "bunny.usd"), scale=0.125)
+    reports = {h: body_from_surface(s, h, SOFT, name="bunny", embed=False).mesh_report for h in (0.0025, 0.002)}
+    for h, r in reports.items():
+        assert r.inverted_cells == 0
+        assert abs(r.volume_error) < 0.02  # measured -0.65 % at 2.5 mm, -0.33 % at 2 mm
+        # The body's surface stays near the bunny's everywhere (measured 1.20 h and 1.40 h
+        # at its worst sample, where an ear is thinner than a core cell needs); the other
+        # way round the ear tips beyond the core are missing (4.95 h and 6.78 h; see README)
+        assert r.hausdorff_body_to_mesh <= 2.5 * h
+        assert r.pillow_cells_removed <= 0.05 * r.cells  # measured 352 and 426 of 1.2e5 and 2.2e5
+    assert abs(reports[0.002].volume_error) < abs(reports[0.0025].volume_error)  # converging

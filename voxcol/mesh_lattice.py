@@ -59,6 +59,7 @@ OUTSIDE, KEPT, CAVITY, POCKET = 0, 1, 2, 3
 EROSION_ROUNDS = 4  # only next to a pocket (where its wall meets the surface); since _relax_pillow, erosion
 # elsewhere only ate the bunny's ears (12.0 h Hausdorff, -1.04 %, 117 s; without: 4.95 h, -0.65 %, 55 s)
 KEEP_ABOVE = 0.02  # pillow cells of a lower quality at the end are left out
+POCKET_REACH = 2  # [cells] erosion takes core cells within this many of the pocket (1: 153 tissue cells left out in planning_teardrop, 2: 111)
 ERODE_BELOW = 1e-3  # pillow cell quality under which the core cell beneath goes (more eroded the teardrop into folding)
 DEEP = 0.2  # [h] the core's corners lie at least this deep: the pillow's thinnest before _relax_pillow (0.35 lost
 # more of the bunny's ears, whose tips are 2.4 h thick at 2.5 mm; 0.1 no better there)
@@ -638,7 +639,7 @@ def _fit_rims(q_in: SurfaceQuery, grid: np.ndarray, q: np.ndarray, stair: np.nda
     return target
 
 
-def _relax_pillow(q_in, grid, q, stair, core, pillow, target, h, floor):
+def _relax_pillow(q_in, grid, q, stair, core, pillow, target, h, floor, held):
     """Where pillow cells come out thin (below ``RELAX_BELOW``: on a staircase riser under a
     gently sloping surface the outer corners' closest points nearly coincide, so the
     cell is a sliver), the staircase under them is taken off the grid: the outer
@@ -648,6 +649,8 @@ def _relax_pillow(q_in, grid, q, stair, core, pillow, target, h, floor):
     vertices within ``CORE_RINGS`` edges of them relaxed by Jacobi rounds: the pillow
     cells then span two roughly parallel surfaces. A vertex whose move leaves any of
     its cells (core or pillow) below ``floor`` is backed off, halving, then not moved.
+    Grid vertices in ``held`` (N,) bool (a shell's cavity wall, the pocket's) stay where
+    they are: the cavity's volume is the fill's starting point.
     Returns (positions of the grid vertices (N, 3) [m], targets (S, 3) [m])."""
     n = len(grid)
     local = np.full(n, -1, dtype=np.int64)
@@ -667,6 +670,7 @@ def _relax_pillow(q_in, grid, q, stair, core, pillow, target, h, floor):
         grow[edges[:, 0]] |= active[edges[:, 1]]
         grow[edges[:, 1]] |= active[edges[:, 0]]
         active = grow
+    active &= ~held[stair]
     degree = np.bincount(edges.ravel(), minlength=len(stair)).astype(np.float64)
     new_target = target.copy()
     for _ in range(RELAX_ROUNDS):
@@ -694,7 +698,7 @@ def _relax_pillow(q_in, grid, q, stair, core, pillow, target, h, floor):
         grow[core_edges[:, 0]] |= near[core_edges[:, 1]]
         grow[core_edges[:, 1]] |= near[core_edges[:, 0]]
         near = grow
-    free = near & ~on_stair
+    free = near & ~on_stair & ~held
     x[stair] = inner
     core_degree = np.bincount(core_edges.ravel(), minlength=n).astype(np.float64)
     for _ in range(CORE_ROUNDS):
@@ -835,6 +839,8 @@ def body_from_surface(
     # that the guard pulls back towards the core.
     eroded = 0
     near_pocket = _touching(labels == POCKET, outside=False).ravel()
+    for _ in range(POCKET_REACH - 1):
+        near_pocket = _touching(near_pocket.reshape(labels.shape), outside=False).ravel()
     for erosion in range(EROSION_ROUNDS + 1):
         quads, owner = _core_faces(labels, cells_all)
         kept = np.flatnonzero(labels.ravel() == KEPT)
@@ -847,7 +853,9 @@ def body_from_surface(
         inner = q[:, [0, 1, 3, 2]]  # bit order: (q0, q1, q3, q2) inside, then their targets
         pillow = np.concatenate([inner, slot[inner]], axis=1)
         cells = np.concatenate([core, pillow])
-        positions, target = _relax_pillow(q_in, grid, q, stair, core, pillow, target, h, RELAX_FLOOR)
+        held = np.zeros(len(grid), dtype=bool)
+        held[quads[CAVITY]] = held[quads[POCKET]] = True
+        positions, target = _relax_pillow(q_in, grid, q, stair, core, pillow, target, h, RELAX_FLOOR, held)
         vertices = np.concatenate([positions, target])
         bad = (cell_quality(vertices, pillow, h) < ERODE_BELOW) & near_pocket[owner]
         if not bad.any() or erosion == EROSION_ROUNDS:
