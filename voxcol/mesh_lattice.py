@@ -7,13 +7,17 @@ deep; it is made manifold at every vertex and kept to its largest face-connected
 piece. A *pillow* then joins it to the surface: every outer face of the core is
 extruded to the surface, each core corner to its closest surface point (one new
 vertex per corner, so pillow cells share their sides), every pillow cell having
-exactly one face on the surface. Where a rim or a fillet turns within a cell or two,
+exactly one face on the surface. Where a pillow cell comes out thin (a staircase
+riser under a gently sloping surface), the staircase under it is relaxed off the grid
+(``_relax_pillow``: outer vertices smoothed along the surface, inner ones put
+``PILLOW_DEPTH`` h below them, nearby core vertices relaxed), so that the pillow
+spans two roughly parallel surfaces. Where a rim or a fillet turns within a cell or two,
 the outer vertices whose faces cut a chord across it get their surface point
 re-chosen (``_fit_rims``: closest point, the hit along the core's normal, or the
 point between their neighbours, by cell quality and then chord). Quality
 (``cell_quality``: smallest corner Jacobian
-or Kuhn tetrahedron against a cube's): a pillow cell at most ``ERODE_BELOW`` has the
-core cell under it taken out and the pillow rebuilt (``EROSION_ROUNDS``); what is still
+or Kuhn tetrahedron against a cube's): a pillow cell at most ``ERODE_BELOW`` within
+``POCKET_REACH`` cells of a pocket has the core cell under it taken out and the pillow rebuilt (``EROSION_ROUNDS``); what is still
 below ``quality`` has its outer corners pulled back halfway, repeatedly; a pillow cell
 still below ``KEEP_ABOVE`` (folded, or a light stiff sliver) is left out and counted.
 
