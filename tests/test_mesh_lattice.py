@@ -175,8 +175,18 @@ def test_the_bunny_builds_at_two_spacings():
     from voxcol.mesh_input import read_surface
 
     s = read_surface(os.path.join(warp.examples.get_asset_directory(), "bunny.usd"), scale=0.125)
-    reports = {h: body_from_surface(s, h, SOFT, name="bunny", embed=False).mesh_report for h in (0.0025, 0.002)}
-    for h, r in reports.items():
+    from voxcol.mesh_lattice import SurfaceQuery
+
+    reports = {}
+    below_ears = s.vertices[:, 2] < s.vertices[:, 2].min() + 0.75 * s.extent[2]
+    for h in (0.0025, 0.002):
+        body = body_from_surface(s, h, SOFT, name="bunny", embed=False)
+        r = reports[h] = body.mesh_report
+        # The input's vertices below the ears against the body's outer surface (measured
+        # 95th percentile 0.133 h and 0.126 h, worst 0.48 h and 0.42 h)
+        x = body.rest_positions.numpy().astype(np.float64)
+        d = SurfaceQuery(x, body.outer_surface_triangles_np, winding=False).distance(s.vertices[below_ears]) / h
+        assert np.percentile(d, 95) <= 0.15 and d.max() <= 0.6
         assert r.inverted_cells == 0
         assert abs(r.volume_error) < 0.02  # measured -0.65 % at 2.5 mm, -0.33 % at 2 mm
         # The body's surface stays near the bunny's everywhere (measured 1.20 h and 1.40 h

@@ -652,7 +652,8 @@ def _relax_pillow(q_in, grid, q, stair, core, pillow, target, h, floor, held):
     to ``PILLOW_DEPTH`` h below its outer vertex along the surface normal, and the core
     vertices within ``CORE_RINGS`` edges of them relaxed by Jacobi rounds: the pillow
     cells then span two roughly parallel surfaces. A vertex whose move leaves any of
-    its cells (core or pillow) below ``floor`` is backed off, halving, then not moved.
+    its cells (core or pillow) below ``floor`` (or below what it was) is backed off,
+    halving, six times, then not moved.
     Grid vertices in ``held`` (N,) bool (a shell's cavity wall, the pocket's) stay where
     they are: the cavity's volume is the fill's starting point.
     Returns (positions of the grid vertices (N, 3) [m], targets (S, 3) [m])."""
@@ -721,17 +722,17 @@ def _relax_pillow(q_in, grid, q, stair, core, pillow, target, h, floor, held):
 
     rows = np.flatnonzero(changed[cells[:, :4]].any(axis=1) | changed[core_or_inner(cells[:, 4:])].any(axis=1))
     before = cell_quality(np.concatenate([grid, target]), cells[rows], h)
-    for attempt in range(8):
+    attempt = 0
+    while True:  # ends: from the seventh round on each round puts a moved vertex back where it was
         x = grid + beta[:, None] * (goal_x - grid)
         t = target + beta[stair][:, None] * (goal_t - target)
         bad = cell_quality(np.concatenate([x, t]), cells[rows], h) < np.minimum(floor, before)
         if not bad.any():
-            break
-        v = cells[rows[bad]].ravel()
-        v = core_or_inner(v)
+            return x, t
+        v = core_or_inner(cells[rows[bad]].ravel())
         v = v[changed[v]]
         beta[v] = 0.0 if attempt >= 6 else 0.5 * beta[v]
-    return x, t
+        attempt += 1
 
 
 # -- the builder ---------------------------------------------------------------------
