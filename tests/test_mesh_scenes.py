@@ -40,10 +40,10 @@ def test_planning_scene_builds():
     assert len(tissue.vertex_sets["pocket"]) and len(tissue.vertex_sets["chest"])
     assert tissue.fixed_np[tissue.vertex_sets["chest"]].all()
     assert len(set(tissue.cell_materials_np)) == 2  # skin and fat by depth
-    # The fill starts at the cavity the schedule names (24.7 ml, built at 4 mm).
+    # The fill starts at the cavity the schedule names (27.46 ml, built at 4 mm; 24.7 ml before the relaxed pillow).
     from voxcol.lattice import cavity_volume
 
-    assert cavity_volume(implant) * 1e6 == pytest.approx(24.7, abs=0.05)
+    assert cavity_volume(implant) * 1e6 == pytest.approx(27.46, abs=0.05)
 
 
 @pytest.mark.slow
