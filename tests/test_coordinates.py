@@ -126,7 +126,8 @@ def test_unloaded_lattice_far_from_the_origin(tmp_path):
 @pytest.mark.parametrize("scene_name", ["cylinder_press", "ball_press"])
 def test_translate_moves_the_world_not_the_local_coordinates(scene_name):
     """ball_press's ball is a mesh read in world coordinates (its origin comes from the
-    mesh's box): moved, it must still be stored bit for bit as unmoved."""
+    mesh's box): moved, it must still be stored as unmoved: bit for bit for an analytic
+    body, within float32 rounding of the local values for a mesh body."""
     base = load_scene(scene_name).build()
     moved = load_scene(scene_name, overrides=[f"translate=[{SHIFT}, {SHIFT}, {SHIFT}]"]).build()
     assert base.origin.tolist() == [0.0, 0.0, 0.0]
@@ -135,9 +136,22 @@ def test_translate_moves_the_world_not_the_local_coordinates(scene_name):
         m = moved.bodies[name]
         assert m.origin.tolist() == [SHIFT] * 3 and m.model.origin.tolist() == [SHIFT] * 3
         # The same local float32 values (the builders' float64 centres differ by the
-        # float64 rounding of c + 1 - 1, far below float32's step).
-        np.testing.assert_array_equal(m.positions.numpy(), b.positions.numpy())
-        np.testing.assert_array_equal(m.springs.rest_length.numpy(), b.springs.rest_length.numpy())
+        # float64 rounding of c + 1 - 1, far below float32's step). A mesh body's
+        # builder sends its points through float32 surface queries many times over (the
+        # pillow's relaxation: 8 smoothing rounds, then the guard's): a rare float32
+        # rounding that the 1e-16 m difference tips one way, spread by the smoothing to
+        # its neighbours, leaves ball_press's ball at most 3.7e-9 m (2 float32 steps at
+        # 14 mm) off in 635 of 9528 coordinates. 4 steps of the largest local coordinate
+        # allow that and no more: a float32 computation at the world scale would be 64x.
+        x_m, x_b = m.positions.numpy(), b.positions.numpy()
+        r_m, r_b = m.springs.rest_length.numpy(), b.springs.rest_length.numpy()
+        if getattr(b, "mesh_report", None) is None:
+            np.testing.assert_array_equal(x_m, x_b)
+            np.testing.assert_array_equal(r_m, r_b)
+        else:
+            step = np.spacing(np.float32(np.abs(x_b).max()))
+            assert np.abs(x_m - x_b).max() <= 4 * step
+            assert np.abs(r_m - r_b).max() <= 4 * step
     # The content hash sees the key only when it moves something.
     assert load_scene(scene_name, overrides=["translate=[0, 0, 0]"]).content_hash == \
         load_scene(scene_name).content_hash
