@@ -160,3 +160,40 @@ def test_a_rim_within_a_cell_or_two_is_followed():
     assert r.hausdorff <= 0.3 * 0.004
     assert r.inverted_cells == 0
     assert abs(r.volume_error) < 0.02  # measured -0.84 %
+
+
+@pytest.mark.slow
+def test_the_bunny_builds_at_two_spacings():
+    # Warp's own bunny.usd (a scan nobody here wrote), scaled to 200 mm across: its ears
+    # are 5 mm thick by thinnest_part, so 2.5 mm is the coarsest spacing allowed. Before
+    # _relax_pillow the builder refused it (4 780 pillow cells folded or flattened on
+    # staircase risers under gently sloping parts).
+    import os
+
+    import warp.examples
+
+    from voxcol.mesh_input import read_surface
+
+    s = read_surface(os.path.join(warp.examples.get_asset_directory(), "bunny.usd"), scale=0.125)
+    from voxcol.mesh_lattice import SurfaceQuery
+
+    reports = {}
+    below_ears = s.vertices[:, 2] < s.vertices[:, 2].min() + 0.75 * s.extent[2]
+    for h in (0.0025, 0.002):
+        body = body_from_surface(s, h, SOFT, name="bunny", embed=False)
+        r = reports[h] = body.mesh_report
+        # The input's vertices below the ears against the body's outer surface (measured
+        # 95th percentile 0.133 h and 0.126 h, worst 0.48 h and 0.42 h)
+        x = body.rest_positions.numpy().astype(np.float64)
+        d = SurfaceQuery(x, body.outer_surface_triangles_np, winding=False).distance(s.vertices[below_ears]) / h
+        assert np.percentile(d, 95) <= 0.15 and d.max() <= 0.6
+        assert r.inverted_cells == 0
+        assert abs(r.volume_error) < 0.02  # measured -0.65 % at 2.5 mm, -0.34 % at 2 mm
+        # The body's surface stays near the bunny's everywhere (measured 1.20 h and 1.40 h
+        # at its worst sample); the other way round the ear tips, thinner than a core
+        # cell needs, are missing (4.77 h and 6.78 h; see README)
+        assert r.hausdorff_body_to_mesh <= 2.0 * h  # room for the ears' worst sample to move with h
+        # Slivers left out (holes in the pillow: the core face is the surface there): measured
+        # 352 of 115 800 and 436 of 224 550 cells; the builder itself refuses 5 % of the outer faces
+        assert r.pillow_cells_removed <= 0.01 * r.cells
+    assert abs(reports[0.002].volume_error) < abs(reports[0.0025].volume_error)  # converging

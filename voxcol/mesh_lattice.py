@@ -7,13 +7,17 @@ deep; it is made manifold at every vertex and kept to its largest face-connected
 piece. A *pillow* then joins it to the surface: every outer face of the core is
 extruded to the surface, each core corner to its closest surface point (one new
 vertex per corner, so pillow cells share their sides), every pillow cell having
-exactly one face on the surface. Where a rim or a fillet turns within a cell or two,
+exactly one face on the surface. Where a pillow cell comes out thin (a staircase
+riser under a gently sloping surface), the staircase under it is relaxed off the grid
+(``_relax_pillow``: outer vertices smoothed along the surface, inner ones put
+``PILLOW_DEPTH`` h below them, nearby core vertices relaxed), so that the pillow
+spans two roughly parallel surfaces. Where a rim or a fillet turns within a cell or two,
 the outer vertices whose faces cut a chord across it get their surface point
 re-chosen (``_fit_rims``: closest point, the hit along the core's normal, or the
 point between their neighbours, by cell quality and then chord). Quality
 (``cell_quality``: smallest corner Jacobian
-or Kuhn tetrahedron against a cube's): a pillow cell at most ``ERODE_BELOW`` has the
-core cell under it taken out and the pillow rebuilt (``EROSION_ROUNDS``); what is still
+or Kuhn tetrahedron against a cube's): a pillow cell at most ``ERODE_BELOW`` within
+``POCKET_REACH`` cells of a pocket has the core cell under it taken out and the pillow rebuilt (``EROSION_ROUNDS``); what is still
 below ``quality`` has its outer corners pulled back halfway, repeatedly; a pillow cell
 still below ``KEEP_ABOVE`` (folded, or a light stiff sliver) is left out and counted.
 
@@ -56,14 +60,26 @@ __all__ = ["body_from_surface", "body_from_arrays", "MeshReport", "ImportedSurfa
            "Region", "thinnest_part"]
 
 OUTSIDE, KEPT, CAVITY, POCKET = 0, 1, 2, 3
-EROSION_ROUNDS = 4
+EROSION_ROUNDS = 4  # only next to a pocket (where its wall meets the surface); since _relax_pillow, erosion
+# elsewhere only ate the bunny's ears (12.0 h Hausdorff, -1.04 %, 117 s; without: 4.95 h, -0.65 %, 55 s)
 KEEP_ABOVE = 0.02  # pillow cells of a lower quality at the end are left out
+POCKET_REACH = 2  # [cells] erosion takes core cells within this many of the pocket (1: 153 tissue cells left out in planning_teardrop, 2: 111)
 ERODE_BELOW = 1e-3  # pillow cell quality under which the core cell beneath goes (more eroded the teardrop into folding)
-DEEP = 0.35  # [h] the core's corners lie at least this deep: the pillow's thinnest
+DEEP = 0.2  # [h] the core's corners lie at least this deep: the pillow's thinnest before _relax_pillow (0.35 lost
+# more of the bunny's ears, whose tips are 2.4 h thick at 2.5 mm; 0.1 no better there)
+SHELL_EXTRA = 0.85  # [h] a shell keeps the cells whose centre lies less than (n + this) h deep
 CHORD_REFIT = 0.1  # [h] outer vertices with a chord farther than this off the surface get their point re-chosen
 QUALITY_ENOUGH = 0.05  # pillow cell quality above which the re-choice looks only at the chords
 TRIANGLE_FLOOR = 0.1  # (triangle_quality) the re-choice keeps outer triangles above this, or as they were
 RIM_SWEEPS = 4
+RELAX_BELOW = 0.2  # pillow cell quality under which its vertices (and RELAX_RINGS rings round them) are relaxed
+RELAX_RINGS = 2
+RELAX_ROUNDS = 8  # tangential smoothing rounds of the outer vertices on the surface
+PILLOW_DEPTH = 0.75  # [h] the relaxed inner vertices lie this far below their outer vertex's surface point
+CORE_RINGS = 2  # core vertices this many edges from a moved inner vertex are relaxed (Jacobi)
+CORE_ROUNDS = 4
+RELAX_FLOOR = 0.05  # no relaxed cell (core or pillow) is left below this quality (or below what it was)
+_HEX_EDGES = np.array([(c, c | (1 << a)) for c in range(8) for a in range(3) if not (c >> a) & 1])
 KUHN_TETS = ((0, 1, 3, 7), (0, 1, 7, 5), (0, 2, 7, 3), (0, 2, 6, 7), (0, 4, 5, 7), (0, 4, 7, 6))
 
 
@@ -110,6 +126,23 @@ class SurfaceQuery:
                       outputs=[closest, face, bary], device=d)
         return (closest.numpy().astype(np.float64) + self.reference, face.numpy().astype(np.int64),
                 bary.numpy().astype(np.float64), inside)
+
+    def normals(self, face: np.ndarray, bary: np.ndarray) -> np.ndarray:
+        """Unit outward normals (N, 3) at surface points given by face and barycentric
+        (u, v) (``query``'s): the blend of the corners' area-weighted normals, smooth
+        across the triangles (a scan's own facets are noisy)."""
+        if not hasattr(self, "_vertex_normals"):
+            p = self.vertices[self.triangles]
+            area_normal = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+            vn = np.zeros_like(self.vertices)
+            for c in range(3):
+                np.add.at(vn, self.triangles[:, c], area_normal)
+            self._vertex_normals = vn / np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-300)
+        f = np.maximum(face, 0)
+        vn = self._vertex_normals[self.triangles[f]]  # (N, 3 corners, 3)
+        w = np.stack([bary[:, 0], bary[:, 1], 1.0 - bary[:, 0] - bary[:, 1]], axis=1)  # wp.mesh_eval_position's
+        n = np.einsum("nc,nci->ni", w, vn)
+        return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
 
     def distance(self, points: np.ndarray) -> np.ndarray:
         """Unsigned distance [m] of each point to the surface."""
@@ -292,6 +325,43 @@ def _sample_triangles(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray
                            0.5 * (p[:, 2] + p[:, 0]), p.mean(axis=1)])
 
 
+def _grid_depths(q_in: SurfaceQuery, grid: np.ndarray, shape: tuple[int, int, int], h: float) -> np.ndarray:
+    """Signed distance [m] (+ inside, by the winding number) of each grid vertex to the surface.
+
+    The winding number (the costly query: 27 of the bunny's 74 s when asked at every
+    vertex) is asked only within 2 h of the surface and at every second vertex along
+    each axis; a vertex farther than 2 h takes the sign of the coarse vertex below it
+    (at most sqrt(3) h away, so the segment between them cannot reach the surface)."""
+    ni, nj, nk = shape
+    closest, _, _, _ = q_in.query(grid, signed=False)
+    dist = np.linalg.norm(grid - closest, axis=1)
+    k, j, i = np.meshgrid(np.arange(nk + 1), np.arange(nj + 1), np.arange(ni + 1), indexing="ij")
+    k, j, i = k.ravel(), j.ravel(), i.ravel()
+    coarse = (k % 2 == 0) & (j % 2 == 0) & (i % 2 == 0)
+    ask = coarse | (dist <= 2.0 * h)
+    closest_ask, _, _, inside_ask = q_in.query(grid[ask])
+    dist[ask] = np.linalg.norm(grid[ask] - closest_ask, axis=1)
+    inside = np.zeros(len(grid), dtype=bool)
+    inside[ask] = inside_ask
+    far = ~ask
+    below = ((k[far] - k[far] % 2) * (nj + 1) + (j[far] - j[far] % 2)) * (ni + 1) + (i[far] - i[far] % 2)
+    inside[far] = inside[below]
+    return np.where(inside, dist, -dist)
+
+
+def _touching(mask: np.ndarray, outside: bool) -> np.ndarray:
+    """The cells that are in ``mask`` or touch a cell of it by a face, an edge or a
+    corner (past the grid counts as in ``mask`` when ``outside``)."""
+    nk, nj, ni = mask.shape
+    near = np.zeros(mask.shape, dtype=bool)
+    padded = np.pad(mask, 1, constant_values=outside)
+    for dk in (-1, 0, 1):
+        for dj in (-1, 0, 1):
+            for di in (-1, 0, 1):
+                near |= padded[1 + dk:1 + dk + nk, 1 + dj:1 + dj + nj, 1 + di:1 + di + ni]
+    return near
+
+
 def _face_components(keep: np.ndarray) -> np.ndarray:
     """Labels (same shape) of the face-connected components of ``keep`` (-1 elsewhere)."""
     big = np.iinfo(np.int64).max
@@ -307,7 +377,14 @@ def _face_components(keep: np.ndarray) -> np.ndarray:
                 new = np.where(keep, np.minimum(new, rolled), big)
         if np.array_equal(new, label):
             return np.where(keep, label, -1)
-        label = new
+        # Pointer jumping: a cell's label is a cell of its own component, whose label is
+        # smaller still (the same fixed point, the component's smallest index, in a few
+        # rounds instead of one per cell along the component)
+        flat = new.reshape(-1)
+        for _ in range(4):
+            ok = flat != big
+            flat = np.where(ok, flat[np.where(ok, flat, 0)], big)
+        label = flat.reshape(keep.shape)
 
 
 def _block_groups(pattern: int, value: int) -> list[list[int]]:
@@ -449,7 +526,8 @@ def _core_vertex_normals(grid: np.ndarray, q: np.ndarray, stair: np.ndarray) -> 
     for c in range(4):
         np.add.at(vertex_normal, q[:, c], face_normal)
     vertex_normal = vertex_normal[stair]
-    return vertex_normal / np.linalg.norm(vertex_normal, axis=1, keepdims=True)
+    norm = np.linalg.norm(vertex_normal, axis=1, keepdims=True)  # 0 where a relaxed core's face normals cancel
+    return np.where(norm > 0.0, vertex_normal / np.maximum(norm, 1e-300), 0.0)
 
 
 def _surface_targets(q_in: SurfaceQuery, grid: np.ndarray, q: np.ndarray, stair: np.ndarray, h: float) -> np.ndarray:
@@ -470,7 +548,7 @@ def _surface_targets(q_in: SurfaceQuery, grid: np.ndarray, q: np.ndarray, stair:
 
 
 def _fit_rims(q_in: SurfaceQuery, grid: np.ndarray, q: np.ndarray, stair: np.ndarray, pillow: np.ndarray,
-              target: np.ndarray, h: float) -> np.ndarray:
+              target: np.ndarray, h: float, ijk: np.ndarray) -> np.ndarray:
     """Re-chooses the surface point of the outer vertices where the pillow's outer faces
     cut a chord (an edge's midpoint or a face's centre) more than ``CHORD_REFIT`` h from
     the surface, and of their neighbours: where a rim or a fillet turns within a cell or
@@ -491,7 +569,6 @@ def _fit_rims(q_in: SurfaceQuery, grid: np.ndarray, q: np.ndarray, stair: np.nda
                       axis=0)
     degree = np.bincount(edges.ravel(), minlength=len(stair)).astype(np.float64)
     outer = pillow[:, 4:] - len(grid)
-    ijk = np.rint((grid[stair] - grid[0]) / h).astype(np.int64)
     colour = (ijk[:, 0] % 2) + 2 * (ijk[:, 1] % 2) + 4 * (ijk[:, 2] % 2)
 
     def measures(t, cell_rows, e, f):
@@ -566,6 +643,98 @@ def _fit_rims(q_in: SurfaceQuery, grid: np.ndarray, q: np.ndarray, stair: np.nda
     return target
 
 
+def _relax_pillow(q_in, grid, q, stair, core, pillow, target, h, floor, held):
+    """Where pillow cells come out thin (below ``RELAX_BELOW``: on a staircase riser under a
+    gently sloping surface the outer corners' closest points nearly coincide, so the
+    cell is a sliver), the staircase under them is taken off the grid: the outer
+    vertices there are smoothed along the surface (each to the closest surface point
+    of its neighbours' mean, ``RELAX_ROUNDS``), each inner vertex (a core corner) moved
+    to ``PILLOW_DEPTH`` h below its outer vertex along the surface normal, and the core
+    vertices within ``CORE_RINGS`` edges of them relaxed by Jacobi rounds: the pillow
+    cells then span two roughly parallel surfaces. A vertex whose move leaves any of
+    its cells (core or pillow) below ``floor`` (or below what it was) is backed off,
+    halving, six times, then not moved.
+    Grid vertices in ``held`` (N,) bool (a shell's cavity wall, the pocket's) stay where
+    they are: the cavity's volume is the fill's starting point.
+    Returns (positions of the grid vertices (N, 3) [m], targets (S, 3) [m])."""
+    n = len(grid)
+    local = np.full(n, -1, dtype=np.int64)
+    local[stair] = np.arange(len(stair))
+    ql = local[q]
+    edges = np.unique(np.sort(np.concatenate([ql[:, [0, 1]], ql[:, [1, 2]], ql[:, [2, 3]], ql[:, [3, 0]]]), axis=1),
+                      axis=0)
+    x = grid.copy()
+    x_all = np.concatenate([x, target])
+    thin = cell_quality(x_all, pillow, h) < RELAX_BELOW
+    if not thin.any():
+        return x, target
+    active = np.zeros(len(stair), dtype=bool)
+    active[local[pillow[thin][:, :4].ravel()]] = True
+    for _ in range(RELAX_RINGS):
+        grow = active.copy()
+        grow[edges[:, 0]] |= active[edges[:, 1]]
+        grow[edges[:, 1]] |= active[edges[:, 0]]
+        active = grow
+    active &= ~held[stair]
+    degree = np.bincount(edges.ravel(), minlength=len(stair)).astype(np.float64)
+    new_target = target.copy()
+    for _ in range(RELAX_ROUNDS):
+        mean = np.zeros_like(new_target)
+        np.add.at(mean, edges[:, 0], new_target[edges[:, 1]])
+        np.add.at(mean, edges[:, 1], new_target[edges[:, 0]])
+        mean /= degree[:, None]
+        closest, _, _, _ = q_in.query(mean[active], max_distance=h, signed=False)
+        ok = np.linalg.norm(closest - mean[active], axis=1) < 0.5 * h  # not onto a thin part's far side
+        idx = np.flatnonzero(active)[ok]
+        new_target[idx] = closest[ok]
+    _, face, bary, _ = q_in.query(new_target[active], max_distance=h, signed=False)
+    normal = q_in.normals(face, bary)
+    inner = x[stair].copy()
+    inner[active] = new_target[active] - PILLOW_DEPTH * h * normal
+    # The core vertices near the moved ones, relaxed with the moved ones held.
+    core_edges = np.unique(np.sort(core[:, _HEX_EDGES].reshape(-1, 2), axis=1), axis=0)
+    moved = np.zeros(n, dtype=bool)
+    moved[stair[active]] = True
+    on_stair = np.zeros(n, dtype=bool)
+    on_stair[stair] = True
+    near = moved.copy()
+    for _ in range(CORE_RINGS):
+        grow = near.copy()
+        grow[core_edges[:, 0]] |= near[core_edges[:, 1]]
+        grow[core_edges[:, 1]] |= near[core_edges[:, 0]]
+        near = grow
+    free = near & ~on_stair & ~held
+    x[stair] = inner
+    core_degree = np.bincount(core_edges.ravel(), minlength=n).astype(np.float64)
+    for _ in range(CORE_ROUNDS):
+        mean = np.zeros_like(x)
+        np.add.at(mean, core_edges[:, 0], x[core_edges[:, 1]])
+        np.add.at(mean, core_edges[:, 1], x[core_edges[:, 0]])
+        x[free] = mean[free] / core_degree[free, None]
+    # The guard: back off the moves of the vertices of any cell left below ``floor``.
+    goal_x, goal_t = x.copy(), new_target
+    beta = np.ones(n)  # per grid vertex; an outer vertex follows its inner one
+    changed = free | moved
+    cells = np.concatenate([core, pillow])
+
+    def core_or_inner(v):  # an outer vertex's inner vertex (they move together), a grid vertex itself
+        return np.where(v >= n, stair[np.clip(v - n, 0, len(stair) - 1)], v)
+
+    rows = np.flatnonzero(changed[cells[:, :4]].any(axis=1) | changed[core_or_inner(cells[:, 4:])].any(axis=1))
+    before = cell_quality(np.concatenate([grid, target]), cells[rows], h)
+    attempt = 0
+    while True:  # ends: from the seventh round on each round puts a moved vertex back where it was
+        x = grid + beta[:, None] * (goal_x - grid)
+        t = target + beta[stair][:, None] * (goal_t - target)
+        bad = cell_quality(np.concatenate([x, t]), cells[rows], h) < np.minimum(floor, before)
+        if not bad.any():
+            return x, t
+        v = core_or_inner(cells[rows[bad]].ravel())
+        v = v[changed[v]]
+        beta[v] = 0.0 if attempt >= 6 else 0.5 * beta[v]
+        attempt += 1
+
+
 # -- the builder ---------------------------------------------------------------------
 def body_from_surface(
     surface: Surface,
@@ -591,7 +760,7 @@ def body_from_surface(
     layers: (thickness [m], Material) from the outer surface in (skin, then ...): a cell
         whose centre lies less deep than a layer's lower bound gets that layer
     shell_layers: 0 for a solid; n > 0 keeps only the cells whose centre lies less than
-        (n + DEEP + 1/2) h below the surface: a closed shell round a cavity (``inner_surface_triangles_np``)
+        (n + SHELL_EXTRA) h below the surface: a closed shell round a cavity (``inner_surface_triangles_np``)
     regions: {set name: Region}: vertex sets by position (after the surface fit)
     pocket: a function of points (N, 3) [m] -> bool (N,): cells with a corner where it
         is True are cut out (the cavity another body lies in)
@@ -639,8 +808,7 @@ def body_from_surface(
     zz, yy, xx = np.meshgrid(np.arange(nk + 1), np.arange(nj + 1), np.arange(ni + 1), indexing="ij")
     grid = origin + h * np.stack([xx.ravel(), yy.ravel(), zz.ravel()], axis=1).astype(np.float64)
     cells_all = _grid_cells((ni, nj, nk))
-    closest_g, _, _, inside_g = q_in.query(grid)
-    depth_g = np.where(inside_g, 1.0, -1.0) * np.linalg.norm(grid - closest_g, axis=1)  # signed, + inside
+    depth_g = _grid_depths(q_in, grid, (ni, nj, nk), h)
     # The core: cells whose every corner lies DEEP inside, so that the layer of cells
     # between it and the surface (the pillow) is nowhere thinner than DEEP.
     labels = np.where((depth_g[cells_all] >= DEEP * h).all(axis=1), KEPT, OUTSIDE).reshape(nk, nj, ni)
@@ -653,16 +821,10 @@ def body_from_surface(
         pocket_cells = int(cut.sum())
     if shell_layers:
         depth_c = q_in.distance(grid[cells_all[:, 0]] + 0.5 * h).reshape(nk, nj, ni)  # of each cell's centre
-        labels[(labels == KEPT) & (depth_c >= (shell_layers + DEEP + 0.5) * h)] = CAVITY
+        labels[(labels == KEPT) & (depth_c >= (shell_layers + SHELL_EXTRA) * h)] = CAVITY
         # A cavity cell touching the outside (or the pocket) by a face, edge or corner
         # would open the shell there or pinch it to nothing: it becomes shell.
-        near = np.zeros(labels.shape, dtype=bool)
-        padded = np.pad((labels == OUTSIDE) | (labels == POCKET), 1, constant_values=True)
-        for dk in (-1, 0, 1):
-            for dj in (-1, 0, 1):
-                for di in (-1, 0, 1):
-                    near |= padded[1 + dk:1 + dk + nk, 1 + dj:1 + dj + nj, 1 + di:1 + di + ni]
-        labels[(labels == CAVITY) & near] = KEPT
+        labels[(labels == CAVITY) & _touching((labels == OUTSIDE) | (labels == POCKET), outside=True)] = KEPT
     may_add = (depth_g[cells_all] > 0.05 * h).all(axis=1).reshape(labels.shape)
     dropped = _make_manifold(labels, may_add)
     comp = _face_components(labels == KEPT)
@@ -681,6 +843,9 @@ def body_from_surface(
     # is what a tight curve needs) and the pillow made again; what remains bad after
     # that the guard pulls back towards the core.
     eroded = 0
+    near_pocket = _touching(labels == POCKET, outside=False).ravel()
+    for _ in range(POCKET_REACH - 1):
+        near_pocket = _touching(near_pocket.reshape(labels.shape), outside=False).ravel()
     for erosion in range(EROSION_ROUNDS + 1):
         quads, owner = _core_faces(labels, cells_all)
         kept = np.flatnonzero(labels.ravel() == KEPT)
@@ -693,8 +858,11 @@ def body_from_surface(
         inner = q[:, [0, 1, 3, 2]]  # bit order: (q0, q1, q3, q2) inside, then their targets
         pillow = np.concatenate([inner, slot[inner]], axis=1)
         cells = np.concatenate([core, pillow])
-        vertices = np.concatenate([grid, target])
-        bad = cell_quality(vertices, pillow, h) < ERODE_BELOW
+        held = np.zeros(len(grid), dtype=bool)
+        held[quads[CAVITY]] = held[quads[POCKET]] = True
+        positions, target = _relax_pillow(q_in, grid, q, stair, core, pillow, target, h, RELAX_FLOOR, held)
+        vertices = np.concatenate([positions, target])
+        bad = (cell_quality(vertices, pillow, h) < ERODE_BELOW) & near_pocket[owner]
         if not bad.any() or erosion == EROSION_ROUNDS:
             break
         flat = labels.reshape(-1)
@@ -702,11 +870,12 @@ def body_from_surface(
         eroded += int(bad.sum()) + _make_manifold(labels, np.zeros(labels.shape, dtype=bool))
         if not (labels == KEPT).any():
             raise MeshError(surface.source, f"spacing {h * 1e3:.4g} mm is too coarse for this surface: no core left")
-    target = _fit_rims(q_in, grid, q, stair, pillow, target, h)
+    ijk = np.rint((grid[stair] - grid[0]) / h).astype(np.int64)
+    target = _fit_rims(q_in, positions, q, stair, pillow, target, h, ijk)
     alpha = np.ones(len(stair))
     for _ in range(30):  # the quality guard: pull a bad pillow cell's outer corners back halfway
-        vertices[len(grid):] = grid[stair] + alpha[:, None] * (target - grid[stair])
-        bad = cell_quality(vertices, pillow, h) < quality  # the core's cells are cubes
+        vertices[len(grid):] = positions[stair] + alpha[:, None] * (target - positions[stair])
+        bad = cell_quality(vertices, pillow, h) < quality  # the core's cells are held above RELAX_FLOOR
         if not bad.any():
             break
         s = pillow[bad][:, 4:].ravel() - len(grid)
@@ -715,7 +884,7 @@ def body_from_surface(
     held_back = int((alpha < 1.0).sum())
     # A pillow cell still folded (where the surface comes back within a few cells of
     # itself, or meets the pocket) goes: the core face under it becomes surface there.
-    final_quality = np.r_[np.ones(len(core)), cell_quality(vertices, pillow, h)]  # the core's cells are cubes
+    final_quality = np.r_[cell_quality(vertices, core, h), cell_quality(vertices, pillow, h)]
     folded = final_quality <= 0.0
     # A sliver (a pillow cell flattened to a few per cent of a cube) is light and stiff:
     # it would bound the step and blow an implicit run up; it goes with the folded ones.
@@ -757,7 +926,7 @@ def body_from_surface(
         cavity = np.ascontiguousarray(new_index[tris_of(quads[CAVITY])][:, ::-1]).astype(np.int32)
         body.inner_surface_triangles_np = cavity
         body.inner_surface_triangles = wp.array(cavity, dtype=wp.int32, device=body.device)
-        body.shell_thickness = (shell_layers + DEEP + 0.5) * h  # the depth the shell keeps cells to [m]
+        body.shell_thickness = (shell_layers + SHELL_EXTRA) * h  # the depth the shell keeps cells to [m]
         cavity_volume = signed_volume(x_body - q_in.reference, cavity)
     outer_quads = slot[q]  # the pillow's outer faces, outward
     quad_cell_row = len(core) + np.arange(len(q))  # row in ``cells`` of each outer face's pillow cell
