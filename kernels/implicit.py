@@ -375,11 +375,15 @@ def volume_gradient(
 
 @wp.kernel
 def pressure_stiffness(volume: wp.array(dtype=float), target_volume: float, bulk_modulus: float,
-                       coefficient: wp.array(dtype=float)):
+                       slack_stiffness: int, coefficient: wp.array(dtype=float)):
     """-dp/dV = K / V_target while the fluid pushes (V < V_target), else 0
     (``pressure.fill_rule``): the fill force p g has the stiffness (K / V_target) g g^T
-    (its p dg/dx part is dropped)."""
+    (its p dg/dx part is dropped). With ``slack_stiffness`` 1 a slack fill takes the
+    pushing side's K / V_target too: the energy's curvature jumps from 0 to it at the
+    target, and a Newton step from the slack side that crosses it overshoots."""
     p, kp, energy = fill_rule(volume[0], target_volume, bulk_modulus)
+    if slack_stiffness != 0:
+        kp = bulk_modulus / target_volume
     coefficient[0] = kp
 
 

@@ -175,3 +175,69 @@ def test_newton_iterations_settle_the_time_step(device):
         residuals.append(one.newton_residual(h, 0.0, inertia=True))
     assert newt.newton_max_in_frame >= 2 and newt.stalls_in_frame == 0
     assert residuals[1] <= tol < residuals[0]
+
+
+def _slack_fill(device):
+    """A free shell whose fill's target is below its cavity: the fill is slack."""
+    from voxcol import lattice
+    from voxcol.drivers import FillSchedule, InflationDriver
+
+    body = lattice.ellipsoid((0.04, 0.04, 0.02), 0.005, Material(youngs_modulus=2e5, density=1100.0),
+                             shell_layers=1, shell_thickness=0.004, device=device, name="expander")
+    target = 0.99 * lattice.cavity_volume(body)
+    fill = InflationDriver(body, lattice.cavity_triangles(body), FillSchedule([0.0], [target]), bulk_modulus=2e6)
+    sim = ImplicitSimulator([body], drivers=[fill], dt=0.01, gravity=(0.0, 0.0, 0.0))
+    return sim, fill, target
+
+
+def test_a_slack_fill_takes_its_pushing_stiffness_only_when_asked(device):
+    """The fill's Jacobian above its target is 0 (the energy's curvature there); with
+    ``slack_stiffness`` it is K / V_t g g^T (g = dV/dx, numpy from the triangles):
+    the operator's product against the one without the flag."""
+    from voxcol.body import signed_volume
+
+    sim, fill, target = _slack_fill(device)
+    body, op = fill.body, sim.operator
+    sim.compute_forces()
+    rng = np.random.default_rng(3)
+    p = rng.normal(size=(sim.num_dofs, 3))
+    products = []
+    for flag in (False, True):
+        fill.slack_stiffness = flag
+        op.assemble(0.0, 1.0, 0.0)
+        y = wp.zeros(sim.num_dofs, dtype=wp.vec3, device=device)
+        op.product(wp.array(p.astype(np.float32), dtype=wp.vec3, device=device), y, 0.0, 1.0, 0.0)
+        products.append(y.numpy().astype(np.float64))
+    x = body.positions.numpy().astype(np.float64)
+    tris = fill.triangles.numpy()
+    g = np.zeros_like(x)
+    a, b, c = x[tris[:, 0]], x[tris[:, 1]], x[tris[:, 2]]
+    np.add.at(g, tris[:, 0], np.cross(b, c) / 6.0)
+    np.add.at(g, tris[:, 1], np.cross(c, a) / 6.0)
+    np.add.at(g, tris[:, 2], np.cross(a, b) / 6.0)
+    assert signed_volume(x, tris) > target  # the premise: slack
+    want = 2e6 / target * g * np.sum(g * p)
+    diff = products[1] - products[0]
+    # float32 products of the rank-one term against float64: 1e-4 of its largest entry
+    # (the difference of two float32 products, each rounding the springs' part too).
+    np.testing.assert_allclose(diff, want, rtol=0, atol=1e-4 * np.abs(want).max())
+    assert np.abs(want).max() > 0.0
+
+
+def test_a_stall_at_a_slack_fill_is_retried_with_its_stiff_side(device, monkeypatch):
+    """A stalled line search with a slack fill stiffens it and retries the same
+    iterate; a second stall ends the load step as stalled; the flag is cleared after."""
+    sim, fill, _ = _slack_fill(device)
+    seen = []
+
+    def failing(*a, **k):
+        seen.append(fill.slack_stiffness)
+        return newton_module.LineSearchResult(False, 0.0, 0.0, 11, False)
+
+    monkeypatch.setattr(sim, "line_search", failing)
+    start = sim.model.positions.numpy().copy()
+    sim.model.positions.assign((start * 1.02).astype(np.float32))  # off equilibrium: forces to solve
+    info = sim.solve_equilibrium(1e-9, 10)
+    assert seen == [False, True]
+    assert info["stalled"] and info["stiffened_fill"] and info["steps"] == 2
+    assert fill.slack_stiffness is False

@@ -154,6 +154,9 @@ class InflationDriver(ForceTerm):
         self._pressure = wp.zeros(1, dtype=float, device=d)
         self._time = 0.0
         self._grad = None  # dV/dx in the implicit operator's global numbering, once assembled
+        # The Jacobian of a slack fill: 0 (its exact curvature), or the pushing side's
+        # K / V_t where a quasi-static load step stalled at the kink (``stiff_side``).
+        self.slack_stiffness = False
 
     jacobian_kind = JacobianKind.RANK_ONE
 
@@ -257,7 +260,8 @@ class InflationDriver(ForceTerm):
         wp.launch(ik.volume_gradient, dim=self.triangles.shape[0], inputs=[b.positions, self.triangles, o, self._grad],
                   device=op.device)
         wp.launch(ik.pressure_stiffness, dim=1, device=op.device,
-                  inputs=[self._volume, self.schedule.volume(self._time), self.bulk_modulus, self._coefficient])
+                  inputs=[self._volume, self.schedule.volume(self._time), self.bulk_modulus,
+                          1 if self.slack_stiffness else 0, self._coefficient])
         wp.launch(ik.pressure_diagonal, dim=b.num_vertices, inputs=[self._grad, self._coefficient, ck, o, op.pdiag],
                   device=op.device)
 

@@ -42,7 +42,8 @@ class QuasiStatic:
         a proximal term that keeps a free-floating part solvable). Velocities are
         zero at the end. Returns {"steps", "iterations" (CG, summed), "residual_N",
         "residual_history_N", "converged", "cg_converged", "stalled",
-        "line_search_trials", "accepted_by_slope"}.
+        "line_search_trials", "accepted_by_slope", "stiffened_fill" (a stall at a
+        slack fill's kink was retried with its stiff side, ``_stiffen_slack_fills``)}.
         """
         tol = _checks.positive("tol", tol)
         max_steps = _checks.positive_int("max_steps", max_steps)
@@ -58,7 +59,7 @@ class QuasiStatic:
             b.velocities.zero_()
         history = []
         iterations = trials = by_slope = 0
-        cg_ok, stalled = True, False
+        cg_ok, stalled, stiffened = True, False, False
         self._newton_buffers()
         self._nb["v0"].zero_()
         self.widen_surface_margins()
@@ -90,6 +91,9 @@ class QuasiStatic:
             trials += search.trials
             by_slope += search.by_slope
             if not search.accepted:
+                if self._stiffen_slack_fills():
+                    stiffened = True
+                    continue  # the same iterate again, with the fill's kink modelled from its stiff side
                 stalled = True
                 res = self.newton_residual(h, 0.0, inertia=False)
                 history.append(res)
@@ -97,11 +101,29 @@ class QuasiStatic:
             phi = search.merit
             previous, res = res, self.newton_residual(h, 0.0, inertia=False)
             history.append(res)
+        for term in self.terms:
+            if getattr(term, "slack_stiffness", False):
+                term.slack_stiffness = False
         for b in self.bodies:
             b.velocities.zero_()
         self._sample_end_of_step()
         self.last_iterations = iterations
         return {"steps": steps, "iterations": iterations, "residual_N": res, "residual_history_N": history,
                 "converged": res <= tol, "cg_converged": cg_ok,
-                "stalled": stalled, "line_search_trials": trials, "accepted_by_slope": by_slope}
+                "stalled": stalled, "line_search_trials": trials, "accepted_by_slope": by_slope,
+                "stiffened_fill": stiffened}
+
+    def _stiffen_slack_fills(self) -> bool:
+        """After a stalled line search: a slack fill's Jacobian (0) becomes its pushing
+        side's K / V_t for the rest of the load step; True when one changed. A fill at
+        or above its target has no curvature, but a step that shrinks the cavity below
+        the target meets the full K / V_t at once: measured on implant_inflate's first
+        load step, the fill's energy rose by 6.9e-3 J at alpha = 1 along a direction
+        that predicted a 2.5e-6 J fall, and every halving still rose (a stall at
+        1.2e-3 N)."""
+        changed = False
+        for term in self.terms:
+            if getattr(term, "slack_stiffness", None) is False:
+                term.slack_stiffness = changed = True
+        return changed
 
