@@ -162,3 +162,28 @@ def test_preconditioner_key_is_checked(tmp_path):
     with pytest.raises(ValueError, match="needs solver 'pcg'"):
         ImplicitSimulator(sim.bodies, sim.collisions, sim.drivers, dt=sim.dt, preconditioner="multigrid",
                           solver="warp")
+
+
+def test_coarsest_inverse_takes_rank_one_terms_by_sherman_morrison(tmp_path):
+    """The coarsest level's inverse with a rank-one term k u u^T added (the fill's,
+    here a stand-in with k 1e4 times the matrix's scale, as K/V_t is against the
+    tissue) against numpy's inverse of the dense sum."""
+    from voxcol.terms import RankOne
+
+    mg = _multigrid(_in_contact(tmp_path))
+    level = mg.operator.coarse_level
+    a = Multigrid._dense(level.levels[-1].a)
+    u = np.random.default_rng(4).normal(size=a.shape[0])
+    k = 1e4 * np.abs(a).max() / float(u @ u)
+
+    class Stiff:
+        def coarse(self, op, cm, ck, cc):
+            op.coarse_level.host_updates.append(RankOne(k, u))
+
+    mg.operator.rank_one_terms = [Stiff()]
+    level.assemble_coarsest(1.0, 1.0, 1.0)
+    ref = np.linalg.inv(0.5 * (a + a.T) + k * np.outer(u, u))
+    got = level.inverse.numpy().astype(np.float64)
+    # float32 storage of the inverse: measured 1e-7 of its largest entry
+    np.testing.assert_allclose(got, ref, rtol=0, atol=1e-5 * np.abs(ref).max())
+    assert np.abs(got @ u).max() < 1e-3 * np.abs(np.linalg.inv(a) @ u).max()  # the stiff mode is in it

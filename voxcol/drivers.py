@@ -10,7 +10,7 @@ from .body import Body, reference_point, signed_volume
 from .kernels import implicit as ik
 from .kernels import integrate as integrate_kernels
 from .kernels import pressure as pressure_kernels
-from .terms import ForceTerm, JacobianKind, summed_energy
+from .terms import ForceTerm, JacobianKind, RankOne, summed_energy
 
 
 class TranslationPath:
@@ -277,7 +277,7 @@ class InflationDriver(ForceTerm):
         """k (P^T g)(P^T g)^T, dense on the host: added to the coarse matrix there."""
         level = op.coarse_level
         gc = level.restricted(self._grad)
-        level.host_updates.append((ck * float(self._coefficient.numpy()[0])) * np.outer(gc, gc))
+        level.host_updates.append(RankOne(ck * float(self._coefficient.numpy()[0]), gc))
 
 
 class PlaneWall(ForceTerm):

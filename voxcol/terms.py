@@ -36,6 +36,20 @@ from .kernels import implicit as ik
 from .kernels import springs as spring_kernels
 
 
+class RankOne:
+    """A rank-one term's coarse matrix k u u^T (``ForceTerm.coarse`` of a RANK_ONE
+    term): its ``coefficient`` k and restricted ``vector`` u (flat, float64), so a
+    dense inverse can take it by Sherman-Morrison instead of a new inversion."""
+
+    __slots__ = ("coefficient", "vector")
+
+    def __init__(self, coefficient: float, vector: np.ndarray):
+        self.coefficient, self.vector = float(coefficient), vector
+
+    def dense(self) -> np.ndarray:
+        return self.coefficient * np.outer(self.vector, self.vector)
+
+
 class JacobianKind(IntEnum):
     """How the implicit operator holds a term's Jacobian (see the module docstring)."""
 
@@ -86,7 +100,7 @@ class ForceTerm:
 
     def coarse(self, op, cm: float, ck: float, cc: float) -> None:
         """Its part of P^T A P into ``op.coarse_level.matrix`` (device) or, for rank-one
-        terms, ``op.coarse_level.host_updates``."""
+        terms, a ``RankOne`` into ``op.coarse_level.host_updates``."""
 
 
 def summed_energy(kernel, dim: int, inputs: list, device) -> float:

@@ -119,7 +119,7 @@ class TwoLevel(RebuildSchedule):
             term.coarse(op, cm, ck, cc)
         a = ac.numpy().astype(np.float64)
         for update in self.host_updates:
-            a += update
+            a += update.dense()
         self.inverse.assign(np.linalg.inv(0.5 * (a + a.T)).astype(np.float32))
 
     def solve_op(self):

@@ -306,21 +306,27 @@ class Multigrid(RebuildSchedule):
         for level in self.levels:
             wp.launch(mgk.l1_inverse, dim=level.size, inputs=[level.a.offsets, level.a.columns, level.a.values,
                                                                level.dinv], device=d)
-        self._coarsest = self._dense(self.levels[-1].a)
+        a = self._dense(self.levels[-1].a)
+        self._coarsest_inverse = np.linalg.inv(0.5 * (a + a.T))
         self.assemble_coarsest(cm, ck, cc)
         self.rebuilds += 1
         self.rebuild_seconds += time.perf_counter() - start
 
     def assemble_coarsest(self, cm, ck, cc):
         """The coarsest inverse, with the rank-one terms' k (R g)(R g)^T at the current
-        state added to the last sparse rebuild's matrix."""
+        state added to the last sparse rebuild's matrix: by Sherman-Morrison on that
+        matrix's inverse, (A + k u u^T)^-1 = A^-1 - k w w^T / (1 + k u^T w), w = A^-1 u
+        (A symmetric), O(n^2) where a new inversion is O(n^3) (0.2-0.5 s at 600
+        unknowns on the loaded CPU, at every assembly)."""
         self.host_updates = []
         for term in self.op.rank_one_terms:
             term.coarse(self.op, cm, ck, cc)
-        a = self._coarsest.copy()
+        inverse = self._coarsest_inverse
         for update in self.host_updates:
-            a += update
-        self.inverse.assign(np.linalg.inv(0.5 * (a + a.T)).astype(np.float32))
+            w = np.einsum("ij,j->i", inverse, update.vector)  # no BLAS threads (see _coarse_solve_op)
+            k = update.coefficient
+            inverse = inverse - (k / (1.0 + k * float(update.vector @ w))) * np.outer(w, w)
+        self.inverse.assign(inverse.astype(np.float32))
 
     @staticmethod
     def _dense(a) -> np.ndarray:

@@ -14,6 +14,19 @@ from .. import _checks
 from ..kernels import cg as cgk
 
 
+# Reusing a multigrid's levels between the Newton iterates of a load step: measured on
+# implant_inflate, a rebuild costs about 2.9 s against 86 ms a CG iteration (loaded CPU),
+# so a stale hierarchy pays while it costs fewer than ~30 extra iterations a direction.
+STALE_GROWTH = 1.5  # a previous direction above 1.5x the fresh levels' CG iterations a decade ...
+STALE_SLACK = 10.0  # ... plus 10 a decade rebuilds the levels for the next one
+
+
+def _decades(relative_residual: float) -> float:
+    """Decades of residual reduction of a CG solve, at least half of one (a solve that
+    stops at once carries no measure of the preconditioner)."""
+    return max(0.5, -math.log10(max(relative_residual, 1e-30)))
+
+
 class QuasiStatic:
     """Equilibrium solves of an ``ImplicitSimulator`` (a mixin: it uses the
     simulator's ``implicit_step``, the Newton pieces of ``voxcol.implicit.newton``,
@@ -62,6 +75,7 @@ class QuasiStatic:
         cg_ok, stalled, stiffened = True, False, False
         self._newton_buffers()
         self._nb["v0"].zero_()
+        self._fresh_rate = self._last_rate = None  # CG iterations a decade: on just rebuilt levels, the last
         self.widen_surface_margins()
         res = self.newton_residual(h, 0.0, inertia=False)
         history.append(res)
@@ -72,11 +86,8 @@ class QuasiStatic:
                 phi, _ = self.potential()
             self.save_iterate()
             self.pcg.tolerance = self.forcing(res, previous)
-            level = self.operator.coarse_level
-            if getattr(level, "rebuild_each_iterate", False):
-                level.stale = True
             try:
-                it, cg_res, ok = self.implicit_step(h, quasi_static=True, integrate=False)
+                it, cg_res, ok = self._direction_with_staleness(h)
             finally:
                 self.pcg.tolerance = self.tolerance
             self._record(it, cg_res, ok)
@@ -112,6 +123,43 @@ class QuasiStatic:
                 "converged": res <= tol, "cg_converged": cg_ok,
                 "stalled": stalled, "line_search_trials": trials, "accepted_by_slope": by_slope,
                 "stiffened_fill": stiffened}
+
+    def _direction_with_staleness(self, h: float) -> tuple[int, float, bool]:
+        """The Newton direction (``implicit_step`` from rest, left in ``dv``), with a
+        preconditioner whose levels would be rebuilt at every iterate
+        (``rebuild_each_iterate``: the multigrid) reused while they still serve.
+        CG's cost is measured as iterations per decade of residual reduction (the
+        forcing tolerance changes from one direction to the next): the first
+        iterate of a load step rebuilds; later ones keep the levels while the
+        previous direction's rate was at most ``STALE_GROWTH`` times that of the
+        last direction on fresh levels plus ``STALE_SLACK``, and a direction on
+        stale levels gets twice that rate as its budget: past it, the levels are
+        rebuilt and the direction solved again. Returns (CG iterations, summed;
+        relative residual; converged)."""
+        level = self.operator.coarse_level
+        if not getattr(level, "rebuild_each_iterate", False):
+            return self.implicit_step(h, quasi_static=True, integrate=False)
+        fresh, allowed = self._fresh_rate, None
+        if fresh is not None:
+            allowed = STALE_GROWTH * fresh + STALE_SLACK
+        if allowed is None or self._last_rate > allowed:
+            level.stale = True
+        rebuilds, cap = level.rebuilds, self.pcg.max_iterations
+        if not level.stale:
+            self.pcg.max_iterations = min(cap, max(1, math.ceil(2.0 * allowed * _decades(self.pcg.tolerance))))
+        try:
+            it, res, ok = self.implicit_step(h, quasi_static=True, integrate=False)
+        finally:
+            self.pcg.max_iterations = cap
+        total = it
+        if level.rebuilds == rebuilds and not ok:  # stale levels ran out of their budget
+            level.stale = True
+            it, res, ok = self.implicit_step(h, quasi_static=True, integrate=False)
+            total += it
+        self._last_rate = it / _decades(res)
+        if level.rebuilds != rebuilds:
+            self._fresh_rate = self._last_rate
+        return total, res, ok
 
     def _stiffen_slack_fills(self) -> bool:
         """After a stalled line search: a slack fill's Jacobian (0) becomes its pushing
