@@ -187,3 +187,27 @@ def test_coarsest_inverse_takes_rank_one_terms_by_sherman_morrison(tmp_path):
     # float32 storage of the inverse: measured 1e-7 of its largest entry
     np.testing.assert_allclose(got, ref, rtol=0, atol=1e-5 * np.abs(ref).max())
     assert np.abs(got @ u).max() < 1e-3 * np.abs(np.linalg.inv(a) @ u).max()  # the stiff mode is in it
+
+
+def test_a_load_step_reuses_the_levels_while_cg_keeps_its_pace(tmp_path, monkeypatch):
+    """Quasi-static Newton with the V-cycle: the levels are rebuilt at the first
+    iterate and then only when CG slows down (``quasi_static.STALE_*``), and the load
+    step converges as with a rebuild at every iterate."""
+    from voxcol.implicit import quasi_static
+
+    runs = {}
+    for name, growth, slack in (("reuse", quasi_static.STALE_GROWTH, quasi_static.STALE_SLACK),
+                                ("every", 1.0, -1e9)):
+        monkeypatch.setattr(quasi_static, "STALE_GROWTH", growth)
+        monkeypatch.setattr(quasi_static, "STALE_SLACK", slack)
+        (tmp_path / name).mkdir()
+        mg = _multigrid(_in_contact(tmp_path / name))
+        level = mg.operator.coarse_level
+        before = level.rebuilds
+        info = mg.solve_equilibrium(1e-6, 30)
+        assert info["converged"] and info["cg_converged"], name
+        runs[name] = (info["steps"], level.rebuilds - before, info["iterations"])
+    steps, rebuilds, _ = runs["every"]
+    assert rebuilds == steps >= 2  # the control: every iterate rebuilds
+    steps, rebuilds, _ = runs["reuse"]
+    assert 1 <= rebuilds < steps
