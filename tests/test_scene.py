@@ -154,3 +154,18 @@ def test_a_cylinder_edge_radius_beyond_its_radius_is_refused_naming_the_body():
     assert info.value.key == "bodies.indenter"
     with pytest.raises(SceneError, match="must be >= 0"):
         load_scene("cylinder_press", overrides=["bodies.indenter.edge_radius=-0.001"])
+
+
+def test_auto_preconditioner_is_the_multigrid_for_load_steps_only():
+    """simulation.preconditioner = "auto" (the default): the V-cycle where quasi_static,
+    the two-level method for time steps; a preconditioner named is kept either way."""
+    from voxcol.scene import load_scene, resolved_preconditioner
+
+    def resolved(*overrides):
+        return resolved_preconditioner(load_scene("cylinder_press", list(overrides)).simulation)
+
+    assert load_scene("cylinder_press").simulation["preconditioner"] == "auto"
+    assert resolved() == "two_level"
+    assert resolved("simulation.quasi_static=true") == "multigrid"
+    assert resolved("simulation.quasi_static=true", "simulation.preconditioner=two_level") == "two_level"
+    assert resolved("simulation.preconditioner=jacobi") == "jacobi"

@@ -313,6 +313,17 @@ class World:
 EXPANDER_ORDER_RANGE = (0.8, 1.25)
 
 
+def resolved_preconditioner(sim_cfg: dict) -> str:
+    """``simulation.preconditioner`` with "auto" resolved: the multigrid V-cycle where
+    every frame is a quasi-static load step (with the two-level method CG reaches its
+    200-iteration cap in every direction of implant_inflate's load steps, which
+    settle with the V-cycle), the two-level method for time steps (where a V-cycle
+    costs more than it saves on the CPU: README, Integrators)."""
+    if sim_cfg["preconditioner"] != "auto":
+        return sim_cfg["preconditioner"]
+    return "multigrid" if sim_cfg["quasi_static"] else "two_level"
+
+
 def expander_order_volume_ml(body_cfg: dict) -> float:
     """What a thin shell W wide and P tall holds [ml]: 2/3 pi (W/2)^2 P, the volume of the
     flattened ellipsoid of semi-axes (W/2, W/2, P/2) and of the dome (half-ellipsoid of
@@ -610,7 +621,7 @@ def build_world(scene: Scene, device: str | None = None) -> World:
                     damping=sim_cfg["damping"], tolerance=sim_cfg["tolerance"],
                     max_iterations=sim_cfg["max_iterations"], threads=sim_cfg["threads"],
                     coarse=sim_cfg["coarse"], coarse_refresh=sim_cfg["coarse_refresh"],
-                    preconditioner=sim_cfg["preconditioner"],
+                    preconditioner=resolved_preconditioner(sim_cfg),
                     newton_iterations=sim_cfg["newton_iterations"], newton_tolerance=sim_cfg["newton_tolerance"])
     else:
         try:

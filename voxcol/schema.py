@@ -107,10 +107,11 @@ SIMULATION = {
     "coarse": Field("float", 4.0, "-", "implicit: edge of the two-level preconditioner's aggregates in lattice spacings "
                     "(grown until its coarse unknowns fit the cap); 0 = block Jacobi alone", low=0),
     "coarse_refresh": Field("int", 8, "-", "implicit: frames between rebuilds of the coarse matrix", low=1),
-    "preconditioner": Field("str", "two_level", "", "implicit: CG's preconditioner: two_level (block Jacobi plus "
-                            "the aggregates' coarse solve), jacobi, or multigrid (a V-cycle on nested trilinear "
-                            "grids, rebuilt every coarse_refresh frames)",
-                            choices=("two_level", "jacobi", "multigrid")),
+    "preconditioner": Field("str", "auto", "", "implicit: CG's preconditioner: two_level (block Jacobi plus "
+                            "the aggregates' coarse solve), jacobi, multigrid (a V-cycle on nested trilinear "
+                            "grids, rebuilt every coarse_refresh frames, in a load step when CG slows down), or "
+                            "auto: multigrid where quasi_static, else two_level",
+                            choices=("auto", "two_level", "jacobi", "multigrid")),
     "newton_iterations": Field("int", 1, "-", "implicit: Newton iterations per substep at most (1: linearly implicit; "
                                "more: the incremental potential minimised with an Armijo line search)", low=1),
     "newton_tolerance": Field("float", 1.0e-3, "N", "implicit, newton_iterations > 1: largest net force on a free "
