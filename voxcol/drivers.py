@@ -10,7 +10,7 @@ from .body import Body, reference_point, signed_volume
 from .kernels import implicit as ik
 from .kernels import integrate as integrate_kernels
 from .kernels import pressure as pressure_kernels
-from .terms import ForceTerm, JacobianKind, summed_energy
+from .terms import ForceTerm, JacobianKind, RankOne, summed_energy
 
 
 class TranslationPath:
@@ -154,6 +154,9 @@ class InflationDriver(ForceTerm):
         self._pressure = wp.zeros(1, dtype=float, device=d)
         self._time = 0.0
         self._grad = None  # dV/dx in the implicit operator's global numbering, once assembled
+        # The Jacobian of a slack fill: 0 (its exact curvature), or the pushing side's
+        # K / V_t where a quasi-static load step stalled at the kink (``stiff_side``).
+        self.slack_stiffness = False
 
     jacobian_kind = JacobianKind.RANK_ONE
 
@@ -257,7 +260,8 @@ class InflationDriver(ForceTerm):
         wp.launch(ik.volume_gradient, dim=self.triangles.shape[0], inputs=[b.positions, self.triangles, o, self._grad],
                   device=op.device)
         wp.launch(ik.pressure_stiffness, dim=1, device=op.device,
-                  inputs=[self._volume, self.schedule.volume(self._time), self.bulk_modulus, self._coefficient])
+                  inputs=[self._volume, self.schedule.volume(self._time), self.bulk_modulus,
+                          1 if self.slack_stiffness else 0, self._coefficient])
         wp.launch(ik.pressure_diagonal, dim=b.num_vertices, inputs=[self._grad, self._coefficient, ck, o, op.pdiag],
                   device=op.device)
 
@@ -273,7 +277,7 @@ class InflationDriver(ForceTerm):
         """k (P^T g)(P^T g)^T, dense on the host: added to the coarse matrix there."""
         level = op.coarse_level
         gc = level.restricted(self._grad)
-        level.host_updates.append((ck * float(self._coefficient.numpy()[0])) * np.outer(gc, gc))
+        level.host_updates.append(RankOne(ck * float(self._coefficient.numpy()[0]), gc))
 
 
 class PlaneWall(ForceTerm):
