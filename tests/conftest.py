@@ -1,5 +1,8 @@
 """Shared fixtures: every test that takes ``device`` runs on the CPU and, where a GPU
-is present, on CUDA too."""
+is present, on CUDA too. Also how the suite shares out over pytest-xdist workers
+(``pytest -n auto``, what .ci/run does): see ``pytest_collection_modifyitems``."""
+
+import os
 
 import pytest
 import warp as wp
@@ -43,3 +46,40 @@ def block():
 def hex_mesh():
     """``hex_grid`` itself, for tests that shape the vertices before building a Body."""
     return hex_grid
+
+
+# The longest tests (seconds: `pytest --durations=60`, serial, 2195 s in all, at load
+# average 4-5 on the 2 cores). Under xdist they are queued ahead of the rest, so that
+# no worker starts one of them while the other has only a few seconds left: the suite
+# then ends about when its halves do. xdist hands each worker two units at the start
+# (1 and 3 to the first, 2 and 4 to the second), hence the 106 s sweep before the 206 s
+# punch: 592 s and 422 s, and the next units go to whichever worker is free.
+LONGEST_FIRST = (
+    "tests/test_validation.py::test_flat_punch_on_the_finer_lattices_reproduces_the_readme_table[cpu-0.0033]",  # 486
+    "tests/test_run.py::test_implant_fills_on_schedule[explicit]",  # 216
+    "tests/test_sweep.py::test_sweep_on_two_workers_matches_separate_runs_and_resumes",  # 106
+    "tests/test_validation.py::test_flat_punch_at_three_depths_reproduces_the_readme_table[cpu]",  # 206
+    "tests/test_sweep.py::test_bench_sweep_times_both_sides_and_prints_the_ratio",  # 77
+    "tests/test_cells.py::test_deep_press_folds_cells_with_springs_alone_and_none_with_the_volume_term[cpu]",  # 77
+    "tests/test_sweep.py::test_an_interrupted_sweep_resumes_without_redoing_finished_cases",  # 77
+    "tests/test_run.py::test_implant_fills_on_schedule[implicit]",  # 70
+)
+
+
+def pytest_collection_modifyitems(config, items):
+    """Under xdist: tests that share one module-scoped fixture value (one end-to-end run
+    read by several tests) go to one worker (an ``xdist_group`` per fixture and
+    parameter), so that the run is made once, not once in each worker; and the
+    ``LONGEST_FIRST`` tests are moved to the front of the queue. A plain serial run is
+    left in pytest's order."""
+    if "PYTEST_XDIST_WORKER" not in os.environ:  # set in each xdist worker, where collection runs
+        return
+    for item in items:
+        info = getattr(item, "_fixtureinfo", None)
+        for name in info.names_closure if info else ():
+            defs = info.name2fixturedefs.get(name)
+            if defs and defs[-1].scope == "module":
+                param = getattr(item, "callspec", None) and item.callspec.params.get(name)
+                item.add_marker(pytest.mark.xdist_group(f"{item.module.__name__}.{name}[{param}]"))
+    rank = {nodeid: i for i, nodeid in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.nodeid, len(rank)))  # stable: the rest keep their order

@@ -117,7 +117,8 @@ def test_readme_test_command_is_what_ci_runs():
     from pathlib import Path
 
     root = Path(__file__).resolve().parents[1]
-    command = 'python3 -m venv .venv && .venv/bin/pip install -e ".[test]" && .venv/bin/pytest'
+    command = ('python3 -m venv .venv && .venv/bin/pip install -e ".[test]" && '
+               '.venv/bin/pytest -n auto --dist loadgroup --no-loadscope-reorder')
     assert command in (root / "README.md").read_text()
     assert (root / ".ci" / "run").read_text().strip().splitlines()[-1] == command
 
