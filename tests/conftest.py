@@ -80,6 +80,7 @@ def pytest_collection_modifyitems(config, items):
             defs = info.name2fixturedefs.get(name)
             if defs and defs[-1].scope == "module":
                 param = getattr(item, "callspec", None) and item.callspec.params.get(name)
-                item.add_marker(pytest.mark.xdist_group(f"{item.module.__name__}.{name}[{param}]"))
+                # no "]" in the name: xdist takes "...]@group" for a parameter holding "@"
+                item.add_marker(pytest.mark.xdist_group(f"{item.module.__name__}.{name}:{param}"))
     rank = {nodeid: i for i, nodeid in enumerate(LONGEST_FIRST)}
     items.sort(key=lambda item: rank.get(item.nodeid, len(rank)))  # stable: the rest keep their order
