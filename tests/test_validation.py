@@ -61,12 +61,12 @@ def check_against_readme(spacing, points):
 
 @pytest.mark.slow
 def test_flat_punch_at_three_depths_reproduces_the_readme_table(device):
-    """The coarsest lattice at all three depths (about 20 s of CPU)."""
+    """The coarsest lattice at all three depths (206 s wall in the serial suite at load 4-5)."""
     check_against_readme(0.005, validation.indentation(0.005, device=device))
 
 
-# The 2.5 mm lattice costs about 3x the 3.3 mm one (260 s against 80 s of CPU, most of
-# the suite's time on a loaded machine), so CI runs the 3.3 mm row, which already shows
+# The 2.5 mm lattice costs about 3x the 3.3 mm one (the 3.3 mm row: 486 s wall in the
+# serial suite at load 4-5, the suite's longest test), so CI runs the 3.3 mm row, which already shows
 # the convergence (at 2 mm deep 1.098 at 5 mm, 1.041 at 3.3 mm), and the 2.5 mm row runs
 # when asked: VOXCOL_FULL_VALIDATION=1 pytest tests/test_validation.py -k finer
 # (or `voxcol validate indentation`, which prints all three lattices).
