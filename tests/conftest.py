@@ -58,6 +58,7 @@ LONGEST_FIRST = (
     "tests/test_validation.py::test_flat_punch_on_the_finer_lattices_reproduces_the_readme_table[cpu-0.0033]",  # 486
     "tests/test_run.py::test_implant_fills_on_schedule[explicit]",  # 216
     "tests/test_sweep.py::test_sweep_on_two_workers_matches_separate_runs_and_resumes",  # 106
+    "tests/test_mesh_lattice.py::test_the_bunny_builds_at_two_spacings",  # 116-182 (measured on its own branch)
     "tests/test_validation.py::test_flat_punch_at_three_depths_reproduces_the_readme_table[cpu]",  # 206
     "tests/test_sweep.py::test_bench_sweep_times_both_sides_and_prints_the_ratio",  # 77
     "tests/test_cells.py::test_deep_press_folds_cells_with_springs_alone_and_none_with_the_volume_term[cpu]",  # 77
