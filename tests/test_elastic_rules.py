@@ -335,7 +335,7 @@ def test_fill_jacobian_is_the_force_derivative(device):
     np.testing.assert_allclose(f, p * g, atol=1e-6 * np.abs(f).max())
     d = body.device
     coefficient = wp.zeros(1, dtype=float, device=d)
-    wp.launch(ik.pressure_stiffness, dim=1, inputs=[drv.volume_array, target, FILL_K, coefficient], device=d)
+    wp.launch(ik.pressure_stiffness, dim=1, inputs=[drv.volume_array, target, FILL_K, 0, coefficient], device=d)
     assert coefficient.numpy()[0] == pytest.approx(FILL_K / target, rel=1e-6)
     rng = np.random.default_rng(5)
     q = rng.normal(size=x.shape)
