@@ -547,6 +547,36 @@ def _surface_targets(q_in: SurfaceQuery, grid: np.ndarray, q: np.ndarray, stair:
     return target
 
 
+def _outer_face_graph(num_grid: int, q: np.ndarray, stair: np.ndarray):
+    """The outer faces ``q`` (grid numbering) as a graph on their vertices ``stair``:
+    (local: grid vertex -> its row in ``stair`` or -1, the faces in rows, their edges
+    (E, 2) each once, each vertex's degree)."""
+    local = np.full(num_grid, -1, dtype=np.int64)
+    local[stair] = np.arange(len(stair))
+    ql = local[q]
+    edges = np.unique(np.sort(np.concatenate([ql[:, [0, 1]], ql[:, [1, 2]], ql[:, [2, 3]], ql[:, [3, 0]]]), axis=1),
+                      axis=0)
+    return local, ql, edges, np.bincount(edges.ravel(), minlength=len(stair)).astype(np.float64)
+
+
+def _neighbour_sum(values: np.ndarray, edges: np.ndarray) -> np.ndarray:
+    """Each vertex's sum of ``values`` over its neighbours along ``edges`` (E, 2)."""
+    total = np.zeros_like(values)
+    np.add.at(total, edges[:, 0], values[edges[:, 1]])
+    np.add.at(total, edges[:, 1], values[edges[:, 0]])
+    return total
+
+
+def _grow(mask: np.ndarray, edges: np.ndarray, rings: int) -> np.ndarray:
+    """``mask`` (bool per vertex) with the vertices up to ``rings`` edges from it."""
+    for _ in range(rings):
+        grown = mask.copy()
+        grown[edges[:, 0]] |= mask[edges[:, 1]]
+        grown[edges[:, 1]] |= mask[edges[:, 0]]
+        mask = grown
+    return mask
+
+
 def _fit_rims(q_in: SurfaceQuery, grid: np.ndarray, q: np.ndarray, stair: np.ndarray, pillow: np.ndarray,
               target: np.ndarray, h: float, ijk: np.ndarray) -> np.ndarray:
     """Re-chooses the surface point of the outer vertices where the pillow's outer faces
@@ -562,12 +592,7 @@ def _fit_rims(q_in: SurfaceQuery, grid: np.ndarray, q: np.ndarray, stair: np.nda
     and then makes its chords shortest. Vertices move one colour at a time (grid
     parity: a face's four corners have four colours), so each trial is measured on
     exactly the cells and faces it changes."""
-    local = np.full(len(grid), -1, dtype=np.int64)
-    local[stair] = np.arange(len(stair))
-    ql = local[q]
-    edges = np.unique(np.sort(np.concatenate([ql[:, [0, 1]], ql[:, [1, 2]], ql[:, [2, 3]], ql[:, [3, 0]]]), axis=1),
-                      axis=0)
-    degree = np.bincount(edges.ravel(), minlength=len(stair)).astype(np.float64)
+    _, ql, edges, degree = _outer_face_graph(len(grid), q, stair)
     outer = pillow[:, 4:] - len(grid)
     colour = (ijk[:, 0] % 2) + 2 * (ijk[:, 1] % 2) + 4 * (ijk[:, 2] % 2)
 
@@ -595,10 +620,7 @@ def _fit_rims(q_in: SurfaceQuery, grid: np.ndarray, q: np.ndarray, stair: np.nda
         return worst, tri, chord
 
     _, _, chord = measures(target, np.zeros(0, dtype=np.int64), edges, ql)
-    seed = chord > CHORD_REFIT * h
-    active = seed.copy()
-    active[edges[:, 0]] |= seed[edges[:, 1]]
-    active[edges[:, 1]] |= seed[edges[:, 0]]
+    active = _grow(chord > CHORD_REFIT * h, edges, 1)
     if not active.any():
         return target
     cell_rows = np.flatnonzero(active[outer].any(axis=1))
@@ -616,9 +638,7 @@ def _fit_rims(q_in: SurfaceQuery, grid: np.ndarray, q: np.ndarray, stair: np.nda
         by_colour.append((m, (cell_rows[m[outer[cell_rows]].any(axis=1)], e_near[m[e_near].any(axis=1)],
                               f_near[m[f_near].any(axis=1)])))
     for _ in range(RIM_SWEEPS):
-        mean = np.zeros_like(target)
-        np.add.at(mean, edges[:, 0], target[edges[:, 1]])
-        np.add.at(mean, edges[:, 1], target[edges[:, 0]])
+        mean = _neighbour_sum(target, edges)
         mean /= degree[:, None]
         between, _, _, _ = q_in.query(mean, signed=False)
         far = np.linalg.norm(between - mean, axis=1) > 0.5 * h  # not across a thin part to its far side
@@ -658,11 +678,7 @@ def _relax_pillow(q_in, grid, q, stair, core, pillow, target, h, floor, held):
     they are: the cavity's volume is the fill's starting point.
     Returns (positions of the grid vertices (N, 3) [m], targets (S, 3) [m])."""
     n = len(grid)
-    local = np.full(n, -1, dtype=np.int64)
-    local[stair] = np.arange(len(stair))
-    ql = local[q]
-    edges = np.unique(np.sort(np.concatenate([ql[:, [0, 1]], ql[:, [1, 2]], ql[:, [2, 3]], ql[:, [3, 0]]]), axis=1),
-                      axis=0)
+    local, _, edges, degree = _outer_face_graph(n, q, stair)
     x = grid.copy()
     x_all = np.concatenate([x, target])
     thin = cell_quality(x_all, pillow, h) < RELAX_BELOW
@@ -670,18 +686,10 @@ def _relax_pillow(q_in, grid, q, stair, core, pillow, target, h, floor, held):
         return x, target
     active = np.zeros(len(stair), dtype=bool)
     active[local[pillow[thin][:, :4].ravel()]] = True
-    for _ in range(RELAX_RINGS):
-        grow = active.copy()
-        grow[edges[:, 0]] |= active[edges[:, 1]]
-        grow[edges[:, 1]] |= active[edges[:, 0]]
-        active = grow
-    active &= ~held[stair]
-    degree = np.bincount(edges.ravel(), minlength=len(stair)).astype(np.float64)
+    active = _grow(active, edges, RELAX_RINGS) & ~held[stair]
     new_target = target.copy()
     for _ in range(RELAX_ROUNDS):
-        mean = np.zeros_like(new_target)
-        np.add.at(mean, edges[:, 0], new_target[edges[:, 1]])
-        np.add.at(mean, edges[:, 1], new_target[edges[:, 0]])
+        mean = _neighbour_sum(new_target, edges)
         mean /= degree[:, None]
         closest, _, _, _ = q_in.query(mean[active], max_distance=h, signed=False)
         ok = np.linalg.norm(closest - mean[active], axis=1) < 0.5 * h  # not onto a thin part's far side
@@ -697,20 +705,11 @@ def _relax_pillow(q_in, grid, q, stair, core, pillow, target, h, floor, held):
     moved[stair[active]] = True
     on_stair = np.zeros(n, dtype=bool)
     on_stair[stair] = True
-    near = moved.copy()
-    for _ in range(CORE_RINGS):
-        grow = near.copy()
-        grow[core_edges[:, 0]] |= near[core_edges[:, 1]]
-        grow[core_edges[:, 1]] |= near[core_edges[:, 0]]
-        near = grow
-    free = near & ~on_stair & ~held
+    free = _grow(moved, core_edges, CORE_RINGS) & ~on_stair & ~held
     x[stair] = inner
     core_degree = np.bincount(core_edges.ravel(), minlength=n).astype(np.float64)
     for _ in range(CORE_ROUNDS):
-        mean = np.zeros_like(x)
-        np.add.at(mean, core_edges[:, 0], x[core_edges[:, 1]])
-        np.add.at(mean, core_edges[:, 1], x[core_edges[:, 0]])
-        x[free] = mean[free] / core_degree[free, None]
+        x[free] = _neighbour_sum(x, core_edges)[free] / core_degree[free, None]
     # The guard: back off the moves of the vertices of any cell left below ``floor``.
     goal_x, goal_t = x.copy(), new_target
     beta = np.ones(n)  # per grid vertex; an outer vertex follows its inner one
