@@ -56,7 +56,7 @@ class TwoLevel(RebuildSchedule):
         self.aggregate = None
         self.aggregate_mask = None
         self.num_aggregates = 0
-        self.host_updates: list[np.ndarray] = []
+        self.host_updates: list = []  # terms.RankOne, from the rank-one terms' coarse()
 
     def update(self, cm: float, ck: float, cc: float):
         """After the operator's assembly: new aggregates when a vertex was freed or

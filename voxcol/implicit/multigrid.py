@@ -107,7 +107,7 @@ class Multigrid(RebuildSchedule):
         self.mask = None
         self.rebuilds = 0
         self.rebuild_seconds = 0.0
-        self.host_updates: list[np.ndarray] = []
+        self.host_updates: list = []  # terms.RankOne, from the rank-one terms' coarse()
         self._triplets = None
         self._elastic = None
         self._galerkin = None
