@@ -1,8 +1,8 @@
 """The soak benchmark's measurements and its report (not a long run: see the README)."""
 
+import mmap
 import os
 
-import numpy as np
 
 from voxcol.bench import soak
 
@@ -13,10 +13,16 @@ def test_probes_see_what_they_measure(tmp_path):
         assert soak.open_handles() == before + 1
     assert soak.open_handles() == before
     rss = soak.rss_mib()
-    block = np.ones(64 * 2**20 // 8)  # 64 MiB, touched
+    # 64 MiB of fresh anonymous pages, each touched: a numpy array could come from a heap
+    # the allocator had kept resident after earlier tests (under xdist a worker at 928 MiB
+    # showed +0.0 MiB for np.ones of 64 MiB), a new mapping cannot.
+    size = 64 * 2**20
+    block = mmap.mmap(-1, size)
+    for offset in range(0, size, mmap.PAGESIZE):
+        block[offset] = 1
     # Measured +64.0 MiB; 48 leaves room for pages the allocator had already mapped.
     assert soak.rss_mib() - rss > 48
-    del block
+    block.close()
 
 
 def test_short_soak_reports_and_is_inconclusive(device):
