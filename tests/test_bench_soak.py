@@ -3,7 +3,6 @@
 import mmap
 import os
 
-
 from voxcol.bench import soak
 
 
