@@ -110,11 +110,33 @@ def scatter_blocks(index: wp.array(dtype=wp.int32), vals: wp.array(dtype=wp.mat3
 
 
 @wp.kernel
-def galerkin_scatter(src: wp.array(dtype=wp.int32), dst: wp.array(dtype=wp.int32), weight: wp.array(dtype=float),
-                     vals: wp.array(dtype=wp.mat33), out: wp.array(dtype=wp.mat33)):
-    """out[dst[e]] += weight[e] vals[src[e]]: a Galerkin product through its fixed map."""
-    e = wp.tid()
-    wp.atomic_add(out, dst[e], weight[e] * vals[src[e]])
+def gather_blocks(index: wp.array(dtype=wp.int32), vals: wp.array(dtype=wp.mat33), out: wp.array(dtype=wp.mat33)):
+    """out[k] = vals[index[k]]: a subset of blocks, compacted."""
+    k = wp.tid()
+    out[k] = vals[index[k]]
+
+
+@wp.kernel
+def place_blocks(position: wp.array(dtype=wp.int32), vals: wp.array(dtype=wp.mat33), out: wp.array(dtype=wp.mat33)):
+    """out[position[k]] = vals[k]: a part's blocks into their places in a merged pattern."""
+    k = wp.tid()
+    out[position[k]] = vals[k]
+
+
+@wp.kernel
+def galerkin_gather(ends: wp.array(dtype=wp.int32), src: wp.array(dtype=wp.int32), weight: wp.array(dtype=float),
+                    vals: wp.array(dtype=wp.mat33), first: int, out: wp.array(dtype=wp.mat33)):
+    """Coarse block k = sum of weight[e] vals[src[e]] over its entries e in [ends[k-1], ends[k]):
+    a Galerkin product R A P through its fixed map, one thread a coarse block (rows from
+    ``first``), the entries summed in the map's order."""
+    k = wp.tid() + first
+    start = int(0)
+    if k > 0:
+        start = ends[k - 1]
+    s = wp.mat33(0.0)
+    for e in range(start, ends[k]):
+        s = s + weight[e] * vals[src[e]]
+    out[k] = s
 
 
 # -- per-level work on block-sparse rows -------------------------------------------------
@@ -149,42 +171,43 @@ def row_product(i: int, offsets: wp.array(dtype=wp.int32), columns: wp.array(dty
 
 @wp.kernel
 def bsr_product(offsets: wp.array(dtype=wp.int32), columns: wp.array(dtype=wp.int32),
-                values: wp.array(dtype=wp.mat33), x: wp.array(dtype=wp.vec3), y: wp.array(dtype=wp.vec3)):
+                values: wp.array(dtype=wp.mat33), x: wp.array(dtype=wp.vec3), y: wp.array(dtype=wp.vec3), first: int):
     """y = A x (the restriction R = P^T, stored as its own matrix)."""
-    i = wp.tid()
+    i = wp.tid() + first
     y[i] = row_product(i, offsets, columns, values, x)
 
 
 @wp.kernel
 def bsr_product_add(offsets: wp.array(dtype=wp.int32), columns: wp.array(dtype=wp.int32),
-                    values: wp.array(dtype=wp.mat33), x: wp.array(dtype=wp.vec3), y: wp.array(dtype=wp.vec3)):
+                    values: wp.array(dtype=wp.mat33), x: wp.array(dtype=wp.vec3), y: wp.array(dtype=wp.vec3),
+                    first: int):
     """y += A x (the prolongation of the coarse correction)."""
-    i = wp.tid()
+    i = wp.tid() + first
     y[i] = y[i] + row_product(i, offsets, columns, values, x)
 
 
 @wp.kernel
 def bsr_residual(offsets: wp.array(dtype=wp.int32), columns: wp.array(dtype=wp.int32),
                  values: wp.array(dtype=wp.mat33), x: wp.array(dtype=wp.vec3), b: wp.array(dtype=wp.vec3),
-                 out: wp.array(dtype=wp.vec3)):
+                 out: wp.array(dtype=wp.vec3), first: int):
     """out = b - A x."""
-    i = wp.tid()
+    i = wp.tid() + first
     out[i] = b[i] - row_product(i, offsets, columns, values, x)
 
 
 @wp.kernel
-def jacobi_start(dinv: wp.array(dtype=wp.mat33), b: wp.array(dtype=wp.vec3), x: wp.array(dtype=wp.vec3)):
+def jacobi_start(dinv: wp.array(dtype=wp.mat33), b: wp.array(dtype=wp.vec3), x: wp.array(dtype=wp.vec3), first: int):
     """x = D^-1 b: a smoothing sweep from x = 0."""
-    i = wp.tid()
+    i = wp.tid() + first
     x[i] = dinv[i] * b[i]
 
 
 @wp.kernel
 def jacobi_sweep(offsets: wp.array(dtype=wp.int32), columns: wp.array(dtype=wp.int32),
                  values: wp.array(dtype=wp.mat33), dinv: wp.array(dtype=wp.mat33), b: wp.array(dtype=wp.vec3),
-                 x: wp.array(dtype=wp.vec3), out: wp.array(dtype=wp.vec3)):
+                 x: wp.array(dtype=wp.vec3), out: wp.array(dtype=wp.vec3), first: int):
     """out = x + D^-1 (b - A x) (out is not x: Jacobi reads the old iterate)."""
-    i = wp.tid()
+    i = wp.tid() + first
     out[i] = x[i] + dinv[i] * (b[i] - row_product(i, offsets, columns, values, x))
 
 

@@ -189,6 +189,90 @@ def test_coarsest_inverse_takes_rank_one_terms_by_sherman_morrison(tmp_path):
     assert np.abs(got @ u).max() < 1e-3 * np.abs(np.linalg.inv(a) @ u).max()  # the stiff mode is in it
 
 
+def test_spd_inverse_against_numpy():
+    """The coarsest inverse through the Cholesky factor (by halves, down to 64) against
+    numpy's inverse, for an SPD matrix of 594 unknowns (implant_inflate's coarsest) and,
+    falling back to numpy's, an indefinite one."""
+    from voxcol.implicit.multigrid import spd_inverse
+
+    rng = np.random.default_rng(5)
+    m = rng.normal(size=(594, 594))
+    spd = m @ m.T + 1e-2 * np.eye(594)  # condition number 2.3e5
+    ref = np.linalg.inv(spd)
+    # float64 throughout: measured 2.2e-12 of the largest entry (two ways of rounding)
+    np.testing.assert_allclose(spd_inverse(spd), ref, rtol=0, atol=1e-7 * np.abs(ref).max())
+    indefinite = 0.5 * (m + m.T)
+    np.testing.assert_allclose(spd_inverse(indefinite), np.linalg.inv(indefinite), rtol=0, atol=1e-12)
+
+
+def test_galerkin_map_and_merge_against_numpy():
+    """``GalerkinMap`` (R A P through a map found from the sparsity, summed by
+    ``galerkin_gather`` over two threads' ranges) and ``merge_layout`` against numpy's
+    dense R A P of a random block pattern with repeated blocks and a trilinear P."""
+    from voxcol.implicit.multigrid import GalerkinMap, balanced_cuts, merge_layout
+    from voxcol.kernels import multigrid as mgk
+
+    rng = np.random.default_rng(7)
+    grid = np.stack(np.meshgrid(*[np.arange(5) * 0.01] * 3, indexing="ij"), -1).reshape(-1, 3)
+    n = len(grid)
+    p_rows, p_cols, p_w, nodes = trilinear_prolongation(grid, 0.02, grid.min(axis=0))
+    nc = len(nodes)
+    rows = rng.integers(0, n, 700)
+    cols = rng.integers(0, n, 700)
+    rows[:50], cols[:50] = rows[50:100], cols[50:100]  # repeated blocks are summed
+    blocks = rng.normal(size=(700, 3, 3)).astype(np.float32)
+    m = GalerkinMap(rows, cols, p_rows, p_cols, p_w, n, nc, "cpu")
+    out = wp.zeros(len(m.keys), dtype=wp.mat33)
+    vals = wp.array(blocks, dtype=wp.mat33)
+    cuts = balanced_cuts(m.row_ends, 2)
+    assert cuts[0] == 0 < cuts[1] < cuts[2] == len(m.keys)
+    for lo, hi in zip(cuts[:-1], cuts[1:]):
+        wp.launch(mgk.galerkin_gather, dim=hi - lo, inputs=[m.ends, m.src, m.weight, vals, lo, out])
+    a = np.zeros((n, 3, n, 3))
+    np.add.at(a, (rows, slice(None), cols, slice(None)), blocks.astype(np.float64))
+    p = np.zeros((n, 3, nc, 3))
+    np.add.at(p, (p_rows, slice(None), p_cols, slice(None)), p_w[:, None, None] * np.eye(3))
+    a, p = a.reshape(3 * n, 3 * n), p.reshape(3 * n, 3 * nc)
+    ref = (p.T @ a @ p).reshape(nc, 3, nc, 3)
+    got = np.zeros_like(ref)
+    got[m.keys // nc, :, m.keys % nc, :] = out.numpy()
+    # float32 sums of ~12 products a block: measured 2e-7 of the largest entry
+    np.testing.assert_allclose(got, ref, rtol=0, atol=1e-5 * np.abs(ref).max())
+    assert np.all(np.diff(m.keys) > 0) and np.count_nonzero(np.abs(ref).sum(axis=(1, 3))) == len(m.keys)
+    # the union of a sorted pattern and a repeating, unsorted one
+    first = np.unique(rng.integers(0, 1000, 300))
+    second = rng.integers(0, 1200, 80)
+    merged, (pos1, pos2) = merge_layout([first, second])
+    np.testing.assert_array_equal(merged, np.union1d(first, second))
+    np.testing.assert_array_equal(merged[pos1], first)
+    np.testing.assert_array_equal(merged[pos2], second)
+
+
+def test_vcycle_is_the_same_on_one_thread_and_two(tmp_path):
+    """The cycle's row kernels split over the threads: each row is one thread's, so
+    z = V r is bit-identical to the single-threaded cycle (levels forced past the
+    split's threshold)."""
+    from voxcol.implicit import multigrid
+
+    sim = _in_contact(tmp_path)
+    r_np = np.random.default_rng(3).normal(size=(sim.num_dofs, 3)).astype(np.float32)
+    out = {}
+    for threads in (1, 2):
+        mg = _multigrid(sim, threads=threads)
+        level = mg.operator.coarse_level
+        r = wp.array(r_np * mg.mask.numpy()[:, None].astype(np.float32), dtype=wp.vec3)
+        z = wp.zeros_like(r)
+        old = multigrid.MIN_SPLIT_BLOCKS
+        multigrid.MIN_SPLIT_BLOCKS = 0
+        try:
+            level.apply(r, z)
+        finally:
+            multigrid.MIN_SPLIT_BLOCKS = old
+        out[threads] = z.numpy()
+    assert np.abs(out[1]).max() > 0  # the positive control: the cycle did something
+    np.testing.assert_array_equal(out[1], out[2])
+
+
 def test_a_load_step_reuses_the_levels_while_cg_keeps_its_pace(tmp_path, monkeypatch):
     """Quasi-static Newton with the V-cycle: the levels are rebuilt at the first
     iterate and then only when CG slows down (``quasi_static.STALE_*``), and the load

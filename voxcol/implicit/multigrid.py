@@ -11,10 +11,16 @@ rather than as three more unknowns an aggregate. Built on rest positions alone, 
 takes the slabs, the mapped shells (cube -> ball) and the meshes' lattices alike.
 Constrained vertices have empty rows of P_0.
 
-Galerkin operators A_{l+1} = R_l A_l P_l (R_l = P_l^T, stored) with ``warp.sparse``
-products, from the fine matrix written as block triplets of the operator's Jacobian
-data (``voxcol.kernels.multigrid``); down to at most ``max_coarse_unknowns``, where
-the matrix (with the rank-one fill terms' k (R g)(R g)^T added) is inverted densely.
+Galerkin operators A_{l+1} = R_l A_l P_l (R_l = P_l^T, stored), from the fine matrix
+written as block triplets of the operator's Jacobian data (``voxcol.kernels.multigrid``).
+Each level is kept as two parts, merged for the cycle: the elastic part (mass, springs,
+cells), whose pattern is fixed, goes down through maps found once from the sparsity
+(``GalerkinMap``, summed by a kernel split over the threads); the contacts' part, a few
+hundred blocks, through maps found at each rebuild. Down to at most
+``max_coarse_unknowns``, where the matrix (with the rank-one fill terms' k (R g)(R g)^T
+added by Sherman-Morrison) is inverted densely through its Cholesky factor. The
+cycle's row kernels are split over the operator's threads by rows (each row one
+thread's: the same result for any split).
 Smoother: l1 block Jacobi (SPD and convergent with no eigenvalue estimate), ``sweeps``
 before and as many after, so the V-cycle is a symmetric positive definite operator,
 as CG needs. The numbers are rebuilt when the system's coefficients change, every
@@ -34,6 +40,7 @@ import time
 import numpy as np
 import warp as wp
 import warp.sparse as wps
+from threadpoolctl import ThreadpoolController
 
 from ..kernels import cg as cgk
 from ..kernels import multigrid as mgk
@@ -64,8 +71,135 @@ def trilinear_prolongation(positions: np.ndarray, spacing: float, origin: np.nda
     return rows, cols.reshape(-1), weights, origin + nodes * spacing
 
 
+# A row kernel of fewer blocks than this runs on one thread: below it the fork-join
+# (~10-20 us a launch) costs about what the second thread saves.
+MIN_SPLIT_BLOCKS = 20000
+
+
+def balanced_cuts(cumulative: np.ndarray, parts: int) -> list[int]:
+    """Row cuts 0 = c_0 <= ... <= c_parts = n splitting rows by their cumulative cost
+    (``cumulative``: n + 1 non-decreasing, e.g. BSR offsets) into equal shares."""
+    cumulative = np.asarray(cumulative, dtype=np.float64)
+    n = len(cumulative) - 1
+    targets = cumulative[-1] * np.arange(1, parts) / parts
+    inner = np.searchsorted(cumulative, targets, side="left").clip(0, n)
+    return [0] + [int(c) for c in inner] + [n]
+
+
+class BlockRows:
+    """A block-sparse-row matrix of 3x3 blocks on a pattern given by its sorted keys
+    ``row * ncol + col``: ``offsets`` (nrow + 1), ``columns``, ``values`` on the device,
+    ``row_offsets`` the offsets on the host (the threads' split)."""
+
+    def __init__(self, nrow: int, ncol: int, keys: np.ndarray, device):
+        self.nrow, self.ncol, self.keys = int(nrow), int(ncol), keys
+        rows = keys // ncol
+        self.row_offsets = np.concatenate([[0], np.cumsum(np.bincount(rows, minlength=nrow))]).astype(np.int32)
+        self.offsets = wp.array(self.row_offsets, dtype=wp.int32, device=device)
+        self.columns = wp.array((keys % ncol).astype(np.int32), dtype=wp.int32, device=device)
+        self.values = wp.zeros(len(keys), dtype=wp.mat33, device=device)
+        self.nnz = len(keys)
+
+
+def _expand(off: np.ndarray, r: np.ndarray):
+    """(item, entry) for every entry of a row-sorted CSR (row offsets ``off``) in each
+    item's row r[item], in row order."""
+    lens = off[r + 1] - off[r]
+    item = np.repeat(np.arange(len(r)), lens)
+    within = np.arange(len(item)) - np.repeat(np.cumsum(lens) - lens, lens)
+    return item, np.repeat(off[r], lens) + within
+
+
+class GalerkinMap:
+    """R A P for A's blocks at (rows, cols) (in any order, repeats allowed) and the
+    trilinear P given as triplets (p_rows, p_cols, p_weights), found once from the
+    sparsity: coarse block k = sum of weight[e] A[src[e]] over e in [ends[k-1], ends[k])
+    (``galerkin_gather``), every block (i, j) times the weights of P's rows i and j
+    landing on (I, J) (about 12 a block on a lattice). ``keys``: the coarse blocks
+    (row * n_coarse + col, sorted). Entries are summed in the order they are generated
+    (rows of P in order), so a product is the same whichever threads run it."""
+
+    def __init__(self, rows, cols, p_rows, p_cols, p_weights, n_fine: int, n_coarse: int, device):
+        order = np.argsort(p_rows, kind="stable")
+        pr, pc, pw = p_rows[order], p_cols[order], p_weights[order]
+        off = np.concatenate([[0], np.cumsum(np.bincount(pr, minlength=n_fine))])
+        e1, a = _expand(off, np.asarray(rows, dtype=np.int64))
+        e2, b = _expand(off, np.asarray(cols, dtype=np.int64)[e1])
+        src, a = e1[e2], a[e2]
+        keys = pc[a].astype(np.int64) * n_coarse + pc[b]
+        order = np.argsort(keys, kind="stable")
+        keys = keys[order]
+        first = np.concatenate([[True], keys[1:] != keys[:-1]]) if len(keys) else np.zeros(0, bool)
+        self.keys = keys[first]
+        self.row_ends = np.concatenate([[0], np.flatnonzero(np.concatenate([first[1:], [True]])) + 1]) \
+            if len(keys) else np.zeros(1, np.int64)
+        self.n_coarse = int(n_coarse)
+        self.ends = wp.array(self.row_ends[1:].astype(np.int32), dtype=wp.int32, device=device)
+        self.src = wp.array(src[order].astype(np.int32), dtype=wp.int32, device=device)
+        self.weight = wp.array((pw[a] * pw[b])[order].astype(np.float32), dtype=float, device=device)
+
+
+def _triangular_inverse(lower: np.ndarray) -> np.ndarray:
+    """The inverse of a lower-triangular matrix by halves: [[A, 0], [B, C]]^-1 =
+    [[A^-1, 0], [-C^-1 B A^-1, C^-1]], the off-diagonal part a matrix product."""
+    n = len(lower)
+    if n <= 64:
+        return np.linalg.inv(lower)
+    h = n // 2
+    top, bottom = _triangular_inverse(lower[:h, :h]), _triangular_inverse(lower[h:, h:])
+    out = np.zeros_like(lower)
+    out[:h, :h], out[h:, h:] = top, bottom
+    out[h:, :h] = -bottom @ (lower[h:, :h] @ top)
+    return out
+
+
+_BLAS = None
+
+
+def _one_blas_thread():
+    """A context in which BLAS runs on one thread: on the shared CPU its threads spin
+    for a core that the other runs hold (numpy's Cholesky of 594 unknowns took 0.85 s
+    threaded in a load step, 0.025 s on one thread)."""
+    global _BLAS
+    if _BLAS is None:
+        _BLAS = ThreadpoolController()
+    return _BLAS.limit(limits=1, user_api="blas")
+
+
+def spd_inverse(a: np.ndarray) -> np.ndarray:
+    """The inverse of a symmetric positive definite matrix through its Cholesky factor,
+    a^-1 = L^-T L^-1, on one BLAS thread (at 594 unknowns 0.08 s against numpy's
+    inverse's 0.11-0.17 s, both on one thread, loaded CPU); numpy's inverse where the
+    factor fails (a matrix that rounding left indefinite)."""
+    with _one_blas_thread():
+        try:
+            inverse_factor = _triangular_inverse(np.linalg.cholesky(a))
+        except np.linalg.LinAlgError:
+            return np.linalg.inv(a)
+        return inverse_factor.T @ inverse_factor
+
+
+def merge_layout(part_keys: list[np.ndarray]):
+    """The union of sorted (or, past the first, any) key sets: (merged sorted keys,
+    each part's positions in it)."""
+    keys = part_keys[0]
+    # searchsorted, not setdiff1d: numpy's in1d builds a table over the keys' range
+    # (n^2 for a matrix, 0.29 s a merge at 23 565 rows)
+    others = np.unique(np.concatenate(part_keys[1:])) if len(part_keys) > 1 else np.zeros(0, np.int64)
+    at = np.searchsorted(keys, others).clip(0, max(len(keys) - 1, 0))
+    extra = others[keys[at] != others] if len(keys) else others
+    if len(extra):
+        merged = np.empty(len(keys) + len(extra), np.int64)
+        first_pos = np.arange(len(keys)) + np.searchsorted(extra, keys)
+        merged[first_pos] = keys
+        merged[np.searchsorted(keys, extra) + np.arange(len(extra))] = extra
+    else:
+        merged, first_pos = keys, np.arange(len(keys))
+    return merged, [first_pos] + [np.searchsorted(merged, k) for k in part_keys[1:]]
+
+
 class _Level:
-    """One level: its matrix ``a`` (BSR of 3x3 blocks), smoother ``dinv``, the
+    """One level: its matrix ``a`` (``BlockRows``, after the first assembly), smoother ``dinv``, the
     prolongation ``p`` from the next level and restriction ``r`` (None at the
     coarsest), and its vectors: right-hand side ``b``, iterates ``x``, ``y``."""
 
@@ -110,8 +244,8 @@ class Multigrid(RebuildSchedule):
         self.host_updates: list = []  # terms.RankOne, from the rank-one terms' coarse()
         self._triplets = None
         self._elastic = None
-        self._galerkin = None
-        self._p0 = None
+        self._maps = None  # the elastic parts' GalerkinMap a level, found once after build_levels
+        self._prolongations = []  # P of each level as (rows, cols, weights)
 
     # -- when to rebuild ----------------------------------------------------------------
     def update(self, cm: float, ck: float, cc: float):
@@ -133,7 +267,7 @@ class Multigrid(RebuildSchedule):
         op, d = self.op, self.op.device
         self.mask = free.copy()
         self.levels = [_Level(op.num_dofs, d)]
-        self._galerkin = None
+        self._maps, self._prolongations = None, []
         # Per body: its level-l node positions and their global index at that level.
         bodies = []
         for b in op.model.bodies:
@@ -159,14 +293,15 @@ class Multigrid(RebuildSchedule):
                 break  # no longer coarsening
             coarse = _Level(count, d)
             fine_level = self.levels[-1]
-            if level == 1:
-                self._p0 = (np.concatenate(rows), np.concatenate(cols), np.concatenate(weights))
+            self._prolongations.append((np.concatenate(rows), np.concatenate(cols), np.concatenate(weights)))
             fine_level.p = wps.bsr_from_triplets(
                 fine, count, wp.array(np.concatenate(rows).astype(np.int32), device=d),
                 wp.array(np.concatenate(cols).astype(np.int32), device=d),
                 wp.array((np.concatenate(weights)[:, None, None] * np.eye(3)).astype(np.float32), dtype=wp.mat33,
                          device=d))
             fine_level.r = wps.bsr_transposed(fine_level.p)
+            fine_level.p_offsets = fine_level.p.offsets.numpy()[: fine + 1].copy()
+            fine_level.r_offsets = fine_level.r.offsets.numpy()[: count + 1].copy()
             self.levels.append(coarse)
             bodies = grown
             if 3 * count <= self.max_unknowns:
@@ -178,8 +313,8 @@ class Multigrid(RebuildSchedule):
     # -- numbers ----------------------------------------------------------------------------
     def _elastic_map(self):
         """The mass, spring and cell triplets' layout is fixed: each one's block in
-        their compacted sum, found once, so a rebuild sorts those blocks (a quarter
-        of the triplets: a cell's 64 fall on its springs' blocks) with the contacts'."""
+        their compacted sum (a quarter of the triplets: a cell's 64 fall on its
+        springs' blocks), found once."""
         op, d, n = self.op, self.op.device, self.op.num_dofs
         m = op.model
         total = n + 4 * m.num_springs + 64 * m.num_cells
@@ -203,65 +338,61 @@ class Multigrid(RebuildSchedule):
                       inputs=[m.cells.corners, op.cell_grad, op.cell_kv, op.mask, ck, n + 4 * m.num_springs,
                               rows, cols, vals])
 
-    def _galerkin_map(self):
-        """Level 1's elastic part R A_el P through a map found once: every elastic
-        block (i, j) times the weights of P's rows i and j lands on a fixed block (I, J)
-        (about 12 a block on a lattice), so a rebuild multiplies and adds instead of
-        forming the sparse product."""
+    def _level_maps(self):
+        """Each level's elastic part R A_el P through a map found once (level 1 from the
+        fine elastic blocks, level l + 1 from level l's elastic pattern); the fine
+        elastic pattern without the blocks a constrained vertex zeroes."""
         d, n = self.op.device, self.op.num_dofs
         unique_rows, unique_cols = self._elastic[4], self._elastic[5]
-        pr, pc, pw = self._p0
-        order = np.argsort(pr, kind="stable")
-        pr, pc, pw = pr[order], pc[order], pw[order]
-        off = np.concatenate([[0], np.cumsum(np.bincount(pr, minlength=n))])
+        free = self.mask
+        kept = np.flatnonzero((free[unique_rows] & free[unique_cols]) | (unique_rows == unique_cols))
+        self._fine_elastic = (unique_rows[kept].astype(np.int64) * n + unique_cols[kept],
+                              wp.array(kept.astype(np.int32), dtype=wp.int32, device=d))
+        maps, rows, cols = [], unique_rows, unique_cols
+        for k, (pr, pc, pw) in enumerate(self._prolongations):
+            fine, coarse = self.levels[k].size, self.levels[k + 1].size
+            maps.append(GalerkinMap(rows, cols, pr, pc, pw, fine, coarse, d))
+            rows, cols = maps[-1].keys // coarse, maps[-1].keys % coarse
+        self._maps = maps
 
-        def expand(r):
-            """(item, entry of P) for every P entry of each item's fine row r."""
-            lens = off[r + 1] - off[r]
-            item = np.repeat(np.arange(len(r)), lens)
-            within = np.arange(len(item)) - np.repeat(np.cumsum(lens) - lens, lens)
-            return item, np.repeat(off[r], lens) + within
+    def _row_kernel(self, kernel, row_offsets: np.ndarray, args: list, record: bool):
+        """``kernel`` over rows [0, n) (its last argument the first row), split over the
+        operator's CPU threads by the rows' cost (``row_offsets``, n + 1): each row is
+        computed by one thread alone, so the result is the same for any split. Run now,
+        or returned as one callable of recorded launches."""
+        op, d = self.op, self.op.device
+        n = len(row_offsets) - 1
+        threads = op.threads if (d.is_cpu and row_offsets[-1] >= MIN_SPLIT_BLOCKS) else 1
+        cuts = balanced_cuts(row_offsets, threads) if threads > 1 else [0, n]
+        launches = [wp.launch(kernel, dim=hi - lo, inputs=args + [lo], device=d, record_cmd=True).launch
+                    if hi > lo else None for lo, hi in zip(cuts[:-1], cuts[1:])]
+        if threads == 1:
+            run = launches[0] or (lambda: None)
+        else:
+            pool = op.worker_pool()
+            run = lambda: pool.run(launches)  # noqa: E731
+        if not record:
+            run()
+            return None
+        return run
 
-        e1, a = expand(unique_rows.astype(np.int64))
-        e2, b = expand(unique_cols.astype(np.int64)[e1])
-        src, a = e1[e2], a[e2]
-        nc = self.levels[1].size
-        keys = pc[a].astype(np.int64) * nc + pc[b]
-        unique, dst = np.unique(keys, return_inverse=True)
-        self._galerkin = (wp.array(src.astype(np.int32), dtype=wp.int32, device=d),
-                          wp.array(dst.reshape(-1).astype(np.int32), dtype=wp.int32, device=d),
-                          wp.array((pw[a] * pw[b]).astype(np.float32), dtype=float, device=d),
-                          (unique // nc).astype(np.int32), (unique % nc).astype(np.int32))
-
-    def _second_level(self):
-        """A_1 = R A_el P (the map) + R A_c P (the contacts' blocks, a small sparse
-        product), merged."""
-        d = self.op.device
-        if self._galerkin is None:
-            self._galerkin_map()
-        src, dst, weight, rows1, cols1 = self._galerkin
-        u = len(self._elastic[4])
-        rows, cols, vals = self._triplets
-        elastic1 = wp.zeros(len(rows1), dtype=wp.mat33, device=d)
-        wp.launch(mgk.galerkin_scatter, dim=src.shape[0], inputs=[src, dst, weight, vals, elastic1], device=d)
-        parts = [(rows1, cols1, elastic1.numpy())]
-        if rows.shape[0] > u:
-            level = self.levels[0]
-            contacts = wps.bsr_from_triplets(level.size, level.size, rows[u:], cols[u:], vals[u:],
-                                             prune_numerical_zeros=True)
-            contacts.nnz_sync()
-            if contacts.nnz:
-                c1 = wps.bsr_compress(wps.bsr_mm(level.r, wps.bsr_mm(contacts, level.p)), inplace=True)
-                nnz = c1.nnz_sync()
-                offsets = c1.offsets.numpy()[: c1.nrow + 1]
-                parts.append((np.repeat(np.arange(c1.nrow), np.diff(offsets)).astype(np.int32),
-                              c1.columns.numpy()[:nnz], c1.values.numpy()[:nnz]))
-        merged = [np.concatenate([part[k] for part in parts]) for k in range(3)]
-        second = self.levels[1]
-        wps.bsr_set_from_triplets(second.a, wp.array(merged[0], dtype=wp.int32, device=d),
-                                  wp.array(merged[1].astype(np.int32), dtype=wp.int32, device=d),
-                                  wp.array(merged[2], dtype=wp.mat33, device=d), prune_numerical_zeros=True)
-        second.a.nnz_sync()
+    def _gather(self, m: GalerkinMap, vals, out):
+        """out = the coarse blocks of ``m`` from the fine blocks ``vals``, now, split
+        over the threads by coarse blocks."""
+        op, d = self.op, self.op.device
+        n = len(m.keys)
+        if not n:
+            return
+        ends = m.row_ends
+        threads = op.threads if (d.is_cpu and ends[-1] >= MIN_SPLIT_BLOCKS) else 1
+        cuts = balanced_cuts(ends, threads) if threads > 1 else [0, n]
+        jobs = [(lambda lo=lo, hi=hi: wp.launch(mgk.galerkin_gather, dim=hi - lo, device=d,
+                                                inputs=[m.ends, m.src, m.weight, vals, lo, out]))
+                if hi > lo else None for lo, hi in zip(cuts[:-1], cuts[1:])]
+        if threads == 1:
+            jobs[0]()
+        else:
+            op.worker_pool().run(jobs)
 
     def fine_triplets(self, cm, ck, cc):
         """The fine matrix as (rows, cols, blocks) device arrays: the elastic blocks
@@ -287,27 +418,69 @@ class Multigrid(RebuildSchedule):
                       inputs=[op.contact_jac, op.mask, ck, cc, u, rows, cols, vals])
         return rows, cols, vals
 
-    def assemble(self, cm, ck, cc):
-        """Every level's matrix and smoother, and the coarsest inverse."""
-        start = time.perf_counter()
+    def _contact_blocks(self, u: int):
+        """The contact slots' non-zero blocks (rows, cols, device values), in slot order."""
+        rows, cols, vals = self._triplets
+        if rows.shape[0] == u:
+            return np.zeros(0, np.int64), np.zeros(0, np.int64), None
+        v = vals.numpy()[u:]
+        keep = np.flatnonzero(np.any(v != 0.0, axis=(1, 2)))
+        if not len(keep):
+            return np.zeros(0, np.int64), np.zeros(0, np.int64), None
         d = self.op.device
-        fine = self.levels[0]
-        wps.bsr_set_from_triplets(fine.a, *self.fine_triplets(cm, ck, cc), prune_numerical_zeros=True)
-        # The host's block count is an upper bound (the triplets'); a product over it
-        # would read the unused tail of the arrays.
-        fine.a.nnz_sync()
-        if len(self.levels) > 1:
-            self._second_level()
-        for level, coarse in zip(self.levels[1:-1], self.levels[2:]):
-            # The product comes with padded rows (zero slack blocks past each row's
-            # count); the cycle's kernels read whole rows, so it is compacted.
-            coarse.a = wps.bsr_compress(wps.bsr_mm(level.r, wps.bsr_mm(level.a, level.p)), inplace=True)
-            coarse.a.nnz_sync()
+        return (rows.numpy()[u:][keep].astype(np.int64), cols.numpy()[u:][keep].astype(np.int64),
+                wp.array(v[keep], dtype=wp.mat33, device=d))
+
+    def _merged(self, level: int, parts: list) -> BlockRows:
+        """A level's matrix from its parts [(sorted unique keys, device values)] with
+        further parts [(keys in any order, device values)] added in their order."""
+        d, size = self.op.device, self.levels[level].size
+        merged_keys, positions = merge_layout([keys for keys, _ in parts])
+        a = BlockRows(size, size, merged_keys, d)
+        for k, ((keys, vals), pos) in enumerate(zip(parts, positions)):
+            if not len(keys):
+                continue
+            index = wp.array(pos.astype(np.int32), dtype=wp.int32, device=d)
+            kernel = mgk.place_blocks if k == 0 else mgk.scatter_blocks
+            wp.launch(kernel, dim=len(keys), inputs=[index, vals, a.values], device=d)
+        return a
+
+    def assemble(self, cm, ck, cc):
+        """Every level's matrix and smoother, and the coarsest factor. Each level is its
+        elastic part (the springs, cells and mass: a fixed pattern, R A P through the
+        maps found once) and its contact part (a few hundred blocks at the fine level,
+        through maps found at each rebuild), merged."""
+        start = time.perf_counter()
+        d, n = self.op.device, self.op.num_dofs
+        rows, cols, vals = self.fine_triplets(cm, ck, cc)
+        if self._maps is None:
+            self._level_maps()
+        u = len(self._elastic[4])
+        fine_keys, kept = self._fine_elastic
+        kept_vals = wp.empty(len(fine_keys), dtype=wp.mat33, device=d)
+        wp.launch(mgk.gather_blocks, dim=len(fine_keys), inputs=[kept, vals, kept_vals], device=d)
+        c_rows, c_cols, c_vals = self._contact_blocks(u)
+        self.levels[0].a = self._merged(0, [(fine_keys, kept_vals), (c_rows * n + c_cols, c_vals)])
+        elastic_vals = vals  # level 0's elastic blocks, the first u of the triplets
+        for k, m in enumerate(self._maps):
+            coarse = self.levels[k + 1].size
+            e_next = wp.empty(len(m.keys), dtype=wp.mat33, device=d)
+            self._gather(m, elastic_vals, e_next)
+            parts = [(m.keys, e_next)]
+            if len(c_rows):
+                pr, pc, pw = self._prolongations[k]
+                cm_ = GalerkinMap(c_rows, c_cols, pr, pc, pw, self.levels[k].size, coarse, d)
+                c_next = wp.empty(len(cm_.keys), dtype=wp.mat33, device=d)
+                self._gather(cm_, c_vals, c_next)
+                c_rows, c_cols, c_vals = cm_.keys // coarse, cm_.keys % coarse, c_next
+                parts.append((cm_.keys, c_next))
+            self.levels[k + 1].a = self._merged(k + 1, parts)
+            elastic_vals = e_next
         for level in self.levels:
             wp.launch(mgk.l1_inverse, dim=level.size, inputs=[level.a.offsets, level.a.columns, level.a.values,
                                                                level.dinv], device=d)
         a = self._dense(self.levels[-1].a)
-        self._coarsest_inverse = np.linalg.inv(0.5 * (a + a.T))
+        self._coarsest_inverse = spd_inverse(0.5 * (a + a.T))
         self.assemble_coarsest(cm, ck, cc)
         self.rebuilds += 1
         self.rebuild_seconds += time.perf_counter() - start
@@ -351,7 +524,7 @@ class Multigrid(RebuildSchedule):
         for level in self.levels[:-1]:
             nxt = wp.zeros(level.r.nrow, dtype=wp.vec3, device=d)
             wp.launch(mgk.bsr_product, dim=level.r.nrow,
-                      inputs=[level.r.offsets, level.r.columns, level.r.values, x, nxt], device=d)
+                      inputs=[level.r.offsets, level.r.columns, level.r.values, x, nxt, 0], device=d)
             x = nxt
         return x.numpy().astype(np.float64).reshape(-1)
 
@@ -371,8 +544,11 @@ class Multigrid(RebuildSchedule):
         op, levels = self.op, self.levels
         ops = []
 
-        def launch(kernel, dim, args):
-            ops.append(op.op(kernel, dim, args, True))
+        def launch(kernel, row_offsets, args):
+            ops.append(self._row_kernel(kernel, row_offsets, args, True))
+
+        def uniform(size):
+            return np.arange(size + 1)
 
         def bsr(m):
             return [m.offsets, m.columns, m.values]
@@ -381,20 +557,20 @@ class Multigrid(RebuildSchedule):
         current, spare = [lv.x for lv in levels], [lv.y for lv in levels]
         for k, level in enumerate(levels[:-1]):
             b, x, y = bs[k], current[k], spare[k]
-            launch(mgk.jacobi_start, level.size, [level.dinv, b, x])
+            launch(mgk.jacobi_start, uniform(level.size), [level.dinv, b, x])
             for _ in range(self.sweeps - 1):
-                launch(mgk.jacobi_sweep, level.size, bsr(level.a) + [level.dinv, b, x, y])
+                launch(mgk.jacobi_sweep, level.a.row_offsets, bsr(level.a) + [level.dinv, b, x, y])
                 x, y = y, x
-            launch(mgk.bsr_residual, level.size, bsr(level.a) + [x, b, y])
-            launch(mgk.bsr_product, level.r.nrow, bsr(level.r) + [y, bs[k + 1]])
+            launch(mgk.bsr_residual, level.a.row_offsets, bsr(level.a) + [x, b, y])
+            launch(mgk.bsr_product, level.r_offsets, bsr(level.r) + [y, bs[k + 1]])
             current[k], spare[k] = x, y
         ops.append(self._coarse_solve_op(levels[-1]))
         for k in range(len(levels) - 2, -1, -1):
             level, b, x, y = levels[k], bs[k], current[k], spare[k]
-            launch(mgk.bsr_product_add, level.size, bsr(level.p) + [current[k + 1], x])
+            launch(mgk.bsr_product_add, level.p_offsets, bsr(level.p) + [current[k + 1], x])
             for sweep in range(self.sweeps):
                 out = z if (k == 0 and sweep == self.sweeps - 1) else y
-                launch(mgk.jacobi_sweep, level.size, bsr(level.a) + [level.dinv, b, x, out])
+                launch(mgk.jacobi_sweep, level.a.row_offsets, bsr(level.a) + [level.dinv, b, x, out])
                 x, y = out, x
             current[k] = x
         return ops

@@ -160,17 +160,23 @@ class Operator:
         the private buffers are added in thread order."""
         if self.threads == 1:
             return self._thread_ops(0, p, y, cm, ck, cc, record)
-        if self.pool is None:  # started here, and again after close()
-            self.pool = WorkerPool(self.threads, name="voxcol-implicit")
+        pool = self.worker_pool()
         if not record:
-            self.pool.run([lambda t=t: self._thread_ops(t, p, y, cm, ck, cc, False) for t in range(self.threads)])
+            pool.run([lambda t=t: self._thread_ops(t, p, y, cm, ck, cc, False) for t in range(self.threads)])
             for partial in self.partials:
                 self.op(cgk.add_vectors, self.num_dofs, [y, partial], False)
             return []
         parts = [self._thread_ops(t, p, y, cm, ck, cc, True) for t in range(self.threads)]
         jobs = [lambda ops=ops: [op() for op in ops] for ops in parts]
-        return [lambda: self.pool.run(jobs)] + [self.op(cgk.add_vectors, self.num_dofs, [y, partial], True)
+        return [lambda: pool.run(jobs)] + [self.op(cgk.add_vectors, self.num_dofs, [y, partial], True)
                                                  for partial in self.partials]
+
+    def worker_pool(self) -> WorkerPool:
+        """The CPU threads (``threads``) the product and the multigrid's row kernels are
+        split over: started at first use, and again after ``close()``."""
+        if self.pool is None:
+            self.pool = WorkerPool(self.threads, name="voxcol-implicit")
+        return self.pool
 
     def product(self, p: wp.array, y: wp.array, cm: float, ck: float, cc: float):
         """y = cm M p + ck K p + cc C p (unfiltered), from the assembled data."""
