@@ -125,7 +125,7 @@ def place_blocks(position: wp.array(dtype=wp.int32), vals: wp.array(dtype=wp.mat
 
 @wp.kernel
 def galerkin_gather(ends: wp.array(dtype=wp.int32), src: wp.array(dtype=wp.int32), weight: wp.array(dtype=float),
-                    vals: wp.array(dtype=wp.mat33), first: int, out: wp.array(dtype=wp.mat33)):
+                    vals: wp.array(dtype=wp.mat33), out: wp.array(dtype=wp.mat33), first: int):
     """Coarse block k = sum of weight[e] vals[src[e]] over its entries e in [ends[k-1], ends[k]):
     a Galerkin product R A P through its fixed map, one thread a coarse block (rows from
     ``first``), the entries summed in the map's order."""

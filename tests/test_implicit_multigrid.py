@@ -227,7 +227,7 @@ def test_galerkin_map_and_merge_against_numpy():
     cuts = balanced_cuts(m.row_ends, 2)
     assert cuts[0] == 0 < cuts[1] < cuts[2] == len(m.keys)
     for lo, hi in zip(cuts[:-1], cuts[1:]):
-        wp.launch(mgk.galerkin_gather, dim=hi - lo, inputs=[m.ends, m.src, m.weight, vals, lo, out])
+        wp.launch(mgk.galerkin_gather, dim=hi - lo, inputs=[m.ends, m.src, m.weight, vals, out, lo])
     a = np.zeros((n, 3, n, 3))
     np.add.at(a, (rows, slice(None), cols, slice(None)), blocks.astype(np.float64))
     p = np.zeros((n, 3, nc, 3))

@@ -378,21 +378,8 @@ class Multigrid(RebuildSchedule):
 
     def _gather(self, m: GalerkinMap, vals, out):
         """out = the coarse blocks of ``m`` from the fine blocks ``vals``, now, split
-        over the threads by coarse blocks."""
-        op, d = self.op, self.op.device
-        n = len(m.keys)
-        if not n:
-            return
-        ends = m.row_ends
-        threads = op.threads if (d.is_cpu and ends[-1] >= MIN_SPLIT_BLOCKS) else 1
-        cuts = balanced_cuts(ends, threads) if threads > 1 else [0, n]
-        jobs = [(lambda lo=lo, hi=hi: wp.launch(mgk.galerkin_gather, dim=hi - lo, device=d,
-                                                inputs=[m.ends, m.src, m.weight, vals, lo, out]))
-                if hi > lo else None for lo, hi in zip(cuts[:-1], cuts[1:])]
-        if threads == 1:
-            jobs[0]()
-        else:
-            op.worker_pool().run(jobs)
+        over the threads by coarse blocks (balanced by entries)."""
+        self._row_kernel(mgk.galerkin_gather, m.row_ends, [m.ends, m.src, m.weight, vals, out], False)
 
     def fine_triplets(self, cm, ck, cc):
         """The fine matrix as (rows, cols, blocks) device arrays: the elastic blocks
@@ -446,13 +433,13 @@ class Multigrid(RebuildSchedule):
         return a
 
     def assemble(self, cm, ck, cc):
-        """Every level's matrix and smoother, and the coarsest factor. Each level is its
+        """Every level's matrix and smoother, and the coarsest inverse. Each level is its
         elastic part (the springs, cells and mass: a fixed pattern, R A P through the
         maps found once) and its contact part (a few hundred blocks at the fine level,
         through maps found at each rebuild), merged."""
         start = time.perf_counter()
         d, n = self.op.device, self.op.num_dofs
-        rows, cols, vals = self.fine_triplets(cm, ck, cc)
+        vals = self.fine_triplets(cm, ck, cc)[2]
         if self._maps is None:
             self._level_maps()
         u = len(self._elastic[4])
