@@ -11,7 +11,7 @@ block-Jacobi z. Kept in their own module: only runs that ask for it compile them
 import warp as wp
 
 from .cg import RZ_NEW, cg_direction_vertex, cg_update_vertex
-from .implicit import ContactJac, block
+from .implicit import ContactJac, block, hess_block
 
 wp.set_module_options({"enable_backward": False})
 
@@ -97,7 +97,8 @@ def coarse_cells(
 def coarse_contacts(jac: ContactJac, aggregate: wp.array(dtype=wp.int32), ck: float, cc: float,
                     ac: wp.array2d(dtype=float)):
     """A contact acts on u = p_b - sum_k w_k p_k: its block times the coefficients
-    (1, -w_1, -w_2, -w_3) of the aggregates of (b, k1, k2, k3)."""
+    (1, -w_1, -w_2, -w_3) of the aggregates of (b, k1, k2, k3), plus ck times its
+    stiffness blocks where it is ``full``."""
     t = wp.tid()
     idx = jac.idx[t]
     if idx[0] < 0:
@@ -105,6 +106,7 @@ def coarse_contacts(jac: ContactJac, aggregate: wp.array(dtype=wp.int32), ck: fl
     w = jac.w[t]
     m = block(jac.n[t], ck * jac.kn[t] + cc * jac.cn[t], ck * jac.kt[t] + cc * jac.cf[t])
     coef = wp.vec4(1.0, -w[0], -w[1], -w[2])
+    full = jac.full[t] != 0
     for i in range(4):
         if idx[i] >= 0:
             ai = aggregate[idx[i]]
@@ -113,7 +115,10 @@ def coarse_contacts(jac: ContactJac, aggregate: wp.array(dtype=wp.int32), ck: fl
                     if idx[j] >= 0:
                         aj = aggregate[idx[j]]
                         if aj >= 0:
-                            add_block(ac, ai, aj, (coef[i] * coef[j]) * m)
+                            if full:
+                                add_block(ac, ai, aj, (coef[i] * coef[j]) * m + ck * hess_block(jac, t, i, j))
+                            else:
+                                add_block(ac, ai, aj, (coef[i] * coef[j]) * m)
 
 
 @wp.kernel

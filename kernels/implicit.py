@@ -12,7 +12,10 @@ few numbers per spring or per contact, from which the products are formed:
   stiffness kt (the line rule's k (r - d)/d, negative, 0 when ``psd``), normal
   damping cn (active on approach only) and a transverse friction damping cf. With
   u = p_b - sum w_k p_a_k it adds ``B u`` to b and ``-w_k B u`` to a_k; a wall is a
-  slot with no A vertex.
+  slot with no A vertex. A slot with ``full`` set (the surface rule's exact
+  Hessian, ``surface_hessian``) also carries its stiffness as a symmetric 4x4 of 3x3
+  blocks over (b, a0, a1, a2), the 10 upper blocks in ``hess`` (``hess_block``),
+  multiplied by ck; its kn and kt are then 0 and B holds the damping alone.
 * a cell volume term (``voxcol.kernels.cells``, U = K V0 (V/V0 - 1)^2 / 2): with
   g = dV/dx over its 8 corners at the start of the step, the Hessian is
   ``(K/V0) g g^T + K (V/V0 - 1) d2V/dx2``. The first part is rank one and PSD and
@@ -57,7 +60,9 @@ class SpringJac:
 @wp.struct
 class ContactJac:
     """Per contact slot: vertices (b, a0, a1, a2; -1 unused, b = -1 inactive), A weights,
-    normal, kn, kt [N/m], cn, cf [N*s/m]."""
+    normal, kn, kt [N/m], cn, cf [N*s/m]; ``full`` 1 where the slot's stiffness is the
+    block matrix in ``hess`` [N/m] (10 upper blocks of a symmetric 4x4, ``hess_block``)
+    instead of kn, kt. ``full`` is zeroed at every assembly (``Operator.assemble``)."""
 
     idx: wp.array(dtype=wp.vec4i)
     w: wp.array(dtype=wp.vec3)
@@ -66,6 +71,22 @@ class ContactJac:
     kt: wp.array(dtype=float)
     cn: wp.array(dtype=float)
     cf: wp.array(dtype=float)
+    full: wp.array(dtype=wp.int32)
+    hess: wp.array2d(dtype=wp.mat33)
+
+
+@wp.func
+def upper_slot(a: int, b: int) -> int:
+    """Position of block (a, b), a <= b < 4, among the 10 upper blocks, row by row."""
+    return 4 * a - (a * (a - 1)) // 2 + (b - a)
+
+
+@wp.func
+def hess_block(jac: ContactJac, t: int, a: int, b: int) -> wp.mat33:
+    """Block (a, b) of slot t's symmetric stiffness matrix (``full`` slots)."""
+    if a <= b:
+        return jac.hess[t, upper_slot(a, b)]
+    return wp.transpose(jac.hess[t, upper_slot(b, a)])
 
 
 @wp.func
@@ -321,6 +342,14 @@ def contact_product(
     for k in range(3):
         if idx[k + 1] >= 0:
             wp.atomic_sub(y, idx[k + 1], w[k] * f)
+    if jac.full[t] != 0:
+        for i in range(4):
+            if idx[i] >= 0:
+                yi = wp.vec3(0.0)
+                for j in range(4):
+                    if idx[j] >= 0:
+                        yi = yi + hess_block(jac, t, i, j) * p[idx[j]]
+                wp.atomic_add(y, idx[i], ck * yi)
 
 
 @wp.kernel

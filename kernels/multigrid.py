@@ -13,7 +13,7 @@ module: only runs that ask for the multigrid compile them.
 import warp as wp
 
 from .cg import RR, RZ_NEW, cg_step_vertex
-from .implicit import ContactJac, block
+from .implicit import ContactJac, block, hess_block
 
 wp.set_module_options({"enable_backward": False})
 
@@ -82,24 +82,30 @@ def cell_triplets(corners: wp.array2d(dtype=wp.int32), grad: wp.array2d(dtype=wp
 def contact_triplets(jac: ContactJac, mask: wp.array(dtype=float), ck: float, cc: float, base: int,
                      rows: wp.array(dtype=wp.int32), cols: wp.array(dtype=wp.int32), vals: wp.array(dtype=wp.mat33)):
     """A slot acts on u = p_b - sum_k w_k p_k: its block times (1, -w_1, -w_2, -w_3)
-    products on the 16 pairs of its vertices (zero blocks on (0, 0) where unused)."""
+    products on the 16 pairs of its vertices (zero blocks on (0, 0) where unused),
+    plus ck times its stiffness blocks where it is ``full``."""
     t = wp.tid()
     idx = jac.idx[t]
     w = jac.w[t]
     m = block(jac.n[t], ck * jac.kn[t] + cc * jac.cn[t], ck * jac.kt[t] + cc * jac.cf[t])
     coef = wp.vec4(1.0, -w[0], -w[1], -w[2])
     active = idx[0] >= 0
+    full = active and jac.full[t] != 0
     for a in range(4):
         for b in range(4):
             r = int(0)
             c = int(0)
-            keep = float(0.0)
+            live = float(0.0)
             if active and idx[a] >= 0 and idx[b] >= 0:
                 r = idx[a]
                 c = idx[b]
                 if mask[r] != 0.0 and mask[c] != 0.0:
-                    keep = coef[a] * coef[b]
-            put(base + 16 * t + 4 * a + b, r, c, m, keep, rows, cols, vals)
+                    live = 1.0
+            if full:
+                put(base + 16 * t + 4 * a + b, r, c, (coef[a] * coef[b]) * m + ck * hess_block(jac, t, a, b), live,
+                    rows, cols, vals)
+            else:
+                put(base + 16 * t + 4 * a + b, r, c, m, live * coef[a] * coef[b], rows, cols, vals)
 
 
 @wp.kernel

@@ -68,12 +68,15 @@ class TriangleSide:
 class Hits:
     """Per query vertex: the closest triangle within the band (-1 if none), the
     barycentric weights of the closest point, the unit normal (out of the triangle
-    body, towards the query side) and the signed distance d [m]."""
+    body, towards the query side), the signed distance d [m] and the region of the
+    closest point (``geometry.REGION_*``: which feature d is the distance to, what
+    the exact Hessian of ``surface_hessian`` differentiates)."""
 
     triangle: wp.array(dtype=wp.int32)
     w: wp.array(dtype=wp.vec3)
     n: wp.array(dtype=wp.vec3)
     d: wp.array(dtype=float)
+    region: wp.array(dtype=wp.int32)
 
 
 @wp.func
@@ -191,6 +194,39 @@ def floor_coord(grid: Grid, anchor: wp.vec3, x: wp.vec3, axis: int) -> int:
     return int(f)
 
 
+@wp.func
+def signed_hit(x: wp.vec3, pa: wp.vec3, pb: wp.vec3, pc: wp.vec3, side: TriangleSide, positions_t: wp.array(dtype=wp.vec3),
+               tri_id: int):
+    """The contact of x with triangle ``tri_id`` (corners pa, pb, pc): the weights w of
+    its closest point q, the region, the unit normal n and the signed distance d [m]
+    (module docstring), and False where a degenerate face gives no direction.
+
+    In the face region (and at d = 0) n is the (pseudo-)normal and d = (x - q) . n;
+    on an edge or a corner n = +-(x - q)/|x - q|, signed by the pseudo-normal. Every
+    feature's n, d and w depend on the feature alone, not on which of the triangles
+    sharing it was picked, so a tie between neighbours gives one force."""
+    w, region = closest_on_triangle(x, pa, pb, pc)
+    q = w[0] * pa + w[1] * pb + w[2] * pc
+    pn = pseudo_normal(side, positions_t, tri_id, region)
+    r = x - q
+    dist = wp.length(r)
+    n = wp.vec3(0.0)
+    d = float(0.0)
+    if region == REGION_FACE or dist == 0.0:
+        n = pn
+        if wp.length_sq(n) == 0.0:
+            return w, region, n, d, False
+        n = wp.normalize(n)
+        d = wp.dot(r, n)
+    else:
+        n = r / dist
+        d = dist
+        if wp.dot(r, pn) < 0.0:
+            n = -n
+            d = -dist
+    return w, region, n, d, True
+
+
 @wp.kernel
 def surface_query(
     grid: Grid,
@@ -250,32 +286,15 @@ def surface_query(
     if best < 0:
         return
     tri = side.triangles[best]
-    pa = positions_t[tri[0]]
-    pb = positions_t[tri[1]]
-    pc = positions_t[tri[2]]
-    w, region = closest_on_triangle(x, pa, pb, pc)
-    q = w[0] * pa + w[1] * pb + w[2] * pc
-    pn = pseudo_normal(side, positions_t, best, region)
-    r = x - q
-    dist = wp.length(r)
-    n = wp.vec3(0.0)
-    d = float(0.0)
-    if region == REGION_FACE or dist == 0.0:
-        n = pn
-        if wp.length_sq(n) == 0.0:
-            return  # a degenerate face: no direction to push along
-        n = wp.normalize(n)
-        d = wp.dot(r, n)
-    else:
-        n = r / dist
-        d = dist
-        if wp.dot(r, pn) < 0.0:
-            n = -n
-            d = -dist
+    w, region, n, d, ok = signed_hit(x, positions_t[tri[0]], positions_t[tri[1]], positions_t[tri[2]],
+                                     side, positions_t, best)
+    if not ok:
+        return  # a degenerate face: no direction to push along
     hits.triangle[t] = best
     hits.w[t] = w
     hits.n[t] = n
     hits.d[t] = d
+    hits.region[t] = region
 
 
 @wp.func
@@ -337,6 +356,16 @@ def friction_damping(law: SurfaceLaw, fn: float, vt: wp.vec3) -> float:
     return law.friction * fn / wp.sqrt(wp.length_sq(vt) + law.slip_speed * law.slip_speed)
 
 
+@wp.func
+def contact_force(g: float, n: wp.vec3, v_rel: wp.vec3, law: SurfaceLaw) -> wp.vec3:
+    """The force [N] on the query vertex of a contact with gap g [m], normal n and
+    relative velocity v_rel [m/s]: f_n n (penalty and damping) plus friction; its
+    triangle's corners take -w_k of it."""
+    vn = wp.dot(v_rel, n)
+    fn = normal_force(g, vn, law)
+    return fn * n - friction_damping(law, fn, v_rel - vn * n) * (v_rel - vn * n)
+
+
 @wp.kernel
 def surface_forces(
     hits: Hits,
@@ -361,10 +390,7 @@ def surface_forces(
     tri = side.triangles[hits.triangle[t]]
     w = hits.w[t]
     n = hits.n[t]
-    v_rel = velocities_q[iq] - corner_velocity(velocities_t, tri, w)
-    vn = wp.dot(v_rel, n)
-    fn = normal_force(g, vn, law)
-    f = fn * n - friction_damping(law, fn, v_rel - vn * n) * (v_rel - vn * n)
+    f = contact_force(g, n, velocities_q[iq] - corner_velocity(velocities_t, tri, w), law)
     wp.atomic_add(forces_q, iq, f)
     wp.atomic_add(record_q, iq, f)
     for k in range(3):

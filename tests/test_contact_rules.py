@@ -137,6 +137,8 @@ def _contact_jac(slots, device):
     jac.n = wp.zeros(slots, dtype=wp.vec3, device=device)
     for key in ("kn", "kt", "cn", "cf"):
         setattr(jac, key, wp.zeros(slots, dtype=float, device=device))
+    jac.full = wp.zeros(slots, dtype=wp.int32, device=device)  # no slot carries a block matrix here
+    jac.hess = wp.zeros((slots, 10), dtype=wp.mat33, device=device)
     return jac
 
 

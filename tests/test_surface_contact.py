@@ -306,6 +306,28 @@ def test_jacobian_matches_finite_differences_on_both_bodies(device):
         assert err < 0.3, err
 
 
+def test_exact_hessian_matches_finite_differences_on_both_bodies(device):
+    """The same pair and direction with the operator's exact contact Hessian
+    (``exact_contact_hessian``, unprojected: psd off): the normal's and the weights'
+    derivatives are in, so the product follows the force's central differences
+    where the fixed-normal Jacobian above is 0.14-0.19 off; projected (psd on), it
+    is a PSD matrix that differs from them by what the projection removes."""
+    a, b, col = _pressed_pair(device)
+    bare = ImplicitSimulator([a, b], dt=1e-3, psd=False)
+    sim = ImplicitSimulator([a, b], [col], dt=1e-3, psd=False)
+    sim.operator.exact_contact_hessian = True
+    p = np.random.default_rng(12).normal(size=(a.num_vertices + b.num_vertices, 3))
+    fd, jp = _contact_fd_and_product(a, b, sim, bare, p)
+    for rows in (slice(0, a.num_vertices), slice(a.num_vertices, None)):
+        assert np.linalg.norm(fd[rows]) > 1.0
+        err = np.linalg.norm(jp[rows] - fd[rows]) / np.linalg.norm(fd[rows])
+        # Measured 4.4e-4 on A's rows and 5.2e-4 on B's (float32 forces differenced over
+        # 2e-6 m; a contact that changes its feature within the step adds to it).
+        assert err < 0.01, err
+    slots = sim.operator.contact_jac
+    assert (slots.full.numpy() != 0).sum() > 10  # the product went through the block matrices
+
+
 def test_damping_acts_on_approach_only(device):
     """Every contact slot has normal damping c min(g/delta, 1) exactly when its
     relative normal speed is an approach (v_q - sum w_k v_k) . n < 0, and none when

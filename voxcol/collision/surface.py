@@ -51,6 +51,7 @@ import warp as wp
 
 from .. import _checks
 from ..kernels import surface as surface_kernels
+from ..kernels import surface_hessian as surface_hessian_kernels
 from ..kernels import voxel_grid as grid_kernels
 from ..kernels.types import Eliminator
 from .voxel_data import VoxelData
@@ -93,6 +94,7 @@ class _Side:
         h.w = wp.zeros(n, dtype=wp.vec3, device=d)
         h.n = wp.zeros(n, dtype=wp.vec3, device=d)
         h.d = wp.zeros(n, dtype=float, device=d)
+        h.region = wp.zeros(n, dtype=wp.int32, device=d)
         self.hits = h
         self.reach = wp.zeros(1, dtype=float, device=d)
         self.energies = wp.zeros(n, dtype=float, device=d)  # energy()'s per-vertex scratch [J]
@@ -252,12 +254,22 @@ class SurfaceEliminator:
         return detector.num_b + detector.num_a  # one slot per surface vertex of either body
 
     def assemble(self, op, collision, base, ck, cc):
+        """The contacts' Jacobian slots: with the operator's ``exact_contact_hessian``
+        the exact Hessian of each contact's energy (``voxcol.kernels.surface_hessian``,
+        PSD-projected when ``op.psd``), else the fixed-normal J^T n n^T J."""
+        exact = bool(getattr(op, "exact_contact_hessian", False))
         for side in self._bind(collision.detector, collision.body_a, collision.body_b).sides:
             if side.num_queries:
                 q, t = side.query_body, side.tri_body
-                wp.launch(surface_kernels.surface_jacobians, dim=side.num_queries, device=op.device,
-                          inputs=[side.hits, side.side, side.queries, q.velocities, t.velocities, self.law,
-                                  q.offset, t.offset, base, ck, cc, op.contact_jac, op.pdiag])
+                if exact:
+                    wp.launch(surface_hessian_kernels.surface_hessians, dim=side.num_queries, device=op.device,
+                              inputs=[side.hits, side.side, side.queries, q.positions, t.positions, q.velocities,
+                                      t.velocities, self.law, q.offset, t.offset, base, 1 if op.psd else 0, ck, cc,
+                                      op.contact_jac, op.pdiag])
+                else:
+                    wp.launch(surface_kernels.surface_jacobians, dim=side.num_queries, device=op.device,
+                              inputs=[side.hits, side.side, side.queries, q.velocities, t.velocities, self.law,
+                                      q.offset, t.offset, base, ck, cc, op.contact_jac, op.pdiag])
             base += side.num_queries
 
     def num_contacts(self, detector) -> int:

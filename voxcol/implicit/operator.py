@@ -67,6 +67,9 @@ class Operator:
         self._slot_layout = None
         self.coarse_level = None
         self.pool: WorkerPool | None = None
+        # The surface contact rule's stiffness: its exact, PSD-projected Hessian where
+        # set (the quasi-static load step sets it), else the fixed-normal J^T n n^T J.
+        self.exact_contact_hessian = False
 
     def _split_springs(self):
         """Per thread: its range of springs (array views, no copies); a private product
@@ -90,6 +93,8 @@ class Operator:
             cj.n = wp.zeros(total, dtype=wp.vec3, device=d)
             for key in ("kn", "kt", "cn", "cf"):
                 setattr(cj, key, wp.zeros(total, dtype=float, device=d))
+            cj.full = wp.zeros(total, dtype=wp.int32, device=d)
+            cj.hess = wp.zeros((total, 10), dtype=wp.mat33, device=d)
             self.contact_jac = cj
             self.num_slots = total
             self._slot_layout = layout
@@ -107,6 +112,7 @@ class Operator:
         d = self.device
         wp.launch(ik.init_diagonal, dim=self.num_dofs, inputs=[self.mass, cm, self.pdiag], device=d)
         slots = dict((id(t), s) for t, s in self._ensure_slots())
+        self.contact_jac.full.zero_()  # a slot is full only where its term writes it so now
         base = 0
         for term in self.terms:
             if term.jacobian_kind == JacobianKind.SLOTS:

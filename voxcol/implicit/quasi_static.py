@@ -70,6 +70,14 @@ class QuasiStatic:
             self.operator.coarse_level.stale = True
         for b in self.bodies:  # from rest: the drivers' move leaves their velocities set
             b.velocities.zero_()
+        exact = self.operator.exact_contact_hessian
+        self.operator.exact_contact_hessian = True  # the load step's Newton: the contacts' exact, projected Hessian
+        try:
+            return self._solve_equilibrium(tol, max_steps, h)
+        finally:
+            self.operator.exact_contact_hessian = exact
+
+    def _solve_equilibrium(self, tol: float, max_steps: int, h: float) -> dict:
         history = []
         iterations = trials = by_slope = 0
         cg_ok, stalled, stiffened = True, False, False
