@@ -6,13 +6,18 @@ region of the closest point, numpy's eigendecomposition for the PSD projection, 
 force of the same contact through either of two triangles that share its closest
 edge, and central differences of the whole operator's product on a pressed pair."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import warp as wp
 
 from voxcol.collision.surface import incident_triangles
+from voxcol.implicit import ImplicitSimulator
+from voxcol.implicit.multigrid import Multigrid
 from voxcol.kernels import surface as surface_kernels
 from voxcol.kernels import surface_hessian as sh
+from voxcol.scene import load_scene
 
 K, DELTA = 300.0, 1.0e-3  # [N/m], [m]
 
@@ -164,7 +169,7 @@ def test_the_projection_is_psd_and_leaves_a_psd_hessian_as_it_is(device):
         scale = np.abs(hess[i]).max()
         np.testing.assert_allclose(proj[i], proj[i].T, atol=1e-6 * scale, err_msg=name)
         low = np.linalg.eigvalsh(0.5 * (proj[i] + proj[i].T)).min()
-        # Jacobi in float32: measured >= -2.8e-5 N/m against entries of 1e2-1e3 N/m.
+        # Jacobi in float32: measured >= -1.3e-7 of the largest entry.
         assert low >= -1e-6 * scale, (name, low)
         if np.linalg.eigvalsh(hess[i]).min() >= -1e-6 * scale:  # PSD already: a corner from inside
             np.testing.assert_array_equal(proj[i], hess[i], err_msg=name)
@@ -190,7 +195,7 @@ def test_the_projection_equals_numpys_eigendecomposition(device):
     for a, g in zip(mats.astype(np.float32).astype(np.float64), got):
         lam, vec = np.linalg.eigh(a)
         ref = (vec * np.maximum(lam, 0.0)) @ vec.T
-        # float32 Jacobi: measured 4e-7 of the largest eigenvalue.
+        # float32 Jacobi: measured 1.8e-6 of the largest eigenvalue.
         np.testing.assert_allclose(g, ref, atol=1e-5 * np.abs(lam).max())
 
 
@@ -218,6 +223,79 @@ def test_a_tie_between_two_triangles_gives_one_force(device, ridge):
             np.add.at(f, (slice(None), tris[t][k]), forces[:, k + 1])
         per_vertex.append(f)
         assert np.all(np.abs(f).max(axis=(1, 2)) > 1e-3)  # every case is in contact
-    # float32 of the two triangles' arithmetic: measured 3e-7 of the force; a
-    # face normal instead of the edge's (the ridge's 21 degrees) would be 0.2.
-    np.testing.assert_allclose(per_vertex[0], per_vertex[1], atol=2e-6 * np.abs(per_vertex[0]).max())
+    # float32 of the two triangles' arithmetic: measured 9e-7 of the force on the
+    # flat pair (where one triangle calls a point's region its face, the other the
+    # edge) and 0 on the ridge; a face normal instead of the edge's pseudo-normal
+    # (the ridge's faces tilt 21 degrees) would be 0.36 off.
+    np.testing.assert_allclose(per_vertex[0], per_vertex[1], atol=5e-6 * np.abs(per_vertex[0]).max())
+
+
+MINI = (Path(__file__).parent / "data" / "mini.toml").read_text()
+
+
+def _mini_in_contact(tmp_path, **kw):
+    """The mini scene with the surface rule, pressed in, then a simulator on its
+    bodies and contacts (``kw``: its preconditioner) assembled with the exact,
+    projected contact Hessian."""
+    p = tmp_path / "mini.toml"
+    p.write_text(MINI)
+    world = load_scene(p, ["simulation.integrator=implicit", "simulation.substeps=5",
+                           "collisions.touch.eliminator=surface", "collisions.touch.stiffness=400.0",
+                           "bodies.pusher.center=[0.0, 0.0, 0.0051]"]).build()  # just above the block (the line rule's 5 mm off)
+    for _ in range(12):  # the pusher presses into the block
+        world.simulator.step(5)
+    s = world.simulator
+    sim = ImplicitSimulator(s.bodies, s.collisions, s.drivers, dt=s.dt, **kw)
+    sim.operator.exact_contact_hessian = True
+    sim.compute_forces(with_springs=False)
+    coefficients = (1.0, sim.dt ** 2, sim.dt)
+    sim.assemble(*coefficients)
+    assert (sim.operator.contact_jac.full.numpy() != 0).sum() >= 4  # contacts carry block matrices
+    return sim, coefficients
+
+
+def _dense_operator(sim, coefficients) -> np.ndarray:
+    """The matrix-free product as a dense matrix, a column per unit vector."""
+    n = 3 * sim.num_dofs
+    y = wp.zeros(sim.num_dofs, dtype=wp.vec3, device=sim.device)
+    out = np.zeros((n, n))
+    for j in range(n):
+        e = np.zeros(n, np.float32)
+        e[j] = 1.0
+        sim.product(wp.array(e.reshape(-1, 3), dtype=wp.vec3, device=sim.device), y, *coefficients)
+        out[:, j] = y.numpy().reshape(-1)
+    return out
+
+
+def test_the_product_with_exact_hessians_is_symmetric_and_its_consumers_agree(tmp_path):
+    """With the exact contact Hessian the operator is symmetric positive definite, its
+    block diagonal is the product's, and the multigrid's fine matrix (triplets) equals
+    the product on the free vertices."""
+    sim, coefficients = _mini_in_contact(tmp_path, preconditioner="multigrid", multigrid_coarse_unknowns=30)
+    a = _dense_operator(sim, coefficients)
+    scale = np.abs(a).max()
+    free = np.repeat(sim.mask.numpy() > 0, 3)
+    # float32 blocks: measured asymmetry 4e-8 of the largest entry, the diagonal and
+    # the fine matrix 7e-8 off; the exact Hessian moves entries by 2e-2 of it.
+    np.testing.assert_allclose(a, a.T, atol=1e-5 * scale)
+    assert np.linalg.eigvalsh(0.5 * (a + a.T))[0] > 0
+    diag = sim.pdiag.numpy().astype(np.float64)
+    for i in np.flatnonzero(sim.mask.numpy() > 0):
+        np.testing.assert_allclose(diag[i], a[3 * i:3 * i + 3, 3 * i:3 * i + 3], atol=1e-5 * scale)
+    fine = Multigrid._dense(sim.operator.coarse_level.levels[0].a)
+    np.testing.assert_allclose(fine[np.ix_(free, free)], a[np.ix_(free, free)], atol=1e-5 * scale)
+
+
+def test_the_two_level_coarse_matrix_takes_the_exact_hessians(tmp_path):
+    """P^T S A S P of the product (exact contact Hessians in A) is the two-level
+    method's coarse matrix."""
+    sim, coefficients = _mini_in_contact(tmp_path, preconditioner="two_level", coarse=2)
+    level = sim.operator.coarse_level
+    agg = level.aggregate.numpy()
+    P = np.zeros((3 * sim.num_dofs, 3 * level.num_aggregates))
+    for i in np.flatnonzero(agg >= 0):
+        for d in range(3):
+            P[3 * i + d, 3 * agg[i] + d] = 1.0
+    ref = P.T @ _dense_operator(sim, coefficients) @ P
+    # float32 sums in another order: measured 5e-8 of the largest entry.
+    np.testing.assert_allclose(level.matrix.numpy().astype(np.float64), ref, atol=2e-5 * np.abs(ref).max())
