@@ -405,6 +405,34 @@ def surface_energies(hits: Hits, law: SurfaceLaw, out: wp.array(dtype=float)):
     out[t] = gap_energy(hit_gap(hits, law, t), law)
 
 
+@wp.func
+def fixed_normal_rule(hits: Hits, side: TriangleSide, vertices_q: wp.array(dtype=wp.int32),
+                      velocities_q: wp.array(dtype=wp.vec3), velocities_t: wp.array(dtype=wp.vec3), law: SurfaceLaw,
+                      t: int, g: float) -> ContactRule:
+    """Query t's contact (gap g > 0 [m]) as a slot rule in body numbering: vertices,
+    weights, normal, kn = f'(g) = k min(g/delta, 1), damping c min(g/delta, 1) on
+    approach, friction's transverse damping."""
+    iq = vertices_q[t]
+    tri = side.triangles[hits.triangle[t]]
+    w = hits.w[t]
+    v_rel = velocities_q[iq] - corner_velocity(velocities_t, tri, w)
+    n = hits.n[t]
+    vn = wp.dot(v_rel, n)
+    kn = law.stiffness * ramp(g, law)
+    cn = float(0.0)
+    if vn < 0.0:
+        cn = law.damping * ramp(g, law)
+    cf = friction_damping(law, normal_force(g, vn, law), v_rel - vn * n)
+    r = ContactRule()
+    r.idx = wp.vec4i(iq, tri[0], tri[1], tri[2])
+    r.w = w
+    r.n = n
+    r.kn = kn
+    r.cn = cn
+    r.cf = cf
+    return r
+
+
 @wp.kernel
 def surface_jacobians(
     hits: Hits,
@@ -431,25 +459,8 @@ def surface_jacobians(
     g = hit_gap(hits, law, t)
     if g <= 0.0:
         return
-    iq = vertices_q[t]
-    tri = side.triangles[hits.triangle[t]]
-    w = hits.w[t]
-    v_rel = velocities_q[iq] - corner_velocity(velocities_t, tri, w)
-    n = hits.n[t]
-    vn = wp.dot(v_rel, n)
-    kn = law.stiffness * ramp(g, law)
-    cn = float(0.0)
-    if vn < 0.0:
-        cn = law.damping * ramp(g, law)
-    cf = friction_damping(law, normal_force(g, vn, law), v_rel - vn * n)
-    r = ContactRule()
-    r.idx = wp.vec4i(iq, tri[0], tri[1], tri[2])
-    r.w = w
-    r.n = n
-    r.kn = kn
-    r.cn = cn
-    r.cf = cf
-    write_rule(jac, slot, r, offset_q, offset_t, 0.0, ck, cc, pdiag)
+    write_rule(jac, slot, fixed_normal_rule(hits, side, vertices_q, velocities_q, velocities_t, law, t, g),
+               offset_q, offset_t, 0.0, ck, cc, pdiag)
 
 
 @wp.kernel

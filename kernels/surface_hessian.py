@@ -43,9 +43,8 @@ import warp as wp
 
 from .geometry import REGION_EDGE, REGION_FACE, REGION_VERTEX
 from .implicit import ContactJac, upper_slot, write_rule
-from .penalty import ContactRule
-from .surface import (Hits, SurfaceLaw, TriangleSide, contact_force, corner_velocity, friction_damping, gap_force,
-                      hit_gap, normal_force, ramp, signed_hit)
+from .surface import (Hits, SurfaceLaw, TriangleSide, contact_force, fixed_normal_rule, gap_force, hit_gap, ramp,
+                      signed_hit)
 
 wp.set_module_options({"enable_backward": False})
 
@@ -304,25 +303,13 @@ def surface_hessians(
     g = hit_gap(hits, law, t)
     if g <= 0.0:
         return
+    r = fixed_normal_rule(hits, side, vertices_q, velocities_q, velocities_t, law, t, g)
+    r.kn = 0.0  # the stiffness is the block matrix below
+    write_rule(jac, slot, r, offset_q, offset_t, 0.0, ck, cc, pdiag)
     iq = vertices_q[t]
     tri = side.triangles[hits.triangle[t]]
-    w = hits.w[t]
-    n = hits.n[t]
-    v_rel = velocities_q[iq] - corner_velocity(velocities_t, tri, w)
-    vn = wp.dot(v_rel, n)
-    cn = float(0.0)
-    if vn < 0.0:
-        cn = law.damping * ramp(g, law)
-    r = ContactRule()
-    r.idx = wp.vec4i(iq, tri[0], tri[1], tri[2])
-    r.w = w
-    r.n = n
-    r.kn = 0.0
-    r.cn = cn
-    r.cf = friction_damping(law, normal_force(g, vn, law), v_rel - vn * n)
-    write_rule(jac, slot, r, offset_q, offset_t, 0.0, ck, cc, pdiag)
     region = hits.region[t]
-    hy = contact_hessian(region, positions_q[iq], positions_t[tri[0]], positions_t[tri[1]], positions_t[tri[2]], n,
+    hy = contact_hessian(region, positions_q[iq], positions_t[tri[0]], positions_t[tri[1]], positions_t[tri[2]], r.n,
                          hits.d[t], law, psd)
     order = feature_corners(region)
     idx = jac.idx[slot]
