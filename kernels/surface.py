@@ -195,8 +195,8 @@ def floor_coord(grid: Grid, anchor: wp.vec3, x: wp.vec3, axis: int) -> int:
 
 
 @wp.func
-def signed_hit(x: wp.vec3, pa: wp.vec3, pb: wp.vec3, pc: wp.vec3, side: TriangleSide, positions_t: wp.array(dtype=wp.vec3),
-               tri_id: int):
+def signed_hit(x: wp.vec3, pa: wp.vec3, pb: wp.vec3, pc: wp.vec3, side: TriangleSide,
+               positions_t: wp.array(dtype=wp.vec3), tri_id: int):
     """The contact of x with triangle ``tri_id`` (corners pa, pb, pc): the weights w of
     its closest point q, the region, the unit normal n and the signed distance d [m]
     (module docstring), and False where a degenerate face gives no direction.

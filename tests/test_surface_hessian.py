@@ -241,7 +241,8 @@ def _mini_in_contact(tmp_path, **kw):
     p.write_text(MINI)
     world = load_scene(p, ["simulation.integrator=implicit", "simulation.substeps=5",
                            "collisions.touch.eliminator=surface", "collisions.touch.stiffness=400.0",
-                           "bodies.pusher.center=[0.0, 0.0, 0.0051]"]).build()  # just above the block (the line rule's 5 mm off)
+                           # just above the block (the line rule's scene starts it 5 mm off)
+                           "bodies.pusher.center=[0.0, 0.0, 0.0051]"]).build()
     for _ in range(12):  # the pusher presses into the block
         world.simulator.step(5)
     s = world.simulator
