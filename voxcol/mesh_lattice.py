@@ -872,9 +872,21 @@ def body_from_surface(
     ijk = np.rint((grid[stair] - grid[0]) / h).astype(np.int64)
     target = _fit_rims(q_in, positions, q, stair, pillow, target, h, ijk)
     alpha = np.ones(len(stair))
+    vertices[len(grid):] = target
+    # A pillow cell folded with its corners on the surface (54 of the bunny's 56 have a corner
+    # where the core's outer faces point against their mean: the core is one cell thin there,
+    # and one pillow corner cannot serve both sides) stays folded when they are pulled back,
+    # and pulling them back spread the damage to its neighbours: of the bunny's 352 cells left out at 2.5 mm, 290 had been
+    # above 0.02 before the guard pulled them into slivers. It is left out as it is, except
+    # within POCKET_REACH + 1 cells of a pocket (where its wall meets the surface: all 16 of
+    # planning_teardrop's tissue's folded cells lie within 3): the pulled-back neighbours
+    # went there too, and keeping them left a cell of 0.039 of the median (0.201) and the
+    # largest skin stretch at 2.63 (1.97).
+    by_pocket = _touching(near_pocket.reshape(labels.shape), outside=False).ravel()[owner]
+    hopeless = (cell_quality(vertices, pillow, h) <= 0.0) & ~by_pocket
     for _ in range(30):  # the quality guard: pull a bad pillow cell's outer corners back halfway
         vertices[len(grid):] = positions[stair] + alpha[:, None] * (target - positions[stair])
-        bad = cell_quality(vertices, pillow, h) < quality  # the core's cells are held above RELAX_FLOOR
+        bad = (cell_quality(vertices, pillow, h) < quality) & ~hopeless  # the core's cells are held above RELAX_FLOOR
         if not bad.any():
             break
         s = pillow[bad][:, 4:].ravel() - len(grid)
