@@ -188,15 +188,15 @@ def test_the_bunny_builds_at_two_spacings():
         d = SurfaceQuery(x, body.outer_surface_triangles_np, winding=False).distance(s.vertices[below_ears]) / h
         assert np.percentile(d, 95) <= 0.15 and d.max() <= 0.6
         assert r.inverted_cells == 0
-        assert abs(r.volume_error) < 0.02  # measured -0.42 % at 2.5 mm, -0.22 % at 2 mm
-        # The body's surface stays near the bunny's everywhere (measured 1.71 h and 1.62 h
-        # at its worst sample, in the ears); the other way round the ears' tips, where the
-        # core stops short, are not reached: measured 3.12 h and 2.77 h (4.77 h and 6.78 h
-        # when the guard still pulled folded cells' neighbours back into slivers; see README)
+        assert abs(r.volume_error) < 0.02  # measured -0.25 % at 2.5 mm, -0.18 % at 2 mm
+        # The body's surface stays near the bunny's everywhere (measured 1.74 h and 1.73 h
+        # at its worst sample, in the ears); the other way round the ears' tips are reached
+        # to 1.14 h and 1.40 h (4.77 h and 6.78 h before the thin parts' core and the guard
+        # that leaves folded cells as they are; see README): 0.15 h is not met there
         assert r.hausdorff_body_to_mesh <= 2.0 * h  # room for the ears' worst sample to move with h
-        assert r.hausdorff_mesh_to_body <= 3.5 * h  # fails the old guard's 4.77 h
+        assert r.hausdorff_mesh_to_body <= 1.75 * h  # fails the old builder's 4.77 h
         # Folded cells left out (holes in the pillow: the core face is the surface there):
-        # measured 63 of 116 089 and 104 of 224 882 cells (352 and 436 with the old guard);
-        # the builder itself refuses 5 % of the outer faces
-        assert r.pillow_cells_removed <= 0.001 * r.cells
+        # measured 118 of 116 647 and 111 of 225 340 cells (352 of 115 800 with the old
+        # guard); the builder itself refuses 5 % of the outer faces
+        assert r.pillow_cells_removed <= 0.002 * r.cells
     assert abs(reports[0.002].volume_error) < abs(reports[0.0025].volume_error)  # converging

@@ -3,8 +3,11 @@
 ``body_from_surface`` covers the surface's box with cubic cells of the given spacing h.
 The *core* is the cells whose eight corners the surface's generalised winding number
 (``wp.Mesh``, robust to small holes and scan noise) puts inside, at least ``DEEP`` h
-deep; it is made manifold at every vertex and kept to its largest face-connected
-piece. A *pillow* then joins it to the surface: every outer face of the core is
+deep, and in thin parts (no grid vertex within ``THIN_REACH`` cells deeper than
+``THIN_BELOW`` h: the bunny's ears) also the cells whose centre lies ``THIN_CENTRE`` h
+deep, their shallower corners moved in to ``DEEP`` h (``_thin_corners_in``; a 2 h sheet
+holds too few all-corners-deep cells, and those meet by edges); it is made manifold at
+every vertex and kept to its largest face-connected piece. A *pillow* then joins it to the surface: every outer face of the core is
 extruded to the surface, each core corner to its closest surface point (one new
 vertex per corner, so pillow cells share their sides), every pillow cell having
 exactly one face on the surface. Where a pillow cell comes out thin (a staircase
@@ -18,8 +21,10 @@ point between their neighbours, by cell quality and then chord). Quality
 (``cell_quality``: smallest corner Jacobian
 or Kuhn tetrahedron against a cube's): a pillow cell at most ``ERODE_BELOW`` within
 ``POCKET_REACH`` cells of a pocket has the core cell under it taken out and the pillow rebuilt (``EROSION_ROUNDS``); what is still
-below ``quality`` has its outer corners pulled back halfway, repeatedly; a pillow cell
-still below ``KEEP_ABOVE`` (folded, or a light stiff sliver) is left out and counted.
+below ``quality`` has its outer corners pulled back halfway, repeatedly, unless it is
+folded with them on the surface (away from a pocket: pulling back cannot unfold it and
+only spreads slivers round it); a pillow cell still below ``KEEP_ABOVE`` (folded, or a
+light stiff sliver) is left out and counted.
 
 Why the boundary moved onto the surface, not the surface embedded in the cells with
 trilinear weights: the contact rule and the penetration probe act on the lattice's own
@@ -79,6 +84,12 @@ PILLOW_DEPTH = 0.75  # [h] the relaxed inner vertices lie this far below their o
 CORE_RINGS = 2  # core vertices this many edges from a moved inner vertex are relaxed (Jacobi)
 CORE_ROUNDS = 4
 RELAX_FLOOR = 0.05  # no relaxed cell (core or pillow) is left below this quality (or below what it was)
+THIN_BELOW = 1.9  # [h] a thin part: no grid vertex within THIN_REACH cells lies deeper than this (the bunny's
+# mesh->body at 2.5 / 2 mm: 1.25 h 3.4 h / -, 1.6 h 2.0 h / -, 1.8 h 1.57 / 2.36 h, 1.9 h 1.14 / 1.40 h; 2.0 h also
+# took in the hollow ball's 4-cell wall at 2 mm (smallest cell 0.259 -> 0.239 of the median), 2.5 h the teardrop's rim)
+THIN_REACH = 2  # [cells]
+THIN_CENTRE = 0.3  # [h] in a thin part a cell whose centre lies this deep joins the core, its shallow corners
+# moved in (0: corners up to 0.8 h out, squashed to a median quality of 0.10; 0.2 and 0.4 h: 1.77 and 1.84 h at 1.6 h)
 _HEX_EDGES = np.array([(c, c | (1 << a)) for c in range(8) for a in range(3) if not (c >> a) & 1])
 KUHN_TETS = ((0, 1, 3, 7), (0, 1, 7, 5), (0, 2, 7, 3), (0, 2, 6, 7), (0, 4, 5, 7), (0, 4, 7, 6))
 
@@ -734,6 +745,90 @@ def _relax_pillow(q_in, grid, q, stair, core, pillow, target, h, floor, held):
         attempt += 1
 
 
+def _max_filter(values: np.ndarray, reach: int) -> np.ndarray:
+    """Each entry's largest value within ``reach`` entries along every axis (a box)."""
+    out = values
+    for axis in range(values.ndim):
+        padded = np.pad(out, [(reach, reach) if a == axis else (0, 0) for a in range(values.ndim)],
+                        constant_values=-np.inf)
+        n = values.shape[axis]
+        out = np.max([np.take(padded, np.arange(s, s + n), axis=axis) for s in range(2 * reach + 1)], axis=0)
+    return out
+
+
+def _keep_largest(labels: np.ndarray, source: str, h: float) -> int:
+    """Keeps the core's largest face-connected piece (the rest to OUTSIDE); returns how
+    many cells went."""
+    comp = _face_components(labels == KEPT)
+    kept_ids = comp[comp >= 0]
+    if len(kept_ids) == 0:
+        raise MeshError(source, f"no cell of spacing {h * 1e3:.4g} mm fits inside the surface")
+    ids, sizes = np.unique(kept_ids, return_counts=True)
+    largest = ids[np.argmax(sizes)]
+    labels[(comp >= 0) & (comp != largest)] = OUTSIDE
+    return int((comp >= 0).sum() - sizes.max())
+
+
+def _thin_cells(q_in, grid, depth_g, labels, cells_all, h) -> np.ndarray:
+    """The cells (bool, labels' shape) the core takes in thin parts (an ear): outside the
+    core, no grid vertex within ``THIN_REACH`` cells deeper than ``THIN_BELOW`` h, and the
+    centre at least ``THIN_CENTRE`` h inside (a 2 h sheet at any tilt holds a
+    face-connected layer of such cells, where the 0.2 h corner rule leaves gaps)."""
+    nk, nj, ni = labels.shape
+    local = _max_filter(depth_g.reshape(nk + 1, nj + 1, ni + 1), THIN_REACH).ravel()
+    corner_depth = depth_g[cells_all]
+    cand = np.flatnonzero((labels.ravel() == OUTSIDE) & (local[cells_all].max(axis=1) < THIN_BELOW * h)
+                          & (corner_depth.max(axis=1) > 0.0))
+    out = np.zeros(labels.size, dtype=bool)
+    if len(cand) == 0:
+        return out.reshape(labels.shape)
+    centres = grid[cells_all[cand, 0]] + 0.5 * h
+    closest, _, _, inside = q_in.query(centres)
+    depth = np.where(inside, 1.0, -1.0) * np.linalg.norm(centres - closest, axis=1)
+    out[cand[depth >= THIN_CENTRE * h]] = True
+    return out.reshape(labels.shape)
+
+
+def _thin_corners_in(q_in, grid, depth_g, labels, thin_cells, cells_all, h) -> tuple[np.ndarray, np.ndarray]:
+    """Grid positions (N, 3) [m] with the corners of the kept thin cells that lie less than
+    DEEP h inside moved to DEEP h below their closest surface point, along its inward
+    normal (the pillow then has room above them everywhere), each backed off by halves
+    (then not moved) where a core cell it touches would fall below RELAX_FLOOR; and the
+    rows (into ``cells_all``) of the thin cells with a corner not moved all the way.
+    A corner of a cavity or pocket cell stays (their walls are held)."""
+    x = grid.copy()
+    rows = np.flatnonzero(thin_cells.ravel() & (labels.ravel() == KEPT))
+    none = np.zeros(0, dtype=np.int64)
+    if len(rows) == 0:
+        return x, none
+    v = np.unique(cells_all[rows])
+    walls = np.zeros(len(grid), dtype=bool)
+    walls[cells_all[np.isin(labels.ravel(), (CAVITY, POCKET))].ravel()] = True
+    v = v[(depth_g[v] < DEEP * h) & ~walls[v]]
+    if len(v) == 0:
+        return x, none
+    closest, face, bary, _ = q_in.query(grid[v], signed=False)
+    goal = closest - DEEP * h * q_in.normals(face, bary)
+    core_rows = np.flatnonzero(labels.ravel() == KEPT)
+    moved = np.zeros(len(grid), dtype=bool)
+    moved[v] = True
+    near = core_rows[moved[cells_all[core_rows]].any(axis=1)]
+    beta = np.ones(len(v))
+    local = np.full(len(grid), -1, dtype=np.int64)
+    local[v] = np.arange(len(v))
+    for attempt in range(8):
+        x[v] = grid[v] + beta[:, None] * (goal - grid[v])
+        bad = cell_quality(x, cells_all[near], h) < RELAX_FLOOR
+        if not bad.any():
+            break
+        lv = local[cells_all[near[bad]].ravel()]
+        lv = np.unique(lv[lv >= 0])
+        beta[lv] = 0.0 if attempt >= 6 else 0.5 * beta[lv]
+    short = np.zeros(len(grid), dtype=bool)
+    short[v[beta < 1.0]] = True
+    return x, rows[short[cells_all[rows]].any(axis=1)]
+
+
 # -- the builder ---------------------------------------------------------------------
 def body_from_surface(
     surface: Surface,
@@ -811,6 +906,8 @@ def body_from_surface(
     # The core: cells whose every corner lies DEEP inside, so that the layer of cells
     # between it and the surface (the pillow) is nowhere thinner than DEEP.
     labels = np.where((depth_g[cells_all] >= DEEP * h).all(axis=1), KEPT, OUTSIDE).reshape(nk, nj, ni)
+    thin_cells = _thin_cells(q_in, grid, depth_g, labels, cells_all, h)
+    labels[thin_cells] = KEPT
 
     pocket_cells = 0
     if pocket is not None:
@@ -826,14 +923,17 @@ def body_from_surface(
         labels[(labels == CAVITY) & _touching((labels == OUTSIDE) | (labels == POCKET), outside=True)] = KEPT
     may_add = (depth_g[cells_all] > 0.05 * h).all(axis=1).reshape(labels.shape)
     dropped = _make_manifold(labels, may_add)
-    comp = _face_components(labels == KEPT)
-    kept_ids = comp[comp >= 0]
-    if len(kept_ids) == 0:
-        raise MeshError(surface.source, f"no cell of spacing {h * 1e3:.4g} mm fits inside the surface")
-    ids, sizes = np.unique(kept_ids, return_counts=True)
-    largest = ids[np.argmax(sizes)]
-    dropped += int((comp >= 0).sum() - sizes.max())
-    labels[(comp >= 0) & (comp != largest)] = OUTSIDE
+    dropped += _keep_largest(labels, surface.source, h)
+    # A thin part's cell that its corners cannot be moved into goes (and what that cuts off).
+    for _ in range(4):
+        start, failed = _thin_corners_in(q_in, grid, depth_g, labels, thin_cells, cells_all, h)
+        if len(failed) == 0:
+            break
+        labels.reshape(-1)[failed] = OUTSIDE
+        dropped += len(failed) + _make_manifold(labels, np.zeros(labels.shape, dtype=bool))
+        dropped += _keep_largest(labels, surface.source, h)
+    else:  # what still fails keeps its corners where the guard left them (above RELAX_FLOOR)
+        start, _ = _thin_corners_in(q_in, grid, depth_g, labels, thin_cells, cells_all, h)
 
     # The pillow: each outer face of the core extruded to the surface, its corners to
     # the surface (one new vertex per core vertex, so neighbouring pillow cells share
@@ -853,13 +953,13 @@ def body_from_surface(
         stair = np.unique(q)
         slot = np.full(len(grid), -1, dtype=np.int64)
         slot[stair] = len(grid) + np.arange(len(stair))
-        target = _surface_targets(q_in, grid, q, stair, h)
+        target = _surface_targets(q_in, start, q, stair, h)
         inner = q[:, [0, 1, 3, 2]]  # bit order: (q0, q1, q3, q2) inside, then their targets
         pillow = np.concatenate([inner, slot[inner]], axis=1)
         cells = np.concatenate([core, pillow])
         held = np.zeros(len(grid), dtype=bool)
         held[quads[CAVITY]] = held[quads[POCKET]] = True
-        positions, target = _relax_pillow(q_in, grid, q, stair, core, pillow, target, h, RELAX_FLOOR, held)
+        positions, target = _relax_pillow(q_in, start, q, stair, core, pillow, target, h, RELAX_FLOOR, held)
         vertices = np.concatenate([positions, target])
         bad = (cell_quality(vertices, pillow, h) < ERODE_BELOW) & near_pocket[owner]
         if not bad.any() or erosion == EROSION_ROUNDS:
