@@ -145,6 +145,39 @@ def test_usd_shows_the_imported_surface_moving_with_the_lattice(tmp_path):
 
 
 @pytest.mark.slow
+def test_a_thin_part_keeps_its_core(monkeypatch):
+    # A torus whose tube is 7 mm across (3.5 cells at 2 mm), tilted off the grid: a thin
+    # part everywhere, where few cells have all 8 corners 0.2 h deep and those meet by
+    # edges. Against the analytic torus.
+    import voxcol.mesh_lattice as ml
+
+    major, minor, h = 0.03, 0.0035, 0.002
+    m = trimesh.creation.torus(major_radius=major, minor_radius=minor, major_sections=96, minor_sections=24)
+    rot = trimesh.transformations.euler_matrix(math.radians(30), math.radians(20), 0)[:3, :3]
+    s = surface_from_arrays(m.vertices @ rot.T, m.faces, name="torus")
+
+    def off_torus(p):  # analytic distance [m] to the torus
+        p = p @ rot
+        return np.abs(np.hypot(np.hypot(p[:, 0], p[:, 1]) - major, p[:, 2]) - minor)
+
+    def build():
+        body = body_from_surface(s, h, SOFT, name="torus", embed=False)
+        x = body.rest_positions.numpy().astype(np.float64)
+        return body.mesh_report, off_torus(x[np.unique(body.outer_surface_triangles_np)]).max() / h
+
+    r, worst = build()
+    assert r.inverted_cells == 0
+    assert abs(r.volume_error) < 0.1  # measured -6.95 %: a rod 3.5 h across is still coarse for the pillow
+    assert r.hausdorff_mesh_to_body <= 0.5 * h  # measured 0.318 h
+    assert worst <= 0.15  # the body's outer vertices, analytically (measured 0.067 h)
+    # Positive control: without the thin parts' core (measured -30.2 %, mesh->body 1.05 h,
+    # the outer vertices 0.89 h off)
+    monkeypatch.setattr(ml, "THIN_BELOW", 0.0)
+    r0, worst0 = build()
+    assert abs(r0.volume_error) > 0.2 and r0.hausdorff_mesh_to_body > h and worst0 > 0.5
+
+
+@pytest.mark.slow
 def test_a_rim_within_a_cell_or_two_is_followed():
     # The teardrop's rim turns within about two cells at 4 mm: closest points alone put
     # neighbouring outer vertices on its two flanks and the face between them spanned
