@@ -89,7 +89,8 @@ THIN_BELOW = 1.9  # [h] a thin part: no grid vertex within THIN_REACH cells lies
 # took in the hollow ball's 4-cell wall at 2 mm (smallest cell 0.259 -> 0.239 of the median), 2.5 h the teardrop's rim)
 THIN_REACH = 2  # [cells]
 THIN_CENTRE = 0.3  # [h] in a thin part a cell whose centre lies this deep joins the core, its shallow corners
-# moved in (0: corners up to 0.8 h out, squashed to a median quality of 0.10; 0.2 and 0.4 h: 1.77 and 1.84 h at 1.6 h)
+# moved in (0: corners up to 0.8 h out, squashed to a median quality of 0.10 and mostly backed off; with THIN_BELOW
+# at 1.6 h the bunny's mesh->body at 2.5 mm was 1.77, 2.03 and 1.84 h for 0.2, 0.3 and 0.4 h: not tuned further)
 _HEX_EDGES = np.array([(c, c | (1 << a)) for c in range(8) for a in range(3) if not (c >> a) & 1])
 KUHN_TETS = ((0, 1, 3, 7), (0, 1, 7, 5), (0, 2, 7, 3), (0, 2, 6, 7), (0, 4, 5, 7), (0, 4, 7, 6))
 
@@ -772,8 +773,10 @@ def _keep_largest(labels: np.ndarray, source: str, h: float) -> int:
 def _thin_cells(q_in, grid, depth_g, labels, cells_all, h) -> np.ndarray:
     """The cells (bool, labels' shape) the core takes in thin parts (an ear): outside the
     core, no grid vertex within ``THIN_REACH`` cells deeper than ``THIN_BELOW`` h, and the
-    centre at least ``THIN_CENTRE`` h inside (a 2 h sheet at any tilt holds a
-    face-connected layer of such cells, where the 0.2 h corner rule leaves gaps)."""
+    centre at least ``THIN_CENTRE`` h inside. The cell centres in a flat sheet of
+    thickness t with unit normal n are face-connected where t - 2 THIN_CENTRE h exceeds
+    (|n_x| + |n_y| + |n_z|) h (a standard digital plane): 2.33 h at the worst tilt,
+    where the 0.2 h corner rule needs 2.13 h for a single cell and leaves gaps."""
     nk, nj, ni = labels.shape
     local = _max_filter(depth_g.reshape(nk + 1, nj + 1, ni + 1), THIN_REACH).ravel()
     corner_depth = depth_g[cells_all]
