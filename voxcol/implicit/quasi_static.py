@@ -76,6 +76,9 @@ class QuasiStatic:
             return self._solve_equilibrium(tol, max_steps, h)
         finally:
             self.operator.exact_contact_hessian = exact
+            for term in self.terms:  # a stiffened slack fill (_stiffen_slack_fills) lasts one load step
+                if getattr(term, "slack_stiffness", False):
+                    term.slack_stiffness = False
 
     def _solve_equilibrium(self, tol: float, max_steps: int, h: float) -> dict:
         history = []
@@ -120,9 +123,6 @@ class QuasiStatic:
             phi = search.merit
             previous, res = res, self.newton_residual(h, 0.0, inertia=False)
             history.append(res)
-        for term in self.terms:
-            if getattr(term, "slack_stiffness", False):
-                term.slack_stiffness = False
         for b in self.bodies:
             b.velocities.zero_()
         self._sample_end_of_step()
