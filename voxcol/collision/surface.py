@@ -257,7 +257,7 @@ class SurfaceEliminator:
         """The contacts' Jacobian slots: with the operator's ``exact_contact_hessian``
         the exact Hessian of each contact's energy (``voxcol.kernels.surface_hessian``,
         PSD-projected when ``op.psd``), else the fixed-normal J^T n n^T J."""
-        exact = bool(getattr(op, "exact_contact_hessian", False))
+        exact = op.exact_contact_hessian
         for side in self._bind(collision.detector, collision.body_a, collision.body_b).sides:
             if side.num_queries:
                 q, t = side.query_body, side.tri_body
