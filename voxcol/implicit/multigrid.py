@@ -410,12 +410,12 @@ class Multigrid(RebuildSchedule):
         rows, cols, vals = self._triplets
         if rows.shape[0] == u:
             return np.zeros(0, np.int64), np.zeros(0, np.int64), None
-        v = vals.numpy()[u:]
+        v = vals[u:].numpy()  # the slots' part only: on CUDA a copy
         keep = np.flatnonzero(np.any(v != 0.0, axis=(1, 2)))
         if not len(keep):
             return np.zeros(0, np.int64), np.zeros(0, np.int64), None
         d = self.op.device
-        return (rows.numpy()[u:][keep].astype(np.int64), cols.numpy()[u:][keep].astype(np.int64),
+        return (rows[u:].numpy()[keep].astype(np.int64), cols[u:].numpy()[keep].astype(np.int64),
                 wp.array(v[keep], dtype=wp.mat33, device=d))
 
     def _merged(self, level: int, parts: list) -> BlockRows:
