@@ -10,7 +10,7 @@ import trimesh
 from voxcol import Material
 from voxcol.hexmesh import hex_volumes
 from voxcol.mesh_input import surface_from_arrays
-from voxcol.mesh_lattice import Region, body_from_surface, cell_quality
+from voxcol.mesh_lattice import Region, body_from_surface, cell_quality, feature_lines
 
 SOFT = Material(youngs_modulus=1.0e4)
 R = 0.03  # [m]
@@ -233,3 +233,97 @@ def test_the_bunny_builds_at_two_spacings():
         # guard); the builder itself refuses 5 % of the outer faces
         assert r.pillow_cells_removed <= 0.002 * r.cells
     assert abs(reports[0.002].volume_error) < abs(reports[0.0025].volume_error)  # converging
+
+
+def _lens(radius=0.03, rim_angle=60.0, rings=24, sections=128):
+    """Two spherical caps of ``radius`` [m] meeting at a circular rim where their normals
+    differ by ``rim_angle`` [deg] (the intersection of two spheres): (vertices, triangles,
+    the rim's radius [m], in the plane z = 0)."""
+    theta_rim = math.radians(90.0 - 0.5 * rim_angle)  # the rim's polar angle on each sphere
+    c = radius * math.cos(theta_rim)  # each sphere's centre lies c beyond the rim plane
+    th, phi = np.meshgrid(np.linspace(0.0, theta_rim, rings + 1)[1:],
+                          np.linspace(0.0, 2 * np.pi, sections, endpoint=False), indexing="ij")
+    upper = np.stack([radius * np.sin(th) * np.cos(phi), radius * np.sin(th) * np.sin(phi),
+                      radius * np.cos(th) - c], axis=-1).reshape(-1, 3)
+    lower = upper[:-sections] * [1.0, 1.0, -1.0]  # the rim ring is shared
+    vertices = np.concatenate([[[0.0, 0.0, radius - c]], upper, [[0.0, 0.0, c - radius]], lower])
+    n_up = 1 + len(upper)
+
+    def ring(k, cap):
+        first = 1 if cap == 0 or k == rings - 1 else n_up + 1
+        return first + k * sections + np.arange(sections)
+
+    tris = []
+    for cap, apex in ((0, 0), (1, n_up)):
+        cap_tris = [[apex, a, b] for a, b in zip(ring(0, cap), np.roll(ring(0, cap), -1))]
+        for k in range(rings - 1):
+            a, b = ring(k, cap), ring(k + 1, cap)
+            a1, b1 = np.roll(a, -1), np.roll(b, -1)
+            cap_tris += np.stack([a, b, b1], 1).tolist() + np.stack([a, b1, a1], 1).tolist()
+        cap_tris = np.array(cap_tris)
+        tris.append(cap_tris if cap == 0 else cap_tris[:, ::-1])  # the lower cap faces down
+    return vertices, np.concatenate(tris), radius * math.sin(theta_rim)
+
+
+@pytest.mark.parametrize("spacing", [0.004, 0.003])
+def test_a_sharp_rim_is_followed_by_crease_fitting(spacing):
+    # A lens whose rim is a 60 deg crease, a circle known exactly. The outer vertices are
+    # closest points of core corners, which never lie on a convex crease: without crease
+    # fitting the outer faces cut across the rim (measured Hausdorff 0.397 h at 4 mm,
+    # 0.329 h at 3 mm; the rim circle 0.403 h and 0.346 h off the body); with it the rim's
+    # nearest outer vertices are snapped onto it (measured 0.090 h and 0.074 h; the rim
+    # circle 0.071 h and 0.037 h off).
+    from voxcol.mesh_lattice import SurfaceQuery
+
+    v, t, rim_radius = _lens()
+    s = surface_from_arrays(v, t, name="lens")
+    chains, corners = feature_lines(s.vertices, s.triangles)
+    assert len(chains) == 1 and len(chains[0]) == 129 and len(corners) == 0  # the rim, one closed loop
+    on_rim = s.vertices[chains[0]]
+    assert np.allclose(np.hypot(on_rim[:, 0], on_rim[:, 1]), rim_radius) and np.allclose(on_rim[:, 2], 0.0)
+    phi = np.linspace(0.0, 2 * np.pi, 4000, endpoint=False)
+    rim = rim_radius * np.stack([np.cos(phi), np.sin(phi), np.zeros_like(phi)], axis=1)
+
+    def build(creases):
+        body = body_from_surface(s, spacing, SOFT, name="lens", embed=False, creases=creases)
+        x = body.rest_positions.numpy().astype(np.float64)
+        rim_off = SurfaceQuery(x, body.outer_surface_triangles_np, winding=False).distance(rim).max() / spacing
+        return body.mesh_report, rim_off
+
+    r, rim_off = build(True)
+    assert r.hausdorff <= 0.15 * spacing and rim_off <= 0.15  # the criterion; measured at most 0.090 h
+    assert r.inverted_cells == 0
+    assert abs(r.volume_error) < 0.025  # measured -1.96 % at 4 mm, -0.90 % at 3 mm (the caps' chords)
+    # Positive control: the same build without crease fitting
+    r0, rim_off0 = build(False)
+    assert r0.hausdorff > 0.25 * spacing and rim_off0 > 0.25  # measured >= 0.329 h
+    assert r0.inverted_cells == 0
+
+
+def test_crease_fitting_leaves_a_smooth_surface_as_it_was():
+    # An icosphere's edges bend by 2.9 deg at most: no crease, and no outer face's chord
+    # is 0.1 h off (0.085 h at 6 mm), so the build is bit-identical with the pass off.
+    s = _sphere()
+    assert feature_lines(s.vertices, s.triangles)[0] == []
+    a, b = (body_from_surface(s, 0.006, SOFT, name="ball", embed=False, creases=c) for c in (True, False))
+    assert np.array_equal(a.rest_positions.numpy(), b.rest_positions.numpy())
+    assert np.array_equal(a.surface_triangles_np, b.surface_triangles_np)
+    assert np.array_equal(a.cells_np, b.cells_np)
+
+
+def test_the_diagonal_choice_follows_the_fillet():
+    # The breast mound's 10 mm fillets turn within two or three cells at 4 mm: split along
+    # 0-2 everywhere its outer faces measured 0.195 h off (body -> mesh); each face split
+    # along its diagonal nearer the surface, 0.107 h (no crease there: its edges bend by
+    # 14.1 deg at most, so this is the diagonal choice alone)
+    import os
+
+    from voxcol.mesh_input import read_surface
+
+    s = read_surface(os.path.join(os.path.dirname(__file__), "..", "scenes", "meshes", "breast_mound.stl"), units="mm")
+    assert feature_lines(s.vertices, s.triangles)[0] == []
+    r = body_from_surface(s, 0.004, SOFT, name="mound", embed=False).mesh_report
+    r0 = body_from_surface(s, 0.004, SOFT, name="mound", embed=False, creases=False).mesh_report
+    assert r.hausdorff <= 0.15 * 0.004 and r.inverted_cells == 0  # measured 0.113 h
+    assert r0.hausdorff_body_to_mesh > 0.15 * 0.004  # positive control, measured 0.195 h
+    assert r.volume_lattice == r0.volume_lattice  # the cells are the same: only the surface's split differs

@@ -17,7 +17,11 @@ riser under a gently sloping surface), the staircase under it is relaxed off the
 spans two roughly parallel surfaces. Where a rim or a fillet turns within a cell or two,
 the outer vertices whose faces cut a chord across it get their surface point
 re-chosen (``_fit_rims``: closest point, the hit along the core's normal, or the
-point between their neighbours, by cell quality and then chord). Quality
+point between their neighbours, by cell quality and then chord); then the outer
+vertices nearest to the surface's creases (``feature_lines``: edges bent by more than
+``CREASE_ANGLE``, chained) are snapped onto them (``_fit_creases``), and an outer face
+whose default diagonal cuts a chord across a crease or a fillet is split along its other
+one (``_choose_diagonals``). Quality
 (``cell_quality``: smallest corner Jacobian
 or Kuhn tetrahedron against a cube's): a pillow cell at most ``ERODE_BELOW`` within
 ``POCKET_REACH`` cells of a pocket has the core cell under it taken out and the pillow rebuilt (``EROSION_ROUNDS``); what is still
@@ -77,6 +81,19 @@ CHORD_REFIT = 0.1  # [h] outer vertices with a chord farther than this off the s
 QUALITY_ENOUGH = 0.05  # pillow cell quality above which the re-choice looks only at the chords
 TRIANGLE_FLOOR = 0.1  # (triangle_quality) the re-choice keeps outer triangles above this, or as they were
 RIM_SWEEPS = 4
+CREASE_ANGLE = 18.0  # [deg] an edge is a crease where its triangles' normals differ by more: a face diagonal
+# (sqrt(2) h) across a crease of this angle sags 0.11 h, past CHORD_REFIT. The smooth references' edges reach
+# 2.9 deg (icospheres), 8.5 (teardrop), 14.1 (the mound's fillet facets); Warp's faceted sphere's 18.8-22.8
+CREASE_TRIANGLE_FLOOR = 0.25  # (triangle_quality) a crease snap keeps a split of each of its outer faces above
+# this, or as it was: with TRIANGLE_FLOOR (0.1) ball_press's largest skin stretch went 1.36 -> 2.43 (its smallest
+# surface triangle 0.249 -> 0.088)
+CORNER_TURN = 45.0  # [deg] a crease chain turning by more breaks there (a corner its nearest vertex is snapped onto)
+CREASE_MIN_LENGTH = 1.0  # [h] chains shorter than this are left out (scan noise: a triangle's edge or two)
+CREASE_REACH = 1.25  # [h] a crease sample takes the outer vertex nearest to it within this: the outer vertices
+# are closest points of core corners, which never lie on a convex crease, so the nearest can be a cell off it
+# (a box's at 4 mm, Hausdorff 0.89 / 1.04 / 0.76 h with 0.75 / 1.0 / 1.25 h; the faceted sphere 0.165 h with each)
+CORNER_REACH = 1.75  # [h] a crease corner takes the nearest outer vertex within this whose move the guard passes
+# (within 0.75 h 19 of the faceted sphere's 80 corners had none)
 RELAX_BELOW = 0.2  # pillow cell quality under which its vertices (and RELAX_RINGS rings round them) are relaxed
 RELAX_RINGS = 2
 RELAX_ROUNDS = 8  # tangential smoothing rounds of the outer vertices on the surface
@@ -675,6 +692,286 @@ def _fit_rims(q_in: SurfaceQuery, grid: np.ndarray, q: np.ndarray, stair: np.nda
     return target
 
 
+def feature_lines(vertices: np.ndarray, triangles: np.ndarray, angle: float = None,
+                  min_length: float = 0.0) -> tuple[list, np.ndarray]:
+    """The surface's creases: its edges whose two triangles' normals differ by more
+    than ``angle`` [deg] (default ``CREASE_ANGLE``), chained into polylines.
+
+    A chain runs between break points (a vertex where other than two crease edges meet,
+    or where the chain turns by more than ``CORNER_TURN``) or round a closed loop;
+    chains shorter than ``min_length`` [m] are left out (a scan's noise makes short
+    creases of a triangle or two that no lattice of cells resolves).
+    Returns (chains: a list of vertex index arrays, a loop's first index repeated at
+    its end; corners: the vertex indices where kept chains break at a junction or a
+    turn, the points a chain's vertices are snapped onto first)."""
+    angle = CREASE_ANGLE if angle is None else angle
+    v = np.asarray(vertices, dtype=np.float64)
+    t = np.asarray(triangles, dtype=np.int64)
+    p = v[t]
+    n = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+    e = np.sort(np.concatenate([t[:, [0, 1]], t[:, [1, 2]], t[:, [2, 0]]]), axis=1)
+    f = np.tile(np.arange(len(t)), 3)
+    order = np.lexsort((e[:, 1], e[:, 0]))
+    e, f = e[order], f[order]
+    pair = np.flatnonzero(np.all(e[1:] == e[:-1], axis=1))  # an edge's two triangles (a closed manifold's every edge)
+    cos = np.einsum("ij,ij->i", n[f[pair]], n[f[pair + 1]])
+    crease = e[pair[cos < np.cos(np.radians(angle))]]
+    if len(crease) == 0:
+        return [], np.zeros(0, dtype=np.int64)
+    nbrs: dict = {}
+    for a, b in crease:
+        nbrs.setdefault(int(a), []).append(int(b))
+        nbrs.setdefault(int(b), []).append(int(a))
+
+    def turns(a):  # a chain vertex whose two crease edges meet at more than CORNER_TURN
+        b, c = nbrs[a]
+        d1, d2 = v[a] - v[b], v[c] - v[a]
+        return np.dot(d1, d2) < np.cos(np.radians(CORNER_TURN)) * np.linalg.norm(d1) * np.linalg.norm(d2)
+
+    breaks = {a for a, nb in nbrs.items() if len(nb) != 2 or turns(a)}
+    used, chains = set(), []
+    for start in sorted(breaks) + sorted(nbrs):  # chains from break points first, then the loops left
+        for nxt in nbrs[start]:
+            if (min(start, nxt), max(start, nxt)) in used:
+                continue
+            chain, prev, cur = [start], start, nxt
+            used.add((min(start, nxt), max(start, nxt)))
+            while True:
+                chain.append(cur)
+                if cur in breaks or cur == start:
+                    break
+                step = [w for w in nbrs[cur] if w != prev and (min(cur, w), max(cur, w)) not in used]
+                if not step:
+                    break
+                used.add((min(cur, step[0]), max(cur, step[0])))
+                prev, cur = cur, step[0]
+            chains.append(np.array(chain, dtype=np.int64))
+    chains = [c for c in chains if np.linalg.norm(np.diff(v[c], axis=0), axis=1).sum() >= min_length]
+    ends = np.unique(np.concatenate([c[[0, -1]] for c in chains])) if chains else np.zeros(0, dtype=np.int64)
+    return chains, np.array([a for a in ends if a in breaks and len(nbrs[a]) >= 2], dtype=np.int64)
+
+
+def _pairs_within(a: np.ndarray, b: np.ndarray, r: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """All (i, j, distance) with |a_i - b_j| < r, through buckets of size r (each point
+    of ``a`` looks into the 27 buckets round its own)."""
+    lo = np.minimum(a.min(axis=0), b.min(axis=0)) - r
+    span = int(np.ceil(np.max(np.maximum(a.max(axis=0), b.max(axis=0)) - lo) / r)) + 3
+
+    def key(c):
+        return (c[:, 0] * span + c[:, 1]) * span + c[:, 2]
+
+    kb = key(np.floor((b - lo) / r).astype(np.int64))
+    order = np.argsort(kb, kind="stable")
+    kb = kb[order]
+    ca = np.floor((a - lo) / r).astype(np.int64)
+    ii, jj = [], []
+    for d in np.array(np.meshgrid([-1, 0, 1], [-1, 0, 1], [-1, 0, 1], indexing="ij")).reshape(3, -1).T:
+        k = key(ca + d)
+        start, stop = np.searchsorted(kb, k, "left"), np.searchsorted(kb, k, "right")
+        count = stop - start
+        i = np.repeat(np.arange(len(a)), count)
+        j = order[np.repeat(start - np.cumsum(count) + count, count) + np.arange(count.sum())]
+        ii.append(i)
+        jj.append(j)
+    i, j = np.concatenate(ii), np.concatenate(jj)
+    dist = np.linalg.norm(a[i] - b[j], axis=1)
+    keep = dist < r
+    return i[keep], j[keep], dist[keep]
+
+
+def _closest_on_segments(x: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Each point's closest point (N, 3) on the segments a_k b_k (K, 3) (all of them)."""
+    best = np.full(len(x), np.inf)
+    out = x.copy()
+    ab = b - a
+    length2 = np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-300)
+    for k in range(len(a)):  # few segments per chain: a loop over them, vectorised over the points
+        s = np.clip((x - a[k]) @ ab[k] / length2[k], 0.0, 1.0)
+        c = a[k] + s[:, None] * ab[k]
+        d = np.einsum("ij,ij->i", x - c, x - c)
+        better = d < best
+        best[better], out[better] = d[better], c[better]
+    return out
+
+
+def _face_split_quality(t: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per quad face ``f`` (F, 4) of points ``t``: the smaller triangle_quality of its two
+    triangles split along the 0-2 diagonal, and along the 1-3 one."""
+    along_02 = np.minimum(triangle_quality(t[f[:, [0, 1, 2]]]), triangle_quality(t[f[:, [0, 2, 3]]]))
+    along_13 = np.minimum(triangle_quality(t[f[:, [0, 1, 3]]]), triangle_quality(t[f[:, [1, 2, 3]]]))
+    return along_02, along_13
+
+
+def _fit_creases(q_in: SurfaceQuery, grid: np.ndarray, q: np.ndarray, stair: np.ndarray, pillow: np.ndarray,
+                 target: np.ndarray, h: float, ijk: np.ndarray, chains: list, corners: np.ndarray) -> np.ndarray:
+    """Snaps outer vertices onto the surface's creases (``feature_lines``): a crease
+    that runs across an outer face is otherwise cut by its chord (``_fit_rims`` only
+    chooses among closest points, normal hits and neighbours' means, none of which
+    lands on a crease). First each crease corner (a junction or a turn) is snapped
+    onto by the nearest of the outer vertices within ``CREASE_REACH`` h whose move
+    passes the guard (up to four tried, nearest first); then, along each chain sampled
+    every quarter h, each sample's nearest outer vertex within ``CREASE_REACH`` h not
+    yet moved goes to its closest point on that chain (or half, then a quarter of the
+    way, each put back onto the surface, where the whole move fails the guard). The
+    guard: the vertex's pillow cells stay above ``QUALITY_ENOUGH`` (or what they were,
+    and never folded) and each of its outer faces keeps a split (the diagonal is
+    chosen after, ``_choose_diagonals``) whose triangles stay above ``CREASE_TRIANGLE_FLOOR``
+    (or what they were). Moves are tried one colour at a time (as in ``_fit_rims``: a
+    face's corners differ in colour, so each is measured on exactly what it changes).
+    Returns (targets, which outer vertices moved); ``target`` itself where no crease
+    is near (nothing changes there)."""
+    if not chains:
+        return target, np.zeros(len(stair), dtype=bool)
+    v = q_in.vertices
+    reach = CREASE_REACH * h
+    _, ql, _, _ = _outer_face_graph(len(grid), q, stair)
+    outer = pillow[:, 4:] - len(grid)
+    colour = (ijk[:, 0] % 2) + 2 * (ijk[:, 1] % 2) + 4 * (ijk[:, 2] % 2)
+    # Which outer vertices each corner and each chain sample may move, nearest first.
+    corner_pairs = _pairs_within(v[corners], target, CORNER_REACH * h) if len(corners) else None
+    line_goal = np.full((len(stair), 3), np.nan)
+    samples, sample_chain = [], []
+    for c, chain in enumerate(chains):
+        a, b = v[chain[:-1]], v[chain[1:]]
+        pieces = np.maximum(1, np.ceil(np.linalg.norm(b - a, axis=1) / (0.25 * h)).astype(np.int64))
+        s = np.concatenate([np.arange(k) / k for k in pieces])
+        seg = np.repeat(np.arange(len(a)), pieces)
+        samples.append(np.concatenate([a[seg] + s[:, None] * (b - a)[seg], v[chain[-1:]]]))
+        sample_chain.append(np.full(len(samples[-1]), c))
+    samples, sample_chain = np.concatenate(samples), np.concatenate(sample_chain)
+    i, j, d = _pairs_within(samples, target, reach)
+    order = np.lexsort((d, i))
+    i, j = i[order], j[order]
+    first = np.r_[True, i[1:] != i[:-1]] if len(i) else np.zeros(0, dtype=bool)
+    vj, cj = j[first], sample_chain[i[first]]
+    order = np.lexsort((cj, vj))  # a vertex two chains reach takes the first chain's
+    vj, cj = vj[order], cj[order]
+    keep = np.r_[True, vj[1:] != vj[:-1]] if len(vj) else np.zeros(0, dtype=bool)
+    vj, cj = vj[keep], cj[keep]
+    for c in np.unique(cj):
+        near = vj[cj == c]
+        line_goal[near] = _closest_on_segments(target[near], v[chains[c][:-1]], v[chains[c][1:]])
+    maybe = ~np.isnan(line_goal[:, 0])
+    if corner_pairs is not None:
+        maybe[corner_pairs[1]] = True
+    if not maybe.any():
+        return target, np.zeros(len(stair), dtype=bool)
+    cell_rows = np.flatnonzero(maybe[outer].any(axis=1))
+    faces = ql[maybe[ql].any(axis=1)]
+
+    def measures(t):
+        worst = np.full(len(stair), np.inf)
+        cq = cell_quality(np.concatenate([grid, t]), pillow[cell_rows], h)
+        for c in range(4):
+            np.minimum.at(worst, outer[cell_rows, c], cq)
+        tri = np.full(len(stair), np.inf)
+        tq = np.maximum(*_face_split_quality(t, faces))
+        for c in range(4):
+            np.minimum.at(tri, faces[:, c], tq)
+        return worst, tri
+
+    target = target.copy()
+    worst, tri = measures(target)
+    floor_cell, floor_tri = np.minimum(worst, QUALITY_ENOUGH), np.minimum(tri, CREASE_TRIANGLE_FLOOR)
+    moved = np.zeros(len(stair), dtype=bool)
+
+    def try_moves(idx, goal, fractions):
+        """Moves the outer vertices ``idx`` (distinct) towards ``goal`` where the guard
+        allows; returns which moved."""
+        done = np.zeros(len(idx), dtype=bool)
+        for col in range(8):
+            sel = np.flatnonzero(colour[idx] == col)
+            if len(sel) == 0:
+                continue
+            m, start = idx[sel], target[idx[sel]].copy()
+            todo = np.ones(len(sel), dtype=bool)
+            for fraction in fractions:
+                point = start + fraction * (goal[sel] - start)
+                if fraction < 1.0:  # part way between a flank and the crease: back onto the surface
+                    point = q_in.query(point, signed=False)[0]
+                trial = target.copy()
+                trial[m[todo]] = point[todo]
+                w, tq = measures(trial)
+                ok = todo & (w[m] >= floor_cell[m]) & (w[m] > 0.0) & (tq[m] >= floor_tri[m])
+                target[m[ok]] = point[ok]
+                done[sel[ok]] = True
+                todo &= ~ok
+                if not todo.any():
+                    break
+        moved[idx[done]] = True
+        return done
+
+    if corner_pairs is not None:
+        i, j, d = corner_pairs
+        order = np.lexsort((d, i))
+        i, j = i[order], j[order]
+        rank = np.arange(len(i)) - np.searchsorted(i, i)  # 0 for a corner's nearest vertex, 1 the next, ...
+        snapped = np.zeros(len(corners), dtype=bool)
+        for k in range(4):
+            pick = (rank == k) & ~snapped[i] & ~moved[j]
+            ci, vj = i[pick], j[pick]
+            _, first = np.unique(vj, return_index=True)  # a vertex two corners pick takes the first
+            ci, vj = ci[first], vj[first]
+            ok = try_moves(vj, v[corners[ci]], (1.0,))
+            snapped[ci[ok]] = True
+    line = np.flatnonzero(~np.isnan(line_goal[:, 0]) & ~moved)
+    try_moves(line, line_goal[line], (1.0, 0.5, 0.25))
+    return target, moved
+
+
+def _choose_diagonals(q_in: SurfaceQuery, x: np.ndarray, quads: np.ndarray, h: float,
+                      on_crease: np.ndarray) -> np.ndarray:
+    """Per outer quad (Q, 4) of points ``x``: True where it is split along its 1-3
+    diagonal rather than 0-2 (the builder's default): where the default split's chord
+    (its diagonal's midpoint or a triangle's centroid) lies more than ``CHORD_REFIT`` h
+    off the surface and the other split's lies nearer, by more than 1e-3 h, without a
+    triangle skinnier than ``TRIANGLE_FLOOR`` (or than the default's). Where a crease
+    runs along a quad's diagonal (two opposite corners snapped onto it) this splits the
+    quad along the crease; on a fillet turning within a cell it takes the diagonal
+    along the fillet. A quad with a corner snapped onto a crease (``on_crease`` (Q,))
+    whose default split has a triangle below ``CREASE_TRIANGLE_FLOOR`` takes the other
+    split where that one's is better (``_fit_creases`` guarantees one split above it)."""
+    if len(quads) == 0:
+        return np.zeros(0, dtype=bool)
+
+    def chord(tris):  # per quad, its two triangles' (Q, 2, 3) farthest diagonal midpoint or centroid
+        p = x[tris]
+        d = [q_in.distance(p[:, k].mean(axis=1)) for k in range(2)]
+        return np.maximum.reduce(d + [q_in.distance(0.5 * (p[:, 0, 0] + p[:, 0, 2]))])
+
+    default = chord(np.stack([quads[:, [0, 1, 2]], quads[:, [0, 2, 3]]], axis=1))
+    other = chord(np.stack([quads[:, [0, 1, 3]], quads[:, [1, 2, 3]]], axis=1))
+    q02, q13 = _face_split_quality(x, quads)
+    by_chord = (default > CHORD_REFIT * h) & (other < default - 1e-3 * h) & (q13 >= np.minimum(q02, TRIANGLE_FLOOR))
+    by_quality = on_crease & (q02 < CREASE_TRIANGLE_FLOOR) & (q13 > q02)
+    keep_good = ~on_crease | (q13 >= np.minimum(q02, CREASE_TRIANGLE_FLOOR))
+    return (by_chord & keep_good) | by_quality
+
+
+def _split_along_13(body: Body, quads: np.ndarray) -> None:
+    """Re-splits the body's surface quads ``quads`` (Q, 4), body numbering, along their
+    1-3 diagonal in ``body.surface_triangles_np`` (and its device copy): the contact
+    rule, the penetration probe and the USD's lattice surface see these triangles.
+    The cells themselves (their volumes and springs) do not depend on the split."""
+    import warp as wp
+
+    tris = body.surface_triangles_np.astype(np.int64)
+    half = len(tris) // 2  # boundary_triangles: every boundary face's (0, 1, 2), then its (0, 2, 3)
+    faces = np.concatenate([tris[:half], tris[half:, 2:3]], axis=1)
+    key = np.sort(faces, axis=1)
+    want = np.sort(quads, axis=1)
+    order = np.lexsort(key.T[::-1])
+    sk = key[order]
+    rows = np.searchsorted(sk.view([("", sk.dtype)] * 4).ravel(), want.view([("", want.dtype)] * 4).ravel())
+    rows = order[rows]
+    assert np.array_equal(key[rows], want), "an outer face missing from the body's surface"
+    tris[rows] = quads[:, [0, 1, 3]]  # ``quads`` are outward counter-clockwise, as the body's faces
+    tris[half + rows] = quads[:, [1, 2, 3]]
+    body.surface_triangles_np = tris.astype(np.int32)
+    body.surface_triangles = wp.array(body.surface_triangles_np, dtype=wp.int32, device=body.device)
+
+
 def _relax_pillow(q_in, grid, q, stair, core, pillow, target, h, floor, held):
     """Where pillow cells come out thin (below ``RELAX_BELOW``: on a staircase riser under a
     gently sloping surface the outer corners' closest points nearly coincide, so the
@@ -844,6 +1141,7 @@ def body_from_surface(
     pocket: Callable[[np.ndarray], np.ndarray] | None = None,
     quality: float = 1e-3,
     embed: bool = True,
+    creases: bool = True,
     name: str = "mesh",
     device=None,
     neighbourhood: int = DEFAULT_NEIGHBOURHOOD,
@@ -864,6 +1162,9 @@ def body_from_surface(
     quality: the guard's smallest corner Jacobian / Kuhn volume as a fraction of a
         regular cell's (0 < quality < 1)
     embed: attach ``body.imported_surface`` (the input, embedded; for the USD)
+    creases: snap outer vertices onto the surface's creases (``feature_lines``,
+        ``_fit_creases``) and split outer faces along them (``_choose_diagonals``);
+        False builds as before both (for comparison)
 
     vertex_sets: "surface" (outer boundary), "inner" (a shell's cavity wall), "pocket"
     (the pocket's wall), and one per region. ``body.mesh_report`` holds the measures.
@@ -974,6 +1275,10 @@ def body_from_surface(
             raise MeshError(surface.source, f"spacing {h * 1e3:.4g} mm is too coarse for this surface: no core left")
     ijk = np.rint((grid[stair] - grid[0]) / h).astype(np.int64)
     target = _fit_rims(q_in, positions, q, stair, pillow, target, h, ijk)
+    on_crease = np.zeros(len(stair), dtype=bool)  # outer vertices snapped onto a crease
+    if creases:
+        chains, corners = feature_lines(surface.vertices, surface.triangles, min_length=CREASE_MIN_LENGTH * h)
+        target, on_crease = _fit_creases(q_in, positions, q, stair, pillow, target, h, ijk, chains, corners)
     alpha = np.ones(len(stair))
     vertices[len(grid):] = target
     # A pillow cell folded with its corners on the surface (54 of the bunny's 56 have a corner
@@ -1032,8 +1337,11 @@ def body_from_surface(
     new_index[body.original_index] = np.arange(len(body.original_index))
     x_body = vertices[body.original_index]  # float64, body numbering
 
-    def tris_of(q):
-        return np.concatenate([q[:, [0, 1, 2]], q[:, [0, 2, 3]]])
+    def tris_of(q, swap=None):
+        if swap is None or not swap.any():
+            return np.concatenate([q[:, [0, 1, 2]], q[:, [0, 2, 3]]])
+        return np.concatenate([np.where(swap[:, None], q[:, [0, 1, 3]], q[:, [0, 1, 2]]),
+                               np.where(swap[:, None], q[:, [1, 2, 3]], q[:, [0, 2, 3]])])
 
     cavity_volume = 0.0
     if shell_layers:
@@ -1043,11 +1351,16 @@ def body_from_surface(
         body.shell_thickness = (shell_layers + SHELL_EXTRA) * h  # the depth the shell keeps cells to [m]
         cavity_volume = signed_volume(x_body - q_in.reference, cavity)
     outer_quads = slot[q]  # the pillow's outer faces, outward
+    # Each outer face's diagonal: along a crease or a fillet where the default one cuts across it.
+    swap = _choose_diagonals(q_in, vertices, outer_quads, h, on_crease[outer_quads - len(grid)].any(axis=1)) \
+        if creases else np.zeros(len(q), dtype=bool)
+    if swap.any():
+        _split_along_13(body, new_index[outer_quads[swap]])
     quad_cell_row = len(core) + np.arange(len(q))  # row in ``cells`` of each outer face's pillow cell
     # The measures.
     vol = hex_volumes(x_body - q_in.reference, body.cells_np)
     inverted = int(((vol <= 0.0) | (cell_quality(x_body, body.cells_np, h) <= 0.0)).sum())
-    outer_tris = new_index[tris_of(outer_quads)]
+    outer_tris = new_index[tris_of(outer_quads, swap)]
     lattice_query = SurfaceQuery(x_body, outer_tris, device=device, winding=False)
     body_samples = _sample_triangles(x_body, outer_tris)
     mesh_samples = _sample_triangles(surface.vertices, surface.triangles)
