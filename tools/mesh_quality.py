@@ -1,11 +1,13 @@
 """Builds a lattice from each reference surface and prints its MeshReport figures.
 
-    .venv/bin/python tools/mesh_quality.py [NAME ...]
+    .venv/bin/python tools/mesh_quality.py [--angles] [NAME ...]
 
 Names: icosphere4, icosphere3, hollow2, warp_sphere3, teardrop4, teardrop08_4, mound4,
 mound5, bunny (the Warp wheel's bunny.usd scaled to 200 mm, at 2.5 and 2 mm). With no
 name, all. One line per body: cells, volume against the mesh's, Hausdorff [h], smallest
-against median cell, inverted cells, pillow cells left out, build time [s].
+against median cell, inverted cells, pillow cells left out, build time [s]. ``--angles``: instead, each surface's histogram of the angles its edges
+bend by (between their two triangles' normals), and the creases ``feature_lines`` keeps
+at the case's spacing (where ``CREASE_ANGLE`` was chosen from).
 """
 
 import os
@@ -18,7 +20,7 @@ import warp as wp
 
 from voxcol import Material
 from voxcol.mesh_input import MeshError, read_surface, surface_from_arrays
-from voxcol.mesh_lattice import body_from_surface
+from voxcol.mesh_lattice import CREASE_ANGLE, CREASE_MIN_LENGTH, body_from_surface, feature_lines
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 MESHES = os.path.join(HERE, "..", "scenes", "meshes")
@@ -61,8 +63,36 @@ CASES = {
 }
 
 
+def edge_angles(surface) -> np.ndarray:
+    """The angle [deg] each edge of a closed surface bends by."""
+    v, t = surface.vertices, surface.triangles
+    n = np.cross(v[t[:, 1]] - v[t[:, 0]], v[t[:, 2]] - v[t[:, 0]])
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    e = np.sort(np.concatenate([t[:, [0, 1]], t[:, [1, 2]], t[:, [2, 0]]]), axis=1)
+    f = np.tile(np.arange(len(t)), 3)
+    order = np.lexsort((e[:, 1], e[:, 0]))
+    f = f[order].reshape(-1, 2)  # a closed manifold: every edge's two triangles side by side
+    return np.degrees(np.arccos(np.clip(np.einsum("ij,ij->i", n[f[:, 0]], n[f[:, 1]]), -1.0, 1.0)))
+
+
+def angles(names):
+    bins = [0, 5, 10, 15, 18, 20, 25, 30, 40, 60, 90, 180]
+    for name in names or list(CASES):
+        make, h, _ = CASES[name]
+        surface = make()
+        a = edge_angles(surface)
+        chains, corners = feature_lines(surface.vertices, surface.triangles, min_length=CREASE_MIN_LENGTH * h)
+        hist = np.histogram(a, bins)[0]
+        print(f"{name:13s} {len(a)} edges, largest {a.max():.1f} deg; " + " ".join(
+            f"[{lo},{hi}):{c}" for lo, hi, c in zip(bins[:-1], bins[1:], hist) if c) +
+            f"; above {CREASE_ANGLE:g} deg: {len(chains)} chains of at least {CREASE_MIN_LENGTH:g} h, {len(corners)} corners",
+            flush=True)
+
+
 def main(names):
     wp.config.quiet = True
+    if names and names[0] == "--angles":
+        return angles(names[1:])
     for name in names or list(CASES):
         make, h, kw = CASES[name]
         surface = make()
