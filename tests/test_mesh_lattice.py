@@ -216,7 +216,8 @@ def test_the_bunny_builds_at_two_spacings():
         body = body_from_surface(s, h, SOFT, name="bunny", embed=False)
         r = reports[h] = body.mesh_report
         # The input's vertices below the ears against the body's outer surface (measured
-        # 95th percentile 0.133 h and 0.126 h, worst 0.48 h and 0.42 h)
+        # 95th percentile 0.092 h and 0.088 h, worst 0.43 h and 0.35 h; before crease
+        # fitting and the diagonal choice 0.133 h and 0.126 h, worst 0.48 h and 0.42 h)
         x = body.rest_positions.numpy().astype(np.float64)
         d = SurfaceQuery(x, body.outer_surface_triangles_np, winding=False).distance(s.vertices[below_ears]) / h
         assert np.percentile(d, 95) <= 0.15 and d.max() <= 0.6
@@ -229,7 +230,7 @@ def test_the_bunny_builds_at_two_spacings():
         assert r.hausdorff_body_to_mesh <= 2.0 * h  # room for the ears' worst sample to move with h
         assert r.hausdorff_mesh_to_body <= 1.75 * h  # fails the old builder's 4.77 h
         # Folded cells left out (holes in the pillow: the core face is the surface there):
-        # measured 118 of 116 647 and 111 of 225 340 cells (352 of 115 800 with the old
+        # measured 117 of 116 648 and 108 of 225 343 cells (352 of 115 800 with the old
         # guard); the builder itself refuses 5 % of the outer faces
         assert r.pillow_cells_removed <= 0.002 * r.cells
     assert abs(reports[0.002].volume_error) < abs(reports[0.0025].volume_error)  # converging
@@ -327,3 +328,27 @@ def test_the_diagonal_choice_follows_the_fillet():
     assert r.hausdorff <= 0.15 * 0.004 and r.inverted_cells == 0  # measured 0.113 h
     assert r0.hausdorff_body_to_mesh > 0.15 * 0.004  # positive control, measured 0.195 h
     assert r.volume_lattice == r0.volume_lattice  # the cells are the same: only the surface's split differs
+
+
+def test_a_box_s_edges_are_drawn_in_by_crease_fitting():
+    # A box's edges and corners are 90 deg creases: the outer vertices are closest points
+    # of core corners, which all land on its faces, so without crease fitting the body
+    # cuts every edge and corner off (measured at 3 mm Hausdorff 1.177 h, volume -6.08 %).
+    # With it, 0.244 h and -0.16 %: not the 0.15 h criterion (see README: a 90 deg crease
+    # is followed at some spacings only; 0.757 h at 4 mm), so this guards the improvement.
+    h, extent = 0.003, np.array([0.04, 0.03, 0.025])
+    m = trimesh.creation.box(extents=extent)
+    s = surface_from_arrays(m.vertices, m.faces, name="box")
+    chains, corners = feature_lines(s.vertices, s.triangles)
+    assert len(chains) == 12 and len(corners) == 8  # the box's edges, broken at its corners
+    reports = {c: body_from_surface(s, h, SOFT, name="box", embed=False, creases=c) for c in (True, False)}
+    for body in reports.values():
+        assert body.mesh_report.inverted_cells == 0
+    r, r0 = reports[True].mesh_report, reports[False].mesh_report
+    # The body's outer vertices, analytically: on the box's surface, within float32 rounding
+    # of the wp.Mesh query and the stored positions (0.1 um)
+    x = reports[True].rest_positions.numpy().astype(np.float64)
+    gap = np.abs(x[np.unique(reports[True].outer_surface_triangles_np)]) - 0.5 * extent
+    assert gap.max() < 1e-7 and np.abs(gap).min(axis=1).max() < 1e-7  # none outside, each on a face
+    assert r.hausdorff <= 0.3 * h and abs(r.volume_error) < 0.01  # measured 0.244 h, -0.16 %
+    assert r0.hausdorff > 1.0 * h and abs(r0.volume_error) > 0.05  # the positive control: 1.177 h, -6.08 %
