@@ -66,7 +66,7 @@ from .materials import DEFAULT_NEIGHBOURHOOD, Material
 from .mesh_input import MeshError, Surface
 
 __all__ = ["body_from_surface", "body_from_arrays", "MeshReport", "ImportedSurface", "SurfaceQuery",
-           "Region", "thinnest_part"]
+           "Region", "thinnest_part", "feature_lines"]
 
 OUTSIDE, KEPT, CAVITY, POCKET = 0, 1, 2, 3
 EROSION_ROUNDS = 4  # only next to a pocket (where its wall meets the surface); since _relax_pillow, erosion
@@ -692,7 +692,7 @@ def _fit_rims(q_in: SurfaceQuery, grid: np.ndarray, q: np.ndarray, stair: np.nda
     return target
 
 
-def feature_lines(vertices: np.ndarray, triangles: np.ndarray, angle: float = None,
+def feature_lines(vertices: np.ndarray, triangles: np.ndarray, angle: float | None = None,
                   min_length: float = 0.0) -> tuple[list, np.ndarray]:
     """The surface's creases: its edges whose two triangles' normals differ by more
     than ``angle`` [deg] (default ``CREASE_ANGLE``), chained into polylines.
@@ -804,7 +804,8 @@ def _face_split_quality(t: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.nd
 
 
 def _fit_creases(q_in: SurfaceQuery, grid: np.ndarray, q: np.ndarray, stair: np.ndarray, pillow: np.ndarray,
-                 target: np.ndarray, h: float, ijk: np.ndarray, chains: list, corners: np.ndarray) -> np.ndarray:
+                 target: np.ndarray, h: float, ijk: np.ndarray, chains: list,
+                 corners: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Snaps outer vertices onto the surface's creases (``feature_lines``): a crease
     that runs across an outer face is otherwise cut by its chord (``_fit_rims`` only
     chooses among closest points, normal hits and neighbours' means, none of which
