@@ -241,3 +241,73 @@ def test_a_stall_at_a_slack_fill_is_retried_with_its_stiff_side(device, monkeypa
     assert seen == [False, True]
     assert info["stalled"] and info["stiffened_fill"] and info["steps"] == 2
     assert fill.slack_stiffness is False
+
+
+def _stiff_on_soft(device):
+    """A stiff block (2e5 Pa, 12 mm) on a soft layer (300 Pa, 4 mm) with a fixed bottom,
+    under gravity tilted 0.3 m/s^2 sideways: the block shearing the layer is a soft mode,
+    a small net force on each vertex for a large move of the block (as the expander
+    sliding in its soft pocket)."""
+    stiff = Material(youngs_modulus=2e5, poisson_ratio=0.3)
+    soft = Material(youngs_modulus=300.0, poisson_ratio=0.3)
+    body = slab((0.016, 0.016, 0.016), H, [(0.004, soft), (0.012, stiff)], fix_bottom=True, name="column",
+                device=device)
+    return ImplicitSimulator([body], dt=0.01, gravity=(0.3, 0.0, -9.81))
+
+
+def test_a_soft_mode_is_settled_only_when_its_newton_step_is_small(device):
+    """The step test: with step_tol a load step that meets the force test while its
+    Newton step is large is not converged (max_steps=1: the force test passes, the step
+    does not) and goes on until the step is small; its state is then near the
+    equilibrium. The positive control, the force test alone, declares the same load
+    step converged after one iteration with a large step, farther from it. The
+    reference equilibrium: the same solve continued to the float32 noise floor of the
+    net force (measured 1.1e-6 N), its step 1e-9 m."""
+    tol, step_tol = 1e-4, 1e-6  # [N], [m]
+    ref = _stiff_on_soft(device)
+    out = ref.solve_equilibrium(5e-6, 100, step_tol=1e-8)
+    assert out["converged"] and out["residual_N"] <= 5e-6
+    x_ref = ref.model.positions.numpy().astype(np.float64)
+
+    force_only = _stiff_on_soft(device)
+    early = force_only.solve_equilibrium(tol, 50)
+    # Measured: 1 iteration, net force 9.5e-5 N, its step 3.5e-4 m, 1.9e-5 m off the reference.
+    assert early["converged"] and early["residual_N"] <= tol and early["steps"] == 1
+    assert early["step_m"] > 100 * step_tol
+    err_early = np.abs(force_only.model.positions.numpy() - x_ref).max()
+
+    one = _stiff_on_soft(device)
+    held = one.solve_equilibrium(tol, 1, step_tol=step_tol)
+    assert held["residual_N"] <= tol and held["step_m"] > step_tol
+    assert not held["converged"] and not held["stalled"]  # the force test alone would pass
+
+    both = _stiff_on_soft(device)
+    settled = both.solve_equilibrium(tol, 50, step_tol=step_tol)
+    # Measured: 4 iterations, steps 3.5e-4, 2e-5, 1.7e-6, 2e-7 m; 2.8e-8 m off the reference.
+    assert settled["converged"] and settled["steps"] > early["steps"]
+    assert settled["step_m"] <= step_tol and settled["residual_N"] <= tol
+    assert settled["step_history_m"][0] == pytest.approx(early["step_m"], rel=1e-6)  # the same first direction
+    err = np.abs(both.model.positions.numpy() - x_ref).max()
+    # A converged Newton step bounds the distance to the minimum: within 10x the step
+    # tolerance (measured 2.8e-8 m), where the force test alone left 1.9e-5 m.
+    assert err <= 10 * step_tol < err_early
+
+
+def test_the_step_test_measures_the_whole_step_not_the_accepted_move(device, monkeypatch):
+    """A line search that keeps 1/1024 of the direction moves the vertices less than the
+    step tolerance; the step reported is the whole direction's, so the load step is
+    not settled by a short accepted move."""
+    sim = _pressed(device)
+    original = sim.line_search
+
+    def short(merit, phi0, pred, h, **kw):
+        wp.launch(newton_module.cgk.scale_vectors, dim=sim.num_dofs, inputs=[sim.dv, 1.0 / 1024.0], device=sim.device)
+        return original(merit, phi0, pred / 1024.0, h, **kw)
+
+    monkeypatch.setattr(sim, "line_search", short)
+    before = sim.model.positions.numpy().astype(np.float64)
+    info = sim.solve_equilibrium(1.0, 1, step_tol=1e-6)  # the force test (1 N) passes at once
+    moved = np.linalg.norm(sim.model.positions.numpy() - before, axis=1).max()
+    # Measured: a 6.4e-4 m step, 6.2e-7 m moved: the move alone would pass the test.
+    assert info["steps"] == 1 and 0.0 < moved < 1e-6 < info["step_m"]
+    assert not info["converged"]

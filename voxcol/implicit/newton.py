@@ -160,10 +160,17 @@ class Newton:
             if wanted > el.margin:
                 el.margin = wanted
 
-    def cap_step(self, h: float) -> float:
+    def full_step(self, h: float) -> float:
+        """Largest move [m] of a free vertex along the whole direction, h |dv| (alpha = 1,
+        before ``cap_step``): the quadratic model's distance to its minimum."""
+        return h * self._max_free(self.dv)
+
+    def cap_step(self, h: float, move: float | None = None) -> float:
         """Scale the free part of ``dv`` so that no vertex moves more than the step
-        limit; returns the largest move [m] kept."""
-        move = h * self._max_free(self.dv)
+        limit; returns the largest move [m] kept. move: ``full_step(h)`` where the
+        caller has it already (one host read less)."""
+        if move is None:
+            move = self.full_step(h)
         limit = self.step_limit()
         if move > limit:
             wp.launch(cgk.scale_vectors, dim=self.num_dofs, inputs=[self.dv, limit / move], device=self.device)

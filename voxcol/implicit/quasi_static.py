@@ -1,8 +1,9 @@
-"""The quasi-static load step: Newton on the potential energy until the net force vanishes.
+"""The quasi-static load step: Newton on the potential energy until it is settled.
 
 Each iteration is an implicit step from rest (the mass M/h^2 beside K as a proximal
 term) whose velocity change is the direction of a backtracking Armijo line search
-on U - g^T M x (``voxcol.implicit.newton``)."""
+on U - g^T M x (``voxcol.implicit.newton``), until the net force and the Newton
+step are both small."""
 
 from __future__ import annotations
 
@@ -44,22 +45,42 @@ class QuasiStatic:
         return float(m), math.sqrt(float(s))
 
     def solve_equilibrium(self, tol: float = 1.0e-4, max_steps: int = 50, *, h: float | None = None,
-                          time: float | None = None) -> dict:
+                          time: float | None = None, step_tol: float | None = None) -> dict:
         """Quasi-static load step: Newton iterations with the Armijo line search on the
-        potential energy until the largest net force on a free vertex is below ``tol``
-        [N], ``max_steps`` iterations, or a stall (no trial of a line search lowered
-        the energy: the state stays at the last accepted iterate).
+        potential energy until it is settled, ``max_steps`` iterations, or a stall (no
+        trial of a line search lowered the energy: the state stays at the last
+        accepted iterate). Settled: the largest net force on a free vertex is at most
+        ``tol`` [N] and, where ``step_tol`` [m] is given, the last Newton step moved no
+        free vertex farther than ``step_tol`` (a load step that meets the force test
+        alone goes on iterating; with ``step_tol`` at least one direction is solved,
+        so a load step that starts within ``tol`` measures its step too).
+
+        The step is the whole direction's, h |dv| at alpha = 1 before the step cap
+        (``full_step``): the quadratic model's distance to its minimum. The move
+        accepted (alpha times the capped direction) is small also where the line
+        search backtracked far from equilibrium (measured on implant_inflate: alpha =
+        1/64 kept 12 um of a 770 um step at a 0.24 N residual). It is measured with the
+        load step's proximal term M/h^2 in place: on implant_inflate's loaded load
+        steps the step at h = 1, 10 and 100 s agreed within 0.2 % (6.28, 6.29, 6.29 um
+        at frame 5), so at h = 1 s the mass hides none of the modes the pocket holds,
+        while at its first load step (the expander not yet touching the pocket, free to
+        slide and spin on the frictionless wall) the step grew as h^2 (0.063, 1.49,
+        146 um): there the stiffness alone has no minimum, and a step without the
+        proximal term could never pass.
 
         time: first move the drivers to this time [s] (the load step) and hold them;
         h: the implicit step [s] of the direction (default 1 s: M/h^2 small beside K,
         a proximal term that keeps a free-floating part solvable). Velocities are
         zero at the end. Returns {"steps", "iterations" (CG, summed), "residual_N",
-        "residual_history_N", "converged", "cg_converged", "stalled",
-        "line_search_trials", "accepted_by_slope", "stiffened_fill" (a stall at a
-        slack fill's kink was retried with its stiff side, ``_stiffen_slack_fills``)}.
+        "residual_history_N", "step_m" (the last direction's step; nan where none was
+        solved), "step_history_m", "converged" (both tests at the end), "cg_converged",
+        "stalled", "line_search_trials", "accepted_by_slope", "stiffened_fill" (a stall
+        at a slack fill's kink was retried with its stiff side, ``_stiffen_slack_fills``)}.
         """
         tol = _checks.positive("tol", tol)
         max_steps = _checks.positive_int("max_steps", max_steps)
+        if step_tol is not None:
+            step_tol = _checks.positive("step_tol", step_tol)
         h = 1.0 if h is None else _checks.positive("h", h)
         if time is not None and time != self.time:
             for drv in self.drivers:
@@ -73,15 +94,15 @@ class QuasiStatic:
         exact = self.operator.exact_contact_hessian
         self.operator.exact_contact_hessian = True  # the load step's Newton: the contacts' exact, projected Hessian
         try:
-            return self._solve_equilibrium(tol, max_steps, h)
+            return self._solve_equilibrium(tol, max_steps, h, step_tol)
         finally:
             self.operator.exact_contact_hessian = exact
             for term in self.terms:  # a stiffened slack fill (_stiffen_slack_fills) lasts one load step
                 if getattr(term, "slack_stiffness", False):
                     term.slack_stiffness = False
 
-    def _solve_equilibrium(self, tol: float, max_steps: int, h: float) -> dict:
-        history = []
+    def _solve_equilibrium(self, tol: float, max_steps: int, h: float, step_tol: float | None) -> dict:
+        history, steps_m = [], []
         iterations = trials = by_slope = 0
         cg_ok, stalled, stiffened = True, False, False
         self._newton_buffers()
@@ -92,7 +113,12 @@ class QuasiStatic:
         history.append(res)
         steps = 0
         phi = previous = None
-        while res > tol and steps < max_steps:
+        step = math.inf  # the last direction's full step [m]: none solved yet
+
+        def settled():
+            return res <= tol and (step_tol is None or step <= step_tol)
+
+        while not settled() and steps < max_steps:
             if phi is None:
                 phi, _ = self.potential()
             self.save_iterate()
@@ -106,7 +132,9 @@ class QuasiStatic:
             cg_ok = cg_ok and ok
             steps += 1
             self.descent_direction(self.b)
-            self.cap_step(h)
+            step = self.full_step(h)
+            steps_m.append(step)
+            self.cap_step(h, step)
             pred = self._free_dot(self.b, self.dv)
             search = self.line_search(lambda alpha: self.potential(), phi, pred, h, move_velocity=False,
                                       slope=lambda: self.line_slope(h, 0.0, inertia=False))
@@ -128,7 +156,8 @@ class QuasiStatic:
         self._sample_end_of_step()
         self.last_iterations = iterations
         return {"steps": steps, "iterations": iterations, "residual_N": res, "residual_history_N": history,
-                "converged": res <= tol, "cg_converged": cg_ok,
+                "step_m": step if steps_m else math.nan, "step_history_m": steps_m,
+                "converged": settled(), "cg_converged": cg_ok,
                 "stalled": stalled, "line_search_trials": trials, "accepted_by_slope": by_slope,
                 "stiffened_fill": stiffened}
 
