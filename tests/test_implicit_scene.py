@@ -147,16 +147,33 @@ def test_quasi_static_run_reports_each_load_step(mini, tmp_path):
     rows = result.metrics
     for row in rows:
         assert row["equilibrium_converged"] is True and row["equilibrium_residual_N"] <= 1e-4
-        assert row["equilibrium_steps"] >= 0 and row["cg_converged"] is True
+        assert row["equilibrium_step_m"] <= 1e-6  # the default equilibrium_step_tolerance
+        assert row["equilibrium_steps"] >= 1 and row["cg_converged"] is True  # >= 1: the step is measured
     sim = result.world.simulator
     assert sim.residual_force()[0] <= 1e-4
     for b in result.world.bodies.values():
         assert not np.any(b.velocities.numpy())
     assert rows[-1]["touch.force_on_a_z_N"] > 0
-    assert "equilibrium_residual_N" in result.metrics_path.read_text().splitlines()[0]
+    header = result.metrics_path.read_text().splitlines()[0]
+    assert "equilibrium_residual_N" in header and "equilibrium_step_m" in header
     assert "load steps, quasi-static" in result.summary() and "equilibrium" in result.summary()
+    assert "largest final Newton step" in result.summary()
     stage = Usd.Stage.Open(str(tmp_path / "q.usda"))
     assert dict(stage.GetRootLayer().customLayerData)["quasi_static"] is True
+
+
+def test_an_unmet_step_tolerance_leaves_the_load_step_unsettled(mini, tmp_path):
+    """simulation.equilibrium_step_tolerance reaches the load step: at 1e-12 m, below the
+    float32 rounding of the positions (about 1e-9 m here), no load step settles within
+    its 3 iterations although the net force does (the same run's default settles it,
+    test above); the summary warns, naming the key."""
+    over = ["simulation.integrator=implicit", "simulation.quasi_static=true", "simulation.frames=1",
+            "simulation.equilibrium_step_tolerance=1e-12", "simulation.equilibrium_max_steps=3"]
+    result = run_scene(load_scene(mini, over), usd=tmp_path / "q.usda")
+    row = result.metrics[0]
+    assert row["equilibrium_steps"] == 3 and row["equilibrium_converged"] is False
+    assert row["equilibrium_residual_N"] <= 1e-4 and row["equilibrium_step_m"] > 1e-12
+    assert "no equilibrium within 3 steps" in result.summary() and "equilibrium_step_tolerance" in result.summary()
 
 
 def test_quasi_static_needs_the_implicit_integrator(mini):

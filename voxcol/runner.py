@@ -148,20 +148,23 @@ class RunResult:
                 lines.append("                converged in every frame")
         if rows and "equilibrium_converged" in rows[0]:
             tol = result.scene.simulation["equilibrium_tolerance"]
+            step_tol = result.scene.simulation["equilibrium_step_tolerance"]
             steps = [r["equilibrium_steps"] for r in rows]
             lines.append(f"  equilibrium   {sum(steps) / len(steps):.1f} Newton iterations per load step on average, "
                          f"at most {max(steps)}; largest final residual force "
-                         f"{max(r['equilibrium_residual_N'] for r in rows):.3g} N (tolerance {tol:g} N); "
+                         f"{max(r['equilibrium_residual_N'] for r in rows):.3g} N (tolerance {tol:g} N), largest "
+                         f"final Newton step {np.nanmax([r['equilibrium_step_m'] for r in rows]):.3g} m "
+                         f"(tolerance {step_tol:g} m); "
                          f"median wall time per load step {float(np.median([r['wall_time_s'] for r in rows])):.3g} s")
             unsettled = [r["frame"] for r in rows if not r["equilibrium_converged"] and not r.get("equilibrium_stalled")]
-            stalled = [r["frame"] for r in rows if r.get("equilibrium_stalled")]
+            stalled = [r["frame"] for r in rows if r.get("equilibrium_stalled") and not r["equilibrium_converged"]]
             if stalled:
                 lines.append(f"  WARNING       the line search found no lower energy in {len(stalled)} of {len(rows)} "
                              f"load steps (frames {_frame_list(stalled)}), left unsettled at the last accepted state")
             if unsettled:
                 lines.append(f"  WARNING       no equilibrium within {result.scene.simulation['equilibrium_max_steps']} "
                              f"steps in {len(unsettled)} of {len(rows)} load steps (frames {_frame_list(unsettled)}): raise "
-                             "simulation.equilibrium_max_steps or equilibrium_tolerance")
+                             "simulation.equilibrium_max_steps, equilibrium_tolerance or equilibrium_step_tolerance")
         lines.extend(planning.summary_lines(rows))
         lines.append(f"  wrote         {result.usd_path}")
         lines.append(f"                {result.metrics_path}")
@@ -400,7 +403,7 @@ def _run(scene: Scene, usd_path: Path, metrics_path: Path, n_frames: int, device
                 if quasi_static:  # a load step: drivers and fill at the frame's time, then equilibrium
                     equilibrium.update(sim.solve_equilibrium(
                         cfg["equilibrium_tolerance"], cfg["equilibrium_max_steps"], h=cfg["equilibrium_step"],
-                        time=frame / cfg["frame_rate"]))
+                        time=frame / cfg["frame_rate"], step_tol=cfg["equilibrium_step_tolerance"]))
                 else:
                     sim.step(substeps)
 
@@ -417,6 +420,7 @@ def _run(scene: Scene, usd_path: Path, metrics_path: Path, n_frames: int, device
             if quasi_static:
                 row.update({"equilibrium_steps": equilibrium["steps"],
                             "equilibrium_residual_N": equilibrium["residual_N"],
+                            "equilibrium_step_m": equilibrium["step_m"],
                             "equilibrium_converged": bool(equilibrium["converged"]),
                             "equilibrium_stalled": bool(equilibrium["stalled"])})
             # One shared copy of the column names, not one per row: a long run keeps
