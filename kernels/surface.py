@@ -29,6 +29,26 @@ The penalty is C2 in the gap g = delta - d (delta the contact thickness):
 approach speed only and regularised Coulomb friction on the normal force. The
 force f n acts on the query vertex and -w_k f n on the triangle's corners, w the
 barycentric weights of q: forces and torques about any point sum to zero.
+
+Creases (the blend, ``SurfaceLaw.crease_blend``). Over a concave edge (or under a
+convex one, for a vertex that went through) a vertex can lie in the face regions of
+both triangles that share the edge: its distance to the surface has two local minima,
+one on each face, and the closest one switches on the bisector, where the energy
+E(delta - min(d_a, d_b)) has a kink and the force jumps by f |n_a - n_b|. At rest a
+vertex sits on that kink, so no force tolerance below the jump can be met (measured:
+the quasi-static load steps that stall). With the blend, such a vertex takes
+
+    E = (1 - beta) E_a + beta E_b,   beta = B_b^2 / (B_a^2 + B_b^2),   B = s - |d|,
+
+s its distance to the shared edge: B is how far each minimum lies below the saddle
+between them, so beta is 1/2 on the bisector and 0 where the far minimum merges into
+the edge and vanishes (B_b = 0, with its gradient: E is C1 there, and smooth across the
+bisector). The force is -grad E exactly (``crease_force``): the two contacts' forces
+weighted, plus (E_a - E_b) grad beta along grad d_a, grad d_b and grad s, each a
+force along a line through the query vertex balanced by its feature's corners, so
+forces and torques still sum to zero. Anywhere else (a vertex over one face, an edge
+or a corner, every convex crease from outside) beta = 0 and the rule is the closest
+triangle's, bit for bit.
 """
 
 import warp as wp
@@ -52,6 +72,7 @@ class SurfaceLaw:
     friction: float  # Coulomb mu [-]
     slip_speed: float  # its regularisation v_s [m/s]
     thickness: float  # delta [m]
+    crease_blend: int  # 1: blend the two faces of a crease (module docstring), 0: the closest triangle alone
 
 
 @wp.struct
@@ -77,6 +98,19 @@ class Hits:
     n: wp.array(dtype=wp.vec3)
     d: wp.array(dtype=float)
     region: wp.array(dtype=wp.int32)
+    # The crease partner (``crease_partner``; alt = -1 without one): the neighbour across
+    # an edge of the closest triangle whose own closest point is also in its face, its
+    # weights, normal and signed distance, and the shared edge (its two vertices, the
+    # parameter t of its closest point from edge[0], the unit direction m from that
+    # point to the query vertex and the distance s [m]).
+    alt: wp.array(dtype=wp.int32)
+    alt_w: wp.array(dtype=wp.vec3)
+    alt_n: wp.array(dtype=wp.vec3)
+    alt_d: wp.array(dtype=float)
+    alt_edge: wp.array(dtype=wp.vec2i)
+    alt_t: wp.array(dtype=float)
+    alt_m: wp.array(dtype=wp.vec3)
+    alt_s: wp.array(dtype=float)
 
 
 @wp.func
@@ -227,6 +261,69 @@ def signed_hit(x: wp.vec3, pa: wp.vec3, pb: wp.vec3, pc: wp.vec3, side: Triangle
     return w, region, n, d, True
 
 
+@wp.func
+def edge_neighbour(side: TriangleSide, t: int, i: int, j: int) -> int:
+    """The triangle other than t with the edge (i, j), -1 on an open boundary."""
+    found = int(-1)
+    for e in range(side.incident_offsets[i], side.incident_offsets[i + 1]):
+        u = side.incident[e]
+        if u != t and has_vertex(side.triangles[u], j):
+            found = u
+    return found
+
+
+@wp.func
+def crease_weights(d_a: float, d_b: float, s: float):
+    """The blend of a crease (module docstring) from the signed distances d_a, d_b [m]
+    to the closest face and its partner and the distance s [m] to their edge:
+    (beta, c, B_a, B_b), grad beta = c (B_a grad B_b - B_b grad B_a)."""
+    b_a = s - wp.abs(d_a)
+    b_b = s - wp.abs(d_b)
+    den = b_a * b_a + b_b * b_b
+    beta = b_b * b_b / den
+    c = 2.0 * b_a * b_b / (den * den)
+    return beta, c, b_a, b_b
+
+
+@wp.func
+def crease_partner(x: wp.vec3, best: int, d_best: float, side: TriangleSide, positions_t: wp.array(dtype=wp.vec3),
+                   hits: Hits, t: int):
+    """Query t's crease partner (``Hits.alt``): of the closest triangle's (face region)
+    neighbours across its three edges, one whose own closest point is in its face too,
+    with both minima below the edge between them (B_a, B_b > 0); of several, the one
+    with the larger B_b."""
+    tri = side.triangles[best]
+    found = int(-1)
+    found_b = float(0.0)
+    for k in range(3):
+        i = tri[(k + 1) % 3]
+        j = tri[(k + 2) % 3]
+        u = edge_neighbour(side, best, i, j)
+        if u >= 0:
+            tu = side.triangles[u]
+            w, region, n, d, ok = signed_hit(x, positions_t[tu[0]], positions_t[tu[1]], positions_t[tu[2]], side,
+                                             positions_t, u)
+            if ok and region == REGION_FACE:
+                xi = positions_t[i]
+                e = positions_t[j] - xi
+                te = wp.clamp(wp.dot(x - xi, e) / wp.max(wp.dot(e, e), 1.0e-30), 0.0, 1.0)
+                r = x - (xi + te * e)
+                s = wp.length(r)
+                b_a = s - wp.abs(d_best)
+                b_b = s - wp.abs(d)
+                if b_a > 0.0 and b_b > found_b:
+                    found = u
+                    found_b = b_b
+                    hits.alt_w[t] = w
+                    hits.alt_n[t] = n
+                    hits.alt_d[t] = d
+                    hits.alt_edge[t] = wp.vec2i(i, j)
+                    hits.alt_t[t] = te
+                    hits.alt_m[t] = r / s
+                    hits.alt_s[t] = s
+    hits.alt[t] = found
+
+
 @wp.kernel
 def surface_query(
     grid: Grid,
@@ -238,10 +335,12 @@ def surface_query(
     vertices_q: wp.array(dtype=wp.int32),
     reach: wp.array(dtype=float),
     band: float,
+    blend: int,
     hits: Hits,
 ):
     """One query vertex per thread: its closest triangle within ``band`` [m] and the
     signed distance, normal and weights (``Hits``); -1 when none is within the band.
+    With ``blend`` (``SurfaceLaw.crease_blend``) also its crease partner, if any.
 
     Visits the voxels overlapping the cube of half-width reach[0] around x (clamped
     to the grid, so a query outside the grid still finds triangles inside it) and
@@ -249,6 +348,7 @@ def surface_query(
     """
     t = wp.tid()
     hits.triangle[t] = -1
+    hits.alt[t] = -1
     x = positions_q[vertices_q[t]]
     rho = reach[0]
     anchor = grid_anchor(bounds)
@@ -295,6 +395,8 @@ def surface_query(
     hits.n[t] = n
     hits.d[t] = d
     hits.region[t] = region
+    if blend != 0 and region == REGION_FACE:
+        crease_partner(x, best, d, side, positions_t, hits, t)
 
 
 @wp.func
@@ -366,6 +468,45 @@ def contact_force(g: float, n: wp.vec3, v_rel: wp.vec3, law: SurfaceLaw) -> wp.v
     return fn * n - friction_damping(law, fn, v_rel - vn * n) * (v_rel - vn * n)
 
 
+@wp.func
+def unit_sign(d: float) -> float:
+    if d < 0.0:
+        return -1.0
+    return 1.0
+
+
+@wp.func
+def crease_energy(hits: Hits, law: SurfaceLaw, t: int) -> float:
+    """(1 - beta) E(delta - d_a) + beta E(delta - d_b) [J] of a query with a partner."""
+    beta, c, b_a, b_b = crease_weights(hits.d[t], hits.alt_d[t], hits.alt_s[t])
+    return ((1.0 - beta) * gap_energy(law.thickness - hits.d[t], law)
+            + beta * gap_energy(law.thickness - hits.alt_d[t], law))
+
+
+@wp.func
+def crease_force(hits: Hits, side: TriangleSide, v_q: wp.vec3, velocities_t: wp.array(dtype=wp.vec3),
+                 law: SurfaceLaw, t: int):
+    """-grad E of a query with a crease partner, as three balanced parts (module
+    docstring): F_a [N] on the query vertex with -w_a,k F_a on the closest triangle's
+    corners, F_b likewise on the partner's, and F_e on the query vertex with
+    -(1 - t) F_e, -t F_e on the shared edge's two ends. Damping and friction act per
+    face, weighted as its energy."""
+    d_a = hits.d[t]
+    d_b = hits.alt_d[t]
+    beta, c, b_a, b_b = crease_weights(d_a, d_b, hits.alt_s[t])
+    g_a = law.thickness - d_a
+    g_b = law.thickness - d_b
+    n_a = hits.n[t]
+    n_b = hits.alt_n[t]
+    f_a = contact_force(g_a, n_a, v_q - corner_velocity(velocities_t, side.triangles[hits.triangle[t]], hits.w[t]), law)
+    f_b = contact_force(g_b, n_b, v_q - corner_velocity(velocities_t, side.triangles[hits.alt[t]], hits.alt_w[t]), law)
+    de = gap_energy(g_b, law) - gap_energy(g_a, law)
+    big_a = (1.0 - beta) * f_a - de * c * b_b * unit_sign(d_a) * n_a
+    big_b = beta * f_b + de * c * b_a * unit_sign(d_b) * n_b
+    big_e = -de * c * (b_a - b_b) * hits.alt_m[t]
+    return big_a, big_b, big_e
+
+
 @wp.kernel
 def surface_forces(
     hits: Hits,
@@ -383,6 +524,28 @@ def surface_forces(
     """The penalty of each query vertex with a hit: f n (+ friction) on it, -w_k of
     that on its triangle's corners."""
     t = wp.tid()
+    if hits.triangle[t] >= 0 and hits.alt[t] >= 0:
+        iq = vertices_q[t]
+        big_a, big_b, big_e = crease_force(hits, side, velocities_q[iq], velocities_t, law, t)
+        f = big_a + big_b + big_e
+        wp.atomic_add(forces_q, iq, f)
+        wp.atomic_add(record_q, iq, f)
+        ta = side.triangles[hits.triangle[t]]
+        tb = side.triangles[hits.alt[t]]
+        wa = hits.w[t]
+        wb = hits.alt_w[t]
+        for k in range(3):
+            wp.atomic_sub(forces_t, ta[k], wa[k] * big_a)
+            wp.atomic_sub(record_t, ta[k], wa[k] * big_a)
+            wp.atomic_sub(forces_t, tb[k], wb[k] * big_b)
+            wp.atomic_sub(record_t, tb[k], wb[k] * big_b)
+        edge = hits.alt_edge[t]
+        te = hits.alt_t[t]
+        wp.atomic_sub(forces_t, edge[0], (1.0 - te) * big_e)
+        wp.atomic_sub(record_t, edge[0], (1.0 - te) * big_e)
+        wp.atomic_sub(forces_t, edge[1], te * big_e)
+        wp.atomic_sub(record_t, edge[1], te * big_e)
+        return
     g = hit_gap(hits, law, t)
     if g <= 0.0:
         return
@@ -400,23 +563,20 @@ def surface_forces(
 
 @wp.kernel
 def surface_energies(hits: Hits, law: SurfaceLaw, out: wp.array(dtype=float)):
-    """Per query vertex: E(delta - d) [J] (0 without a hit)."""
+    """Per query vertex: E(delta - d) [J] (0 without a hit), blended at a crease."""
     t = wp.tid()
+    if hits.triangle[t] >= 0 and hits.alt[t] >= 0:
+        out[t] = crease_energy(hits, law, t)
+        return
     out[t] = gap_energy(hit_gap(hits, law, t), law)
 
 
 @wp.func
-def fixed_normal_rule(hits: Hits, side: TriangleSide, vertices_q: wp.array(dtype=wp.int32),
-                      velocities_q: wp.array(dtype=wp.vec3), velocities_t: wp.array(dtype=wp.vec3), law: SurfaceLaw,
-                      t: int, g: float) -> ContactRule:
-    """Query t's contact (gap g > 0 [m]) as a slot rule in body numbering: vertices,
-    weights, normal, kn = f'(g) = k min(g/delta, 1), damping c min(g/delta, 1) on
-    approach, friction's transverse damping."""
-    iq = vertices_q[t]
-    tri = side.triangles[hits.triangle[t]]
-    w = hits.w[t]
+def face_rule(iq: int, tri: wp.vec3i, w: wp.vec3, n: wp.vec3, velocities_q: wp.array(dtype=wp.vec3),
+              velocities_t: wp.array(dtype=wp.vec3), law: SurfaceLaw, g: float) -> ContactRule:
+    """``fixed_normal_rule`` of query vertex iq against triangle ``tri`` (weights w,
+    normal n, gap g > 0 [m])."""
     v_rel = velocities_q[iq] - corner_velocity(velocities_t, tri, w)
-    n = hits.n[t]
     vn = wp.dot(v_rel, n)
     kn = law.stiffness * ramp(g, law)
     cn = float(0.0)
@@ -433,6 +593,17 @@ def fixed_normal_rule(hits: Hits, side: TriangleSide, vertices_q: wp.array(dtype
     return r
 
 
+@wp.func
+def fixed_normal_rule(hits: Hits, side: TriangleSide, vertices_q: wp.array(dtype=wp.int32),
+                      velocities_q: wp.array(dtype=wp.vec3), velocities_t: wp.array(dtype=wp.vec3), law: SurfaceLaw,
+                      t: int, g: float) -> ContactRule:
+    """Query t's contact (gap g > 0 [m]) as a slot rule in body numbering: vertices,
+    weights, normal, kn = f'(g) = k min(g/delta, 1), damping c min(g/delta, 1) on
+    approach, friction's transverse damping."""
+    return face_rule(vertices_q[t], side.triangles[hits.triangle[t]], hits.w[t], hits.n[t], velocities_q,
+                     velocities_t, law, g)
+
+
 @wp.kernel
 def surface_jacobians(
     hits: Hits,
@@ -444,6 +615,7 @@ def surface_jacobians(
     offset_q: int,
     offset_t: int,
     base: int,
+    base_alt: int,
     ck: float,
     cc: float,
     jac: ContactJac,
@@ -452,10 +624,38 @@ def surface_jacobians(
     """The Jacobian of ``surface_forces`` with n and w held fixed over the step:
     d = n . (x_q - sum w_k x_k) + const, so -df/dx = f'(g) J^T n n^T J with
     f'(g) = k min(g/delta, 1); damping c min(g/delta, 1) n n^T on approach; friction
-    as the penalty rules (transverse damping mu f_n / sqrt(|v_t|^2 + v_s^2))."""
+    as the penalty rules (transverse damping mu f_n / sqrt(|v_t|^2 + v_s^2)). A query
+    with a crease partner fills slot ``base + t`` with its closest face's, weighted
+    1 - beta, and ``base_alt + t`` with the partner's, weighted beta (beta's own
+    derivatives left out); ``base_alt + t`` is inactive otherwise."""
     t = wp.tid()
     slot = base + t
     jac.idx[slot] = wp.vec4i(-1, -1, -1, -1)
+    jac.idx[base_alt + t] = wp.vec4i(-1, -1, -1, -1)
+    if hits.triangle[t] >= 0 and hits.alt[t] >= 0:
+        beta, c, b_a, b_b = crease_weights(hits.d[t], hits.alt_d[t], hits.alt_s[t])
+        iq = vertices_q[t]
+        for which in range(2):
+            tri = side.triangles[hits.triangle[t]]
+            w = hits.w[t]
+            n = hits.n[t]
+            g = law.thickness - hits.d[t]
+            share = 1.0 - beta
+            s = slot
+            if which == 1:
+                tri = side.triangles[hits.alt[t]]
+                w = hits.alt_w[t]
+                n = hits.alt_n[t]
+                g = law.thickness - hits.alt_d[t]
+                share = beta
+                s = base_alt + t
+            if g > 0.0:
+                r = face_rule(iq, tri, w, n, velocities_q, velocities_t, law, g)
+                r.kn = share * r.kn
+                r.cn = share * r.cn
+                r.cf = share * r.cf
+                write_rule(jac, s, r, offset_q, offset_t, 0.0, ck, cc, pdiag)
+        return
     g = hit_gap(hits, law, t)
     if g <= 0.0:
         return

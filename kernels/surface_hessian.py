@@ -43,8 +43,8 @@ import warp as wp
 
 from .geometry import REGION_EDGE, REGION_FACE, REGION_VERTEX
 from .implicit import ContactJac, upper_slot, write_rule
-from .surface import (Hits, SurfaceLaw, TriangleSide, contact_force, fixed_normal_rule, gap_force, hit_gap, ramp,
-                      signed_hit)
+from .surface import (Hits, SurfaceLaw, TriangleSide, contact_force, crease_weights, face_rule, gap_force, hit_gap,
+                      ramp, signed_hit)
 
 wp.set_module_options({"enable_backward": False})
 
@@ -274,6 +274,36 @@ def contact_hessian(region: int, x: wp.vec3, pa: wp.vec3, pb: wp.vec3, pc: wp.ve
     return hy
 
 
+@wp.func
+def face_hessian_slot(jac: ContactJac, slot: int, iq: int, tri: wp.vec3i, w: wp.vec3, n: wp.vec3, d: float,
+                      region: int, share: float, positions_q: wp.array(dtype=wp.vec3),
+                      positions_t: wp.array(dtype=wp.vec3), velocities_q: wp.array(dtype=wp.vec3),
+                      velocities_t: wp.array(dtype=wp.vec3), law: SurfaceLaw, offset_q: int, offset_t: int, psd: int,
+                      ck: float, cc: float, pdiag: wp.array(dtype=wp.mat33)):
+    """Slot ``slot``: ``share`` times the exact Hessian block matrix of query vertex iq's
+    contact with triangle ``tri`` (weights w, normal n, signed distance d [m], the
+    closest point's region), with its damping and friction; nothing where g <= 0."""
+    g = law.thickness - d
+    if g <= 0.0:
+        return
+    r = face_rule(iq, tri, w, n, velocities_q, velocities_t, law, g)
+    r.kn = 0.0  # the stiffness is the block matrix below
+    r.cn = share * r.cn
+    r.cf = share * r.cf
+    write_rule(jac, slot, r, offset_q, offset_t, 0.0, ck, cc, pdiag)
+    hy = contact_hessian(region, positions_q[iq], positions_t[tri[0]], positions_t[tri[1]], positions_t[tri[2]], r.n,
+                         d, law, psd)
+    if share != 1.0:
+        hy = share * hy
+    order = feature_corners(region)
+    idx = jac.idx[slot]
+    for a in range(4):
+        for b in range(a, 4):
+            jac.hess[slot, upper_slot(a, b)] = slot_block(hy, order, a, b)
+        wp.atomic_add(pdiag, idx[a], ck * jac.hess[slot, upper_slot(a, a)])
+    jac.full[slot] = 1
+
+
 @wp.kernel
 def surface_hessians(
     hits: Hits,
@@ -288,6 +318,7 @@ def surface_hessians(
     offset_t: int,
     base: int,
     psd: int,
+    base_alt: int,
     ck: float,
     cc: float,
     jac: ContactJac,
@@ -296,28 +327,29 @@ def surface_hessians(
     """The Jacobian of ``surface.surface_forces`` with the exact stiffness: slot
     ``base + t`` holds the contact's Hess E (PSD-projected where ``psd``) as its block
     matrix, and its damping and friction as ``surface_jacobians`` does (kn = 0 there);
-    adds ck Hess E's diagonal blocks and the damping's to ``pdiag``."""
+    adds ck Hess E's diagonal blocks and the damping's to ``pdiag``. A query with a
+    crease partner: slot ``base + t`` its closest face's, weighted 1 - beta, and
+    ``base_alt + t`` the partner's, weighted beta (each projected; beta's own
+    derivatives are left out: measured to cost iterations, not the solution, since
+    the force and energy are exact); ``base_alt + t`` is inactive otherwise."""
     t = wp.tid()
     slot = base + t
     jac.idx[slot] = wp.vec4i(-1, -1, -1, -1)
-    g = hit_gap(hits, law, t)
-    if g <= 0.0:
+    jac.idx[base_alt + t] = wp.vec4i(-1, -1, -1, -1)
+    if hits.triangle[t] >= 0 and hits.alt[t] >= 0:
+        beta, c, b_a, b_b = crease_weights(hits.d[t], hits.alt_d[t], hits.alt_s[t])
+        face_hessian_slot(jac, slot, vertices_q[t], side.triangles[hits.triangle[t]], hits.w[t], hits.n[t],
+                          hits.d[t], REGION_FACE, 1.0 - beta, positions_q, positions_t, velocities_q, velocities_t, law,
+                          offset_q, offset_t, psd, ck, cc, pdiag)
+        face_hessian_slot(jac, base_alt + t, vertices_q[t], side.triangles[hits.alt[t]], hits.alt_w[t],
+                          hits.alt_n[t], hits.alt_d[t], REGION_FACE, beta, positions_q, positions_t, velocities_q,
+                          velocities_t, law, offset_q, offset_t, psd, ck, cc, pdiag)
         return
-    r = fixed_normal_rule(hits, side, vertices_q, velocities_q, velocities_t, law, t, g)
-    r.kn = 0.0  # the stiffness is the block matrix below
-    write_rule(jac, slot, r, offset_q, offset_t, 0.0, ck, cc, pdiag)
-    iq = vertices_q[t]
-    tri = side.triangles[hits.triangle[t]]
-    region = hits.region[t]
-    hy = contact_hessian(region, positions_q[iq], positions_t[tri[0]], positions_t[tri[1]], positions_t[tri[2]], r.n,
-                         hits.d[t], law, psd)
-    order = feature_corners(region)
-    idx = jac.idx[slot]
-    for a in range(4):
-        for b in range(a, 4):
-            jac.hess[slot, upper_slot(a, b)] = slot_block(hy, order, a, b)
-        wp.atomic_add(pdiag, idx[a], ck * jac.hess[slot, upper_slot(a, a)])
-    jac.full[slot] = 1
+    if hit_gap(hits, law, t) <= 0.0:
+        return
+    face_hessian_slot(jac, slot, vertices_q[t], side.triangles[hits.triangle[t]], hits.w[t], hits.n[t], hits.d[t],
+                      hits.region[t], 1.0, positions_q, positions_t, velocities_q, velocities_t, law, offset_q,
+                      offset_t, psd, ck, cc, pdiag)
 
 
 # -- probes for the tests ------------------------------------------------------------

@@ -428,6 +428,7 @@ def test_gap_law_is_c2_and_the_kernels_energy_is_its_closed_form(device):
     hits.d = wp.array(d, dtype=float, device=device)
     hits.w = wp.zeros(len(g), dtype=wp.vec3, device=device)
     hits.n = wp.zeros(len(g), dtype=wp.vec3, device=device)
+    hits.alt = wp.full(len(g), -1, dtype=wp.int32, device=device)  # no crease partners
     wp.launch(surface_kernels.surface_energies, dim=len(g), inputs=[hits, law, out], device=device)
     # float32 of d and E: relative 1e-6 (measured 3e-7).
     np.testing.assert_allclose(out.numpy(), energy(delta - d.astype(np.float64)), rtol=1e-5, atol=1e-13)

@@ -95,11 +95,19 @@ class _Side:
         h.n = wp.zeros(n, dtype=wp.vec3, device=d)
         h.d = wp.zeros(n, dtype=float, device=d)
         h.region = wp.zeros(n, dtype=wp.int32, device=d)
+        h.alt = wp.full(n, -1, dtype=wp.int32, device=d)
+        h.alt_w = wp.zeros(n, dtype=wp.vec3, device=d)
+        h.alt_n = wp.zeros(n, dtype=wp.vec3, device=d)
+        h.alt_d = wp.zeros(n, dtype=float, device=d)
+        h.alt_edge = wp.zeros(n, dtype=wp.vec2i, device=d)
+        h.alt_t = wp.zeros(n, dtype=float, device=d)
+        h.alt_m = wp.zeros(n, dtype=wp.vec3, device=d)
+        h.alt_s = wp.zeros(n, dtype=float, device=d)
         self.hits = h
         self.reach = wp.zeros(1, dtype=float, device=d)
         self.energies = wp.zeros(n, dtype=float, device=d)  # energy()'s per-vertex scratch [J]
 
-    def query(self, data, sorted_side, band: float, cell_of=None):
+    def query(self, data, sorted_side, band: float, blend: int, cell_of=None):
         """The query body's surface vertices against the triangles found through the
         triangle body's vertices in ``sorted_side``; ``cell_of`` (per triangle-body
         surface vertex, -1 outside the grid) limits the reach to the triangles at
@@ -118,7 +126,7 @@ class _Side:
         if self.num_queries:
             wp.launch(surface_kernels.surface_query, dim=self.num_queries, device=d,
                       inputs=[data.grid, data.bounds, sorted_side, self.side, self.tri_body.positions,
-                              self.query_body.positions, self.queries, self.reach, band, self.hits])
+                              self.query_body.positions, self.queries, self.reach, band, blend, self.hits])
 
 
 @dataclass
@@ -160,6 +168,7 @@ class SurfaceEliminator:
         law.friction = _checks.non_negative("friction", friction)
         law.slip_speed = _checks.positive("slip_speed", slip_speed)
         law.thickness = _checks.positive("thickness", thickness)
+        law.crease_blend = 0  # on for quasi-static load steps (``QuasiStatic.solve_equilibrium``)
         self.law = law
         self.params = law  # what Collision.stability_damping reads
         self.margin = law.thickness if margin is None else _checks.positive("margin", margin)
@@ -233,10 +242,11 @@ class SurfaceEliminator:
                       inputs=[body_b.positions, body_b.surface_vertices, grid_b.cell_of, grid_b.rank,
                               grid_b.offsets, 1],
                       outputs=[grid_b.sorted_index, grid_b.sorted_positions])
-        to_b.query(data, data.sorted, self.band)
+        blend = int(self.law.crease_blend)
+        to_b.query(data, data.sorted, self.band, blend)
         # B's triangles: the reach of those at corners in the grid only (B is the large
         # body; A's few triangles are all measured).
-        to_a.query(data, grid_b.sorted, self.band, cell_of=grid_b.cell_of if nb else None)
+        to_a.query(data, grid_b.sorted, self.band, blend, cell_of=grid_b.cell_of if nb else None)
 
     # -- the eliminator interface -----------------------------------------------------
     def apply(self, detector, body_a, body_b, record_a, record_b):
@@ -251,26 +261,30 @@ class SurfaceEliminator:
                           outputs=[q.forces, t.forces, rec_q, rec_t])
 
     def slot_count(self, detector) -> int:
-        return detector.num_b + detector.num_a  # one slot per surface vertex of either body
+        # two slots per surface vertex of either body: its contact, and its crease partner's
+        return 2 * (detector.num_b + detector.num_a)
 
     def assemble(self, op, collision, base, ck, cc):
         """The contacts' Jacobian slots: with the operator's ``exact_contact_hessian``
         the exact Hessian of each contact's energy (``voxcol.kernels.surface_hessian``,
         PSD-projected when ``op.psd``), else the fixed-normal J^T n n^T J."""
         exact = op.exact_contact_hessian
-        for side in self._bind(collision.detector, collision.body_a, collision.body_b).sides:
+        sides = self._bind(collision.detector, collision.body_a, collision.body_b).sides
+        base_alt = base + sum(side.num_queries for side in sides)  # the partners' slots follow the contacts'
+        for side in sides:
             if side.num_queries:
                 q, t = side.query_body, side.tri_body
                 if exact:
                     wp.launch(surface_hessian_kernels.surface_hessians, dim=side.num_queries, device=op.device,
                               inputs=[side.hits, side.side, side.queries, q.positions, t.positions, q.velocities,
-                                      t.velocities, self.law, q.offset, t.offset, base, 1 if op.psd else 0, ck, cc,
-                                      op.contact_jac, op.pdiag])
+                                      t.velocities, self.law, q.offset, t.offset, base, 1 if op.psd else 0, base_alt,
+                                      ck, cc, op.contact_jac, op.pdiag])
                 else:
                     wp.launch(surface_kernels.surface_jacobians, dim=side.num_queries, device=op.device,
                               inputs=[side.hits, side.side, side.queries, q.velocities, t.velocities, self.law,
-                                      q.offset, t.offset, base, ck, cc, op.contact_jac, op.pdiag])
+                                      q.offset, t.offset, base, base_alt, ck, cc, op.contact_jac, op.pdiag])
             base += side.num_queries
+            base_alt += side.num_queries
 
     def num_contacts(self, detector) -> int:
         """Surface vertices of either body closer than the thickness to the other

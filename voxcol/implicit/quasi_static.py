@@ -12,6 +12,7 @@ import warp as wp
 
 from .. import _checks
 from ..kernels import cg as cgk
+from ..kernels.types import Eliminator
 
 
 # Reusing a multigrid's levels between the Newton iterates of a load step: measured on
@@ -72,10 +73,16 @@ class QuasiStatic:
             b.velocities.zero_()
         exact = self.operator.exact_contact_hessian
         self.operator.exact_contact_hessian = True  # the load step's Newton: the contacts' exact, projected Hessian
+        laws = [c.eliminator.law for c in self.collisions if c.eliminator.kind == Eliminator.SURFACE]
+        blends = [law.crease_blend for law in laws]
+        for law in laws:  # an energy smooth across creases, without which a vertex at rest on one stalls the step
+            law.crease_blend = 1
         try:
             return self._solve_equilibrium(tol, max_steps, h)
         finally:
             self.operator.exact_contact_hessian = exact
+            for law, blend in zip(laws, blends):
+                law.crease_blend = blend
             for term in self.terms:  # a stiffened slack fill (_stiffen_slack_fills) lasts one load step
                 if getattr(term, "slack_stiffness", False):
                     term.slack_stiffness = False
