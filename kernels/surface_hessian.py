@@ -51,6 +51,7 @@ wp.set_module_options({"enable_backward": False})
 mat99 = wp.types.matrix(shape=(9, 9), dtype=float)
 vec9 = wp.types.vector(length=9, dtype=float)
 mat1212 = wp.types.matrix(shape=(12, 12), dtype=float)
+mat53 = wp.types.matrix(shape=(5, 3), dtype=float)  # a gradient over (x, i, j, o_a, o_b): a crease's 5 vertices
 
 MIN_DISTANCE = wp.constant(1.0e-3)  # of the thickness: the least |d| whose 1/|d| curvature is used
 JACOBI_SWEEPS = wp.constant(16)  # cyclic sweeps at most (a 9x9 converges in 5-8)
@@ -275,6 +276,137 @@ def contact_hessian(region: int, x: wp.vec3, pa: wp.vec3, pb: wp.vec3, pc: wp.ve
 
 
 @wp.func
+def add_face_gradient(m: mat53, scale: float, n: wp.vec3, tri: wp.vec3i, w: wp.vec3, i: int, j: int,
+                      opposite: int) -> mat53:
+    """m + scale grad d of a face contact (n on x, -w_k n on corner k) over the crease's
+    vertices (x, i, j, o_a, o_b); the corner that is neither i nor j is row ``opposite``."""
+    out = m
+    for c in range(3):
+        out[0, c] = out[0, c] + scale * n[c]
+    for k in range(3):
+        row = opposite
+        if tri[k] == i:
+            row = 1
+        if tri[k] == j:
+            row = 2
+        for c in range(3):
+            out[row, c] = out[row, c] - scale * w[k] * n[c]
+    return out
+
+
+@wp.func
+def mat53_dot(a: mat53, b: mat53) -> float:
+    total = float(0.0)
+    for r in range(5):
+        for c in range(3):
+            total = total + a[r, c] * b[r, c]
+    return total
+
+
+@wp.func
+def crease_valley(hits: Hits, side: TriangleSide, law: SurfaceLaw, t: int):
+    """The positive part of the blend's cross term grad beta g^T + g grad beta^T,
+    g = grad E_b - grad E_a (what keeps a vertex in the crease; at the bisector it is
+    (f / B) u u^T, u = grad d_a - grad d_b): (lambda, e) with lambda = p . q + |p| |q|
+    along e = (p/|p| + q/|q|) / |...| over (x, i, j, o_a, o_b), o_a's and o_b's rows
+    lumped onto i and j by their weights so that it fits the partner's slot."""
+    d_a = hits.d[t]
+    d_b = hits.alt_d[t]
+    beta, c, b_a, b_b = crease_weights(d_a, d_b, hits.alt_s[t])
+    ta = side.triangles[hits.triangle[t]]
+    tb = side.triangles[hits.alt[t]]
+    edge = hits.alt_edge[t]
+    i = edge[0]
+    j = edge[1]
+    n_a = hits.n[t]
+    n_b = hits.alt_n[t]
+    w_a = hits.w[t]
+    w_b = hits.alt_w[t]
+    s_a = 1.0
+    if d_a < 0.0:
+        s_a = -1.0
+    s_b = 1.0
+    if d_b < 0.0:
+        s_b = -1.0
+    p = mat53(0.0)  # grad beta = c ((B_a - B_b) grad s - B_a s_b grad d_b + B_b s_a grad d_a)
+    m = hits.alt_m[t]
+    te = hits.alt_t[t]
+    ke = c * (b_a - b_b)
+    for col in range(3):
+        p[0, col] = ke * m[col]
+        p[1, col] = -ke * (1.0 - te) * m[col]
+        p[2, col] = -ke * te * m[col]
+    p = add_face_gradient(p, -c * b_a * s_b, n_b, tb, w_b, i, j, 4)
+    p = add_face_gradient(p, c * b_b * s_a, n_a, ta, w_a, i, j, 3)
+    q = mat53(0.0)  # g = f_a grad d_a - f_b grad d_b
+    q = add_face_gradient(q, gap_force(law.thickness - d_a, law), n_a, ta, w_a, i, j, 3)
+    q = add_face_gradient(q, -gap_force(law.thickness - d_b, law), n_b, tb, w_b, i, j, 4)
+    pp = wp.sqrt(mat53_dot(p, p))
+    qq = wp.sqrt(mat53_dot(q, q))
+    e = mat53(0.0)
+    lam = float(0.0)
+    if pp > 0.0 and qq > 0.0:
+        lam = mat53_dot(p, q) + pp * qq
+        e = p / pp + q / qq
+        norm = wp.sqrt(mat53_dot(e, e))
+        if norm > 0.0:
+            e = e / norm
+        else:
+            lam = 0.0
+    # lump the opposite corners onto the edge (their weights' split keeps e translation-free)
+    la = float(0.5)
+    lb = float(0.5)
+    for k in range(3):
+        if ta[k] == i:
+            la = w_a[k]
+        if tb[k] == i:
+            lb = w_b[k]
+    ja = float(0.5)
+    jb = float(0.5)
+    for k in range(3):
+        if ta[k] == j:
+            ja = w_a[k]
+        if tb[k] == j:
+            jb = w_b[k]
+    ra = la / wp.max(la + ja, 1.0e-12)
+    rb = lb / wp.max(lb + jb, 1.0e-12)
+    for col in range(3):
+        e[1, col] = e[1, col] + ra * e[3, col] + rb * e[4, col]
+        e[2, col] = e[2, col] + (1.0 - ra) * e[3, col] + (1.0 - rb) * e[4, col]
+    return lam, wp.vec3(e[0, 0], e[0, 1], e[0, 2]), wp.vec3(e[1, 0], e[1, 1], e[1, 2]), wp.vec3(e[2, 0], e[2, 1], e[2, 2])
+
+
+@wp.func
+def add_valley(jac: ContactJac, slot: int, tb: wp.vec3i, i: int, j: int, lam: float, e_x: wp.vec3, e_i: wp.vec3,
+               e_j: wp.vec3, ck: float, pdiag: wp.array(dtype=wp.mat33)):
+    """Adds lam e e^T over (x, i, j) to the partner's slot (vertices x, tb[0..2])."""
+    pos = wp.vec3i(0, 0, 0)  # slot positions of x, i, j
+    for k in range(3):
+        if tb[k] == i:
+            pos[1] = k + 1
+        if tb[k] == j:
+            pos[2] = k + 1
+    idx = jac.idx[slot]
+    for a in range(3):
+        ea = e_x
+        if a == 1:
+            ea = e_i
+        if a == 2:
+            ea = e_j
+        for b in range(3):
+            eb = e_x
+            if b == 1:
+                eb = e_i
+            if b == 2:
+                eb = e_j
+            if pos[a] <= pos[b]:
+                blk = lam * wp.outer(ea, eb)
+                jac.hess[slot, upper_slot(pos[a], pos[b])] = jac.hess[slot, upper_slot(pos[a], pos[b])] + blk
+                if a == b:
+                    wp.atomic_add(pdiag, idx[pos[a]], ck * blk)
+
+
+@wp.func
 def face_hessian_slot(jac: ContactJac, slot: int, iq: int, tri: wp.vec3i, w: wp.vec3, n: wp.vec3, d: float,
                       region: int, share: float, positions_q: wp.array(dtype=wp.vec3),
                       positions_t: wp.array(dtype=wp.vec3), velocities_q: wp.array(dtype=wp.vec3),
@@ -344,6 +476,12 @@ def surface_hessians(
         face_hessian_slot(jac, base_alt + t, vertices_q[t], side.triangles[hits.alt[t]], hits.alt_w[t],
                           hits.alt_n[t], hits.alt_d[t], REGION_FACE, beta, positions_q, positions_t, velocities_q,
                           velocities_t, law, offset_q, offset_t, psd, ck, cc, pdiag)
+        if jac.idx[base_alt + t][0] >= 0:
+            lam, e_x, e_i, e_j = crease_valley(hits, side, law, t)
+            if lam > 0.0:
+                edge = hits.alt_edge[t]
+                add_valley(jac, base_alt + t, side.triangles[hits.alt[t]], edge[0], edge[1], lam, e_x, e_i, e_j, ck,
+                           pdiag)
         return
     if hit_gap(hits, law, t) <= 0.0:
         return
