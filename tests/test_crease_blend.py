@@ -179,3 +179,40 @@ def test_no_partner_on_a_flat_surface(device):
         forces.append(col.contact_force_b.numpy().copy())
         assert np.abs(forces[-1]).sum() > 0.0
     assert np.array_equal(forces[0], forces[1])
+
+
+def test_the_newton_matrix_holds_the_crease_against_a_sideways_move(device):
+    """At the bisector the blend's cross term is the crease's stiffness against a
+    sideways move, (f / B) u u^T (u = grad d_a - grad d_b), and the load step's
+    Newton matrix carries its positive part: the corner's sideways row of the
+    product follows central differences of the force."""
+    from voxcol.implicit import ImplicitSimulator
+
+    a, b, col, corner = _groove(device, 0.0)
+    bare = ImplicitSimulator([a, b], dt=1e-3)
+    sim = ImplicitSimulator([a, b], [col], dt=1e-3)
+    sim.operator.exact_contact_hessian = True
+    sim.global_forces()
+    assert _partners(col) == 1
+    p = np.zeros((a.num_vertices + b.num_vertices, 3))
+    row = a.num_vertices + corner
+    p[row, 0] = 1.0  # across the groove
+    x0 = np.concatenate([a.positions_np(), b.positions_np()]).astype(np.float64)
+    eps = 2e-6  # [m]: against ~50 um over which the blend changes, 1000 float32 steps
+    out = []
+    for s in (eps, -eps):
+        x = x0 + s * p
+        a.positions.assign(x[:a.num_vertices].astype(np.float32))
+        b.positions.assign(x[a.num_vertices:].astype(np.float32))
+        out.append(sim.global_forces() - bare.global_forces())
+    a.positions.assign(x0[:a.num_vertices].astype(np.float32))
+    b.positions.assign(x0[a.num_vertices:].astype(np.float32))
+    sim.global_forces()
+    fd = (out[0] - out[1]) / (2 * eps)
+    jp = sim.jacobian_products(p)[0] - bare.jacobian_products(p)[0]
+    print(f"sideways stiffness: product {jp[row, 0]:.4e} N/m, central differences {fd[row, 0]:.4e} N/m")
+    # Measured -416.5 against -413.1 N/m, 0.8 % apart (the opposite corners' lumping;
+    # the dropped (E_a - E_b) grad^2 beta is 0 on the bisector); the two faces'
+    # weighted Hessians alone give -4.87 N/m, 1.2 % of it (measured with the cross
+    # term switched off in the kernel): the tolerance is far inside that.
+    assert jp[row, 0] == pytest.approx(fd[row, 0], rel=0.05)  # both -K p
