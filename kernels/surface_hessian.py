@@ -304,6 +304,16 @@ def mat53_dot(a: mat53, b: mat53) -> float:
 
 
 @wp.func
+def weight_at(tri: wp.vec3i, w: wp.vec3, v: int) -> float:
+    """The weight of vertex v among triangle ``tri``'s corners (0 if not one)."""
+    out = float(0.0)
+    for k in range(3):
+        if tri[k] == v:
+            out = w[k]
+    return out
+
+
+@wp.func
 def crease_valley(hits: Hits, side: TriangleSide, law: SurfaceLaw, t: int):
     """The positive part of the blend's cross term grad beta g^T + g grad beta^T,
     g = grad E_b - grad E_a (what keeps a vertex in the crease; at the bisector it is
@@ -354,22 +364,8 @@ def crease_valley(hits: Hits, side: TriangleSide, law: SurfaceLaw, t: int):
         else:
             lam = 0.0
     # lump the opposite corners onto the edge (their weights' split keeps e translation-free)
-    la = float(0.5)
-    lb = float(0.5)
-    for k in range(3):
-        if ta[k] == i:
-            la = w_a[k]
-        if tb[k] == i:
-            lb = w_b[k]
-    ja = float(0.5)
-    jb = float(0.5)
-    for k in range(3):
-        if ta[k] == j:
-            ja = w_a[k]
-        if tb[k] == j:
-            jb = w_b[k]
-    ra = la / wp.max(la + ja, 1.0e-12)
-    rb = lb / wp.max(lb + jb, 1.0e-12)
+    ra = weight_at(ta, w_a, i) / wp.max(weight_at(ta, w_a, i) + weight_at(ta, w_a, j), 1.0e-12)
+    rb = weight_at(tb, w_b, i) / wp.max(weight_at(tb, w_b, i) + weight_at(tb, w_b, j), 1.0e-12)
     for col in range(3):
         e[1, col] = e[1, col] + ra * e[3, col] + rb * e[4, col]
         e[2, col] = e[2, col] + (1.0 - ra) * e[3, col] + (1.0 - rb) * e[4, col]
@@ -387,20 +383,11 @@ def add_valley(jac: ContactJac, slot: int, tb: wp.vec3i, i: int, j: int, lam: fl
         if tb[k] == j:
             pos[2] = k + 1
     idx = jac.idx[slot]
+    rows = wp.mat33(e_x[0], e_x[1], e_x[2], e_i[0], e_i[1], e_i[2], e_j[0], e_j[1], e_j[2])
     for a in range(3):
-        ea = e_x
-        if a == 1:
-            ea = e_i
-        if a == 2:
-            ea = e_j
         for b in range(3):
-            eb = e_x
-            if b == 1:
-                eb = e_i
-            if b == 2:
-                eb = e_j
             if pos[a] <= pos[b]:
-                blk = lam * wp.outer(ea, eb)
+                blk = lam * wp.outer(rows[a], rows[b])
                 jac.hess[slot, upper_slot(pos[a], pos[b])] = jac.hess[slot, upper_slot(pos[a], pos[b])] + blk
                 if a == b:
                     wp.atomic_add(pdiag, idx[pos[a]], ck * blk)

@@ -197,18 +197,16 @@ def test_the_newton_matrix_holds_the_crease_against_a_sideways_move(device):
     p = np.zeros((a.num_vertices + b.num_vertices, 3))
     row = a.num_vertices + corner
     p[row, 0] = 1.0  # across the groove
-    x0 = np.concatenate([a.positions_np(), b.positions_np()]).astype(np.float64)
     eps = 2e-6  # [m]: against ~50 um over which the blend changes, 1000 float32 steps
-    out = []
+    x0 = np.concatenate([a.positions_np(), b.positions_np()]).astype(np.float64)
+    forces = []
     for s in (eps, -eps):
-        x = x0 + s * p
-        a.positions.assign(x[:a.num_vertices].astype(np.float32))
-        b.positions.assign(x[a.num_vertices:].astype(np.float32))
-        out.append(sim.global_forces() - bare.global_forces())
+        a.positions.assign((x0 + s * p)[:a.num_vertices].astype(np.float32))
+        b.positions.assign((x0 + s * p)[a.num_vertices:].astype(np.float32))
+        forces.append(sim.global_forces() - bare.global_forces())  # the contacts' part: springs cancel
     a.positions.assign(x0[:a.num_vertices].astype(np.float32))
     b.positions.assign(x0[a.num_vertices:].astype(np.float32))
-    sim.global_forces()
-    fd = (out[0] - out[1]) / (2 * eps)
+    fd = (forces[0] - forces[1]) / (2 * eps)
     jp = sim.jacobian_products(p)[0] - bare.jacobian_products(p)[0]
     print(f"sideways stiffness: product {jp[row, 0]:.4e} N/m, central differences {fd[row, 0]:.4e} N/m")
     # Measured -416.5 against -413.1 N/m, 0.8 % apart (the opposite corners' lumping;
