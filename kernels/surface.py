@@ -38,12 +38,16 @@ E(delta - min(d_a, d_b)) has a kink and the force jumps by f |n_a - n_b|. At res
 vertex sits on that kink, so no force tolerance below the jump can be met (measured:
 the quasi-static load steps that stall). With the blend, such a vertex takes
 
-    E = (1 - beta) E_a + beta E_b,   beta = B_b^2 / (B_a^2 + B_b^2),   B = s - |d|,
+    E = (1 - beta) E_a + beta E_b,   beta = B'^2 / (B_a^2 + B'^2),   B = s - d,
+    B' = rho(d_a) rho(d_b) B_b,
 
 s its distance to the shared edge: B is how far each minimum lies below the saddle
 between them, so beta is 1/2 on the bisector and 0 where the far minimum merges into
 the edge and vanishes (B_b = 0, with its gradient: E is C1 there, and smooth across the
-bisector). The force is -grad E exactly (``crease_force``): the two contacts' forces
+bisector). rho (``outside_ramp``) is 0 for d <= 0 and 1 from delta/4 out: the blend
+acts between minima that both lie outside; a vertex over a fold can be in the face
+region of a far face whose plane it is behind (measured on implant_inflate: 2.2 mm
+behind, beta 1e-5 but E_b 1e5 times E_a, a spurious push that stalled its load steps). The force is -grad E exactly (``crease_force``): the two contacts' forces
 weighted, plus (E_a - E_b) grad beta along grad d_a, grad d_b and grad s, each a
 force along a line through the query vertex balanced by its feature's corners, so
 forces and torques still sum to zero. Anywhere else (a vertex over one face, an edge
@@ -273,16 +277,40 @@ def edge_neighbour(side: TriangleSide, t: int, i: int, j: int) -> int:
 
 
 @wp.func
-def crease_weights(d_a: float, d_b: float, s: float):
+def outside_ramp(d: float, law: SurfaceLaw):
+    """(rho, drho/dd) [-, 1/m]: 0 for d <= 0, 1 from d = delta/4 out, a smoothstep between;
+    the blend acts only between minima that both lie outside the triangle body."""
+    e = 0.25 * law.thickness
+    if d <= 0.0:
+        return 0.0, 0.0
+    if d >= e:
+        return 1.0, 0.0
+    u = d / e
+    return u * u * (3.0 - 2.0 * u), 6.0 * u * (1.0 - u) / e
+
+
+@wp.func
+def crease_weights(d_a: float, d_b: float, s: float, law: SurfaceLaw):
     """The blend of a crease (module docstring) from the signed distances d_a, d_b [m]
     to the closest face and its partner and the distance s [m] to their edge:
-    (beta, c, B_a, B_b), grad beta = c (B_a grad B_b - B_b grad B_a)."""
-    b_a = s - wp.abs(d_a)
-    b_b = s - wp.abs(d_b)
-    den = b_a * b_a + b_b * b_b
-    beta = b_b * b_b / den
-    c = 2.0 * b_a * b_b / (den * den)
-    return beta, c, b_a, b_b
+    (beta, k_s, k_a, k_b) with grad beta = k_s grad s + k_a grad d_a + k_b grad d_b.
+    beta = B'^2 / (B_a^2 + B'^2), B_a = s - d_a, B' = rho(d_a) rho(d_b) (s - d_b): 0 unless
+    both minima are outside (a vertex behind a far face's plane, over a fold, is no
+    crease), C1 as either leaves."""
+    rho_a, drho_a = outside_ramp(d_a, law)
+    rho_b, drho_b = outside_ramp(d_b, law)
+    b_a = s - d_a
+    b_b = s - d_b
+    bp = rho_a * rho_b * b_b
+    den = b_a * b_a + bp * bp
+    if bp <= 0.0 or den <= 0.0:
+        return 0.0, 0.0, 0.0, 0.0
+    beta = bp * bp / den
+    c = 2.0 * b_a * bp / (den * den)  # grad beta = c (B_a grad B' - B' grad B_a)
+    k_s = c * rho_a * rho_b * (b_a - b_b)
+    k_a = c * b_b * rho_b * (rho_a + b_a * drho_a)
+    k_b = c * b_a * rho_a * (b_b * drho_b - rho_b)
+    return beta, k_s, k_a, k_b
 
 
 @wp.func
@@ -290,8 +318,8 @@ def crease_partner(x: wp.vec3, best: int, d_best: float, side: TriangleSide, pos
                    hits: Hits, t: int):
     """Query t's crease partner (``Hits.alt``): of the closest triangle's (face region)
     neighbours across its three edges, one whose own closest point is in its face too,
-    with both minima below the edge between them (B_a, B_b > 0); of several, the one
-    with the larger B_b."""
+    with both minima outside and below the edge between them (d > 0, B > 0); of
+    several, the one with the larger B_b."""
     tri = side.triangles[best]
     found = int(-1)
     found_b = float(0.0)
@@ -309,9 +337,9 @@ def crease_partner(x: wp.vec3, best: int, d_best: float, side: TriangleSide, pos
                 te = wp.clamp(wp.dot(x - xi, e) / wp.max(wp.dot(e, e), 1.0e-30), 0.0, 1.0)
                 r = x - (xi + te * e)
                 s = wp.length(r)
-                b_a = s - wp.abs(d_best)
-                b_b = s - wp.abs(d)
-                if b_a > 0.0 and b_b > found_b:
+                b_a = s - d_best
+                b_b = s - d
+                if d_best > 0.0 and d > 0.0 and b_a > 0.0 and b_b > found_b:
                     found = u
                     found_b = b_b
                     hits.alt_w[t] = w
@@ -469,16 +497,9 @@ def contact_force(g: float, n: wp.vec3, v_rel: wp.vec3, law: SurfaceLaw) -> wp.v
 
 
 @wp.func
-def unit_sign(d: float) -> float:
-    if d < 0.0:
-        return -1.0
-    return 1.0
-
-
-@wp.func
 def crease_energy(hits: Hits, law: SurfaceLaw, t: int) -> float:
     """(1 - beta) E(delta - d_a) + beta E(delta - d_b) [J] of a query with a partner."""
-    beta, c, b_a, b_b = crease_weights(hits.d[t], hits.alt_d[t], hits.alt_s[t])
+    beta, k_s, k_a, k_b = crease_weights(hits.d[t], hits.alt_d[t], hits.alt_s[t], law)
     return ((1.0 - beta) * gap_energy(law.thickness - hits.d[t], law)
             + beta * gap_energy(law.thickness - hits.alt_d[t], law))
 
@@ -493,7 +514,7 @@ def crease_force(hits: Hits, side: TriangleSide, v_q: wp.vec3, velocities_t: wp.
     face, weighted as its energy."""
     d_a = hits.d[t]
     d_b = hits.alt_d[t]
-    beta, c, b_a, b_b = crease_weights(d_a, d_b, hits.alt_s[t])
+    beta, k_s, k_a, k_b = crease_weights(d_a, d_b, hits.alt_s[t], law)
     g_a = law.thickness - d_a
     g_b = law.thickness - d_b
     n_a = hits.n[t]
@@ -501,9 +522,9 @@ def crease_force(hits: Hits, side: TriangleSide, v_q: wp.vec3, velocities_t: wp.
     f_a = contact_force(g_a, n_a, v_q - corner_velocity(velocities_t, side.triangles[hits.triangle[t]], hits.w[t]), law)
     f_b = contact_force(g_b, n_b, v_q - corner_velocity(velocities_t, side.triangles[hits.alt[t]], hits.alt_w[t]), law)
     de = gap_energy(g_b, law) - gap_energy(g_a, law)
-    big_a = (1.0 - beta) * f_a - de * c * b_b * unit_sign(d_a) * n_a
-    big_b = beta * f_b + de * c * b_a * unit_sign(d_b) * n_b
-    big_e = -de * c * (b_a - b_b) * hits.alt_m[t]
+    big_a = (1.0 - beta) * f_a - de * k_a * n_a
+    big_b = beta * f_b - de * k_b * n_b
+    big_e = -de * k_s * hits.alt_m[t]
     return big_a, big_b, big_e
 
 
@@ -633,7 +654,7 @@ def surface_jacobians(
     jac.idx[slot] = wp.vec4i(-1, -1, -1, -1)
     jac.idx[base_alt + t] = wp.vec4i(-1, -1, -1, -1)
     if hits.triangle[t] >= 0 and hits.alt[t] >= 0:
-        beta, c, b_a, b_b = crease_weights(hits.d[t], hits.alt_d[t], hits.alt_s[t])
+        beta, k_s, k_a, k_b = crease_weights(hits.d[t], hits.alt_d[t], hits.alt_s[t], law)
         iq = vertices_q[t]
         for which in range(2):
             tri = side.triangles[hits.triangle[t]]

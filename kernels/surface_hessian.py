@@ -322,7 +322,7 @@ def crease_valley(hits: Hits, side: TriangleSide, law: SurfaceLaw, t: int):
     lumped onto i and j by their weights so that it fits the partner's slot."""
     d_a = hits.d[t]
     d_b = hits.alt_d[t]
-    beta, c, b_a, b_b = crease_weights(d_a, d_b, hits.alt_s[t])
+    beta, k_s, k_a, k_b = crease_weights(d_a, d_b, hits.alt_s[t], law)
     ta = side.triangles[hits.triangle[t]]
     tb = side.triangles[hits.alt[t]]
     edge = hits.alt_edge[t]
@@ -332,22 +332,15 @@ def crease_valley(hits: Hits, side: TriangleSide, law: SurfaceLaw, t: int):
     n_b = hits.alt_n[t]
     w_a = hits.w[t]
     w_b = hits.alt_w[t]
-    s_a = 1.0
-    if d_a < 0.0:
-        s_a = -1.0
-    s_b = 1.0
-    if d_b < 0.0:
-        s_b = -1.0
-    p = mat53(0.0)  # grad beta = c ((B_a - B_b) grad s - B_a s_b grad d_b + B_b s_a grad d_a)
+    p = mat53(0.0)  # grad beta = k_s grad s + k_a grad d_a + k_b grad d_b
     m = hits.alt_m[t]
     te = hits.alt_t[t]
-    ke = c * (b_a - b_b)
     for col in range(3):
-        p[0, col] = ke * m[col]
-        p[1, col] = -ke * (1.0 - te) * m[col]
-        p[2, col] = -ke * te * m[col]
-    p = add_face_gradient(p, -c * b_a * s_b, n_b, tb, w_b, i, j, 4)
-    p = add_face_gradient(p, c * b_b * s_a, n_a, ta, w_a, i, j, 3)
+        p[0, col] = k_s * m[col]
+        p[1, col] = -k_s * (1.0 - te) * m[col]
+        p[2, col] = -k_s * te * m[col]
+    p = add_face_gradient(p, k_b, n_b, tb, w_b, i, j, 4)
+    p = add_face_gradient(p, k_a, n_a, ta, w_a, i, j, 3)
     q = mat53(0.0)  # g = f_a grad d_a - f_b grad d_b
     q = add_face_gradient(q, gap_force(law.thickness - d_a, law), n_a, ta, w_a, i, j, 3)
     q = add_face_gradient(q, -gap_force(law.thickness - d_b, law), n_b, tb, w_b, i, j, 4)
@@ -456,7 +449,7 @@ def surface_hessians(
     jac.idx[slot] = wp.vec4i(-1, -1, -1, -1)
     jac.idx[base_alt + t] = wp.vec4i(-1, -1, -1, -1)
     if hits.triangle[t] >= 0 and hits.alt[t] >= 0:
-        beta, c, b_a, b_b = crease_weights(hits.d[t], hits.alt_d[t], hits.alt_s[t])
+        beta, k_s, k_a, k_b = crease_weights(hits.d[t], hits.alt_d[t], hits.alt_s[t], law)
         face_hessian_slot(jac, slot, vertices_q[t], side.triangles[hits.triangle[t]], hits.w[t], hits.n[t],
                           hits.d[t], REGION_FACE, 1.0 - beta, positions_q, positions_t, velocities_q, velocities_t, law,
                           offset_q, offset_t, psd, ck, cc, pdiag)

@@ -81,22 +81,27 @@ def _blend_energy(y, k, delta):
         n = np.cross(p1 - p0, p2 - p0)
         return float((x - p0) @ n / np.linalg.norm(n))
 
+    def outside(d):  # 0 inside, 1 from delta/4 out, a smoothstep between
+        u = np.clip(d / (0.25 * delta), 0.0, 1.0)
+        return u * u * (3 - 2 * u)
+
     d_a, d_b = plane(i, j, oa), plane(j, i, ob)
     e = j - i
     t = np.clip((x - i) @ e / (e @ e), 0.0, 1.0)
     s = np.linalg.norm(x - (i + t * e))
-    b_a, b_b = s - abs(d_a), s - abs(d_b)
+    b_a, b_b = s - d_a, outside(d_a) * outside(d_b) * (s - d_b)
     beta = b_b ** 2 / (b_a ** 2 + b_b ** 2)
     return (1 - beta) * _gap_energy(delta - d_a, k, delta) + beta * _gap_energy(delta - d_b, k, delta)
 
 
-@pytest.mark.parametrize("offset", [0.0, 2.0e-5, -4.0e-5, 8.0e-5])
-def test_the_blended_force_is_minus_the_gradient_of_the_blended_energy(device, offset):
+@pytest.mark.parametrize("offset,height", [(0.0, 0.5), (2.0e-5, 0.5), (-4.0e-5, 0.5), (8.0e-5, 0.5), (0.0, 0.15),
+                                           (1.0e-5, 0.15)])
+def test_the_blended_force_is_minus_the_gradient_of_the_blended_energy(device, offset, height):
     """The kernels' forces on the query vertex and on the four corners of the two faces
     against central differences (float64) of the blended energy written out here from
     the docstring's formula, and the kernels' energy against it: on the bisector
-    (beta = 1/2) and off it."""
-    a, b, col, corner = _groove(device, offset)
+    (beta = 1/2) and off it, and closer than delta/4 (the outside ramp acting)."""
+    a, b, col, corner = _groove(device, offset, height=height * THICKNESS)
     col.apply()
     hits = col.eliminator._pair.to_b.hits
     alt = hits.alt.numpy()
@@ -127,7 +132,7 @@ def test_the_blended_force_is_minus_the_gradient_of_the_blended_energy(device, o
     fa, fb = col.contact_force_a.numpy().astype(np.float64), col.contact_force_b.numpy().astype(np.float64)
     kernel = np.array([fb[corner], fa[i], fa[j], fa[oa], fa[ob]])
     scale = np.abs(grad).max()
-    print(f"offset {offset:+.0e}: largest |dE/dy| {scale:.4e} N, kernel - (-grad) {np.abs(kernel + grad).max():.3e} N")
+    print(f"offset {offset:+.0e} height {height}: largest |dE/dy| {scale:.4e} N, kernel - (-grad) {np.abs(kernel + grad).max():.3e} N")
     # float32 geometry at 20 mm from the origin (ulp 2e-9 m against s - |d| ~ 1e-5 m at
     # the bisector): measured 2.3e-5 of the largest component at worst (offset 2e-5 m).
     np.testing.assert_allclose(kernel, -grad, atol=5e-4 * scale)
