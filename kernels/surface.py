@@ -115,6 +115,8 @@ class Hits:
     alt_t: wp.array(dtype=float)
     alt_m: wp.array(dtype=wp.vec3)
     alt_s: wp.array(dtype=float)
+    alt_ba: wp.array(dtype=float)  # the barriers B_a = s - d_a, B_b = s - d_b [m] (``crease_partner``)
+    alt_bb: wp.array(dtype=float)
 
 
 @wp.func
@@ -290,17 +292,16 @@ def outside_ramp(d: float, law: SurfaceLaw):
 
 
 @wp.func
-def crease_weights(d_a: float, d_b: float, s: float, law: SurfaceLaw):
+def crease_weights(d_a: float, d_b: float, b_a: float, b_b: float, law: SurfaceLaw):
     """The blend of a crease (module docstring) from the signed distances d_a, d_b [m]
-    to the closest face and its partner and the distance s [m] to their edge:
-    (beta, k_s, k_a, k_b) with grad beta = k_s grad s + k_a grad d_a + k_b grad d_b.
+    to the closest face and its partner and their barriers B_a = s - d_a, B_b = s - d_b
+    [m] (s the distance to their edge): (beta, k_s, k_a, k_b) with
+    grad beta = k_s grad s + k_a grad d_a + k_b grad d_b.
     beta = B'^2 / (B_a^2 + B'^2), B_a = s - d_a, B' = rho(d_a) rho(d_b) (s - d_b): 0 unless
     both minima are outside (a vertex behind a far face's plane, over a fold, is no
     crease), C1 as either leaves."""
     rho_a, drho_a = outside_ramp(d_a, law)
     rho_b, drho_b = outside_ramp(d_b, law)
-    b_a = s - d_a
-    b_b = s - d_b
     bp = rho_a * rho_b * b_b
     den = b_a * b_a + bp * bp
     if bp <= 0.0 or den <= 0.0:
@@ -314,8 +315,17 @@ def crease_weights(d_a: float, d_b: float, s: float, law: SurfaceLaw):
 
 
 @wp.func
-def crease_partner(x: wp.vec3, best: int, d_best: float, side: TriangleSide, positions_t: wp.array(dtype=wp.vec3),
-                   hits: Hits, t: int):
+def barrier(r: wp.vec3, s: float, n: wp.vec3, d: float) -> float:
+    """s - d [m] for a point at r (|r| = s) from a point of a face's plane, d = r . n:
+    as |r x n|^2 / (s + d), which keeps its digits where s - d would lose them all (a
+    shallow crease: B ~ 1e-9 m against float32 steps of 4e-9 m at 5 cm)."""
+    c = wp.cross(r, n)
+    return wp.dot(c, c) / (s + d)
+
+
+@wp.func
+def crease_partner(x: wp.vec3, best: int, n_best: wp.vec3, d_best: float, side: TriangleSide,
+                   positions_t: wp.array(dtype=wp.vec3), hits: Hits, t: int):
     """Query t's crease partner (``Hits.alt``): of the closest triangle's (face region)
     neighbours across its three edges, one whose own closest point is in its face too,
     with both minima outside and below the edge between them (d > 0, B > 0); of
@@ -335,11 +345,14 @@ def crease_partner(x: wp.vec3, best: int, d_best: float, side: TriangleSide, pos
                 xi = positions_t[i]
                 e = positions_t[j] - xi
                 te = wp.clamp(wp.dot(x - xi, e) / wp.max(wp.dot(e, e), 1.0e-30), 0.0, 1.0)
-                r = x - (xi + te * e)
+                r = x - (xi + te * e)  # the edge's point lies in both faces' planes: d = r . n for each
                 s = wp.length(r)
-                b_a = s - d_best
-                b_b = s - d
-                if d_best > 0.0 and d > 0.0 and b_a > 0.0 and b_b > found_b:
+                b_a = float(0.0)
+                b_b = float(0.0)
+                if d_best > 0.0 and d > 0.0:
+                    b_a = barrier(r, s, n_best, d_best)
+                    b_b = barrier(r, s, n, d)
+                if b_a > 0.0 and b_b > found_b:
                     found = u
                     found_b = b_b
                     hits.alt_w[t] = w
@@ -349,6 +362,8 @@ def crease_partner(x: wp.vec3, best: int, d_best: float, side: TriangleSide, pos
                     hits.alt_t[t] = te
                     hits.alt_m[t] = r / s
                     hits.alt_s[t] = s
+                    hits.alt_ba[t] = b_a
+                    hits.alt_bb[t] = b_b
     hits.alt[t] = found
 
 
@@ -424,7 +439,7 @@ def surface_query(
     hits.d[t] = d
     hits.region[t] = region
     if blend != 0 and region == REGION_FACE:
-        crease_partner(x, best, d, side, positions_t, hits, t)
+        crease_partner(x, best, n, d, side, positions_t, hits, t)
 
 
 @wp.func
@@ -499,7 +514,7 @@ def contact_force(g: float, n: wp.vec3, v_rel: wp.vec3, law: SurfaceLaw) -> wp.v
 @wp.func
 def crease_energy(hits: Hits, law: SurfaceLaw, t: int) -> float:
     """(1 - beta) E(delta - d_a) + beta E(delta - d_b) [J] of a query with a partner."""
-    beta, k_s, k_a, k_b = crease_weights(hits.d[t], hits.alt_d[t], hits.alt_s[t], law)
+    beta, k_s, k_a, k_b = crease_weights(hits.d[t], hits.alt_d[t], hits.alt_ba[t], hits.alt_bb[t], law)
     return ((1.0 - beta) * gap_energy(law.thickness - hits.d[t], law)
             + beta * gap_energy(law.thickness - hits.alt_d[t], law))
 
@@ -514,7 +529,7 @@ def crease_force(hits: Hits, side: TriangleSide, v_q: wp.vec3, velocities_t: wp.
     face, weighted as its energy."""
     d_a = hits.d[t]
     d_b = hits.alt_d[t]
-    beta, k_s, k_a, k_b = crease_weights(d_a, d_b, hits.alt_s[t], law)
+    beta, k_s, k_a, k_b = crease_weights(d_a, d_b, hits.alt_ba[t], hits.alt_bb[t], law)
     g_a = law.thickness - d_a
     g_b = law.thickness - d_b
     n_a = hits.n[t]
@@ -654,7 +669,7 @@ def surface_jacobians(
     jac.idx[slot] = wp.vec4i(-1, -1, -1, -1)
     jac.idx[base_alt + t] = wp.vec4i(-1, -1, -1, -1)
     if hits.triangle[t] >= 0 and hits.alt[t] >= 0:
-        beta, k_s, k_a, k_b = crease_weights(hits.d[t], hits.alt_d[t], hits.alt_s[t], law)
+        beta, k_s, k_a, k_b = crease_weights(hits.d[t], hits.alt_d[t], hits.alt_ba[t], hits.alt_bb[t], law)
         iq = vertices_q[t]
         for which in range(2):
             tri = side.triangles[hits.triangle[t]]

@@ -322,7 +322,7 @@ def crease_valley(hits: Hits, side: TriangleSide, law: SurfaceLaw, t: int):
     lumped onto i and j by their weights so that it fits the partner's slot."""
     d_a = hits.d[t]
     d_b = hits.alt_d[t]
-    beta, k_s, k_a, k_b = crease_weights(d_a, d_b, hits.alt_s[t], law)
+    beta, k_s, k_a, k_b = crease_weights(d_a, d_b, hits.alt_ba[t], hits.alt_bb[t], law)
     ta = side.triangles[hits.triangle[t]]
     tb = side.triangles[hits.alt[t]]
     edge = hits.alt_edge[t]
@@ -449,7 +449,7 @@ def surface_hessians(
     jac.idx[slot] = wp.vec4i(-1, -1, -1, -1)
     jac.idx[base_alt + t] = wp.vec4i(-1, -1, -1, -1)
     if hits.triangle[t] >= 0 and hits.alt[t] >= 0:
-        beta, k_s, k_a, k_b = crease_weights(hits.d[t], hits.alt_d[t], hits.alt_s[t], law)
+        beta, k_s, k_a, k_b = crease_weights(hits.d[t], hits.alt_d[t], hits.alt_ba[t], hits.alt_bb[t], law)
         face_hessian_slot(jac, slot, vertices_q[t], side.triangles[hits.triangle[t]], hits.w[t], hits.n[t],
                           hits.d[t], REGION_FACE, 1.0 - beta, positions_q, positions_t, velocities_q, velocities_t, law,
                           offset_q, offset_t, psd, ck, cc, pdiag)

@@ -103,6 +103,8 @@ class _Side:
         h.alt_t = wp.zeros(n, dtype=float, device=d)
         h.alt_m = wp.zeros(n, dtype=wp.vec3, device=d)
         h.alt_s = wp.zeros(n, dtype=float, device=d)
+        h.alt_ba = wp.zeros(n, dtype=float, device=d)
+        h.alt_bb = wp.zeros(n, dtype=float, device=d)
         self.hits = h
         self.reach = wp.zeros(1, dtype=float, device=d)
         self.energies = wp.zeros(n, dtype=float, device=d)  # energy()'s per-vertex scratch [J]
