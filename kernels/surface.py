@@ -30,9 +30,8 @@ approach speed only and regularised Coulomb friction on the normal force. The
 force f n acts on the query vertex and -w_k f n on the triangle's corners, w the
 barycentric weights of q: forces and torques about any point sum to zero.
 
-Creases (the blend, ``SurfaceLaw.crease_blend``). Over a concave edge (or under a
-convex one, for a vertex that went through) a vertex can lie in the face regions of
-both triangles that share the edge: its distance to the surface has two local minima,
+Creases (the blend, ``SurfaceLaw.crease_blend``). Over a concave edge a vertex can lie
+in the face regions of both triangles that share the edge: its distance to the surface has two local minima,
 one on each face, and the closest one switches on the bisector, where the energy
 E(delta - min(d_a, d_b)) has a kink and the force jumps by f |n_a - n_b|. At rest a
 vertex sits on that kink, so no force tolerance below the jump can be met (measured:
@@ -47,7 +46,14 @@ the edge and vanishes (B_b = 0, with its gradient: E is C1 there, and smooth acr
 bisector). rho (``outside_ramp``) is 0 for d <= 0 and 1 from delta/4 out: the blend
 acts between minima that both lie outside; a vertex over a fold can be in the face
 region of a far face whose plane it is behind (measured on implant_inflate: 2.2 mm
-behind, beta 1e-5 but E_b 1e5 times E_a, a spurious push that stalled its load steps). The force is -grad E exactly (``crease_force``): the two contacts' forces
+behind, beta 1e-5 but E_b 1e5 times E_a, a spurious push that stalled its load steps).
+B is computed as |r x n|^2 / (s + d) (``barrier``, r from the edge's closest point),
+which keeps its digits at a shallow crease where s - d loses them all, and d_b as
+d_a + B_a - B_b, consistent with them. What the blend does not cover: a partner is
+only sought across an edge of the closest triangle, from its face region; where the
+vertex leaves the partner's face region through one of the partner's other edges, or
+two distinct edges (or a face and a corner) tie near a crease's vertex, the kink stays
+(measured on a groove: 1.9 % of positions along a crease have no partner). The force is -grad E exactly (``crease_force``): the two contacts' forces
 weighted, plus (E_a - E_b) grad beta along grad d_a, grad d_b and grad s, each a
 force along a line through the query vertex balanced by its feature's corners, so
 forces and torques still sum to zero. Anywhere else (a vertex over one face, an edge
@@ -307,11 +313,15 @@ def crease_weights(d_a: float, d_b: float, b_a: float, b_b: float, law: SurfaceL
     if bp <= 0.0 or den <= 0.0:
         return 0.0, 0.0, 0.0, 0.0
     beta = bp * bp / den
-    c = 2.0 * b_a * bp / (den * den)  # grad beta = c (B_a grad B' - B' grad B_a)
+    c = 2.0 * (b_a / den) * (bp / den)  # grad beta = c (B_a grad B' - B' grad B_a); den^2 would underflow
     k_s = c * rho_a * rho_b * (b_a - b_b)
     k_a = c * b_b * rho_b * (rho_a + b_a * drho_a)
     k_b = c * b_a * rho_a * (b_b * drho_b - rho_b)
     return beta, k_s, k_a, k_b
+
+
+CREASE_FLAT = wp.constant(1.0e-6)  # 1 - n_a . n_b below which two faces are no crease (0.08 deg: a kink of
+# f * 1.4e-3 at most, and B ~ s theta^2 / 8 would leave float32's range in the blend's weights)
 
 
 @wp.func
@@ -349,7 +359,7 @@ def crease_partner(x: wp.vec3, best: int, n_best: wp.vec3, d_best: float, side: 
                 s = wp.length(r)
                 b_a = float(0.0)
                 b_b = float(0.0)
-                if d_best > 0.0 and d > 0.0:
+                if d_best > 0.0 and d > 0.0 and wp.dot(n_best, n) < 1.0 - CREASE_FLAT:
                     b_a = barrier(r, s, n_best, d_best)
                     b_b = barrier(r, s, n, d)
                 if b_a > 0.0 and b_b > found_b:
@@ -357,7 +367,10 @@ def crease_partner(x: wp.vec3, best: int, n_best: wp.vec3, d_best: float, side: 
                     found_b = b_b
                     hits.alt_w[t] = w
                     hits.alt_n[t] = n
-                    hits.alt_d[t] = d
+                    # d_b from d_a and the barriers' difference, not from its own closest point:
+                    # float32 puts 2e-9 m of noise in each d at 2 cm, against B_b - B_a ~ 1e-9 m
+                    # at a shallow crease, and E_b - E_a weighs grad beta in the force
+                    hits.alt_d[t] = d_best + (b_a - b_b)
                     hits.alt_edge[t] = wp.vec2i(i, j)
                     hits.alt_t[t] = te
                     hits.alt_m[t] = r / s

@@ -368,7 +368,8 @@ def crease_valley(hits: Hits, side: TriangleSide, law: SurfaceLaw, t: int):
 @wp.func
 def add_valley(jac: ContactJac, slot: int, tb: wp.vec3i, i: int, j: int, lam: float, e_x: wp.vec3, e_i: wp.vec3,
                e_j: wp.vec3, ck: float, pdiag: wp.array(dtype=wp.mat33)):
-    """Adds lam e e^T over (x, i, j) to the partner's slot (vertices x, tb[0..2])."""
+    """Adds lam e e^T over (x, i, j) to a slot whose vertices are x, tb[0..2] (tb holds i
+    and j: either face of the crease)."""
     pos = wp.vec3i(0, 0, 0)  # slot positions of x, i, j
     for k in range(3):
         if tb[k] == i:
@@ -441,9 +442,9 @@ def surface_hessians(
     matrix, and its damping and friction as ``surface_jacobians`` does (kn = 0 there);
     adds ck Hess E's diagonal blocks and the damping's to ``pdiag``. A query with a
     crease partner: slot ``base + t`` its closest face's, weighted 1 - beta, and
-    ``base_alt + t`` the partner's, weighted beta (each projected; beta's own
-    derivatives are left out: measured to cost iterations, not the solution, since
-    the force and energy are exact); ``base_alt + t`` is inactive otherwise."""
+    ``base_alt + t`` the partner's, weighted beta (each projected), plus the positive
+    part of beta's cross term (``crease_valley``; (E_a - E_b) grad^2 beta is left out, 0
+    on the bisector); ``base_alt + t`` is inactive otherwise."""
     t = wp.tid()
     slot = base + t
     jac.idx[slot] = wp.vec4i(-1, -1, -1, -1)
@@ -456,12 +457,18 @@ def surface_hessians(
         face_hessian_slot(jac, base_alt + t, vertices_q[t], side.triangles[hits.alt[t]], hits.alt_w[t],
                           hits.alt_n[t], hits.alt_d[t], REGION_FACE, beta, positions_q, positions_t, velocities_q,
                           velocities_t, law, offset_q, offset_t, psd, ck, cc, pdiag)
-        if jac.idx[base_alt + t][0] >= 0:
+        # the valley goes to the partner's slot, or to the closest face's where the partner's
+        # gap is closed (both hold x and the shared edge's ends)
+        valley_slot = base_alt + t
+        valley_tri = side.triangles[hits.alt[t]]
+        if jac.idx[valley_slot][0] < 0:
+            valley_slot = slot
+            valley_tri = side.triangles[hits.triangle[t]]
+        if jac.idx[valley_slot][0] >= 0:
             lam, e_x, e_i, e_j = crease_valley(hits, side, law, t)
             if lam > 0.0:
                 edge = hits.alt_edge[t]
-                add_valley(jac, base_alt + t, side.triangles[hits.alt[t]], edge[0], edge[1], lam, e_x, e_i, e_j, ck,
-                           pdiag)
+                add_valley(jac, valley_slot, valley_tri, edge[0], edge[1], lam, e_x, e_i, e_j, ck, pdiag)
         return
     if hit_gap(hits, law, t) <= 0.0:
         return

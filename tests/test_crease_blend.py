@@ -31,14 +31,14 @@ def _rotation_corner_down() -> np.ndarray:
     return np.eye(3) + k + k @ k / (1.0 + c)
 
 
-def _groove(device, offset, height=0.5 * THICKNESS, blend=True):
+def _groove(device, offset, height=0.5 * THICKNESS, blend=True, slope=SLOPE):
     """A: a 4 x 4 x 2 block whose top rises by SLOPE |x - 20 mm|, a V groove whose
     concave creases run along x = 20 mm; B: one cube (0.7 H) standing on a corner,
     that corner ``height`` [m] above the groove's bottom line and ``offset`` [m] across
     it (its other corners are over 3 mm higher, outside the band)."""
     v, c = hex_grid((4, 4, 2), H)
     top = v[:, 2] > 2 * H - 1e-9
-    v[top, 2] += SLOPE * np.abs(v[top, 0] - 2 * H)
+    v[top, 2] += slope * np.abs(v[top, 0] - 2 * H)
     a = Body.from_hex_mesh(v, c, Material(youngs_modulus=3e3), spacing=H, device=device, name="groove")
     vb, cb = hex_grid((1, 1, 1), 0.7 * H)
     vb = vb @ _rotation_corner_down().T
@@ -94,14 +94,17 @@ def _blend_energy(y, k, delta):
     return (1 - beta) * _gap_energy(delta - d_a, k, delta) + beta * _gap_energy(delta - d_b, k, delta)
 
 
-@pytest.mark.parametrize("offset,height", [(0.0, 0.5), (2.0e-5, 0.5), (-4.0e-5, 0.5), (8.0e-5, 0.5), (0.0, 0.15),
-                                           (1.0e-5, 0.15)])
-def test_the_blended_force_is_minus_the_gradient_of_the_blended_energy(device, offset, height):
+@pytest.mark.parametrize("offset,height,slope", [(0.0, 0.5, SLOPE), (2.0e-5, 0.5, SLOPE), (-4.0e-5, 0.5, SLOPE),
+                                                 (8.0e-5, 0.5, SLOPE), (0.0, 0.15, SLOPE), (1.0e-5, 0.15, SLOPE),
+                                                 (0.0, 0.5, 0.01), (5.0e-7, 0.5, 0.01)])
+def test_the_blended_force_is_minus_the_gradient_of_the_blended_energy(device, offset, height, slope):
     """The kernels' forces on the query vertex and on the four corners of the two faces
     against central differences (float64) of the blended energy written out here from
     the docstring's formula, and the kernels' energy against it: on the bisector
-    (beta = 1/2) and off it, and closer than delta/4 (the outside ramp acting)."""
-    a, b, col, corner = _groove(device, offset, height=height * THICKNESS)
+    (beta = 1/2) and off it, closer than delta/4 (the outside ramp acting), and over a
+    shallow crease (slope 0.01: normals 1.15 deg apart, the blend 2.5 um wide, B ~ 3e-8 m
+    against float32 steps of 2e-9 m at 20 mm)."""
+    a, b, col, corner = _groove(device, offset, height=height * THICKNESS, slope=slope)
     col.apply()
     hits = col.eliminator._pair.to_b.hits
     alt = hits.alt.numpy()
@@ -132,10 +135,17 @@ def test_the_blended_force_is_minus_the_gradient_of_the_blended_energy(device, o
     fa, fb = col.contact_force_a.numpy().astype(np.float64), col.contact_force_b.numpy().astype(np.float64)
     kernel = np.array([fb[corner], fa[i], fa[j], fa[oa], fa[ob]])
     scale = np.abs(grad).max()
-    print(f"offset {offset:+.0e} height {height}: largest |dE/dy| {scale:.4e} N, kernel - (-grad) {np.abs(kernel + grad).max():.3e} N")
-    # float32 geometry at 20 mm from the origin (ulp 2e-9 m against s - |d| ~ 1e-5 m at
-    # the bisector): measured 2.3e-5 of the largest component at worst (offset 2e-5 m).
+    kink = np.linalg.norm(fb[corner]) * 2 * np.sin(np.arctan(slope))  # f |n_a - n_b|
+    print(f"offset {offset:+.0e} height {height} slope {slope}: largest |dE/dy| {scale:.4e} N, kink {kink:.3e} N, "
+          f"kernel - (-grad) {np.abs(kernel + grad).max():.3e} N")
+    assert np.isfinite(kernel).all()
+    # float32 geometry at 20 mm from the origin (ulp 2e-9 m against B ~ 1e-5 m at the
+    # groove's bisector): measured 1e-5 of the largest component at worst (height 0.15);
+    # at the shallow crease the error against the kink the blend smooths matters:
+    # measured 2.8e-4 of it (1.4e-7 N against 5e-4 N, offset 5e-7 m; 4x the kink before d_b was
+    # derived from the barriers, and NaN on the bisector before the weights avoided den^2).
     np.testing.assert_allclose(kernel, -grad, atol=5e-4 * scale)
+    assert np.abs(kernel + grad).max() <= 0.01 * kink
     assert col.energy() == pytest.approx(_blend_energy(y0, k, delta), rel=1e-4)
 
 
@@ -219,3 +229,14 @@ def test_the_newton_matrix_holds_the_crease_against_a_sideways_move(device):
     # weighted Hessians alone give -4.87 N/m, 1.2 % of it (measured with the cross
     # term switched off in the kernel): the tolerance is far inside that.
     assert jp[row, 0] == pytest.approx(fd[row, 0], rel=0.05)  # both -K p
+
+
+def test_a_crease_flatter_than_the_floor_takes_no_partner(device):
+    """Faces whose normals are within 1 - n_a . n_b < 1e-6 of each other (slope 5e-4:
+    2e-7) are no crease: no partner, and a finite force on the bisector (the kink there
+    is below f * 1.4e-3)."""
+    a, b, col, corner = _groove(device, 0.0, slope=5.0e-4)
+    col.apply()
+    assert _partners(col) == 0
+    f = col.contact_force_b.numpy()[corner]
+    assert np.isfinite(f).all() and np.linalg.norm(f) > 0.0
