@@ -29,6 +29,36 @@ The penalty is C2 in the gap g = delta - d (delta the contact thickness):
 approach speed only and regularised Coulomb friction on the normal force. The
 force f n acts on the query vertex and -w_k f n on the triangle's corners, w the
 barycentric weights of q: forces and torques about any point sum to zero.
+
+Creases (the blend, ``SurfaceLaw.crease_blend``). Over a concave edge a vertex can lie
+in the face regions of both triangles that share the edge: its distance to the surface has two local minima,
+one on each face, and the closest one switches on the bisector, where the energy
+E(delta - min(d_a, d_b)) has a kink and the force jumps by f |n_a - n_b|. At rest a
+vertex sits on that kink, so no force tolerance below the jump can be met (measured:
+the quasi-static load steps that stall). With the blend, such a vertex takes
+
+    E = (1 - beta) E_a + beta E_b,   beta = B'^2 / (B_a^2 + B'^2),   B = s - d,
+    B' = rho(d_a) rho(d_b) B_b,
+
+s its distance to the shared edge: B is how far each minimum lies below the saddle
+between them, so beta is 1/2 on the bisector and 0 where the far minimum merges into
+the edge and vanishes (B_b = 0, with its gradient: E is C1 there, and smooth across the
+bisector). rho (``outside_ramp``) is 0 for d <= 0 and 1 from delta/4 out: the blend
+acts between minima that both lie outside; a vertex over a fold can be in the face
+region of a far face whose plane it is behind (measured on implant_inflate: 2.2 mm
+behind, beta 1e-5 but E_b 1e5 times E_a, a spurious push that stalled its load steps).
+B is computed as |r x n|^2 / (s + d) (``barrier``, r from the edge's closest point),
+which keeps its digits at a shallow crease where s - d loses them all, and d_b as
+d_a + B_a - B_b, consistent with them. What the blend does not cover: a partner is
+only sought across an edge of the closest triangle, from its face region; where the
+vertex leaves the partner's face region through one of the partner's other edges, or
+two distinct edges (or a face and a corner) tie near a crease's vertex, the kink stays
+(measured on a groove: 1.9 % of positions along a crease have no partner). The force is -grad E exactly (``crease_force``): the two contacts' forces
+weighted, plus (E_a - E_b) grad beta along grad d_a, grad d_b and grad s, each a
+force along a line through the query vertex balanced by its feature's corners, so
+forces and torques still sum to zero. Anywhere else (a vertex over one face, an edge
+or a corner, every convex crease from outside) beta = 0 and the rule is the closest
+triangle's, bit for bit.
 """
 
 import warp as wp
@@ -52,6 +82,7 @@ class SurfaceLaw:
     friction: float  # Coulomb mu [-]
     slip_speed: float  # its regularisation v_s [m/s]
     thickness: float  # delta [m]
+    crease_blend: int  # 1: blend the two faces of a crease (module docstring), 0: the closest triangle alone
 
 
 @wp.struct
@@ -77,6 +108,21 @@ class Hits:
     n: wp.array(dtype=wp.vec3)
     d: wp.array(dtype=float)
     region: wp.array(dtype=wp.int32)
+    # The crease partner (``crease_partner``; alt = -1 without one): the neighbour across
+    # an edge of the closest triangle whose own closest point is also in its face, its
+    # weights, normal and signed distance, and the shared edge (its two vertices, the
+    # parameter t of its closest point from edge[0], the unit direction m from that
+    # point to the query vertex and the distance s [m]).
+    alt: wp.array(dtype=wp.int32)
+    alt_w: wp.array(dtype=wp.vec3)
+    alt_n: wp.array(dtype=wp.vec3)
+    alt_d: wp.array(dtype=float)
+    alt_edge: wp.array(dtype=wp.vec2i)
+    alt_t: wp.array(dtype=float)
+    alt_m: wp.array(dtype=wp.vec3)
+    alt_s: wp.array(dtype=float)
+    alt_ba: wp.array(dtype=float)  # the barriers B_a = s - d_a, B_b = s - d_b [m] (``crease_partner``)
+    alt_bb: wp.array(dtype=float)
 
 
 @wp.func
@@ -227,6 +273,113 @@ def signed_hit(x: wp.vec3, pa: wp.vec3, pb: wp.vec3, pc: wp.vec3, side: Triangle
     return w, region, n, d, True
 
 
+@wp.func
+def edge_neighbour(side: TriangleSide, t: int, i: int, j: int) -> int:
+    """The triangle other than t with the edge (i, j), -1 on an open boundary."""
+    found = int(-1)
+    for e in range(side.incident_offsets[i], side.incident_offsets[i + 1]):
+        u = side.incident[e]
+        if u != t and has_vertex(side.triangles[u], j):
+            found = u
+    return found
+
+
+@wp.func
+def outside_ramp(d: float, law: SurfaceLaw):
+    """(rho, drho/dd) [-, 1/m]: 0 for d <= 0, 1 from d = delta/4 out, a smoothstep between;
+    the blend acts only between minima that both lie outside the triangle body."""
+    e = 0.25 * law.thickness
+    if d <= 0.0:
+        return 0.0, 0.0
+    if d >= e:
+        return 1.0, 0.0
+    u = d / e
+    return u * u * (3.0 - 2.0 * u), 6.0 * u * (1.0 - u) / e
+
+
+@wp.func
+def crease_weights(d_a: float, d_b: float, b_a: float, b_b: float, law: SurfaceLaw):
+    """The blend of a crease (module docstring) from the signed distances d_a, d_b [m]
+    to the closest face and its partner and their barriers B_a = s - d_a, B_b = s - d_b
+    [m] (s the distance to their edge): (beta, k_s, k_a, k_b) with
+    grad beta = k_s grad s + k_a grad d_a + k_b grad d_b.
+    beta = B'^2 / (B_a^2 + B'^2), B_a = s - d_a, B' = rho(d_a) rho(d_b) (s - d_b): 0 unless
+    both minima are outside (a vertex behind a far face's plane, over a fold, is no
+    crease), C1 as either leaves."""
+    rho_a, drho_a = outside_ramp(d_a, law)
+    rho_b, drho_b = outside_ramp(d_b, law)
+    bp = rho_a * rho_b * b_b
+    den = b_a * b_a + bp * bp
+    if bp <= 0.0 or den <= 0.0:
+        return 0.0, 0.0, 0.0, 0.0
+    beta = bp * bp / den
+    c = 2.0 * (b_a / den) * (bp / den)  # grad beta = c (B_a grad B' - B' grad B_a); den^2 would underflow
+    k_s = c * rho_a * rho_b * (b_a - b_b)
+    k_a = c * b_b * rho_b * (rho_a + b_a * drho_a)
+    k_b = c * b_a * rho_a * (b_b * drho_b - rho_b)
+    return beta, k_s, k_a, k_b
+
+
+CREASE_FLAT = wp.constant(1.0e-6)  # 1 - n_a . n_b below which two faces are no crease (0.08 deg: a kink of
+# f * 1.4e-3 at most, and B ~ s theta^2 / 8 would leave float32's range in the blend's weights)
+
+
+@wp.func
+def barrier(r: wp.vec3, s: float, n: wp.vec3, d: float) -> float:
+    """s - d [m] for a point at r (|r| = s) from a point of a face's plane, d = r . n:
+    as |r x n|^2 / (s + d), which keeps its digits where s - d would lose them all (a
+    shallow crease: B ~ 1e-9 m against float32 steps of 4e-9 m at 5 cm)."""
+    c = wp.cross(r, n)
+    return wp.dot(c, c) / (s + d)
+
+
+@wp.func
+def crease_partner(x: wp.vec3, best: int, n_best: wp.vec3, d_best: float, side: TriangleSide,
+                   positions_t: wp.array(dtype=wp.vec3), hits: Hits, t: int):
+    """Query t's crease partner (``Hits.alt``): of the closest triangle's (face region)
+    neighbours across its three edges, one whose own closest point is in its face too,
+    with both minima outside and below the edge between them (d > 0, B > 0); of
+    several, the one with the larger B_b."""
+    tri = side.triangles[best]
+    found = int(-1)
+    found_b = float(0.0)
+    for k in range(3):
+        i = tri[(k + 1) % 3]
+        j = tri[(k + 2) % 3]
+        u = edge_neighbour(side, best, i, j)
+        if u >= 0:
+            tu = side.triangles[u]
+            w, region, n, d, ok = signed_hit(x, positions_t[tu[0]], positions_t[tu[1]], positions_t[tu[2]], side,
+                                             positions_t, u)
+            if ok and region == REGION_FACE:
+                xi = positions_t[i]
+                e = positions_t[j] - xi
+                te = wp.clamp(wp.dot(x - xi, e) / wp.max(wp.dot(e, e), 1.0e-30), 0.0, 1.0)
+                r = x - (xi + te * e)  # the edge's point lies in both faces' planes: d = r . n for each
+                s = wp.length(r)
+                b_a = float(0.0)
+                b_b = float(0.0)
+                if d_best > 0.0 and d > 0.0 and wp.dot(n_best, n) < 1.0 - CREASE_FLAT:
+                    b_a = barrier(r, s, n_best, d_best)
+                    b_b = barrier(r, s, n, d)
+                if b_a > 0.0 and b_b > found_b:
+                    found = u
+                    found_b = b_b
+                    hits.alt_w[t] = w
+                    hits.alt_n[t] = n
+                    # d_b from d_a and the barriers' difference, not from its own closest point:
+                    # float32 puts 2e-9 m of noise in each d at 2 cm, against B_b - B_a ~ 1e-9 m
+                    # at a shallow crease, and E_b - E_a weighs grad beta in the force
+                    hits.alt_d[t] = d_best + (b_a - b_b)
+                    hits.alt_edge[t] = wp.vec2i(i, j)
+                    hits.alt_t[t] = te
+                    hits.alt_m[t] = r / s
+                    hits.alt_s[t] = s
+                    hits.alt_ba[t] = b_a
+                    hits.alt_bb[t] = b_b
+    hits.alt[t] = found
+
+
 @wp.kernel
 def surface_query(
     grid: Grid,
@@ -238,10 +391,12 @@ def surface_query(
     vertices_q: wp.array(dtype=wp.int32),
     reach: wp.array(dtype=float),
     band: float,
+    blend: int,
     hits: Hits,
 ):
     """One query vertex per thread: its closest triangle within ``band`` [m] and the
     signed distance, normal and weights (``Hits``); -1 when none is within the band.
+    With ``blend`` (``SurfaceLaw.crease_blend``) also its crease partner, if any.
 
     Visits the voxels overlapping the cube of half-width reach[0] around x (clamped
     to the grid, so a query outside the grid still finds triangles inside it) and
@@ -249,6 +404,7 @@ def surface_query(
     """
     t = wp.tid()
     hits.triangle[t] = -1
+    hits.alt[t] = -1
     x = positions_q[vertices_q[t]]
     rho = reach[0]
     anchor = grid_anchor(bounds)
@@ -295,6 +451,8 @@ def surface_query(
     hits.n[t] = n
     hits.d[t] = d
     hits.region[t] = region
+    if blend != 0 and region == REGION_FACE:
+        crease_partner(x, best, n, d, side, positions_t, hits, t)
 
 
 @wp.func
@@ -366,6 +524,38 @@ def contact_force(g: float, n: wp.vec3, v_rel: wp.vec3, law: SurfaceLaw) -> wp.v
     return fn * n - friction_damping(law, fn, v_rel - vn * n) * (v_rel - vn * n)
 
 
+@wp.func
+def crease_energy(hits: Hits, law: SurfaceLaw, t: int) -> float:
+    """(1 - beta) E(delta - d_a) + beta E(delta - d_b) [J] of a query with a partner."""
+    beta, k_s, k_a, k_b = crease_weights(hits.d[t], hits.alt_d[t], hits.alt_ba[t], hits.alt_bb[t], law)
+    return ((1.0 - beta) * gap_energy(law.thickness - hits.d[t], law)
+            + beta * gap_energy(law.thickness - hits.alt_d[t], law))
+
+
+@wp.func
+def crease_force(hits: Hits, side: TriangleSide, v_q: wp.vec3, velocities_t: wp.array(dtype=wp.vec3),
+                 law: SurfaceLaw, t: int):
+    """-grad E of a query with a crease partner, as three balanced parts (module
+    docstring): F_a [N] on the query vertex with -w_a,k F_a on the closest triangle's
+    corners, F_b likewise on the partner's, and F_e on the query vertex with
+    -(1 - t) F_e, -t F_e on the shared edge's two ends. Damping and friction act per
+    face, weighted as its energy."""
+    d_a = hits.d[t]
+    d_b = hits.alt_d[t]
+    beta, k_s, k_a, k_b = crease_weights(d_a, d_b, hits.alt_ba[t], hits.alt_bb[t], law)
+    g_a = law.thickness - d_a
+    g_b = law.thickness - d_b
+    n_a = hits.n[t]
+    n_b = hits.alt_n[t]
+    f_a = contact_force(g_a, n_a, v_q - corner_velocity(velocities_t, side.triangles[hits.triangle[t]], hits.w[t]), law)
+    f_b = contact_force(g_b, n_b, v_q - corner_velocity(velocities_t, side.triangles[hits.alt[t]], hits.alt_w[t]), law)
+    de = gap_energy(g_b, law) - gap_energy(g_a, law)
+    big_a = (1.0 - beta) * f_a - de * k_a * n_a
+    big_b = beta * f_b - de * k_b * n_b
+    big_e = -de * k_s * hits.alt_m[t]
+    return big_a, big_b, big_e
+
+
 @wp.kernel
 def surface_forces(
     hits: Hits,
@@ -383,6 +573,28 @@ def surface_forces(
     """The penalty of each query vertex with a hit: f n (+ friction) on it, -w_k of
     that on its triangle's corners."""
     t = wp.tid()
+    if hits.triangle[t] >= 0 and hits.alt[t] >= 0:
+        iq = vertices_q[t]
+        big_a, big_b, big_e = crease_force(hits, side, velocities_q[iq], velocities_t, law, t)
+        f = big_a + big_b + big_e
+        wp.atomic_add(forces_q, iq, f)
+        wp.atomic_add(record_q, iq, f)
+        ta = side.triangles[hits.triangle[t]]
+        tb = side.triangles[hits.alt[t]]
+        wa = hits.w[t]
+        wb = hits.alt_w[t]
+        for k in range(3):
+            wp.atomic_sub(forces_t, ta[k], wa[k] * big_a)
+            wp.atomic_sub(record_t, ta[k], wa[k] * big_a)
+            wp.atomic_sub(forces_t, tb[k], wb[k] * big_b)
+            wp.atomic_sub(record_t, tb[k], wb[k] * big_b)
+        edge = hits.alt_edge[t]
+        te = hits.alt_t[t]
+        wp.atomic_sub(forces_t, edge[0], (1.0 - te) * big_e)
+        wp.atomic_sub(record_t, edge[0], (1.0 - te) * big_e)
+        wp.atomic_sub(forces_t, edge[1], te * big_e)
+        wp.atomic_sub(record_t, edge[1], te * big_e)
+        return
     g = hit_gap(hits, law, t)
     if g <= 0.0:
         return
@@ -400,23 +612,20 @@ def surface_forces(
 
 @wp.kernel
 def surface_energies(hits: Hits, law: SurfaceLaw, out: wp.array(dtype=float)):
-    """Per query vertex: E(delta - d) [J] (0 without a hit)."""
+    """Per query vertex: E(delta - d) [J] (0 without a hit), blended at a crease."""
     t = wp.tid()
+    if hits.triangle[t] >= 0 and hits.alt[t] >= 0:
+        out[t] = crease_energy(hits, law, t)
+        return
     out[t] = gap_energy(hit_gap(hits, law, t), law)
 
 
 @wp.func
-def fixed_normal_rule(hits: Hits, side: TriangleSide, vertices_q: wp.array(dtype=wp.int32),
-                      velocities_q: wp.array(dtype=wp.vec3), velocities_t: wp.array(dtype=wp.vec3), law: SurfaceLaw,
-                      t: int, g: float) -> ContactRule:
-    """Query t's contact (gap g > 0 [m]) as a slot rule in body numbering: vertices,
-    weights, normal, kn = f'(g) = k min(g/delta, 1), damping c min(g/delta, 1) on
-    approach, friction's transverse damping."""
-    iq = vertices_q[t]
-    tri = side.triangles[hits.triangle[t]]
-    w = hits.w[t]
+def face_rule(iq: int, tri: wp.vec3i, w: wp.vec3, n: wp.vec3, velocities_q: wp.array(dtype=wp.vec3),
+              velocities_t: wp.array(dtype=wp.vec3), law: SurfaceLaw, g: float) -> ContactRule:
+    """``fixed_normal_rule`` of query vertex iq against triangle ``tri`` (weights w,
+    normal n, gap g > 0 [m])."""
     v_rel = velocities_q[iq] - corner_velocity(velocities_t, tri, w)
-    n = hits.n[t]
     vn = wp.dot(v_rel, n)
     kn = law.stiffness * ramp(g, law)
     cn = float(0.0)
@@ -433,6 +642,17 @@ def fixed_normal_rule(hits: Hits, side: TriangleSide, vertices_q: wp.array(dtype
     return r
 
 
+@wp.func
+def fixed_normal_rule(hits: Hits, side: TriangleSide, vertices_q: wp.array(dtype=wp.int32),
+                      velocities_q: wp.array(dtype=wp.vec3), velocities_t: wp.array(dtype=wp.vec3), law: SurfaceLaw,
+                      t: int, g: float) -> ContactRule:
+    """Query t's contact (gap g > 0 [m]) as a slot rule in body numbering: vertices,
+    weights, normal, kn = f'(g) = k min(g/delta, 1), damping c min(g/delta, 1) on
+    approach, friction's transverse damping."""
+    return face_rule(vertices_q[t], side.triangles[hits.triangle[t]], hits.w[t], hits.n[t], velocities_q,
+                     velocities_t, law, g)
+
+
 @wp.kernel
 def surface_jacobians(
     hits: Hits,
@@ -444,6 +664,7 @@ def surface_jacobians(
     offset_q: int,
     offset_t: int,
     base: int,
+    base_alt: int,
     ck: float,
     cc: float,
     jac: ContactJac,
@@ -452,10 +673,38 @@ def surface_jacobians(
     """The Jacobian of ``surface_forces`` with n and w held fixed over the step:
     d = n . (x_q - sum w_k x_k) + const, so -df/dx = f'(g) J^T n n^T J with
     f'(g) = k min(g/delta, 1); damping c min(g/delta, 1) n n^T on approach; friction
-    as the penalty rules (transverse damping mu f_n / sqrt(|v_t|^2 + v_s^2))."""
+    as the penalty rules (transverse damping mu f_n / sqrt(|v_t|^2 + v_s^2)). A query
+    with a crease partner fills slot ``base + t`` with its closest face's, weighted
+    1 - beta, and ``base_alt + t`` with the partner's, weighted beta (beta's own
+    derivatives left out); ``base_alt + t`` is inactive otherwise."""
     t = wp.tid()
     slot = base + t
     jac.idx[slot] = wp.vec4i(-1, -1, -1, -1)
+    jac.idx[base_alt + t] = wp.vec4i(-1, -1, -1, -1)
+    if hits.triangle[t] >= 0 and hits.alt[t] >= 0:
+        beta, k_s, k_a, k_b = crease_weights(hits.d[t], hits.alt_d[t], hits.alt_ba[t], hits.alt_bb[t], law)
+        iq = vertices_q[t]
+        for which in range(2):
+            tri = side.triangles[hits.triangle[t]]
+            w = hits.w[t]
+            n = hits.n[t]
+            g = law.thickness - hits.d[t]
+            share = 1.0 - beta
+            s = slot
+            if which == 1:
+                tri = side.triangles[hits.alt[t]]
+                w = hits.alt_w[t]
+                n = hits.alt_n[t]
+                g = law.thickness - hits.alt_d[t]
+                share = beta
+                s = base_alt + t
+            if g > 0.0:
+                r = face_rule(iq, tri, w, n, velocities_q, velocities_t, law, g)
+                r.kn = share * r.kn
+                r.cn = share * r.cn
+                r.cf = share * r.cf
+                write_rule(jac, s, r, offset_q, offset_t, 0.0, ck, cc, pdiag)
+        return
     g = hit_gap(hits, law, t)
     if g <= 0.0:
         return

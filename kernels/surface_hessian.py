@@ -43,14 +43,15 @@ import warp as wp
 
 from .geometry import REGION_EDGE, REGION_FACE, REGION_VERTEX
 from .implicit import ContactJac, upper_slot, write_rule
-from .surface import (Hits, SurfaceLaw, TriangleSide, contact_force, fixed_normal_rule, gap_force, hit_gap, ramp,
-                      signed_hit)
+from .surface import (Hits, SurfaceLaw, TriangleSide, contact_force, crease_weights, face_rule, gap_force, hit_gap,
+                      ramp, signed_hit)
 
 wp.set_module_options({"enable_backward": False})
 
 mat99 = wp.types.matrix(shape=(9, 9), dtype=float)
 vec9 = wp.types.vector(length=9, dtype=float)
 mat1212 = wp.types.matrix(shape=(12, 12), dtype=float)
+mat53 = wp.types.matrix(shape=(5, 3), dtype=float)  # a gradient over (x, i, j, o_a, o_b): a crease's 5 vertices
 
 MIN_DISTANCE = wp.constant(1.0e-3)  # of the thickness: the least |d| whose 1/|d| curvature is used
 JACOBI_SWEEPS = wp.constant(16)  # cyclic sweeps at most (a 9x9 converges in 5-8)
@@ -274,6 +275,148 @@ def contact_hessian(region: int, x: wp.vec3, pa: wp.vec3, pb: wp.vec3, pc: wp.ve
     return hy
 
 
+@wp.func
+def add_face_gradient(m: mat53, scale: float, n: wp.vec3, tri: wp.vec3i, w: wp.vec3, i: int, j: int,
+                      opposite: int) -> mat53:
+    """m + scale grad d of a face contact (n on x, -w_k n on corner k) over the crease's
+    vertices (x, i, j, o_a, o_b); the corner that is neither i nor j is row ``opposite``."""
+    out = m
+    for c in range(3):
+        out[0, c] = out[0, c] + scale * n[c]
+    for k in range(3):
+        row = opposite
+        if tri[k] == i:
+            row = 1
+        if tri[k] == j:
+            row = 2
+        for c in range(3):
+            out[row, c] = out[row, c] - scale * w[k] * n[c]
+    return out
+
+
+@wp.func
+def mat53_dot(a: mat53, b: mat53) -> float:
+    total = float(0.0)
+    for r in range(5):
+        for c in range(3):
+            total = total + a[r, c] * b[r, c]
+    return total
+
+
+@wp.func
+def weight_at(tri: wp.vec3i, w: wp.vec3, v: int) -> float:
+    """The weight of vertex v among triangle ``tri``'s corners (0 if not one)."""
+    out = float(0.0)
+    for k in range(3):
+        if tri[k] == v:
+            out = w[k]
+    return out
+
+
+@wp.func
+def crease_valley(hits: Hits, side: TriangleSide, law: SurfaceLaw, t: int):
+    """The positive part of the blend's cross term grad beta g^T + g grad beta^T,
+    g = grad E_b - grad E_a (what keeps a vertex in the crease; at the bisector it is
+    (f / B) u u^T, u = grad d_a - grad d_b): (lambda, e) with lambda = p . q + |p| |q|
+    along e = (p/|p| + q/|q|) / |...| over (x, i, j, o_a, o_b), o_a's and o_b's rows
+    lumped onto i and j by their weights so that it fits the partner's slot."""
+    d_a = hits.d[t]
+    d_b = hits.alt_d[t]
+    beta, k_s, k_a, k_b = crease_weights(d_a, d_b, hits.alt_ba[t], hits.alt_bb[t], law)
+    ta = side.triangles[hits.triangle[t]]
+    tb = side.triangles[hits.alt[t]]
+    edge = hits.alt_edge[t]
+    i = edge[0]
+    j = edge[1]
+    n_a = hits.n[t]
+    n_b = hits.alt_n[t]
+    w_a = hits.w[t]
+    w_b = hits.alt_w[t]
+    p = mat53(0.0)  # grad beta = k_s grad s + k_a grad d_a + k_b grad d_b
+    m = hits.alt_m[t]
+    te = hits.alt_t[t]
+    for col in range(3):
+        p[0, col] = k_s * m[col]
+        p[1, col] = -k_s * (1.0 - te) * m[col]
+        p[2, col] = -k_s * te * m[col]
+    p = add_face_gradient(p, k_b, n_b, tb, w_b, i, j, 4)
+    p = add_face_gradient(p, k_a, n_a, ta, w_a, i, j, 3)
+    q = mat53(0.0)  # g = f_a grad d_a - f_b grad d_b
+    q = add_face_gradient(q, gap_force(law.thickness - d_a, law), n_a, ta, w_a, i, j, 3)
+    q = add_face_gradient(q, -gap_force(law.thickness - d_b, law), n_b, tb, w_b, i, j, 4)
+    pp = wp.sqrt(mat53_dot(p, p))
+    qq = wp.sqrt(mat53_dot(q, q))
+    e = mat53(0.0)
+    lam = float(0.0)
+    if pp > 0.0 and qq > 0.0:
+        lam = mat53_dot(p, q) + pp * qq
+        e = p / pp + q / qq
+        norm = wp.sqrt(mat53_dot(e, e))
+        if norm > 0.0:
+            e = e / norm
+        else:
+            lam = 0.0
+    # lump the opposite corners onto the edge (their weights' split keeps e translation-free)
+    ra = weight_at(ta, w_a, i) / wp.max(weight_at(ta, w_a, i) + weight_at(ta, w_a, j), 1.0e-12)
+    rb = weight_at(tb, w_b, i) / wp.max(weight_at(tb, w_b, i) + weight_at(tb, w_b, j), 1.0e-12)
+    for col in range(3):
+        e[1, col] = e[1, col] + ra * e[3, col] + rb * e[4, col]
+        e[2, col] = e[2, col] + (1.0 - ra) * e[3, col] + (1.0 - rb) * e[4, col]
+    return lam, wp.vec3(e[0, 0], e[0, 1], e[0, 2]), wp.vec3(e[1, 0], e[1, 1], e[1, 2]), wp.vec3(e[2, 0], e[2, 1], e[2, 2])
+
+
+@wp.func
+def add_valley(jac: ContactJac, slot: int, tb: wp.vec3i, i: int, j: int, lam: float, e_x: wp.vec3, e_i: wp.vec3,
+               e_j: wp.vec3, ck: float, pdiag: wp.array(dtype=wp.mat33)):
+    """Adds lam e e^T over (x, i, j) to a slot whose vertices are x, tb[0..2] (tb holds i
+    and j: either face of the crease)."""
+    pos = wp.vec3i(0, 0, 0)  # slot positions of x, i, j
+    for k in range(3):
+        if tb[k] == i:
+            pos[1] = k + 1
+        if tb[k] == j:
+            pos[2] = k + 1
+    idx = jac.idx[slot]
+    rows = wp.mat33(e_x[0], e_x[1], e_x[2], e_i[0], e_i[1], e_i[2], e_j[0], e_j[1], e_j[2])
+    for a in range(3):
+        for b in range(3):
+            if pos[a] <= pos[b]:
+                blk = lam * wp.outer(rows[a], rows[b])
+                jac.hess[slot, upper_slot(pos[a], pos[b])] = jac.hess[slot, upper_slot(pos[a], pos[b])] + blk
+                if a == b:
+                    wp.atomic_add(pdiag, idx[pos[a]], ck * blk)
+
+
+@wp.func
+def face_hessian_slot(jac: ContactJac, slot: int, iq: int, tri: wp.vec3i, w: wp.vec3, n: wp.vec3, d: float,
+                      region: int, share: float, positions_q: wp.array(dtype=wp.vec3),
+                      positions_t: wp.array(dtype=wp.vec3), velocities_q: wp.array(dtype=wp.vec3),
+                      velocities_t: wp.array(dtype=wp.vec3), law: SurfaceLaw, offset_q: int, offset_t: int, psd: int,
+                      ck: float, cc: float, pdiag: wp.array(dtype=wp.mat33)):
+    """Slot ``slot``: ``share`` times the exact Hessian block matrix of query vertex iq's
+    contact with triangle ``tri`` (weights w, normal n, signed distance d [m], the
+    closest point's region), with its damping and friction; nothing where g <= 0."""
+    g = law.thickness - d
+    if g <= 0.0:
+        return
+    r = face_rule(iq, tri, w, n, velocities_q, velocities_t, law, g)
+    r.kn = 0.0  # the stiffness is the block matrix below
+    r.cn = share * r.cn
+    r.cf = share * r.cf
+    write_rule(jac, slot, r, offset_q, offset_t, 0.0, ck, cc, pdiag)
+    hy = contact_hessian(region, positions_q[iq], positions_t[tri[0]], positions_t[tri[1]], positions_t[tri[2]], r.n,
+                         d, law, psd)
+    if share != 1.0:
+        hy = share * hy
+    order = feature_corners(region)
+    idx = jac.idx[slot]
+    for a in range(4):
+        for b in range(a, 4):
+            jac.hess[slot, upper_slot(a, b)] = slot_block(hy, order, a, b)
+        wp.atomic_add(pdiag, idx[a], ck * jac.hess[slot, upper_slot(a, a)])
+    jac.full[slot] = 1
+
+
 @wp.kernel
 def surface_hessians(
     hits: Hits,
@@ -288,6 +431,7 @@ def surface_hessians(
     offset_t: int,
     base: int,
     psd: int,
+    base_alt: int,
     ck: float,
     cc: float,
     jac: ContactJac,
@@ -296,28 +440,41 @@ def surface_hessians(
     """The Jacobian of ``surface.surface_forces`` with the exact stiffness: slot
     ``base + t`` holds the contact's Hess E (PSD-projected where ``psd``) as its block
     matrix, and its damping and friction as ``surface_jacobians`` does (kn = 0 there);
-    adds ck Hess E's diagonal blocks and the damping's to ``pdiag``."""
+    adds ck Hess E's diagonal blocks and the damping's to ``pdiag``. A query with a
+    crease partner: slot ``base + t`` its closest face's, weighted 1 - beta, and
+    ``base_alt + t`` the partner's, weighted beta (each projected), plus the positive
+    part of beta's cross term (``crease_valley``; (E_a - E_b) grad^2 beta is left out, 0
+    on the bisector); ``base_alt + t`` is inactive otherwise."""
     t = wp.tid()
     slot = base + t
     jac.idx[slot] = wp.vec4i(-1, -1, -1, -1)
-    g = hit_gap(hits, law, t)
-    if g <= 0.0:
+    jac.idx[base_alt + t] = wp.vec4i(-1, -1, -1, -1)
+    if hits.triangle[t] >= 0 and hits.alt[t] >= 0:
+        beta, k_s, k_a, k_b = crease_weights(hits.d[t], hits.alt_d[t], hits.alt_ba[t], hits.alt_bb[t], law)
+        face_hessian_slot(jac, slot, vertices_q[t], side.triangles[hits.triangle[t]], hits.w[t], hits.n[t],
+                          hits.d[t], REGION_FACE, 1.0 - beta, positions_q, positions_t, velocities_q, velocities_t, law,
+                          offset_q, offset_t, psd, ck, cc, pdiag)
+        face_hessian_slot(jac, base_alt + t, vertices_q[t], side.triangles[hits.alt[t]], hits.alt_w[t],
+                          hits.alt_n[t], hits.alt_d[t], REGION_FACE, beta, positions_q, positions_t, velocities_q,
+                          velocities_t, law, offset_q, offset_t, psd, ck, cc, pdiag)
+        # the valley goes to the partner's slot, or to the closest face's where the partner's
+        # gap is closed (both hold x and the shared edge's ends)
+        valley_slot = base_alt + t
+        valley_tri = side.triangles[hits.alt[t]]
+        if jac.idx[valley_slot][0] < 0:
+            valley_slot = slot
+            valley_tri = side.triangles[hits.triangle[t]]
+        if jac.idx[valley_slot][0] >= 0:
+            lam, e_x, e_i, e_j = crease_valley(hits, side, law, t)
+            if lam > 0.0:
+                edge = hits.alt_edge[t]
+                add_valley(jac, valley_slot, valley_tri, edge[0], edge[1], lam, e_x, e_i, e_j, ck, pdiag)
         return
-    r = fixed_normal_rule(hits, side, vertices_q, velocities_q, velocities_t, law, t, g)
-    r.kn = 0.0  # the stiffness is the block matrix below
-    write_rule(jac, slot, r, offset_q, offset_t, 0.0, ck, cc, pdiag)
-    iq = vertices_q[t]
-    tri = side.triangles[hits.triangle[t]]
-    region = hits.region[t]
-    hy = contact_hessian(region, positions_q[iq], positions_t[tri[0]], positions_t[tri[1]], positions_t[tri[2]], r.n,
-                         hits.d[t], law, psd)
-    order = feature_corners(region)
-    idx = jac.idx[slot]
-    for a in range(4):
-        for b in range(a, 4):
-            jac.hess[slot, upper_slot(a, b)] = slot_block(hy, order, a, b)
-        wp.atomic_add(pdiag, idx[a], ck * jac.hess[slot, upper_slot(a, a)])
-    jac.full[slot] = 1
+    if hit_gap(hits, law, t) <= 0.0:
+        return
+    face_hessian_slot(jac, slot, vertices_q[t], side.triangles[hits.triangle[t]], hits.w[t], hits.n[t], hits.d[t],
+                      hits.region[t], 1.0, positions_q, positions_t, velocities_q, velocities_t, law, offset_q,
+                      offset_t, psd, ck, cc, pdiag)
 
 
 # -- probes for the tests ------------------------------------------------------------
