@@ -141,13 +141,13 @@ def test_quasi_static_run_reports_each_load_step(mini, tmp_path):
     depth matches the elastic balance (the net force on the free vertices is below
     the tolerance)."""
     over = ["simulation.integrator=implicit", "simulation.quasi_static=true", "simulation.frames=4",
-            "simulation.equilibrium_tolerance=1e-4"]
+            "simulation.equilibrium_tolerance=1e-4", "simulation.equilibrium_step_tolerance=1e-6"]
     result = run_scene(load_scene(mini, over), usd=tmp_path / "q.usda")
     assert result.status == "completed" and result.frames == 4
     rows = result.metrics
     for row in rows:
         assert row["equilibrium_converged"] is True and row["equilibrium_residual_N"] <= 1e-4
-        assert row["equilibrium_step_m"] <= 1e-6  # the default equilibrium_step_tolerance
+        assert row["equilibrium_step_m"] <= 1e-6  # the step test asked for
         assert row["equilibrium_steps"] >= 1 and row["cg_converged"] is True  # >= 1: the step is measured
     sim = result.world.simulator
     assert sim.residual_force()[0] <= 1e-4
@@ -165,7 +165,7 @@ def test_quasi_static_run_reports_each_load_step(mini, tmp_path):
 def test_an_unmet_step_tolerance_leaves_the_load_step_unsettled(mini, tmp_path):
     """simulation.equilibrium_step_tolerance reaches the load step: at 1e-12 m, below the
     float32 rounding of the positions (about 1e-9 m here), no load step settles within
-    its 3 iterations although the net force does (the same run's default settles it,
+    its 3 iterations although the net force does (the same run at 1e-6 m settles it,
     test above); the summary warns, naming the key."""
     over = ["simulation.integrator=implicit", "simulation.quasi_static=true", "simulation.frames=1",
             "simulation.equilibrium_step_tolerance=1e-12", "simulation.equilibrium_max_steps=3"]

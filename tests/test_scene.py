@@ -140,7 +140,7 @@ def test_readme_prose_states_the_schema_defaults():
         "equilibrium_step": r"\(`equilibrium_step`, ([\d.]+) s\)",
         "equilibrium_tolerance": r"`equilibrium_tolerance` \(([\de.-]+) N\)",
         "equilibrium_max_steps": r"`equilibrium_max_steps` \((\d+)\)",
-        "equilibrium_step_tolerance": r"`equilibrium_step_tolerance` \(([\de.-]+) m\)",
+        "equilibrium_step_tolerance": r"`equilibrium_step_tolerance` where that is set \(default ([\de.-]+) m",
     }
     for key, pattern in stated.items():
         found = re.search(pattern, text)

@@ -150,11 +150,13 @@ class RunResult:
             tol = result.scene.simulation["equilibrium_tolerance"]
             step_tol = result.scene.simulation["equilibrium_step_tolerance"]
             steps = [r["equilibrium_steps"] for r in rows]
+            measured = [r["equilibrium_step_m"] for r in rows if np.isfinite(r["equilibrium_step_m"])]
+            step = f"{max(measured):.3g} m" if measured else "none solved"
+            step_test = f"tolerance {step_tol:g} m" if step_tol else "no step test: equilibrium_step_tolerance = 0"
             lines.append(f"  equilibrium   {sum(steps) / len(steps):.1f} Newton iterations per load step on average, "
                          f"at most {max(steps)}; largest final residual force "
                          f"{max(r['equilibrium_residual_N'] for r in rows):.3g} N (tolerance {tol:g} N), largest "
-                         f"final Newton step {np.nanmax([r['equilibrium_step_m'] for r in rows]):.3g} m "
-                         f"(tolerance {step_tol:g} m); "
+                         f"final Newton step {step} ({step_test}); "
                          f"median wall time per load step {float(np.median([r['wall_time_s'] for r in rows])):.3g} s")
             unsettled = [r["frame"] for r in rows if not r["equilibrium_converged"] and not r.get("equilibrium_stalled")]
             stalled = [r["frame"] for r in rows if r.get("equilibrium_stalled") and not r["equilibrium_converged"]]
@@ -403,7 +405,7 @@ def _run(scene: Scene, usd_path: Path, metrics_path: Path, n_frames: int, device
                 if quasi_static:  # a load step: drivers and fill at the frame's time, then equilibrium
                     equilibrium.update(sim.solve_equilibrium(
                         cfg["equilibrium_tolerance"], cfg["equilibrium_max_steps"], h=cfg["equilibrium_step"],
-                        time=frame / cfg["frame_rate"], step_tol=cfg["equilibrium_step_tolerance"]))
+                        time=frame / cfg["frame_rate"], step_tol=cfg["equilibrium_step_tolerance"] or None))
                 else:
                     sim.step(substeps)
 

@@ -121,11 +121,11 @@ SIMULATION = {
                           "frame's time) solved to equilibrium, not time-stepped; substeps are not used"),
     "equilibrium_tolerance": Field("float", 1.0e-4, "N", "quasi-static: largest net force on a free vertex at "
                                    "equilibrium", low=0.0, low_open=True),
-    "equilibrium_step_tolerance": Field("float", 1.0e-6, "m", "quasi-static: largest move of a free vertex along "
+    "equilibrium_step_tolerance": Field("float", 0.0, "m", "quasi-static: largest move of a free vertex along "
                                         "the last Newton direction (the whole step, before the line search and the "
                                         "step cap) at equilibrium, beside equilibrium_tolerance: a soft mode (the "
-                                        "expander sliding in its pocket) meets the force test still moving",
-                                        low=0.0, low_open=True),
+                                        "expander sliding in its pocket) meets the force test still moving; 0: the "
+                                        "force test alone", low=0.0),
     "equilibrium_max_steps": Field("int", 50, "-", "quasi-static: Newton iterations per load step at most", low=1),
     "equilibrium_step": Field("float", 1.0, "s", "quasi-static: the implicit step h; large: near Newton steps on "
                               "the elastic energy, smaller: more mass regularisation (slower, steadier)",

@@ -151,7 +151,7 @@ def quasi_static_run(scene: str, frames: int | None = None) -> dict:
     for frame in range(1, (frames or cfg["frames"]) + 1):
         advance_frame(world, lambda: info.update(sim.solve_equilibrium(
             cfg["equilibrium_tolerance"], cfg["equilibrium_max_steps"], h=cfg["equilibrium_step"],
-            time=frame / cfg["frame_rate"], step_tol=cfg["equilibrium_step_tolerance"])), snap)
+            time=frame / cfg["frame_rate"], step_tol=cfg["equilibrium_step_tolerance"] or None)), snap)
         steps.append(info["steps"])
         unsettled += not info["converged"]
         worst = max(worst, info["residual_N"])
