@@ -123,15 +123,51 @@ class Collision(ForceTerm):
         d = body_a.device
         self.contact_force_a = wp.zeros(body_a.num_vertices, dtype=wp.vec3, device=d)
         self.contact_force_b = wp.zeros(body_b.num_vertices, dtype=wp.vec3, device=d)
+        self._seen = None  # (key, A's and B's positions) of the last detection (``_detected_here``)
 
     # -- the substep --------------------------------------------------------------
     def apply(self) -> None:
         """Detect at the current positions and add the contact forces [N] into
-        ``body_a.forces`` and ``body_b.forces`` (no host synchronisation)."""
+        ``body_a.forces`` and ``body_b.forces`` (no host synchronisation on CUDA)."""
+        if self._detected_here():
+            self.contact_force_a.zero_()
+            self.contact_force_b.zero_()
+            self.eliminator.forces(self.body_a, self.body_b, self.contact_force_a, self.contact_force_b)
+            return
         self.detector.detect(self.body_a.positions, self.body_b.positions, query=self.eliminator.uses_pairs)
         self.contact_force_a.zero_()
         self.contact_force_b.zero_()
         self.eliminator.apply(self.detector, self.body_a, self.body_b, self.contact_force_a, self.contact_force_b)
+        self._remember_detection()
+
+    # -- the detection kept while the positions stay ----------------------------------
+    def _detection_key(self):
+        """What a surface rule's detection depends on besides the positions: the grid
+        (replaced when regrown) and the search band (the margin grows)."""
+        return (id(self.detector.data), self.eliminator.band)
+
+    def _detected_here(self) -> bool:
+        """True when the last detection was made at these very positions (bitwise) with
+        the same grid and band, so a new one would find the same hits: on the CPU,
+        surface rule only. A Newton iteration detects at its accepted trial point
+        (the energy), then again for the net force and for the direction's forces:
+        12-13 ms each on implant_inflate, two of every three. The motion record that
+        ``check`` reads is unchanged by a detection at the same positions (the
+        largest move since the last one is 0), so skipping it changes nothing."""
+        seen = self._seen
+        if seen is None:
+            return False
+        key, xa, xb = seen
+        return (key == self._detection_key() and np.array_equal(self.body_a.positions.numpy(), xa)
+                and np.array_equal(self.body_b.positions.numpy(), xb))
+
+    def _remember_detection(self):
+        if self.body_a.device.is_cpu and hasattr(self.eliminator, "forces"):
+            self._seen = (self._detection_key(), self.body_a.positions.numpy().copy(),
+                          self.body_b.positions.numpy().copy())
+
+    def _forget_detection(self):
+        self._seen = None
 
     # -- as a force term ------------------------------------------------------------
     jacobian_kind = JacobianKind.SLOTS
@@ -157,12 +193,15 @@ class Collision(ForceTerm):
     def energy(self) -> float:
         """Penalty energy [J] of the contacts at the current positions (detected anew;
         see each eliminator's rule for what its energy holds fixed)."""
-        self.detector.detect(self.body_a.positions, self.body_b.positions, query=self.eliminator.uses_pairs)
-        self.eliminator.detect(self.detector, self.body_a, self.body_b)
+        if not self._detected_here():
+            self.detector.detect(self.body_a.positions, self.body_b.positions, query=self.eliminator.uses_pairs)
+            self.eliminator.detect(self.detector, self.body_a, self.body_b)
+            self._remember_detection()
         return self.eliminator.energy(self)
 
     def restored(self) -> None:
         """Called when the bodies were put back to a frame's start to recompute it."""
+        self._forget_detection()
         self.eliminator.restored()
 
     def slot_count(self) -> int:
@@ -183,6 +222,8 @@ class Collision(ForceTerm):
         blow-up, for the caller's check. GridOverflowError when the grid that would
         hold A passes the voxel budget."""
         capacity = self.detector.check_overflow() | self.eliminator.check()
+        if capacity:
+            self._forget_detection()
         outside = self.detector.outside_a
         self._outside_in_frame = max(self._outside_in_frame, outside)
         regrown = outside > 0 and self._regrow()
@@ -201,6 +242,7 @@ class Collision(ForceTerm):
             raise GridOverflowError(f"body A {self.body_a.name!r} left its voxel grid and its box reached "
                                     f"{np.round(box, 6).tolist()} m: {e}") from None
         self.detector.set_data(new)
+        self._forget_detection()
         self.grid_growths += 1
         log.info("%d vertices of body A %r left its voxel grid %s (its box reached %s m): grown to %s, "
                  "recomputing the frame", self.detector.outside_a, self.body_a.name, old,

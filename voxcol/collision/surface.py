@@ -241,6 +241,11 @@ class SurfaceEliminator:
     # -- the eliminator interface -----------------------------------------------------
     def apply(self, detector, body_a, body_b, record_a, record_b):
         self.detect(detector, body_a, body_b)
+        self.forces(body_a, body_b, record_a, record_b)
+
+    def forces(self, body_a, body_b, record_a, record_b):
+        """The contact forces [N] of the last detection at the current velocities, into
+        both bodies' forces and the records (``apply`` without its detection)."""
         to_b, to_a = self._pair.to_b, self._pair.to_a
         for side, rec_q, rec_t in ((to_b, record_b, record_a), (to_a, record_a, record_b)):
             if side.num_queries:
