@@ -527,3 +527,41 @@ def test_a_thickness_below_float32_resolution_is_refused(device):
     with pytest.raises(ValueError, match=r"thickness 1e-06 m is below the float32 resolution"):
         Collision(a, b, H, stiffness=100.0, eliminator="surface", thickness=1e-6)
     Collision(a, b, H, stiffness=100.0, eliminator="surface", thickness=2e-5)  # 21 steps: accepted
+
+
+def test_a_detection_at_the_same_positions_is_skipped_and_changes_nothing(monkeypatch):
+    """On the CPU, ``apply`` and ``energy`` at the positions of the last detection (same
+    grid and band) reuse its hits: the forces and the energy are bitwise those of a
+    new pair detecting from scratch; a move of one vertex by 1e-7 m detects anew
+    (the control), and so does a wider band."""
+    a, b, col = _pressed_pair("cpu")
+    calls = []
+    detect = col.eliminator.detect
+    monkeypatch.setattr(col.eliminator, "detect", lambda *args: (calls.append(1), detect(*args))[1])
+
+    def fresh():
+        ref = Collision(a, b, H, stiffness=200.0, damping=0.05, eliminator="surface", thickness=col.eliminator.thickness)
+        ref.eliminator.margin = col.eliminator.margin
+        ref.apply()
+        return ref.contact_force_a.numpy().copy(), ref.contact_force_b.numpy().copy(), ref.energy()
+
+    col.apply()
+    assert len(calls) == 1 and col.num_contacts > 10
+    fa, fb = col.contact_force_a.numpy().copy(), col.contact_force_b.numpy().copy()
+    e = col.energy()
+    col.apply()
+    assert len(calls) == 1  # both skipped
+    ref = fresh()
+    assert np.array_equal(col.contact_force_a.numpy(), ref[0]) and np.array_equal(fa, ref[0])
+    assert np.array_equal(col.contact_force_b.numpy(), ref[1]) and np.array_equal(fb, ref[1])
+    assert col.energy() == e == ref[2]
+    x = b.positions_np().copy()
+    x[0, 2] += 1e-7
+    b.positions.assign(x)
+    col.apply()
+    assert len(calls) == 2
+    ref = fresh()
+    assert np.array_equal(col.contact_force_b.numpy(), ref[1]) and col.energy() == ref[2]
+    col.eliminator.margin *= 2.0
+    col.energy()
+    assert len(calls) == 3
