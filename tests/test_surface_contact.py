@@ -533,7 +533,7 @@ def test_a_detection_at_the_same_positions_is_skipped_and_changes_nothing(monkey
     """On the CPU, ``apply`` and ``energy`` at the positions of the last detection (same
     grid and band) reuse its hits: the forces and the energy are bitwise those of a
     new pair detecting from scratch; a move of one vertex by 1e-7 m detects anew
-    (the control), and so does a wider band."""
+    (the control), and so do a wider band and a changed law."""
     a, b, col = _pressed_pair("cpu")
     calls = []
     detect = col.eliminator.detect
@@ -565,3 +565,6 @@ def test_a_detection_at_the_same_positions_is_skipped_and_changes_nothing(monkey
     col.eliminator.margin *= 2.0
     col.energy()
     assert len(calls) == 3
+    col.eliminator.law.stiffness = 2.0 * col.eliminator.law.stiffness  # any field of the law detects anew
+    col.apply()
+    assert len(calls) == 4

@@ -143,12 +143,13 @@ class Collision(ForceTerm):
     # -- the detection kept while the positions stay ----------------------------------
     def _detection_key(self):
         """What a surface rule's detection depends on besides the positions: the grid
-        (replaced when regrown) and the search band (the margin grows)."""
-        return (id(self.detector.data), self.eliminator.band)
+        (replaced when regrown) and the rule's ``detection_key`` (its band: the margin
+        grows; its law)."""
+        return (id(self.detector.data), self.eliminator.detection_key())
 
     def _detected_here(self) -> bool:
         """True when the last detection was made at these very positions (bitwise) with
-        the same grid and band, so a new one would find the same hits: on the CPU,
+        the same grid, band and law, so a new one would find the same hits: on the CPU,
         surface rule only. A Newton iteration detects at its accepted trial point
         (the energy), then again for the net force and for the direction's forces:
         12-13 ms each on implant_inflate, two of every three. The motion record that
@@ -162,7 +163,7 @@ class Collision(ForceTerm):
                 and np.array_equal(self.body_b.positions.numpy(), xb))
 
     def _remember_detection(self):
-        if self.body_a.device.is_cpu and hasattr(self.eliminator, "forces"):
+        if self.body_a.device.is_cpu and hasattr(self.eliminator, "detection_key"):
             self._seen = (self._detection_key(), self.body_a.positions.numpy().copy(),
                           self.body_b.positions.numpy().copy())
 

@@ -243,6 +243,13 @@ class SurfaceEliminator:
         self.detect(detector, body_a, body_b)
         self.forces(body_a, body_b, record_a, record_b)
 
+    def detection_key(self) -> tuple:
+        """What a detection reads besides the positions and the grid: the band and every
+        field of the law (conservative: a field the query does not read only costs a
+        detection when it changes). ``Collision`` skips a detection where this, the
+        grid and the positions are those of the last one."""
+        return (self.band,) + tuple(getattr(self.law, name) for name in self.law._cls.vars)
+
     def forces(self, body_a, body_b, record_a, record_b):
         """The contact forces [N] of the last detection at the current velocities, into
         both bodies' forces and the records (``apply`` without its detection)."""
