@@ -673,38 +673,14 @@ def surface_jacobians(
     """The Jacobian of ``surface_forces`` with n and w held fixed over the step:
     d = n . (x_q - sum w_k x_k) + const, so -df/dx = f'(g) J^T n n^T J with
     f'(g) = k min(g/delta, 1); damping c min(g/delta, 1) n n^T on approach; friction
-    as the penalty rules (transverse damping mu f_n / sqrt(|v_t|^2 + v_s^2)). A query
-    with a crease partner fills slot ``base + t`` with its closest face's, weighted
-    1 - beta, and ``base_alt + t`` with the partner's, weighted beta (beta's own
-    derivatives left out); ``base_alt + t`` is inactive otherwise."""
+    as the penalty rules (transverse damping mu f_n / sqrt(|v_t|^2 + v_s^2)). Slot
+    ``base_alt + t``, a crease partner's, stays inactive: the blend acts in load steps,
+    which take ``surface_hessian.surface_hessians``; a partner met here gets the closest
+    face's Jacobian alone, as fixed-normal an approximation as the rest."""
     t = wp.tid()
     slot = base + t
     jac.idx[slot] = wp.vec4i(-1, -1, -1, -1)
     jac.idx[base_alt + t] = wp.vec4i(-1, -1, -1, -1)
-    if hits.triangle[t] >= 0 and hits.alt[t] >= 0:
-        beta, k_s, k_a, k_b = crease_weights(hits.d[t], hits.alt_d[t], hits.alt_ba[t], hits.alt_bb[t], law)
-        iq = vertices_q[t]
-        for which in range(2):
-            tri = side.triangles[hits.triangle[t]]
-            w = hits.w[t]
-            n = hits.n[t]
-            g = law.thickness - hits.d[t]
-            share = 1.0 - beta
-            s = slot
-            if which == 1:
-                tri = side.triangles[hits.alt[t]]
-                w = hits.alt_w[t]
-                n = hits.alt_n[t]
-                g = law.thickness - hits.alt_d[t]
-                share = beta
-                s = base_alt + t
-            if g > 0.0:
-                r = face_rule(iq, tri, w, n, velocities_q, velocities_t, law, g)
-                r.kn = share * r.kn
-                r.cn = share * r.cn
-                r.cf = share * r.cf
-                write_rule(jac, s, r, offset_q, offset_t, 0.0, ck, cc, pdiag)
-        return
     g = hit_gap(hits, law, t)
     if g <= 0.0:
         return
