@@ -457,6 +457,24 @@ def test_margin_grows_when_a_step_moves_farther_and_the_frame_is_redone(device):
     assert el.margin == 4 * delta
 
 
+def test_a_move_before_the_first_detection_counts_against_the_margin(device):
+    """A quasi-static load step moves its drivers at once, before it detects: the
+    motion baseline starts when the Collision is made, so that first move is measured
+    too. (Before, the first detection started the baseline: a flat punch jumping
+    0.58 mm into a 1.67 mm slab found no contact and no check asked for more margin.)"""
+    a, b, col = _pressed_pair(device, jitter=0.0)
+    el = col.eliminator
+    delta = el.thickness
+    x0 = b.positions_np().copy()
+    b.positions.assign((x0 + [0.0, 0.0, -3.0 * delta]).astype(np.float32))  # before any detection
+    col.apply()
+    assert col.check_overflow()  # moved 3 delta > margin delta
+    assert el.margin == 4 * delta and el.margin_growths == 1
+    _, b2, col2 = _pressed_pair(device, jitter=0.0)  # the control: no move before the first detection
+    col2.apply()
+    assert not col2.check_overflow() and col2.eliminator.margin == delta
+
+
 def test_a_radius_that_cannot_reach_the_other_bodys_triangles_is_refused(device):
     """The surface rule finds B's triangles through their corners in A's grid (A's box
     plus r): a radius below band + B's triangle reach misses contacts silently (a

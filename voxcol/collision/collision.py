@@ -124,6 +124,8 @@ class Collision(ForceTerm):
         self.contact_force_a = wp.zeros(body_a.num_vertices, dtype=wp.vec3, device=d)
         self.contact_force_b = wp.zeros(body_b.num_vertices, dtype=wp.vec3, device=d)
         self._seen = None  # (key, A's and B's positions) of the last detection (``_detected_here``)
+        if eliminator == "surface":
+            self.eliminator.baseline(self.detector, body_a, body_b)
 
     # -- the substep --------------------------------------------------------------
     def apply(self) -> None:

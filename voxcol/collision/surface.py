@@ -217,6 +217,14 @@ class SurfaceEliminator:
         self._fresh = False
         return self._pair
 
+    def baseline(self, detector, body_a, body_b) -> None:
+        """Start the motion baseline at the bodies' positions now (the Collision does
+        at its creation), so the first detection counts whatever moved before it: a
+        load step moves its drivers at once, and a first punch jump of 0.58 mm (a
+        flat punch on a 1.67 mm slab) was never measured and left the slab's vertices
+        under it beyond the band, out of contact."""
+        self._bind(detector, body_a, body_b)
+
     def detect(self, detector, body_a, body_b):
         """Both directions' closest triangles at the current positions (A's sort is
         the detector's, run just before)."""
