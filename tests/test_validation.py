@@ -99,14 +99,68 @@ def test_surface_rule_setup_follows_the_stiffness_rule_and_rests_the_punch_on_th
         validation.contact_setup("plane3", h, e)
 
 
+# README, "Validation against a published solution", the surface rule's table (load
+# steps solved to equilibrium): (depth [mm], ratio) per spacing [m].
+SURFACE_README_TABLE = {
+    0.005: [(0.688, 1.241), (1.184, 1.230), (2.179, 1.201)],
+    0.0033: [(0.686, 1.144), (1.181, 1.137), (2.174, 1.107)],
+    0.0025: [(0.686, 1.107), (1.182, 1.098), (2.175, 1.068)],
+}
+
+
+def check_surface_rows(spacing, points):
+    assert len(points) == 3
+    for point, (depth_mm, ratio) in zip(points, SURFACE_README_TABLE[spacing]):
+        print(f"spacing {spacing * 1e3:.2f} mm: depth {point.depth * 1e3:.4f} mm, ratio {point.ratio:.5f}")
+        assert point.depth * 1e3 == pytest.approx(depth_mm, abs=1e-3)  # the table's 3 decimals, rounded
+        assert point.ratio == pytest.approx(ratio, abs=0.003)
+
+
+def test_surface_rule_punch_at_the_coarsest_lattice_reproduces_the_readme_rows(device):
+    """The surface rule at 5 mm, three depths, each a load step to equilibrium (about
+    5 s). Each jump of the punch (up to 1.2 mm) passes the detection margin: the load
+    step is recomputed with a wider one, as a frame of a run is, so no slab vertex is
+    left deeper inside the punch than the band finds (measured margin growths: 1)."""
+    points = validation.indentation(0.005, rule="surface", device=device)
+    check_surface_rows(0.005, points)
+
+
 @pytest.mark.slow
-def test_surface_rule_punch_at_the_coarsest_lattice_reproduces_the_readme_row(device):
-    """The surface rule at 5 mm, 1 mm deep (implicit, about 50 s here): the README's
-    1.230 over Sneddon + Hayes, at the depth the slab has under the punch (the travel
-    plus the 0.18 mm it rests below the punch face, inside the 0.2 mm band). The
-    excess is the first ring of slab vertices outside the rim (r = 1.12 a), dragged
-    to the punch's depth by the punch's rim vertices pressing their triangles; it
-    shrinks with the spacing (README: 1.137 at 3.3 mm, 1.098 at 2.5 mm)."""
-    (point,) = validation.indentation(0.005, depths=(0.001,), rule="surface", device=device)
-    assert point.depth == pytest.approx(1.184e-3, rel=2e-3)  # measured 1.1844 mm
-    assert point.ratio == pytest.approx(1.230, abs=0.003)  # measured 1.2301 (explicit: 1.2300)
+def test_surface_rule_hold_ends_where_the_equilibrium_solve_does(device):
+    """The surface rule at 5 mm, 1 mm deep, two ways: implicit steps through the 0.1 s
+    ramp and the 0.25 s hold (about 50 s here), and one load step solved to
+    equilibrium: the same slab state, reached independently. The excess over Sneddon +
+    Hayes is the first ring of slab vertices outside the rim (r = 1.12 a), dragged to
+    the punch's depth by the punch's rim vertices pressing their triangles; it shrinks
+    with the spacing (README: 1.137 at 3.3 mm, 1.098 at 2.5 mm)."""
+    (held,) = validation.indentation(0.005, depths=(0.001,), rule="surface", integrator="implicit", device=device)
+    (solved,) = validation.indentation(0.005, depths=(0.001,), rule="surface", device=device)
+    assert held.depth == pytest.approx(1.184e-3, rel=2e-3)  # measured 1.1844 mm
+    assert held.ratio == pytest.approx(1.230, abs=0.003)  # measured 1.2301 (explicit: 1.2300)
+    # measured 1.1845 against 1.1844 mm and 1.2296 against 1.2301: the hold's end still
+    # carries a little of the ramp's viscous relaxation
+    assert solved.depth == pytest.approx(held.depth, rel=5e-4)
+    assert solved.ratio == pytest.approx(held.ratio, abs=2e-3)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("spacing", [0.0033, 0.0025])
+def test_surface_rule_punch_on_the_finer_lattices_reproduces_the_readme_rows(device, spacing):
+    """12 s and 46 s here. At 2.5 mm the deepest row is the case that read 0.565 mm of
+    sinking and a ratio of 1.62 before a load step was recomputed when the punch's jump
+    passed the detection margin (slab vertices left inside the punch, beyond the band)."""
+    check_surface_rows(spacing, validation.indentation(spacing, rule="surface", device=device))
+
+
+def test_validate_command_prints_the_surface_rows_and_refuses_a_bad_spacing(capsys):
+    """``voxcol validate indentation --rule surface`` (load steps to equilibrium, its
+    default integrator): the 5 mm rows as the README's table has them."""
+    from voxcol import cli
+
+    assert cli.main(["validate", "indentation", "--rule", "surface", "--spacings", "0.005"]) == 0
+    out = capsys.readouterr().out
+    assert "load steps to equilibrium" in out
+    rows = [line.split() for line in out.splitlines() if line.strip().startswith("5.00")]
+    assert [float(r[-1]) for r in rows] == pytest.approx([r for _, r in SURFACE_README_TABLE[0.005]], abs=0.0015)
+    assert cli.main(["validate", "indentation", "--spacings", "0.01"]) == 2
+    assert "--spacings: each must be in (0, 0.005]" in capsys.readouterr().err

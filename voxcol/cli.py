@@ -52,6 +52,9 @@ def _parser() -> argparse.ArgumentParser:
     v.add_argument("--spacings", default="0.005,0.0033,0.0025", help="lattice spacings [m], comma separated")
     v.add_argument("--rule", choices=["line", "surface"], default="line",
                    help="the punch's contact rule: line (the paper's, r = h) or surface (vertex-triangle, 0.2 mm)")
+    v.add_argument("--integrator", choices=["explicit", "implicit", "quasi_static"],
+                   help="explicit or implicit steps through ramps and holds, or quasi_static: each depth solved to "
+                        "equilibrium (default: explicit for line, quasi_static for surface)")
 
     b = sub.add_parser("bench", help="benchmarks that print their numbers and ratios")
     b.add_argument("what", choices=["collision", "step", "scaling", "peer", "implicit", "soak", "sweep"],
@@ -333,7 +336,11 @@ def cmd_validate(args) -> int:
         return _error(f"--spacings: expected comma-separated numbers [m], got {args.spacings!r}")
     if not all(0.0 < h <= 0.005 for h in spacings):
         return _error(f"--spacings: each must be in (0, 0.005] m (the punch radius is 10 mm), got {args.spacings!r}")
-    validation.run(spacings=spacings, rule=args.rule)
+    try:
+        validation.run(spacings=spacings, rule=args.rule, integrator=args.integrator)
+    except RuntimeError as e:  # a load step that did not settle: its spacing, depth and net force
+        print(f"voxcol: validate: {e}", file=sys.stderr)
+        return 1
     return 0
 
 

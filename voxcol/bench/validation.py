@@ -35,6 +35,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import warp as wp
 
 A_OVER_H = 0.2
 HAYES_KAPPA = {0.30: 1.207, 0.35: 1.218}  # flat punch, bonded layer, a/H = 0.2
@@ -92,15 +93,21 @@ def contact_setup(rule: str, spacing: float, youngs_modulus: float) -> dict:
     raise ValueError(f"rule must be one of {RULES}, got {rule!r}")
 
 
-INTEGRATORS = ("explicit", "implicit")
+INTEGRATORS = ("explicit", "implicit", "quasi_static")
 
 
 def default_integrator(rule: str) -> str:
     """The integrator ``indentation`` uses for ``rule`` unless told (see there)."""
-    return "implicit" if rule == "surface" else "explicit"
+    return "quasi_static" if rule == "surface" else "explicit"
 
 
 IMPLICIT_DT = 2.0e-3  # [s]: 175 steps a hold; at 5 mm it gives the explicit run's force and depth to 4 digits
+# [N]: the load steps' largest net force on a slab vertex, 1e-4 of the shallowest
+# reaction; at 5 mm the rows agree with 1e-6 N's to 5 digits (3.3 mm stalled at 3.6e-6 N
+# at 2 mm deep, float32's floor there)
+EQUILIBRIUM_TOLERANCE = 1.0e-5
+EQUILIBRIUM_MAX_STEPS = 100
+MAX_REDOS = 8  # a load step recomputed with a doubled margin each time: 3 at 1.67 mm
 
 
 def indentation(spacing: float, depths=(0.0005, 0.001, 0.002), *, radius: float = 0.01,
@@ -110,10 +117,15 @@ def indentation(spacing: float, depths=(0.0005, 0.001, 0.002), *, radius: float 
     through the contact ``rule`` ("line" or "surface", see ``contact_setup``).
 
     integrator: "explicit" (0.8 of the stability limit) or "implicit" (backward
-    Euler, ``IMPLICIT_DT``); default explicit for "line" (the README's table) and
-    implicit for "surface", whose stiff thin band needs 3.2x the line rule's
+    Euler, ``IMPLICIT_DT``, through the ramps and holds) or "quasi_static" (each depth
+    a load step solved to equilibrium, ``QuasiStatic.solve_equilibrium``: net force at
+    most ``EQUILIBRIUM_TOLERANCE``, the multigrid preconditioner; the state Sneddon's
+    solution describes, with no ramp, hold or damping to wait out; a depth that does not
+    settle raises RuntimeError). Default explicit for "line" (the README's table) and
+    quasi_static for "surface", whose stiff thin band needs 3.2x the line rule's
     explicit substeps (measured at 5 mm, 1 mm deep: 0.3716 N implicit, 0.3717 N explicit,
-    1.184 mm both)."""
+    1.184 mm both; quasi-static 0.37161 N at 1.1845 mm, in 5 s for the three depths
+    where the implicit run takes about 50 s a depth)."""
     if integrator is None:
         integrator = default_integrator(rule)
     if integrator not in INTEGRATORS:
@@ -155,7 +167,12 @@ def indentation(spacing: float, depths=(0.0005, 0.001, 0.002), *, radius: float 
     col = Collision(punch, slab, contact.pop("radius"), damping=0.0, **contact)
 
     meter = ContactForceMeter(col)  # the force on the punch, averaged over substeps
-    if integrator == "implicit":
+    if integrator == "quasi_static":
+        from ..implicit import ImplicitSimulator
+
+        sim = ImplicitSimulator([slab, punch], [col], [driver], dt=IMPLICIT_DT, gravity=(0, 0, 0),
+                                preconditioner="multigrid")
+    elif integrator == "implicit":
         from ..implicit import ImplicitSimulator
 
         sim = ImplicitSimulator([slab, punch], [col], [driver], observers=[meter], dt=IMPLICIT_DT, gravity=(0, 0, 0),
@@ -171,6 +188,18 @@ def indentation(spacing: float, depths=(0.0005, 0.001, 0.002), *, radius: float 
     points = []
     for i, d in enumerate(depths):
         t_end = times[2 + 2 * i]
+        if integrator == "quasi_static":
+            result = _load_step(sim, col, t_end)
+            if not result["converged"]:
+                raise RuntimeError(f"indentation at spacing {spacing} m, depth {d} m: no equilibrium within "
+                                   f"{EQUILIBRIUM_MAX_STEPS} Newton steps (net force {result['residual_N']:.2e} N)")
+            sim.compute_forces()
+            meter.mean()
+            meter.sample()  # the contact force at the equilibrium state
+            z = slab.positions.numpy()[under, 2].astype(np.float64)
+            depth, force = float(np.mean(rest[under, 2] - z)), float(meter.mean()[2])
+            points.append(IndentationPoint(spacing, depth, force, sneddon_hayes_force(radius, youngs_modulus, depth)))
+            continue
         average_from = t_end - 0.1 * hold
         while sim.time < average_from:
             sim.substep()
@@ -185,14 +214,40 @@ def indentation(spacing: float, depths=(0.0005, 0.001, 0.002), *, radius: float 
     return points
 
 
-def run(spacings=(0.005, 0.0033, 0.0025), out=print, device=None, rule: str = "line") -> list[IndentationPoint]:
+def _load_step(sim, col, time: float) -> dict:
+    """``sim.solve_equilibrium`` at ``time`` [s], recomputed from its start while the
+    collision adapted (``Collision.check_overflow``: the surface rule's margin grows
+    when the punch's move passed it, as the runner does a frame): a load step that
+    moves the punch 1 mm at once would otherwise start with slab vertices deeper
+    inside the punch than the band finds (measured at 2.5 mm: 0.57 mm of sinking
+    where 2.17 mm was right)."""
+    start = [wp.clone(b.positions) for b in sim.bodies]
+    clock = sim.time
+    for _ in range(MAX_REDOS + 1):
+        result = sim.solve_equilibrium(EQUILIBRIUM_TOLERANCE, EQUILIBRIUM_MAX_STEPS, time=time)
+        if not col.check_overflow():
+            return result
+        for b, x in zip(sim.bodies, start):
+            wp.copy(b.positions, x)
+            b.velocities.zero_()
+        sim.time = clock
+        for d in sim.drivers:
+            d.set_time(clock)
+        col.restored()
+    raise RuntimeError(f"load step to t = {time} s recomputed {MAX_REDOS} times and the contact still adapts")
+
+
+def run(spacings=(0.005, 0.0033, 0.0025), out=print, device=None, rule: str = "line",
+        integrator: str | None = None) -> list[IndentationPoint]:
     """Print the reaction against Sneddon + Hayes at three depths and three spacings."""
+    integrator = integrator or default_integrator(rule)
+    how = "load steps to equilibrium" if integrator == "quasi_static" else f"{integrator} steps"
     out(f"flat punch a = 10 mm on a bonded layer, a/H = {A_OVER_H}, E = 10 kPa, lattice nu = {NU}, "
-        f"kappa = {hayes_kappa():.3f}, contact rule {rule!r}, {default_integrator(rule)} steps")
+        f"kappa = {hayes_kappa():.3f}, contact rule {rule!r}, {how}")
     out(f"{'spacing [mm]':>12} {'a/spacing':>9} {'depth [mm]':>10} {'force [N]':>10} {'reference [N]':>13} {'ratio':>7}")
     results = []
     for h in spacings:
-        for p in indentation(h, device=device, rule=rule):
+        for p in indentation(h, device=device, rule=rule, integrator=integrator):
             results.append(p)
             out(f"{h * 1e3:12.2f} {0.01 / h:9.1f} {p.depth * 1e3:10.3f} {p.force:10.4f} {p.reference:13.4f} "
                 f"{p.ratio:7.3f}")
