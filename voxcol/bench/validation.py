@@ -102,7 +102,7 @@ def default_integrator(rule: str) -> str:
 
 
 IMPLICIT_DT = 2.0e-3  # [s]: 175 steps a hold; at 5 mm it gives the explicit run's force and depth to 4 digits
-# [N]: the load steps' largest net force on a slab vertex, 1e-4 of the shallowest
+# [N]: the load steps' largest net force on a slab vertex, 5e-5 of the shallowest
 # reaction; at 5 mm the rows agree with 1e-6 N's to 5 digits (3.3 mm ended at 3.6e-6 N
 # at 2 mm deep, 100 Newton steps, with 1e-6 N)
 EQUILIBRIUM_TOLERANCE = 1.0e-5
