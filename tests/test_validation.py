@@ -50,13 +50,14 @@ README_TABLE = {
 }
 
 
-def check_against_readme(spacing, points):
+def check_against_readme(spacing, points, table=README_TABLE, within_10_percent=True):
     assert len(points) == 3
-    for point, (depth_mm, ratio) in zip(points, README_TABLE[spacing]):
+    for point, (depth_mm, ratio) in zip(points, table[spacing]):
         print(f"spacing {spacing * 1e3:.2f} mm: depth {point.depth * 1e3:.4f} mm, ratio {point.ratio:.5f}")
         assert point.depth * 1e3 == pytest.approx(depth_mm, abs=1e-3)  # the table's 3 decimals, rounded
         assert point.ratio == pytest.approx(ratio, abs=0.003)
-        assert abs(point.ratio - 1.0) <= 0.10  # the README's claim: all within +-10 %
+        if within_10_percent:
+            assert abs(point.ratio - 1.0) <= 0.10  # the README's claim: all within +-10 %
 
 
 @pytest.mark.slow
@@ -109,11 +110,7 @@ SURFACE_README_TABLE = {
 
 
 def check_surface_rows(spacing, points):
-    assert len(points) == 3
-    for point, (depth_mm, ratio) in zip(points, SURFACE_README_TABLE[spacing]):
-        print(f"spacing {spacing * 1e3:.2f} mm: depth {point.depth * 1e3:.4f} mm, ratio {point.ratio:.5f}")
-        assert point.depth * 1e3 == pytest.approx(depth_mm, abs=1e-3)  # the table's 3 decimals, rounded
-        assert point.ratio == pytest.approx(ratio, abs=0.003)
+    check_against_readme(spacing, points, SURFACE_README_TABLE, within_10_percent=False)  # README: not at a/h < 5
 
 
 def test_surface_rule_punch_at_the_coarsest_lattice_reproduces_the_readme_rows(device):
