@@ -30,35 +30,45 @@ approach speed only and regularised Coulomb friction on the normal force. The
 force f n acts on the query vertex and -w_k f n on the triangle's corners, w the
 barycentric weights of q: forces and torques about any point sum to zero.
 
-Creases (the blend, ``SurfaceLaw.crease_blend``). Over a concave edge a vertex can lie
-in the face regions of both triangles that share the edge: its distance to the surface has two local minima,
-one on each face, and the closest one switches on the bisector, where the energy
-E(delta - min(d_a, d_b)) has a kink and the force jumps by f |n_a - n_b|. At rest a
-vertex sits on that kink, so no force tolerance below the jump can be met (measured:
-the quasi-static load steps that stall). With the blend, such a vertex takes
+Creases (the blend, ``SurfaceLaw.crease_blend``). Near a concave part of the surface
+the distance of a vertex to the surface can have two local minima: on two faces over a
+concave edge (the vertex in both face regions), on two faces that share only a vertex,
+on two edges over ridges that meet at a vertex, or on a face and such an edge. The
+closest one switches where they tie, where the energy E(delta - min(d_a, d_b)) has a
+kink and the force jumps by f |n_a - n_b|. At rest a vertex sits on that kink, so no
+force tolerance below the jump can be met (measured: the quasi-static load steps that
+stall). With the blend, such a vertex takes
 
     E = (1 - beta) E_a + beta E_b,   beta = B'^2 / (B_a^2 + B'^2),   B = s - d,
     B' = rho(d_a) rho(d_b) B_b,
 
-s its distance to the shared edge: B is how far each minimum lies below the saddle
-between them, so beta is 1/2 on the bisector and 0 where the far minimum merges into
-the edge and vanishes (B_b = 0, with its gradient: E is C1 there, and smooth across the
-bisector). rho (``outside_ramp``) is 0 for d <= 0 and 1 from delta/4 out: the blend
-acts between minima that both lie outside; a vertex over a fold can be in the face
-region of a far face whose plane it is behind (measured on implant_inflate: 2.2 mm
-behind, beta 1e-5 but E_b 1e5 times E_a, a spurious push that stalled its load steps).
-B is computed as |r x n|^2 / (s + d) (``barrier``, r from the edge's closest point),
-which keeps its digits at a shallow crease where s - d loses them all, and d_b as
-d_a + B_a - B_b, consistent with them. What the blend does not cover: a partner is
-only sought across an edge of the closest triangle, from its face region; where the
-vertex leaves the partner's face region through one of the partner's other edges, or
-two distinct edges (or a face and a corner) tie near a crease's vertex, the kink stays
-(measured on a groove: 1.9 % of positions along a crease have no partner). The force is -grad E exactly (``crease_force``): the two contacts' forces
-weighted, plus (E_a - E_b) grad beta along grad d_a, grad d_b and grad s, each a
-force along a line through the query vertex balanced by its feature's corners, so
-forces and torques still sum to zero. Anywhere else (a vertex over one face, an edge
-or a corner, every convex crease from outside) beta = 0 and the rule is the closest
-triangle's, bit for bit.
+s the height of the saddle between the two minima, the lowest pass from one to the
+other (``crease_partner``: over the fans of the closest triangle's corners, crossing
+from a triangle to its neighbour costs the distance to their shared edge, and no path
+inside a triangle rises above its ends, the distance being convex along a segment; for
+two faces across their edge it is the distance to that edge, for two edges through a
+vertex p the distance to p or to an edge between them). B is how far each minimum lies
+below the saddle, so beta is 1/2 on the tie and 0 where the far minimum merges into
+the saddle and vanishes (B_b = 0, with its gradient: E is C1 there, and smooth across the
+tie). rho (``outside_ramp``) is 0 for d <= 0, 1 from delta/4 to delta and 0 again from 2
+delta: the blend acts between minima that both lie outside (a vertex over a fold can be
+in the face region of a far face whose plane it is behind: measured on implant_inflate,
+2.2 mm behind, beta 1e-5 but E_b 1e5 times E_a, a spurious push that stalled its load
+steps) and that both carry a contact. Of several candidates the one with the largest
+beta is the partner. B is computed as |r x n|^2 / (s + d) (``barrier``, r from the
+saddle point) where the saddle lies in the minimum's plane or on its edge's line, which
+keeps its digits at a shallow crease where s - d loses them all, and d_b as
+d_a + B_a - B_b, consistent with them. What the blend does not cover: a minimum at a
+vertex (a convex corner), a minimum outside the fans of the closest triangle's corners,
+and three minima at once (it pairs the closest with one; where a third takes the
+partner's place the energy steps by beta (E_b - E_c): measured 1e-13 J, 6e-6 of E, at
+the press's corner of ``tests/test_crease_blend.py``, 5.8 um off the tie). The force is -grad E exactly
+(``crease_force``): the two contacts' forces weighted, plus (E_a - E_b) grad beta along
+grad d_a, grad d_b and grad s, each a force along a line through the query vertex
+balanced by its feature's corners (an edge minimum's: its two ends; the saddle's: its
+edge's ends), so forces and torques still sum to zero. Anywhere else (a vertex over one
+face, an edge or a corner, every convex crease from outside) beta = 0 and the rule is
+the closest triangle's, bit for bit.
 """
 
 import warp as wp
@@ -123,6 +133,7 @@ class Hits:
     alt_s: wp.array(dtype=float)
     alt_ba: wp.array(dtype=float)  # the barriers B_a = s - d_a, B_b = s - d_b [m] (``crease_partner``)
     alt_bb: wp.array(dtype=float)
+    alt_region: wp.array(dtype=wp.int32)  # the partner's closest region: its face, or an edge over a ridge
 
 
 @wp.func
@@ -286,11 +297,20 @@ def edge_neighbour(side: TriangleSide, t: int, i: int, j: int) -> int:
 
 @wp.func
 def outside_ramp(d: float, law: SurfaceLaw):
-    """(rho, drho/dd) [-, 1/m]: 0 for d <= 0, 1 from d = delta/4 out, a smoothstep between;
-    the blend acts only between minima that both lie outside the triangle body."""
+    """(rho, drho/dd) [-, 1/m]: 0 for d <= 0, 1 from d = delta/4 to delta, a smoothstep
+    between, and back down to 0 at 2 delta (the detection band): the blend acts only
+    between minima that both lie outside the triangle body, and never with a minimum
+    whose contact carries no energy (d > delta) but whose weight would still scale the
+    closest one's (the neighbourhood's far faces, up to 4.6 mm off on implant_inflate),
+    nor with one that the search stops finding as the closest triangle changes."""
     e = 0.25 * law.thickness
     if d <= 0.0:
         return 0.0, 0.0
+    if d >= 2.0 * law.thickness:
+        return 0.0, 0.0
+    if d > law.thickness:
+        v = 2.0 - d / law.thickness
+        return v * v * (3.0 - 2.0 * v), -6.0 * v * (1.0 - v) / law.thickness
     if d >= e:
         return 1.0, 0.0
     u = d / e
@@ -333,51 +353,228 @@ def barrier(r: wp.vec3, s: float, n: wp.vec3, d: float) -> float:
     return wp.dot(c, c) / (s + d)
 
 
+RING = wp.constant(32)  # triangles at most in a query's neighbourhood (``crease_partner``): the fans of
+# the closest triangle's three corners, 12-20 triangles on the lattices' surfaces
+ring_ints = wp.types.vector(length=32, dtype=wp.int32)
+ring_floats = wp.types.vector(length=32, dtype=float)
+NO_SADDLE = wp.constant(1.0e30)  # [m]: a triangle the bottleneck search has not reached
+
+
 @wp.func
-def crease_partner(x: wp.vec3, best: int, n_best: wp.vec3, d_best: float, side: TriangleSide,
-                   positions_t: wp.array(dtype=wp.vec3), hits: Hits, t: int):
-    """Query t's crease partner (``Hits.alt``): of the closest triangle's (face region)
-    neighbours across its three edges, one whose own closest point is in its face too,
-    with both minima outside and below the edge between them (d > 0, B > 0); of
-    several, the one with the larger B_b."""
-    tri = side.triangles[best]
+def segment_point(x: wp.vec3, xi: wp.vec3, xj: wp.vec3):
+    """The closest point of segment (xi, xj) to x: (t from xi, r = x - that point, |r| [m])."""
+    e = xj - xi
+    te = wp.clamp(wp.dot(x - xi, e) / wp.max(wp.dot(e, e), 1.0e-30), 0.0, 1.0)
+    r = x - (xi + te * e)
+    return te, r, wp.length(r)
+
+
+@wp.func
+def ring_find(ring: ring_ints, count: int, u: int) -> int:
     found = int(-1)
+    for k in range(count):
+        if ring[k] == u:
+            found = k
+    return found
+
+
+@wp.func
+def ring_with_edge(side: TriangleSide, ring: ring_ints, count: int, not_k: int, i: int, j: int) -> int:
+    """The neighbourhood's member other than ``not_k`` that has the edge (i, j), -1 if none."""
+    found = int(-1)
+    for k in range(count):
+        if k != not_k:
+            tu = side.triangles[ring[k]]
+            if has_vertex(tu, i) and has_vertex(tu, j):
+                found = k
+    return found
+
+
+@wp.func
+def on_feature(tri: wp.vec3i, region: int, c0: int, c1: int, te: float) -> bool:
+    """Whether the saddle point (t = te along edge (c0, c1)) lies in the affine hull of the
+    minimum's feature (the plane of a face, the line of an edge): then s - d is the barrier
+    of ``barrier`` (``d = r . n``) with no offset term."""
+    if region == REGION_FACE:
+        if has_vertex(tri, c0) and has_vertex(tri, c1):
+            return True
+        if te == 0.0 and has_vertex(tri, c0):
+            return True
+        return te == 1.0 and has_vertex(tri, c1)
+    k = region - REGION_EDGE
+    i = tri[(k + 1) % 3]
+    j = tri[(k + 2) % 3]
+    if te == 0.0 and (c0 == i or c0 == j):
+        return True
+    return te == 1.0 and (c1 == i or c1 == j)
+
+
+@wp.func
+def saddle_barrier(x: wp.vec3, c: wp.vec3, r: wp.vec3, s: float, n: wp.vec3, d: float, q: wp.vec3,
+                   in_hull: bool) -> float:
+    """B = s - d [m] of a minimum (closest point q, normal n, signed distance d) below the
+    saddle point c (r = x - c, s = |r|): ``barrier`` where c lies in the feature's hull;
+    elsewhere, with c at the height h = (c - q) . n over it (d = r . n + h),
+    (|r x n|^2 - h (2 r . n + h)) / (s + d)."""
+    if in_hull:
+        return barrier(r, s, n, d)
+    h = wp.dot(c - q, n)
+    cr = wp.cross(r, n)
+    return (wp.dot(cr, cr) - h * (2.0 * wp.dot(r, n) + h)) / (s + d)
+
+
+@wp.func
+def is_edge_minimum(x: wp.vec3, side: TriangleSide, positions_t: wp.array(dtype=wp.vec3), u: int, region: int) -> bool:
+    """Whether the closest point of triangle u, inside its edge (``region``), is a local
+    minimum of the distance over the surface: the triangle across that edge has its
+    closest point on the same edge (x is off both faces, over a ridge)."""
+    tu = side.triangles[u]
+    k = region - REGION_EDGE
+    i = tu[(k + 1) % 3]
+    j = tu[(k + 2) % 3]
+    o = edge_neighbour(side, u, i, j)
+    if o < 0:
+        return False
+    to = side.triangles[o]
+    w, r = closest_on_triangle(x, positions_t[to[0]], positions_t[to[1]], positions_t[to[2]])
+    if r < REGION_EDGE or r >= REGION_VERTEX:
+        return False
+    ko = r - REGION_EDGE
+    return to[ko] != i and to[ko] != j
+
+
+@wp.func
+def crease_partner(x: wp.vec3, best: int, region_best: int, w_best: wp.vec3, n_best: wp.vec3, d_best: float,
+                   side: TriangleSide, positions_t: wp.array(dtype=wp.vec3), law: SurfaceLaw, hits: Hits, t: int):
+    """Query t's crease partner (``Hits.alt``, module docstring "Creases"): a second local
+    minimum b of the distance over the surface near the closest one a (a face's interior
+    or, over a ridge, an edge's), among the triangles of the fans of the closest
+    triangle's corners; its saddle, the lowest pass between them, found as a bottleneck
+    path over that neighbourhood (crossing the edge between two triangles costs the
+    distance to that edge; inside a triangle the distance is convex along a segment, so
+    no crossing of one rises above its ends). Both minima outside (d > 0), below the
+    saddle (B > 0); of several, the one with the largest weight beta."""
+    hits.alt[t] = -1
+    if region_best >= REGION_VERTEX or d_best <= 0.0:
+        return
+    ring = ring_ints(0)
+    tri = side.triangles[best]
+    ring[0] = best
+    count = int(1)
+    for c in range(3):
+        v = tri[c]
+        for e in range(side.incident_offsets[v], side.incident_offsets[v + 1]):
+            u = side.incident[e]
+            if count < RING and ring_find(ring, count, u) < 0:
+                ring[count] = u
+                count += 1
+    # the candidates: a face interior, or an edge's interior over a ridge, that is not a's feature
+    cand = ring_ints(0)
+    regions = ring_ints(0)
+    ncand = int(0)
+    ai = int(-1)
+    aj = int(-1)
+    if region_best != REGION_FACE:
+        ka = region_best - REGION_EDGE
+        ai = tri[(ka + 1) % 3]
+        aj = tri[(ka + 2) % 3]
+    for k in range(1, count):
+        u = ring[k]
+        tu = side.triangles[u]
+        w, region = closest_on_triangle(x, positions_t[tu[0]], positions_t[tu[1]], positions_t[tu[2]])
+        keep = False
+        if region == REGION_FACE:
+            keep = True
+        elif region < REGION_VERTEX:
+            kb = region - REGION_EDGE
+            bi = tu[(kb + 1) % 3]
+            bj = tu[(kb + 2) % 3]
+            same = (bi == ai and bj == aj) or (bi == aj and bj == ai)
+            if not same:
+                keep = is_edge_minimum(x, side, positions_t, u, region)
+        if keep:
+            cand[ncand] = k
+            regions[ncand] = region
+            ncand += 1
+    if ncand == 0:
+        return
+    # the bottleneck from a: h[k] the lowest pass height [m] at which triangle k is reached,
+    # (s0[k], s1[k]) the edge that sets it, in the orientation of the triangle crossed from
+    h = ring_floats(NO_SADDLE)
+    s0 = ring_ints(-1)
+    s1 = ring_ints(-1)
+    h[0] = d_best
+    if region_best != REGION_FACE:
+        other = ring_with_edge(side, ring, count, 0, ai, aj)
+        if other >= 0:
+            h[other] = d_best
+    for sweep in range(RING):
+        changed = int(0)
+        for k in range(count):
+            if h[k] < NO_SADDLE:
+                tk = side.triangles[ring[k]]
+                for c in range(3):
+                    i = tk[(c + 1) % 3]
+                    j = tk[(c + 2) % 3]
+                    o = ring_with_edge(side, ring, count, k, i, j)
+                    if o >= 0:
+                        te, r, de = segment_point(x, positions_t[i], positions_t[j])
+                        pass_h = wp.max(h[k], de)
+                        if pass_h < h[o]:
+                            h[o] = pass_h
+                            if de >= h[k]:
+                                s0[o] = i
+                                s1[o] = j
+                            else:
+                                s0[o] = s0[k]
+                                s1[o] = s1[k]
+                            changed = 1
+        if changed == 0:
+            break
+    q_a = w_best[0] * positions_t[tri[0]] + w_best[1] * positions_t[tri[1]] + w_best[2] * positions_t[tri[2]]
     found_b = float(0.0)
-    for k in range(3):
-        i = tri[(k + 1) % 3]
-        j = tri[(k + 2) % 3]
-        u = edge_neighbour(side, best, i, j)
-        if u >= 0:
+    for m in range(ncand):
+        k = cand[m]
+        u = ring[k]
+        if s0[k] >= 0:
             tu = side.triangles[u]
             w, region, n, d, ok = signed_hit(x, positions_t[tu[0]], positions_t[tu[1]], positions_t[tu[2]], side,
                                              positions_t, u)
-            if ok and region == REGION_FACE:
-                xi = positions_t[i]
-                e = positions_t[j] - xi
-                te = wp.clamp(wp.dot(x - xi, e) / wp.max(wp.dot(e, e), 1.0e-30), 0.0, 1.0)
-                r = x - (xi + te * e)  # the edge's point lies in both faces' planes: d = r . n for each
-                s = wp.length(r)
+            if ok and region == regions[m]:
+                c0 = s0[k]
+                c1 = s1[k]
+                xi = positions_t[c0]
+                te, r, s = segment_point(x, xi, positions_t[c1])
                 b_a = float(0.0)
                 b_b = float(0.0)
-                if d_best > 0.0 and d > 0.0 and wp.dot(n_best, n) < 1.0 - CREASE_FLAT:
-                    b_a = barrier(r, s, n_best, d_best)
-                    b_b = barrier(r, s, n, d)
-                if b_a > 0.0 and b_b > found_b:
-                    found = u
-                    found_b = b_b
+                if d > 0.0 and wp.dot(n_best, n) < 1.0 - CREASE_FLAT:
+                    cp = xi + te * (positions_t[c1] - xi)
+                    q_b = w[0] * positions_t[tu[0]] + w[1] * positions_t[tu[1]] + w[2] * positions_t[tu[2]]
+                    b_a = saddle_barrier(x, cp, r, s, n_best, d_best, q_a,
+                                         on_feature(tri, region_best, c0, c1, te))
+                    b_b = saddle_barrier(x, cp, r, s, n, d, q_b, on_feature(tu, region, c0, c1, te))
+                # of several, the one with the largest weight beta (a near tie, not a deep far
+                # minimum: measured on cylinder_press, a face 9e-7 m farther with B_b = 2e-7 m took
+                # the place of a neighbour 7e-10 m off, whose kink then stalled a load step)
+                beta = float(0.0)
+                if b_a > 0.0:
+                    beta, k_s, k_a, k_b = crease_weights(d_best, d_best + (b_a - b_b), b_a, b_b, law)
+                if beta > found_b:
+                    found_b = beta
+                    hits.alt[t] = u
                     hits.alt_w[t] = w
                     hits.alt_n[t] = n
+                    hits.alt_region[t] = region
                     # d_b from d_a and the barriers' difference, not from its own closest point:
                     # float32 puts 2e-9 m of noise in each d at 2 cm, against B_b - B_a ~ 1e-9 m
                     # at a shallow crease, and E_b - E_a weighs grad beta in the force
                     hits.alt_d[t] = d_best + (b_a - b_b)
-                    hits.alt_edge[t] = wp.vec2i(i, j)
+                    hits.alt_edge[t] = wp.vec2i(c0, c1)
                     hits.alt_t[t] = te
                     hits.alt_m[t] = r / s
                     hits.alt_s[t] = s
                     hits.alt_ba[t] = b_a
                     hits.alt_bb[t] = b_b
-    hits.alt[t] = found
 
 
 @wp.kernel
@@ -391,12 +588,12 @@ def surface_query(
     vertices_q: wp.array(dtype=wp.int32),
     reach: wp.array(dtype=float),
     band: float,
-    blend: int,
+    law: SurfaceLaw,
     hits: Hits,
 ):
     """One query vertex per thread: its closest triangle within ``band`` [m] and the
     signed distance, normal and weights (``Hits``); -1 when none is within the band.
-    With ``blend`` (``SurfaceLaw.crease_blend``) also its crease partner, if any.
+    With ``law.crease_blend`` also its crease partner, if any.
 
     Visits the voxels overlapping the cube of half-width reach[0] around x (clamped
     to the grid, so a query outside the grid still finds triangles inside it) and
@@ -439,6 +636,14 @@ def surface_query(
                     if d2 <= band * band and (best < 0 or closer(d2, tri_id, best_d2, best)):
                         best = tri_id
                         best_d2 = d2
+    write_hit(x, best, side, positions_t, law, hits, t)
+
+
+@wp.func
+def write_hit(x: wp.vec3, best: int, side: TriangleSide, positions_t: wp.array(dtype=wp.vec3), law: SurfaceLaw,
+              hits: Hits, t: int):
+    """Query t's hit with its closest triangle ``best`` (-1: none) and, with
+    ``law.crease_blend``, its crease partner."""
     if best < 0:
         return
     tri = side.triangles[best]
@@ -451,8 +656,28 @@ def surface_query(
     hits.n[t] = n
     hits.d[t] = d
     hits.region[t] = region
-    if blend != 0 and region == REGION_FACE:
-        crease_partner(x, best, n, d, side, positions_t, hits, t)
+    if law.crease_blend != 0:
+        crease_partner(x, best, region, w, n, d, side, positions_t, law, hits, t)
+
+
+@wp.kernel
+def probe_query(side: TriangleSide, positions_t: wp.array(dtype=wp.vec3), points: wp.array(dtype=wp.vec3),
+                band: float, law: SurfaceLaw, hits: Hits):
+    """``surface_query`` without the grid, for the tests: point t against every triangle
+    (the closest within ``band`` [m], ties to the lower index), then ``write_hit``."""
+    t = wp.tid()
+    hits.triangle[t] = -1
+    hits.alt[t] = -1
+    x = points[t]
+    best = int(-1)
+    best_d2 = float(band * band)
+    for k in range(side.triangles.shape[0]):
+        tri = side.triangles[k]
+        d2 = triangle_distance_sq(x, positions_t[tri[0]], positions_t[tri[1]], positions_t[tri[2]])
+        if d2 <= band * band and (best < 0 or closer(d2, k, best_d2, best)):
+            best = k
+            best_d2 = d2
+    write_hit(x, best, side, positions_t, law, hits, t)
 
 
 @wp.func

@@ -43,8 +43,8 @@ import warp as wp
 
 from .geometry import REGION_EDGE, REGION_FACE, REGION_VERTEX
 from .implicit import ContactJac, upper_slot, write_rule
-from .surface import (Hits, SurfaceLaw, TriangleSide, contact_force, crease_weights, face_rule, gap_force, hit_gap,
-                      ramp, signed_hit)
+from .surface import (Hits, SurfaceLaw, TriangleSide, contact_force, crease_weights, face_rule, gap_force,
+                      has_vertex, hit_gap, ramp, signed_hit)
 
 wp.set_module_options({"enable_backward": False})
 
@@ -365,6 +365,110 @@ def crease_valley(hits: Hits, side: TriangleSide, law: SurfaceLaw, t: int):
     return lam, wp.vec3(e[0, 0], e[0, 1], e[0, 2]), wp.vec3(e[1, 0], e[1, 1], e[1, 2]), wp.vec3(e[2, 0], e[2, 1], e[2, 2])
 
 
+vec9i = wp.types.vector(length=9, dtype=wp.int32)
+mat93 = wp.types.matrix(shape=(9, 3), dtype=float)  # a gradient over (x, saddle edge, a's corners, b's corners)
+
+
+@wp.func
+def mat93_dot(a: mat93, b: mat93) -> float:
+    total = float(0.0)
+    for r in range(9):
+        for c in range(3):
+            total = total + a[r, c] * b[r, c]
+    return total
+
+
+@wp.func
+def crease_valley_general(hits: Hits, side: TriangleSide, law: SurfaceLaw, t: int):
+    """``crease_valley`` for a pair that is not two faces across their shared edge (an edge
+    over a ridge, or a saddle on another edge or at a vertex): the same positive part
+    lambda e e^T, with grad beta and g over every vertex involved (x, the saddle edge's
+    ends, both minima's triangles; a vertex met twice is one row). Returns (lambda, e_x):
+    the caller spreads -e_x over its slot's corners by that contact's weights (the rows
+    of e off x sum to -e_x), which keeps the x block exact and the term translation-free."""
+    d_a = hits.d[t]
+    d_b = hits.alt_d[t]
+    beta, k_s, k_a, k_b = crease_weights(d_a, d_b, hits.alt_ba[t], hits.alt_bb[t], law)
+    ta = side.triangles[hits.triangle[t]]
+    tb = side.triangles[hits.alt[t]]
+    edge = hits.alt_edge[t]
+    n_a = hits.n[t]
+    n_b = hits.alt_n[t]
+    w_a = hits.w[t]
+    w_b = hits.alt_w[t]
+    m = hits.alt_m[t]
+    te = hits.alt_t[t]
+    f_a = gap_force(law.thickness - d_a, law)
+    f_b = gap_force(law.thickness - d_b, law)
+    ids = vec9i(-1)
+    ids[1] = edge[0]
+    ids[2] = edge[1]
+    p = mat93(0.0)  # grad beta = k_s grad s + k_a grad d_a + k_b grad d_b
+    q = mat93(0.0)  # g = f_a grad d_a - f_b grad d_b
+    for c in range(3):
+        p[0, c] = k_s * m[c] + k_a * n_a[c] + k_b * n_b[c]
+        p[1, c] = -k_s * (1.0 - te) * m[c]
+        p[2, c] = -k_s * te * m[c]
+        q[0, c] = f_a * n_a[c] - f_b * n_b[c]
+    for k in range(3):
+        ids[3 + k] = ta[k]
+        ids[6 + k] = tb[k]
+        for c in range(3):
+            p[3 + k, c] = -k_a * w_a[k] * n_a[c]
+            p[6 + k, c] = -k_b * w_b[k] * n_b[c]
+            q[3 + k, c] = -f_a * w_a[k] * n_a[c]
+            q[6 + k, c] = f_b * w_b[k] * n_b[c]
+    for k in range(2, 9):  # a vertex listed twice: its rows summed into the first
+        first = int(-1)
+        for l in range(1, k):
+            if first < 0 and ids[l] == ids[k]:
+                first = l
+        if first >= 0:
+            for c in range(3):
+                p[first, c] = p[first, c] + p[k, c]
+                q[first, c] = q[first, c] + q[k, c]
+                p[k, c] = 0.0
+                q[k, c] = 0.0
+            ids[k] = -2 - k
+    pp = wp.sqrt(mat93_dot(p, p))
+    qq = wp.sqrt(mat93_dot(q, q))
+    lam = float(0.0)
+    e_x = wp.vec3(0.0)
+    if pp > 0.0 and qq > 0.0:
+        e = p / pp + q / qq
+        norm = wp.sqrt(mat93_dot(e, e))
+        if norm > 0.0:
+            lam = mat93_dot(p, q) + pp * qq
+            e_x = wp.vec3(e[0, 0], e[0, 1], e[0, 2]) / norm
+    return lam, e_x
+
+
+@wp.func
+def add_valley_lumped(jac: ContactJac, slot: int, w: wp.vec3, lam: float, e_x: wp.vec3, ck: float,
+                      pdiag: wp.array(dtype=wp.mat33)):
+    """Adds lam e e^T to a slot (x, corners 0..2), e = (e_x, -w_0 e_x, -w_1 e_x, -w_2 e_x)."""
+    coef = wp.vec4(1.0, -w[0], -w[1], -w[2])
+    idx = jac.idx[slot]
+    xx = lam * wp.outer(e_x, e_x)
+    for a in range(4):
+        for b in range(a, 4):
+            blk = (coef[a] * coef[b]) * xx
+            jac.hess[slot, upper_slot(a, b)] = jac.hess[slot, upper_slot(a, b)] + blk
+            if a == b:
+                wp.atomic_add(pdiag, idx[a], ck * blk)
+
+
+@wp.func
+def across_shared_edge(hits: Hits, side: TriangleSide, t: int) -> bool:
+    """Two faces whose saddle is their shared edge (``crease_valley``'s case)."""
+    if hits.region[t] != REGION_FACE or hits.alt_region[t] != REGION_FACE:
+        return False
+    ta = side.triangles[hits.triangle[t]]
+    tb = side.triangles[hits.alt[t]]
+    e = hits.alt_edge[t]
+    return has_vertex(ta, e[0]) and has_vertex(ta, e[1]) and has_vertex(tb, e[0]) and has_vertex(tb, e[1])
+
+
 @wp.func
 def add_valley(jac: ContactJac, slot: int, tb: wp.vec3i, i: int, j: int, lam: float, e_x: wp.vec3, e_i: wp.vec3,
                e_j: wp.vec3, ck: float, pdiag: wp.array(dtype=wp.mat33)):
@@ -452,23 +556,30 @@ def surface_hessians(
     if hits.triangle[t] >= 0 and hits.alt[t] >= 0:
         beta, k_s, k_a, k_b = crease_weights(hits.d[t], hits.alt_d[t], hits.alt_ba[t], hits.alt_bb[t], law)
         face_hessian_slot(jac, slot, vertices_q[t], side.triangles[hits.triangle[t]], hits.w[t], hits.n[t],
-                          hits.d[t], REGION_FACE, 1.0 - beta, positions_q, positions_t, velocities_q, velocities_t, law,
-                          offset_q, offset_t, psd, ck, cc, pdiag)
+                          hits.d[t], hits.region[t], 1.0 - beta, positions_q, positions_t, velocities_q, velocities_t,
+                          law, offset_q, offset_t, psd, ck, cc, pdiag)
         face_hessian_slot(jac, base_alt + t, vertices_q[t], side.triangles[hits.alt[t]], hits.alt_w[t],
-                          hits.alt_n[t], hits.alt_d[t], REGION_FACE, beta, positions_q, positions_t, velocities_q,
-                          velocities_t, law, offset_q, offset_t, psd, ck, cc, pdiag)
+                          hits.alt_n[t], hits.alt_d[t], hits.alt_region[t], beta, positions_q, positions_t,
+                          velocities_q, velocities_t, law, offset_q, offset_t, psd, ck, cc, pdiag)
         # the valley goes to the partner's slot, or to the closest face's where the partner's
         # gap is closed (both hold x and the shared edge's ends)
         valley_slot = base_alt + t
         valley_tri = side.triangles[hits.alt[t]]
+        valley_w = hits.alt_w[t]
         if jac.idx[valley_slot][0] < 0:
             valley_slot = slot
             valley_tri = side.triangles[hits.triangle[t]]
+            valley_w = hits.w[t]
         if jac.idx[valley_slot][0] >= 0:
-            lam, e_x, e_i, e_j = crease_valley(hits, side, law, t)
-            if lam > 0.0:
-                edge = hits.alt_edge[t]
-                add_valley(jac, valley_slot, valley_tri, edge[0], edge[1], lam, e_x, e_i, e_j, ck, pdiag)
+            if across_shared_edge(hits, side, t):
+                lam, e_x, e_i, e_j = crease_valley(hits, side, law, t)
+                if lam > 0.0:
+                    edge = hits.alt_edge[t]
+                    add_valley(jac, valley_slot, valley_tri, edge[0], edge[1], lam, e_x, e_i, e_j, ck, pdiag)
+            else:
+                lam, e_x = crease_valley_general(hits, side, law, t)
+                if lam > 0.0:
+                    add_valley_lumped(jac, valley_slot, valley_w, lam, e_x, ck, pdiag)
         return
     if hit_gap(hits, law, t) <= 0.0:
         return

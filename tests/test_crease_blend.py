@@ -240,3 +240,207 @@ def test_a_crease_flatter_than_the_floor_takes_no_partner(device):
     assert _partners(col) == 0
     f = col.contact_force_b.numpy()[corner]
     assert np.isfinite(f).all() and np.linalg.norm(f) > 0.0
+
+
+# -- ties the shared-edge pair does not cover: two edges over ridges, two faces sharing only a vertex --
+# A closed fan of six triangles around p (index 0), ring vertices 1..6 counter-clockwise
+# seen from the query side, built straight into the kernels' triangle side.
+FAN = np.array([[0, 1 + k, 1 + (k + 1) % 6] for k in range(6)], dtype=np.int32)
+RIDGE_SLOPE = 0.2
+RIDGE_THICKNESS = 1.0e-3  # delta [m] for the ridges
+RIDGE_HEIGHT = 5.0e-4  # the query's height over p [m]: 0.5 delta
+# Two ridges (along +x and +y from p) with a valley (the diagonal to ring vertex 2) between:
+# a vertex over the quadrant within S h of both is closest to the two ridge edges (the
+# implant's expander vertex 80 at frame 26: tissue creases 45 deg apart meeting at a vertex).
+RIDGES = np.array([[0, 0, 0], [H, 0, 0], [H, H, -RIDGE_SLOPE * H], [0, H, 0], [-H, 0, 0],
+                   [-H, -H, -RIDGE_SLOPE * H], [0, -H, 0]], dtype=np.float64)
+# The tissue's fan at its vertex 12536 in cylinder_press's quasi-static load step 29 (from
+# the saved end-state, relative to that vertex [m]), where indenter vertex 254 stalled at
+# 7.3e-4 N: two faces sharing only p (fan triangles 0 and 4) hold minima 3e-11 m apart,
+# the saddle on the edge to ring vertex 6, between triangle 4 and triangle 5.
+PRESS_FAN = np.array([[0, 0, 0], [-2.552068359e-03, -2.485440578e-03, -6.067706272e-05],
+                      [-8.461377547e-06, -2.462807810e-03, -3.396812826e-05],
+                      [2.529632966e-03, 4.044547677e-05, -3.381632268e-05],
+                      [2.452398385e-03, 2.354186494e-03, 6.856243126e-04],
+                      [-1.321983405e-05, 2.354210708e-03, 5.795098841e-04],
+                      [-2.522304687e-03, -2.572685480e-05, 4.762969911e-05]])
+PRESS_QUERY = np.array([-1.448990838e-05, -2.614222467e-05, 1.872312278e-04])
+PRESS_THICKNESS, PRESS_STIFFNESS = 2.0e-4, 1.0e4  # cylinder_press's surface law
+
+
+def _fan_side(device, verts):
+    from voxcol.collision.surface import incident_triangles
+    from voxcol.kernels import surface as sk
+
+    offsets, incident = incident_triangles(FAN, len(verts))
+    side = sk.TriangleSide()
+    side.triangles = wp.array(FAN, dtype=wp.vec3i, device=device)
+    side.incident_offsets = wp.array(offsets, dtype=wp.int32, device=device)
+    side.incident = wp.array(incident, dtype=wp.int32, device=device)
+    return side, wp.array(np.asarray(verts, np.float32), dtype=wp.vec3, device=device)
+
+
+def _fan_contact(device, verts, points, thickness, stiffness, blend=True):
+    """The probe query (every triangle tried, then the partner search) and the force and
+    energy kernels on each point (one point per launch: its forces on the fan's vertices)."""
+    from voxcol.collision.surface import new_hits
+    from voxcol.kernels import surface as sk
+
+    side, xt = _fan_side(device, verts)
+    law = sk.SurfaceLaw()
+    law.stiffness, law.damping, law.friction, law.slip_speed = stiffness, 0.0, 0.0, 1.0e-3
+    law.thickness, law.crease_blend = thickness, 1 if blend else 0
+    out = []
+    for x in np.atleast_2d(points):
+        hits = new_hits(1, device)
+        pts = wp.array(np.asarray([x], np.float32), dtype=wp.vec3, device=device)
+        wp.launch(sk.probe_query, dim=1, inputs=[side, xt, pts, 2.0 * thickness, law, hits], device=device)
+        fq, ft = wp.zeros(1, dtype=wp.vec3, device=device), wp.zeros(len(verts), dtype=wp.vec3, device=device)
+        rq, rt = wp.zeros_like(fq), wp.zeros_like(ft)
+        zq, zt = wp.zeros(1, dtype=wp.vec3, device=device), wp.zeros(len(verts), dtype=wp.vec3, device=device)
+        wp.launch(sk.surface_forces, dim=1, device=device,
+                  inputs=[hits, side, wp.array([0], dtype=wp.int32, device=device), pts, zq, zt, law, fq, ft, rq, rt])
+        e = wp.zeros(1, dtype=float, device=device)
+        wp.launch(sk.surface_energies, dim=1, inputs=[hits, law, e], device=device)
+        out.append(dict(fq=fq.numpy()[0].astype(np.float64), ft=ft.numpy().astype(np.float64), energy=float(e.numpy()[0]),
+                        alt=int(hits.alt.numpy()[0]), tri=int(hits.triangle.numpy()[0]),
+                        region=int(hits.region.numpy()[0]), alt_region=int(hits.alt_region.numpy()[0])))
+    return out
+
+
+def _segment_distance(x, a, b):
+    e = b - a
+    t = np.clip((x - a) @ e / (e @ e), 0.0, 1.0)
+    return float(np.linalg.norm(x - (a + t * e)))
+
+
+def _fan_blend_energy(y, minima, k, delta):
+    """The blended energy (float64) of the query y[0] over the fan y[1:] between two of its
+    minima, each ("face", k) (fan triangle k: the distance to its plane) or ("edge", m) (the
+    edge from p to ring vertex m: the distance to that segment); the saddle s is the lowest
+    pass between them around p: of the two ways round, the one whose highest crossed edge
+    (p to each ring vertex strictly between them) is the lowest."""
+    x, p, ring = y[0], y[1], y[2:]
+
+    def distance(kind, m):
+        if kind == "edge":
+            return _segment_distance(x, p, ring[m])
+        a, b = ring[m], ring[(m + 1) % 6]
+        n = np.cross(a - p, b - p)
+        return float((x - p) @ n / np.linalg.norm(n))
+
+    def ccw(f0, f1):  # the edges crossed going counter-clockwise from feature f0 to f1
+        (k0, m0), (k1, m1) = f0, f1
+        start = m0 + 1  # past face m0 (between edges m0 and m0 + 1) or edge m0
+        stop = m1 if k1 == "face" else m1 - 1  # into face m1, or across face m1 - 1 onto edge m1
+        while stop < start - 1:
+            stop += 6
+        return [e % 6 for e in range(start, stop + 1)]
+
+    d = [distance(*f) for f in minima]
+    ways = [ccw(minima[0], minima[1]), ccw(minima[1], minima[0])]
+    s = min(max(_segment_distance(x, p, ring[e]) for e in way) for way in ways if way)
+
+    def outside(dd):  # 0 inside, 1 from delta/4 to delta, 0 again from 2 delta
+        u = np.clip(dd / (0.25 * delta), 0.0, 1.0)
+        v = np.clip(2.0 - dd / delta, 0.0, 1.0)
+        return u * u * (3 - 2 * u) * v * v * (3 - 2 * v)
+
+    b_a, b_b = s - d[0], outside(d[0]) * outside(d[1]) * (s - d[1])
+    beta = b_b ** 2 / (b_a ** 2 + b_b ** 2)
+    return (1 - beta) * _gap_energy(delta - d[0], k, delta) + beta * _gap_energy(delta - d[1], k, delta)
+
+
+def _ridge_query(a, offset):
+    """Over the quadrant between the ridges, ``a`` [m] out along the valley and ``offset``
+    [m] across it: the two ridges' distances tie at offset 0."""
+    return np.array([a + offset, a - offset, RIDGE_HEIGHT])
+
+
+PRESS_ACROSS = np.array([0.0, 1.0, 0.0])  # across the tie: d_a - d_b changes by 0.23 of a move along it
+
+
+def _tie_case(case, offset):
+    """(fan vertices, query, thickness, stiffness, its two minima) of a named tie."""
+    if case == "press corner":
+        return PRESS_FAN, PRESS_QUERY + offset * PRESS_ACROSS, PRESS_THICKNESS, PRESS_STIFFNESS, \
+            [("face", 4), ("face", 0)]
+    a = {"ridges, saddle at p": 4.0e-5, "ridges, saddle on the valley": 7.0e-5}[case]
+    return RIDGES, _ridge_query(a, offset), RIDGE_THICKNESS, 200.0, [("edge", 0), ("edge", 2)]
+
+
+TIES = ["ridges, saddle at p", "ridges, saddle on the valley", "press corner"]
+
+
+@pytest.mark.parametrize("case", TIES)
+@pytest.mark.parametrize("offset", [0.0, 1.0e-6, -3.0e-6, -8.0e-6])
+def test_a_tie_of_two_edges_or_across_a_corner_is_blended_with_the_exact_force(device, case, offset):
+    """Over two ridges meeting at a vertex (each minimum on an edge; the saddle at the
+    vertex for a query within S h / 2 of both, on the valley between beyond that) and over
+    the press's corner (two faces that share only a vertex, the saddle on an edge of a third
+    face's): the query finds the other minimum as its partner, and the kernels' forces on the
+    query and on the fan's seven vertices are minus the central differences (float64) of
+    the blended energy written out here, its saddle the lowest pass around the vertex.
+    (At the press's corner 6 um the other way, fan triangle 5's closest point enters its face:
+    a third minimum, which takes the partner's place; the blend pairs two minima only.)"""
+    verts, x, delta, k, minima = _tie_case(case, offset)
+    got = _fan_contact(device, verts, x, delta, k)[0]
+    assert got["alt"] >= 0
+    assert (got["region"] > 0) == (minima[0][0] == "edge") and (got["alt_region"] > 0) == (minima[0][0] == "edge")
+    assert {got["tri"], got["alt"]} <= set(range(6))
+    y0 = np.vstack([x[None], np.asarray(verts, np.float32).astype(np.float64)])
+    y0[0] = np.asarray(x, np.float32)  # the kernels see float32 positions
+    grad = np.zeros_like(y0)
+    eps = 1.0e-9  # [m]: float64, against a blend ~4-30 um wide
+    for m in range(len(y0)):
+        for c in range(3):
+            yp, ym = y0.copy(), y0.copy()
+            yp[m, c] += eps
+            ym[m, c] -= eps
+            grad[m, c] = (_fan_blend_energy(yp, minima, k, delta) - _fan_blend_energy(ym, minima, k, delta)) / (2 * eps)
+    kernel = np.vstack([got["fq"][None], got["ft"]])
+    scale = np.abs(grad).max()
+    f = np.linalg.norm(got["fq"])
+    print(f"{case} offset {offset:+.0e}: regions {got['region']}/{got['alt_region']}, largest |dE/dy| {scale:.4e} N, "
+          f"kernel - (-grad) {np.abs(kernel + grad).max():.3e} N")
+    assert np.isfinite(kernel).all() and scale > 0.0
+    # Measured at most 4.2e-6 of the largest component (the press's corner, float32 positions
+    # 2.5 mm from p against B ~ 1e-6 m; the ridges 5e-7): a wrong saddle, a missing grad s or
+    # grad d_b term, or a partner's weights on the wrong corners are 1e-2 and more.
+    np.testing.assert_allclose(kernel, -grad, atol=5e-5 * scale)
+    assert got["energy"] == pytest.approx(_fan_blend_energy(y0, minima, k, delta), rel=1e-4)
+    # forces and torques balance (about the origin, p)
+    xs = y0
+    assert np.abs(kernel.sum(axis=0)).max() <= 1e-5 * np.abs(kernel).sum()
+    assert np.abs(np.cross(xs, kernel).sum(axis=0)).max() <= 1e-5 * np.abs(kernel).sum() * np.abs(xs).max()
+
+
+@pytest.mark.parametrize("case,half_width,steps", [("ridges, saddle at p", 4.0e-5, 321),
+                                                   ("press corner", 2.0e-5, 401)])
+def test_the_force_is_continuous_across_these_ties_and_jumps_without_the_blend(device, case, half_width, steps):
+    """The query swept across the tie: with the blend the force changes little from step
+    to step; the closest triangle alone (the positive control) jumps on the tie (measured:
+    0.112 f over the ridges, 0.119 f at the press's corner, in 0.25 and 0.1 um steps) while
+    the blend's largest step is 0.25 % and 0.70 % of f (the latter where a third minimum
+    takes the partner's place, 6 um off the tie)."""
+    offsets = np.linspace(-half_width, half_width, steps)
+    forces = {}
+    for blend in (True, False):
+        forces[blend] = np.array([_fan_contact(device, *_tie_case(case, o)[:4], blend=blend)[0]["fq"]
+                                  for o in offsets])
+    f = np.linalg.norm(forces[False], axis=1).max()
+    jump = {b: np.linalg.norm(np.diff(v, axis=0), axis=1).max() for b, v in forces.items()}
+    print(f"{case}: f {f:.4e} N, largest step-to-step change: blend {jump[True]:.3e} N, closest alone {jump[False]:.3e} N")
+    assert jump[False] > 0.08 * f
+    assert jump[True] < 0.02 * f
+
+
+def test_a_flat_fan_takes_no_partner_and_the_same_forces(device):
+    """The ridges' fan flattened: no minimum but the closest, no partner, and the forces
+    of the closest triangle alone, bit for bit."""
+    flat = RIDGES.copy()
+    flat[:, 2] = 0.0
+    x = _ridge_query(4.0e-5, 1.0e-5)
+    on, off = (_fan_contact(device, flat, x, RIDGE_THICKNESS, 200.0, blend=b)[0] for b in (True, False))
+    assert on["alt"] < 0 and np.abs(on["fq"]).sum() > 0.0
+    assert np.array_equal(on["fq"], off["fq"]) and np.array_equal(on["ft"], off["ft"])

@@ -72,6 +72,29 @@ def incident_triangles(triangles: np.ndarray, num_vertices: int) -> tuple[np.nda
     return offsets, tri_of[order].astype(np.int32)
 
 
+def new_hits(n: int, device) -> "surface_kernels.Hits":
+    """``surface.Hits`` for n query vertices, none with a hit."""
+    d = device
+    h = surface_kernels.Hits()
+    h.triangle = wp.full(n, -1, dtype=wp.int32, device=d)
+    h.w = wp.zeros(n, dtype=wp.vec3, device=d)
+    h.n = wp.zeros(n, dtype=wp.vec3, device=d)
+    h.d = wp.zeros(n, dtype=float, device=d)
+    h.region = wp.zeros(n, dtype=wp.int32, device=d)
+    h.alt = wp.full(n, -1, dtype=wp.int32, device=d)
+    h.alt_w = wp.zeros(n, dtype=wp.vec3, device=d)
+    h.alt_n = wp.zeros(n, dtype=wp.vec3, device=d)
+    h.alt_d = wp.zeros(n, dtype=float, device=d)
+    h.alt_edge = wp.zeros(n, dtype=wp.vec2i, device=d)
+    h.alt_t = wp.zeros(n, dtype=float, device=d)
+    h.alt_m = wp.zeros(n, dtype=wp.vec3, device=d)
+    h.alt_s = wp.zeros(n, dtype=float, device=d)
+    h.alt_ba = wp.zeros(n, dtype=float, device=d)
+    h.alt_bb = wp.zeros(n, dtype=float, device=d)
+    h.alt_region = wp.zeros(n, dtype=wp.int32, device=d)
+    return h
+
+
 class _Side:
     """One direction's data: the triangle body, its CSR, its reach and the hits of
     the other body's surface vertices."""
@@ -89,31 +112,16 @@ class _Side:
         self.queries = query_body.surface_vertices
         self.num_queries = len(query_body.surface_vertices_np)
         n = max(self.num_queries, 1)
-        h = surface_kernels.Hits()
-        h.triangle = wp.full(n, -1, dtype=wp.int32, device=d)
-        h.w = wp.zeros(n, dtype=wp.vec3, device=d)
-        h.n = wp.zeros(n, dtype=wp.vec3, device=d)
-        h.d = wp.zeros(n, dtype=float, device=d)
-        h.region = wp.zeros(n, dtype=wp.int32, device=d)
-        h.alt = wp.full(n, -1, dtype=wp.int32, device=d)
-        h.alt_w = wp.zeros(n, dtype=wp.vec3, device=d)
-        h.alt_n = wp.zeros(n, dtype=wp.vec3, device=d)
-        h.alt_d = wp.zeros(n, dtype=float, device=d)
-        h.alt_edge = wp.zeros(n, dtype=wp.vec2i, device=d)
-        h.alt_t = wp.zeros(n, dtype=float, device=d)
-        h.alt_m = wp.zeros(n, dtype=wp.vec3, device=d)
-        h.alt_s = wp.zeros(n, dtype=float, device=d)
-        h.alt_ba = wp.zeros(n, dtype=float, device=d)
-        h.alt_bb = wp.zeros(n, dtype=float, device=d)
-        self.hits = h
+        self.hits = new_hits(n, d)
         self.reach = wp.zeros(1, dtype=float, device=d)
         self.energies = wp.zeros(n, dtype=float, device=d)  # energy()'s per-vertex scratch [J]
 
-    def query(self, data, sorted_side, band: float, blend: int, cell_of=None):
+    def query(self, data, sorted_side, band: float, law, cell_of=None):
         """The query body's surface vertices against the triangles found through the
         triangle body's vertices in ``sorted_side``; ``cell_of`` (per triangle-body
         surface vertex, -1 outside the grid) limits the reach to the triangles at
-        corners inside the grid (what a query can find) instead of all of them."""
+        corners inside the grid (what a query can find) instead of all of them; ``law``
+        (``SurfaceLaw``) says whether to seek crease partners."""
         d = self.tri_body.device
         wp.launch(surface_kernels.reset_reach, dim=1, inputs=[self.reach, band], device=d)
         if cell_of is not None:
@@ -128,7 +136,7 @@ class _Side:
         if self.num_queries:
             wp.launch(surface_kernels.surface_query, dim=self.num_queries, device=d,
                       inputs=[data.grid, data.bounds, sorted_side, self.side, self.tri_body.positions,
-                              self.query_body.positions, self.queries, self.reach, band, blend, self.hits])
+                              self.query_body.positions, self.queries, self.reach, band, law, self.hits])
 
 
 @dataclass
@@ -244,11 +252,10 @@ class SurfaceEliminator:
                       inputs=[body_b.positions, body_b.surface_vertices, grid_b.cell_of, grid_b.rank,
                               grid_b.offsets, 1],
                       outputs=[grid_b.sorted_index, grid_b.sorted_positions])
-        blend = int(self.law.crease_blend)
-        to_b.query(data, data.sorted, self.band, blend)
+        to_b.query(data, data.sorted, self.band, self.law)
         # B's triangles: the reach of those at corners in the grid only (B is the large
         # body; A's few triangles are all measured).
-        to_a.query(data, grid_b.sorted, self.band, blend, cell_of=grid_b.cell_of if nb else None)
+        to_a.query(data, grid_b.sorted, self.band, self.law, cell_of=grid_b.cell_of if nb else None)
 
     # -- the eliminator interface -----------------------------------------------------
     def apply(self, detector, body_a, body_b, record_a, record_b):
