@@ -642,3 +642,15 @@ def probe_projection(a: wp.array(dtype=mat99), out: wp.array(dtype=mat99)):
     """``project_psd`` of each matrix."""
     t = wp.tid()
     out[t] = project_psd(a[t])
+
+
+@wp.kernel
+def probe_valley(hits: Hits, side: TriangleSide, law: SurfaceLaw, lam: wp.array(dtype=float),
+                 e_x: wp.array(dtype=wp.vec3)):
+    """``crease_valley_general`` of each query with a partner (lambda [N/m]
+    and the query's row of e), for the tests."""
+    t = wp.tid()
+    if hits.triangle[t] >= 0 and hits.alt[t] >= 0:
+        lt, et = crease_valley_general(hits, side, law, t)
+        lam[t] = lt
+        e_x[t] = et

@@ -444,3 +444,49 @@ def test_a_flat_fan_takes_no_partner_and_the_same_forces(device):
     on, off = (_fan_contact(device, flat, x, RIDGE_THICKNESS, 200.0, blend=b)[0] for b in (True, False))
     assert on["alt"] < 0 and np.abs(on["fq"]).sum() > 0.0
     assert np.array_equal(on["fq"], off["fq"]) and np.array_equal(on["ft"], off["ft"])
+
+
+def test_the_valley_term_holds_the_ridges_tie_against_a_sideways_move(device):
+    """On the ridges' tie the query's block of the valley term (``crease_valley_general``:
+    lambda e_x e_x^T) is the stiffness across the tie: against central differences of the
+    query's force along u = (1, -1, 0) / sqrt(2) (there E_a = E_b, so the dropped
+    (E_a - E_b) grad^2 beta is 0) with the two edges' own Hessians, weighted: measured
+    198.4 - 24.3 = 174.1 N/m against 173.9 N/m (the edges' part, negative across them, is
+    what the PSD projection takes out of the Newton matrix, 14 % stiffer than the energy)."""
+    from voxcol.collision.surface import new_hits
+    from voxcol.kernels import surface as sk
+    from voxcol.kernels import surface_hessian as sh
+
+    a = 4.0e-5
+    u = np.array([1.0, -1.0, 0.0]) / np.sqrt(2.0)
+    eps = 2.0e-7  # [m]: against the ~10 um over which the blend turns
+
+    def force(s):
+        return _fan_contact(device, RIDGES, _ridge_query(a, 0.0) + s * u, RIDGE_THICKNESS, 200.0)[0]["fq"]
+
+    fd = -(force(eps) - force(-eps)) @ u / (2 * eps)  # u^T K u, K = -df/dx
+    side, xt = _fan_side(device, RIDGES)
+    law = sk.SurfaceLaw()
+    law.stiffness, law.damping, law.friction, law.slip_speed = 200.0, 0.0, 0.0, 1.0e-3
+    law.thickness, law.crease_blend = RIDGE_THICKNESS, 1
+    hits = new_hits(1, device)
+    pts = wp.array(np.asarray([_ridge_query(a, 0.0)], np.float32), dtype=wp.vec3, device=device)
+    wp.launch(sk.probe_query, dim=1, inputs=[side, xt, pts, 2.0 * RIDGE_THICKNESS, law, hits], device=device)
+    lam, e_x = wp.zeros(1, dtype=float, device=device), wp.zeros(1, dtype=wp.vec3, device=device)
+    wp.launch(sh.probe_valley, dim=1, inputs=[hits, side, law, lam, e_x], device=device)
+    valley = float(lam.numpy()[0]) * float(e_x.numpy()[0].astype(np.float64) @ u) ** 2
+    # each edge's own u^T Hess E u, weighted 1/2 (float64): E'' (n.u)^2 - f (1 - (e.u)^2 - (n.u)^2) / d
+    x = _ridge_query(a, 0.0)
+    edges = 0.0
+    for end in (RIDGES[1], RIDGES[3]):
+        e = end / np.linalg.norm(end)
+        q = (x @ e) * e
+        d = np.linalg.norm(x - q)
+        n = (x - q) / d
+        g = RIDGE_THICKNESS - d
+        f = 200.0 * g * g / (2 * RIDGE_THICKNESS)
+        edges += 0.5 * (200.0 * g / RIDGE_THICKNESS * (n @ u) ** 2 - f * (1 - (e @ u) ** 2 - (n @ u) ** 2) / d)
+    print(f"sideways stiffness: valley term {valley:.4e} N/m, the edges' own {edges:.4e} N/m, "
+          f"central differences {fd:.4e} N/m")
+    assert fd > 0.0
+    assert valley + edges == pytest.approx(fd, rel=0.02)
