@@ -300,6 +300,34 @@ def line_point(
 
 
 @wp.kernel
+def inertia_energies(
+    x: wp.array(dtype=wp.vec3),
+    x0: wp.array(dtype=wp.vec3),
+    v0: wp.array(dtype=wp.vec3),
+    masses: wp.array(dtype=float),
+    mask: wp.array(dtype=float),
+    a: wp.float64,
+    b: wp.float64,
+    out: wp.array(dtype=wp.float64),
+):
+    """Per free vertex, m (a |x - x0|^2 - b v0 . (x - x0)) [J] in float64 (0 on the
+    others): the inertia part of the incremental potential, a = (1 + h beta) / (2 h^2),
+    b = 1 / h. The displacement is formed in float64 from the float32 positions, as
+    the sum on the host adds it."""
+    i = wp.tid()
+    if mask[i] == 0.0:
+        out[i] = wp.float64(0.0)
+        return
+    xi = x[i]
+    xo = x0[i]
+    vo = v0[i]
+    dx = wp.vec3d(wp.float64(xi[0]) - wp.float64(xo[0]), wp.float64(xi[1]) - wp.float64(xo[1]),
+                  wp.float64(xi[2]) - wp.float64(xo[2]))
+    v = wp.vec3d(wp.float64(vo[0]), wp.float64(vo[1]), wp.float64(vo[2]))
+    out[i] = wp.float64(masses[i]) * (a * wp.dot(dx, dx) - b * wp.dot(v, dx))
+
+
+@wp.kernel
 def free_dot(a: wp.array(dtype=wp.vec3), b: wp.array(dtype=wp.vec3), mask: wp.array(dtype=float),
              out: wp.array(dtype=float), slot: int):
     """out[slot] += sum over free vertices of a . b."""

@@ -81,6 +81,37 @@ def test_incremental_potential_gradient_is_the_step_residual(device):
     assert slope == pytest.approx(want, rel=3e-3)
 
 
+def test_inertia_potential_matches_numpy(device):
+    """The inertia part of the incremental potential (one kernel pass, float64 sum)
+    against numpy in float64 over the free vertices: (1 + h beta)/(2 h^2) sum m |dx|^2
+    - (1/h) sum m v0 . dx, dx = x - x0. A fixed vertex moved far must add nothing."""
+    sim = _pressed(device, damping=5.0)
+    h, beta = sim.dt, sim.damping
+    nb = sim._newton_buffers()
+    m = sim.model
+    sim.operator.update_mask()
+    rng = np.random.default_rng(7)
+    x0 = m.positions.numpy().astype(np.float64)
+    v0 = rng.normal(scale=0.02, size=x0.shape)
+    x = x0 + rng.normal(scale=0.3 * H, size=x0.shape)
+    free = m.inv_masses.numpy() > 0
+    assert free.sum() > 0 and (~free).sum() > 0
+    x[~free] += 1.0  # a constrained vertex 1 m away: outside the potential
+    nb["x0"].assign(x0.astype(np.float32))
+    nb["v0"].assign(v0.astype(np.float32))
+    m.positions.assign(x.astype(np.float32))
+    # the same float32 inputs as the kernel sees
+    x32, x032, v032 = (a.astype(np.float32).astype(np.float64) for a in (x, x0, v0))
+    mass = m.masses.numpy().astype(np.float64)[free]
+    dx = (x32 - x032)[free]
+    want = ((1.0 + h * beta) / (2.0 * h * h) * np.dot(mass, np.einsum("ij,ij->i", dx, dx))
+            - np.dot(mass, np.einsum("ij,ij->i", v032[free], dx)) / h)
+    got = sim.inertia_potential(h, beta)
+    assert abs(want) > 0.0
+    # float64 throughout: the two sums differ only in their order (measured 1e-16 relative)
+    assert got == pytest.approx(want, rel=1e-12)
+
+
 def _direction(sim):
     """The quasi-static Newton direction at the current state: (pred, phi0)."""
     h = 1.0

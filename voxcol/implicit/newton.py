@@ -95,12 +95,16 @@ class Newton:
         """(1 + h beta)/(2 h^2) |x - x0|_M^2 - (1/h) v0^T M (x - x0) [J] over the free
         vertices, x0 and v0 the step's start (``_newton_buffers``)."""
         nb = self._nb
-        free = self.operator.mask.numpy() > 0
-        m = self.model.masses.numpy().astype(np.float64)[free]
-        dx = self.model.positions.numpy().astype(np.float64)[free] - nb["x0"].numpy().astype(np.float64)[free]
-        v0 = nb["v0"].numpy().astype(np.float64)[free]
-        return float((1.0 + h * beta) / (2.0 * h * h) * np.dot(m, np.einsum("ij,ij->i", dx, dx))
-                     - np.dot(m, np.einsum("ij,ij->i", v0, dx)) / h)
+        out = nb.get("inertia")
+        if out is None:
+            out = nb["inertia"] = wp.zeros(self.num_dofs, dtype=wp.float64, device=self.device)
+        # One kernel pass and a float64 sum: the host's float64 copies and masked
+        # gathers of four arrays took 30 ms a call on cylinder_press (loaded CPU),
+        # two calls a Newton iteration.
+        wp.launch(cgk.inertia_energies, dim=self.num_dofs, device=self.device,
+                  inputs=[self.model.positions, nb["x0"], nb["v0"], self.model.masses, self.operator.mask,
+                          wp.float64((1.0 + h * beta) / (2.0 * h * h)), wp.float64(1.0 / h)], outputs=[out])
+        return float(np.sum(out.numpy()))
 
     def _free_dot(self, a, b) -> float:
         dots = self._nb["dots"]

@@ -293,17 +293,24 @@ class ImplicitSimulator(QuasiStatic, Newton, Simulator):
         pred = self._free_dot(self.dv, nb["r"])
         newton, stalls = 1, 0
         b = None
+        # The conservative merit at the iterate: a line's start is the point the last
+        # line search accepted, where its trial already evaluated it (the same
+        # positions, the same contacts): kept rather than evaluated again, one
+        # potential (every term's energy, a contact detection) less an iteration.
+        phi_here = None
         while True:
             move = self.cap_step(h)
             if b is not None:
                 pred = self._free_dot(b, self.dv)
             self.product(self.dv, nb["cdv"], 0.0, 0.0, 1.0)  # the damping's quadratic along the line
             a1, a2 = self._free_dot(m.velocities, nb["cdv"]), self._free_dot(self.dv, nb["cdv"])
-            phi0, _ = self._conservative_merit(h, beta)
+            phi0 = phi_here if phi_here is not None else self._conservative_merit(h, beta)[0]
             self.save_iterate()
+            trial = {}
 
             def merit(alpha):
                 phi, scale = self._conservative_merit(h, beta)
+                trial["phi"] = phi
                 return phi + h * (alpha * a1 + 0.5 * alpha * alpha * a2), scale
 
             search = self.line_search(merit, phi0, pred, h, move_velocity=True,
@@ -311,6 +318,7 @@ class ImplicitSimulator(QuasiStatic, Newton, Simulator):
             if not search.accepted:
                 stalls += 1
                 break
+            phi_here = trial["phi"]
             previous, res = res, self.newton_residual(h, beta, inertia=True)  # b in nb["r"]
             if res <= self.newton_tolerance or newton >= self.newton_iterations or search.alpha * move <= 1e-12:
                 break
