@@ -182,6 +182,24 @@ def test_gap_to_a_flat_surface(block, device):
     assert (row["inside"], row["a_inside"]) == (0, 0)
 
 
+def test_two_selections_from_one_query_match_two_probes(block, device):
+    """``probe_two`` (one query pass, the row's force and own-contact selections) gives
+    exactly what two ``probe`` calls give: the same depths and, for each selection, the
+    same gaps in the same order. The selections differ (B's bottom vertices against two
+    of them), so a swapped or shared output fails."""
+    a, b, rot, origin = rotated_block_above(block, device, gap=0.001, angle=0.05)
+    xb = b.positions.numpy().astype(np.float64)
+    bottom_b = list(np.flatnonzero(np.abs((xb - origin) @ rot[:, 2]) < 1e-6))
+    assert len(bottom_b) == 9
+    probe = PenetrationProbe(a, b)
+    f_all, f_two = forces_on(b, bottom_b), forces_on(b, bottom_b[:2])
+    depth, gaps, other = (np.array(v) for v in probe.probe_two(f_all, f_two))
+    depth_1, gaps_1 = (np.array(v) for v in probe.probe(f_all))
+    gaps_2 = probe.probe(f_two)[1]
+    assert (len(gaps), len(other)) == (9, 2)
+    assert np.array_equal(depth, depth_1) and np.array_equal(gaps, gaps_1) and np.array_equal(other, gaps_2)
+
+
 def cylinder_sector(block, device, r0=0.02, h=0.005, dtheta=0.15):
     """2 x 6 x 2 cells bent into a thick cylindrical shell: radii r0 .. r0 + 2h [m],
     angles 0 .. 6 dtheta [rad], heights 0 .. 2h (its positions; the rest shape stays a

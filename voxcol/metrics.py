@@ -67,6 +67,7 @@ class PenetrationProbe:
         self.depth = wp.zeros(n, dtype=float, device=body_b.device)  # [m] per B surface vertex, 0 outside
         self.gap = wp.zeros(n, dtype=float, device=body_b.device)  # [m] per B surface vertex, -1 without force
         self._no_force = None
+        self._other_gap = None
         lo, hi = body_a.bounds()
         self.max_distance = float(4.0 * np.linalg.norm(hi - lo) + 1.0)
 
@@ -92,6 +93,19 @@ class PenetrationProbe:
                   outputs=[self.depth, self.gap], device=self.body_b.device)
         g = self.gap.numpy()
         return self.depth.numpy(), g[g >= 0.0].astype(np.float64)
+
+    def probe_two(self, forces_b, other_b) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(depths, gaps, other gaps): ``probe(forces_b)`` and ``probe(other_b)[1]`` from
+        one query pass (the same values: the query and its tests are those of
+        ``probe``; the winding-number query is most of a frame's metrics)."""
+        if self._other_gap is None:
+            self._other_gap = wp.zeros_like(self.gap)
+        self._mesh_of().refit()
+        wp.launch(metric_kernels.surface_probe_two, dim=self.indices.shape[0],
+                  inputs=[self.mesh.id, self.indices, self.body_b.positions, forces_b, other_b, self.max_distance],
+                  outputs=[self.depth, self.gap, self._other_gap], device=self.body_b.device)
+        g, h = self.gap.numpy(), self._other_gap.numpy()
+        return self.depth.numpy(), g[g >= 0.0].astype(np.float64), h[h >= 0.0].astype(np.float64)
 
     def measure(self) -> tuple[int, float, float]:
         """(vertices inside, their fraction of B's surface, deepest [m])."""
@@ -126,12 +140,18 @@ class PairProbe:
         own_a, own_b: (N,) bool over A's and B's vertices, those whose own query found
         contact (``Collision.own_contacts``): the ``own_*`` columns, the same figures
         over those vertices (NaN and 0 when not given)."""
-        depth_b, gaps_b = self.b_in_a.probe(force_b)
-        depth_a, gaps_a = self.a_in_b.probe(force_a)
+        if force_b is not None and own_b is not None:  # both selections from one query
+            depth_b, gaps_b, own_b_gaps = self.b_in_a.probe_two(force_b, _as_forces(own_b, self.b_in_a.body_b))
+        else:
+            depth_b, gaps_b = self.b_in_a.probe(force_b)
+            own_b_gaps = self.b_in_a.probe(_as_forces(own_b, self.b_in_a.body_b))[1] if own_b is not None else _NONE
+        if force_a is not None and own_a is not None:
+            depth_a, gaps_a, own_a_gaps = self.a_in_b.probe_two(force_a, _as_forces(own_a, self.a_in_b.body_b))
+        else:
+            depth_a, gaps_a = self.a_in_b.probe(force_a)
+            own_a_gaps = self.a_in_b.probe(_as_forces(own_a, self.a_in_b.body_b))[1] if own_a is not None else _NONE
         gaps = np.concatenate([gaps_b, gaps_a])
         values = (*_inside(depth_b), *_inside(depth_a), len(gaps), *_spread(gaps), *_spread(gaps_b), *_spread(gaps_a))
-        own_b_gaps = self.b_in_a.probe(_as_forces(own_b, self.b_in_a.body_b))[1] if own_b is not None else _NONE
-        own_a_gaps = self.a_in_b.probe(_as_forces(own_a, self.a_in_b.body_b))[1] if own_a is not None else _NONE
         own = np.concatenate([own_b_gaps, own_a_gaps])
         values += (len(own), *_spread(own), *_spread(own_b_gaps), *_spread(own_a_gaps))
         return dict(zip(self.COLUMNS, values))
