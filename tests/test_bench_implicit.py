@@ -26,3 +26,17 @@ def test_press_fill_and_quasi_static_runs_report_their_measures():
     assert row["volume_m3"] == pytest.approx(row["target_m3"], rel=1e-3)
     qs = bench_implicit.quasi_static_run("cylinder_press", frames=1)
     assert qs["load_steps"] == 1 and np.isfinite(qs["final_residual_N"]) and qs["wall_s"] > 0
+
+
+def test_bench_implicit_command_passes_the_reference_cache(monkeypatch):
+    """``voxcol bench implicit --cache FILE`` (the README's way to reuse the explicit
+    press reference) reaches the bench; without it none is used."""
+    from voxcol import cli
+    from voxcol.bench import implicit as bench_implicit
+
+    seen = []
+    monkeypatch.setattr(bench_implicit, "run", lambda **kw: seen.append(kw))
+    assert cli.main(["bench", "implicit", "--cache", "docs/bench/press_explicit_line_rule.json", "--no-fill"]) == 0
+    assert cli.main(["bench", "implicit", "--frames", "4"]) == 0
+    assert seen[0]["cache"] == "docs/bench/press_explicit_line_rule.json" and seen[0]["fill"] is False
+    assert seen[1]["cache"] is None and seen[1]["frames"] == 4

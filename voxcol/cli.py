@@ -87,6 +87,9 @@ def _parser() -> argparse.ArgumentParser:
                                                           "0 = all cores")
     b.add_argument("--no-fill", action="store_true", help="implicit: skip implant_inflate's comparison")
     b.add_argument("--no-quasi-static", action="store_true", help="implicit: skip the quasi-static runs")
+    b.add_argument("--cache", default=None, metavar="FILE",
+                   help="implicit: a JSON file with the explicit press reference's forces (docs/bench/"
+                        "press_explicit_line_rule.json): reused when it holds the same --frames, else written")
     b.add_argument("--device", default="cpu")
     return p
 
@@ -247,7 +250,7 @@ def cmd_bench(args) -> int:
         from .bench import implicit as bench_implicit
 
         bench_implicit.run(frames=args.frames, substeps=substeps, fill=not args.no_fill,
-                           quasi_static=not args.no_quasi_static)
+                           quasi_static=not args.no_quasi_static, cache=args.cache)
         return 0
     if args.what == "soak":
         return _bench_soak(args)
