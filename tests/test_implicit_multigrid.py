@@ -295,3 +295,44 @@ def test_a_load_step_reuses_the_levels_while_cg_keeps_its_pace(tmp_path, monkeyp
     assert rebuilds == steps >= 2  # the control: every iterate rebuilds
     steps, rebuilds, _ = runs["reuse"]
     assert 1 <= rebuilds < steps
+
+
+def test_stale_levels_out_of_budget_are_rebuilt_and_cg_goes_on(tmp_path, monkeypatch):
+    """A direction on stale levels that runs out of its budget: the levels are rebuilt
+    at the same iterate and CG starts again from the iterate it reached (not from zero),
+    and the direction then meets its relative tolerance, checked with the operator's
+    own product: |S (b - A dv)| <= tol |S b|."""
+    from voxcol.implicit import quasi_static
+
+    mg = _multigrid(_in_contact(tmp_path))
+    level, h = mg.operator.coarse_level, 1.0
+    mg._newton_buffers()
+    mg.pcg.tolerance = 1e-4
+    mg._fresh_rate = mg._last_rate = None
+    mg._direction_with_staleness(h)  # the first: rebuilt, its pace measured
+    calls, solve = [], mg.pcg.solve
+
+    def recording(b, dv, cm, ck, cc, warm):
+        calls.append((warm, np.abs(dv.numpy()).max(), level.rebuilds))
+        out = solve(b, dv, cm, ck, cc, warm)
+        calls[-1] += out
+        return out
+
+    monkeypatch.setattr(mg.pcg, "solve", recording)
+    monkeypatch.setattr(quasi_static, "STALE_SLACK", 0.0)
+    mg._fresh_rate = mg._last_rate = 0.01  # a budget of one iteration on the kept levels
+    before = level.rebuilds
+    total, res, ok = mg._direction_with_staleness(h)
+    assert len(calls) == 2 and level.rebuilds == before + 1
+    (warm0, _, rebuilds0, it0, _, ok0), (warm1, start1, rebuilds1, it1, _, ok1) = calls
+    assert not warm0 and rebuilds0 == before and it0 == 1 and not ok0  # the kept levels ran out
+    assert warm1 and start1 > 0.0 and rebuilds1 == before + 1  # rebuilt, and started where it stopped
+    assert ok and ok1 and total == it0 + it1
+    mask = mg.operator.mask.numpy()[:, None]
+    ad = wp.zeros_like(mg.dv)
+    mg.operator.product(mg.dv, ad, 1.0, h * h, h)
+    b = mg.b.numpy() * mask
+    r = (mg.b.numpy() - ad.numpy()) * mask
+    # the true residual, not CG's recurrence: measured 0.77 tol (CG's own 7.7e-5 after
+    # 1 + 21 iterations); 1 % for the recurrence's float32 drift
+    assert np.linalg.norm(r) <= 1.01 * mg.pcg.tolerance * np.linalg.norm(b)

@@ -311,3 +311,57 @@ def test_the_step_test_measures_the_whole_step_not_the_accepted_move(device, mon
     # Measured: a 6.4e-4 m step, 6.2e-7 m moved: the move alone would pass the test.
     assert info["steps"] == 1 and 0.0 < moved < 1e-6 < info["step_m"]
     assert not info["converged"]
+
+
+
+def _load_steps(sim, times, tol, nudge_before=None):
+    """Load steps at ``times`` [s] under gravity growing linearly in time (g t / 10,
+    where the slab's response is linear within 1 %): the load the predictor
+    extrapolates. nudge_before: a time before whose load step one free vertex is moved
+    1 um (a caller moving the bodies between load steps)."""
+    infos = []
+    for t in times:
+        if t == nudge_before:
+            x = sim.model.positions.numpy()
+            free = np.flatnonzero(sim.operator.mask.numpy() > 0)
+            x[free[0], 0] += 1e-6
+            sim.model.positions.assign(x)
+        sim.gravity = (0.0, 0.0, -0.981 * t)
+        infos.append(sim.solve_equilibrium(tol, 60, time=float(t)))
+    return infos
+
+
+def test_a_load_step_starts_from_the_last_two_extrapolated(device):
+    """The predictor: at the third load step of a load growing linearly in time, the free
+    vertices first move along the last load step's displacement; the move is kept (the
+    Armijo test on the energy at the new load) and, the response being near linear,
+    lands within the two kept ends' tolerance of the new equilibrium; the load step
+    settles where one without it does. Not with fewer than two load steps behind, nor
+    after the bodies were moved (the guard compares the state with the last load
+    step's end bit for bit)."""
+    tol = 1e-6  # [N]
+
+    def soft_slab():
+        body = slab((0.024, 0.024, 0.012), H, [(0.012, Material(youngs_modulus=3e3, poisson_ratio=0.45))],
+                    fix_bottom=True, name="base", device=device)
+        return ImplicitSimulator([body], [], dt=0.01)
+
+    sim, ref = soft_slab(), soft_slab()
+    ahead = _load_steps(sim, (1, 2, 3), tol)
+    nudged = _load_steps(ref, (1, 2, 3), tol, nudge_before=3)
+    assert all(i["converged"] for i in ahead + nudged)
+    assert [i["predicted"] for i in ahead] == [False, False, True]
+    assert [i["predicted"] for i in nudged] == [False, False, False]
+    start, predicted = ahead[2]["residual_history_N"][:2]
+    # measured: 6.3e-5 N at the load step's start, 5.6e-7 N after the predictor (no Newton
+    # iteration left to do); exact for a linear response but for the kept ends' own net
+    # force (up to tol each, 2 x_2 - x_1: 3 tol), the springs' rotation adds little here
+    assert predicted <= 3.0 * tol < start
+    assert ahead[2]["steps"] == 0
+    # the control: Newton's first iterate from the same start leaves 7.4e-6 N
+    assert nudged[2]["residual_history_N"][1] > 3.0 * tol
+    x, y = sim.model.positions.numpy(), ref.model.positions.numpy()
+    moved = np.abs(x - soft_slab().model.positions.numpy()).max()
+    # both within 1e-6 N of the same equilibrium: measured 3.6e-8 m apart, the load steps
+    # having moved vertices 5.4e-5 m
+    assert np.abs(x - y).max() < 1e-6 < 1e-5 < moved

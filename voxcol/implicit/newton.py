@@ -179,17 +179,17 @@ class Newton:
 
     # -- the line search ---------------------------------------------------------------
     def line_search(self, merit, phi0: float, pred: float, h: float, *, move_velocity: bool,
-                    slope=None) -> LineSearchResult:
+                    slope=None, halvings: int = MAX_HALVINGS) -> LineSearchResult:
         """From the iterate saved in the Newton buffers ("x", "v") along ``self.dv``:
-        the first alpha in 1, 1/2, ... with merit(alpha) <= phi0 - ARMIJO alpha pred
-        (pred = b . dv > 0, the predicted decrease). ``merit(alpha)`` -> (Phi, scale)
-        at the positions already set; ``slope()`` -> b . dv there (minus h times
-        Phi's slope), for a change within the rounding noise (accepted when > 0).
+        the first alpha in 1, 1/2, ..., 2^-halvings with merit(alpha) <= phi0 - ARMIJO
+        alpha pred (pred = b . dv > 0, the predicted decrease). ``merit(alpha)`` ->
+        (Phi, scale) at the positions already set; ``slope()`` -> b . dv there (minus h
+        times Phi's slope), for a change within the rounding noise (accepted when > 0).
         The state is left at the point accepted, or at the start when none is."""
         nb = self._nb
         m, d, n = self.model, self.device, self.num_dofs
         alpha = 1.0
-        for trial in range(1, MAX_HALVINGS + 2):
+        for trial in range(1, halvings + 2):
             wp.launch(cgk.line_point, dim=n, device=d,
                       inputs=[m.positions, m.velocities, nb["x"], nb["v"], self.dv, self.operator.mask, alpha, h,
                               1 if move_velocity else 0])
@@ -202,7 +202,7 @@ class Newton:
         wp.copy(m.positions, nb["x"])
         if move_velocity:
             wp.copy(m.velocities, nb["v"])
-        return LineSearchResult(False, 0.0, phi0, MAX_HALVINGS + 1, False)
+        return LineSearchResult(False, 0.0, phi0, halvings + 1, False)
 
     def forcing(self, residual: float, previous: float | None) -> float:
         """Relative CG tolerance of the next direction (inexact Newton; Eisenstat &

@@ -17,10 +17,17 @@ from ..kernels.types import Eliminator
 
 
 # Reusing a multigrid's levels between the Newton iterates of a load step: measured on
-# implant_inflate, a rebuild costs about 2.9 s against 86 ms a CG iteration (loaded CPU),
-# so a stale hierarchy pays while it costs fewer than ~30 extra iterations a direction.
+# implant_inflate, a rebuild cost about 2.9 s against 86 ms a CG iteration (loaded CPU),
+# so a stale hierarchy paid while it cost fewer than ~30 extra iterations a direction.
+# With the levels' fixed Galerkin maps a rebuild takes 0.15-0.17 s against 11.5 ms an
+# iteration (~13 iterations), yet the tighter 1.2 and 3 measured worse over the whole
+# run (196.5 s against 171.3 s, 4 load steps unsettled against 2); a direction that runs
+# out of its stale budget now goes on from where it stopped (``_direction_with_staleness``).
 STALE_GROWTH = 1.5  # a previous direction above 1.5x the fresh levels' CG iterations a decade ...
 STALE_SLACK = 10.0  # ... plus 10 a decade rebuilds the levels for the next one
+# The predictor's line search: alpha = 1 or 1/2, then it is dropped (an energy
+# evaluation costs about a tenth of a Newton iterate).
+PREDICTOR_HALVINGS = 1
 
 
 def _decades(relative_residual: float) -> float:
@@ -69,6 +76,12 @@ class QuasiStatic:
         146 um): there the stiffness alone has no minimum, and a step without the
         proximal term could never pass.
 
+        Predictor: a load step at a later time than the last two starts with the free
+        vertices moved along the last load step's displacement, extrapolated linearly
+        in time (``_predict``), where the Armijo line search on the energy at the new
+        load accepts that move; the tests and the Newton iterations are the same from
+        wherever it leaves the state.
+
         time: first move the drivers to this time [s] (the load step) and hold them;
         h: the implicit step [s] of the direction (default 1 s: M/h^2 small beside K,
         a proximal term that keeps a free-floating part solvable). Velocities are
@@ -76,14 +89,17 @@ class QuasiStatic:
         "residual_history_N", "step_m" (the last direction's step; nan where none was
         solved), "step_history_m", "converged" (both tests at the end), "cg_converged",
         "stalled", "line_search_trials", "accepted_by_slope", "stiffened_fill" (a stall
-        at a slack fill's kink was retried with its stiff side, ``_stiffen_slack_fills``)}.
+        at a slack fill's kink was retried with its stiff side, ``_stiffen_slack_fills``),
+        "predicted" (the predictor's move was kept)}.
         """
         tol = _checks.positive("tol", tol)
         max_steps = _checks.positive_int("max_steps", max_steps)
         if step_tol is not None:
             step_tol = _checks.positive("step_tol", step_tol)
         h = 1.0 if h is None else _checks.positive("h", h)
+        predictor = None
         if time is not None and time != self.time:
+            predictor = self._predictor_scale(float(time))
             for drv in self.drivers:
                 drv.apply(self.time, time)
             self.time = float(time)
@@ -99,7 +115,9 @@ class QuasiStatic:
         for law in laws:  # an energy smooth across creases, without which a vertex at rest on one stalls the step
             law.crease_blend = 1
         try:
-            return self._solve_equilibrium(tol, max_steps, h, step_tol)
+            result = self._solve_equilibrium(tol, max_steps, h, step_tol, predictor)
+            self._keep_load_step_end()
+            return result
         finally:
             self.operator.exact_contact_hessian = exact
             for law, blend in zip(laws, blends):
@@ -108,7 +126,8 @@ class QuasiStatic:
                 if getattr(term, "slack_stiffness", False):
                     term.slack_stiffness = False
 
-    def _solve_equilibrium(self, tol: float, max_steps: int, h: float, step_tol: float | None) -> dict:
+    def _solve_equilibrium(self, tol: float, max_steps: int, h: float, step_tol: float | None,
+                           predictor: float | None = None) -> dict:
         history, steps_m = [], []
         iterations = trials = by_slope = 0
         cg_ok, stalled, stiffened = True, False, False
@@ -121,9 +140,18 @@ class QuasiStatic:
         steps = 0
         phi = previous = None
         step = math.inf  # the last direction's full step [m]: none solved yet
+        predicted = False
 
         def settled():
             return res <= tol and (step_tol is None or step <= step_tol)
+
+        if not settled() and predictor is not None:
+            phi, _ = self.potential()
+            accepted, merit = self._predict(predictor, h, phi)
+            if accepted:
+                predicted, phi = True, merit
+                res = self.newton_residual(h, 0.0, inertia=False)
+                history.append(res)
 
         while not settled() and steps < max_steps:
             if phi is None:
@@ -166,7 +194,7 @@ class QuasiStatic:
                 "step_m": step if steps_m else math.nan, "step_history_m": steps_m,
                 "converged": settled(), "cg_converged": cg_ok,
                 "stalled": stalled, "line_search_trials": trials, "accepted_by_slope": by_slope,
-                "stiffened_fill": stiffened}
+                "stiffened_fill": stiffened, "predicted": predicted}
 
     def _direction_with_staleness(self, h: float) -> tuple[int, float, bool]:
         """The Newton direction (``implicit_step`` from rest, left in ``dv``), with a
@@ -196,14 +224,88 @@ class QuasiStatic:
         finally:
             self.pcg.max_iterations = cap
         total = it
+        decades = _decades(res)
         if level.rebuilds == rebuilds and not ok:  # stale levels ran out of their budget
+            # Rebuilt at the same iterate (the operator's data is this direction's), and CG
+            # goes on from the iterate it reached: restarted from zero, the stale part's
+            # iterations were lost (18 % of load steps 5-6's CG iterations).
+            cm, ck, cc = 1.0, h * h, h  # implicit_step's quasi-static coefficients
             level.stale = True
-            it, res, ok = self.implicit_step(h, quasi_static=True, integrate=False)
+            level.update(cm, ck, cc)
+            stale_res = res
+            it, res, ok = self.pcg.solve(self.b, self.dv, cm, ck, cc, warm=True)
+            wp.copy(self.dv_prev, self.dv)
             total += it
-        self._last_rate = it / _decades(res)
+            decades = _decades(res / stale_res) if stale_res > 0.0 else _decades(res)  # the fresh levels' part
+        self._last_rate = it / decades
         if level.rebuilds != rebuilds:
             self._fresh_rate = self._last_rate
         return total, res, ok
+
+    def _predictor_scale(self, time: float) -> float | None:
+        """For a load step at ``time`` [s]: the factor s of the predictor x + s (x_1 - x_2)
+        (``_predict``), x_1 and x_2 the end states of the last two load steps (at t_1 =
+        the clock, t_2 < t_1), s = (time - t_1) / (t_1 - t_2); None where there are
+        not two, the load goes back, or the state is no longer the last one's end
+        (bit for bit: a caller moved the bodies)."""
+        kept = getattr(self, "_load_step_ends", None)
+        if not kept or len(kept) < 2:
+            return None
+        (t2, x2), (t1, x1) = kept
+        if not (t2 < t1 == self.time < time):
+            return None
+        if not (self.model.positions.numpy() == x1.numpy()).all():  # on CUDA a copy, once a load step
+            return None
+        return (time - t1) / (t1 - t2)
+
+    def _keep_load_step_end(self):
+        """The state a load step ended at, and its time, for the next load steps'
+        predictor (the last two kept; a load step again at the same time replaces its
+        own)."""
+        kept = getattr(self, "_load_step_ends", None)
+        if kept is None:
+            kept = self._load_step_ends = []
+        if kept and kept[-1][0] == self.time:
+            wp.copy(kept[-1][1], self.model.positions)
+            return
+        if len(kept) == 2:
+            _, spare = kept.pop(0)
+        else:
+            spare = wp.empty_like(self.model.positions)
+        wp.copy(spare, self.model.positions)
+        kept.append((self.time, spare))
+
+    def _predict(self, scale: float, h: float, phi0: float) -> tuple[bool, float]:
+        """The load step's first move: the free vertices along the last load step's
+        displacement times ``scale`` (a linear extrapolation in time of the last two
+        end states), capped to the step limit as a Newton step is and kept where the
+        Armijo line search on the potential energy at the new load accepts it at
+        alpha = 1 or 1/2 (contacts detected at every trial, as for a Newton step).
+        The net force's vector at the current state must be in the Newton buffers
+        ("r", ``newton_residual``). Returns (accepted, the potential there).
+
+        Measured on implant_inflate (load steps 7, 14, 15, 18 from main's states): the
+        1.25 mm step (capped from 1.41-1.46 mm) was accepted at alpha = 1 at each,
+        the net force from 0.95-1.4 N to 0.11-0.24 N; 39 Newton and 626 CG iterations
+        against 53 and 1091, the first Newton iterate's direction (1-2 CG iterations
+        from a 1 N residual that the fill's step leaves) and the second's (34-67)
+        saved."""
+        (_, x2), (_, x1) = self._load_step_ends
+        d, n, mask, nb = self.device, self.num_dofs, self.operator.mask, self._nb
+        s = scale / h  # dv: a velocity over the step h, as a Newton direction is
+        wp.launch(cgk.masked_axpby, dim=n, inputs=[x1, x1, mask, s, 0.0, self.dv], device=d)
+        wp.launch(cgk.masked_axpby, dim=n, inputs=[x2, self.dv, mask, -s, 1.0, self.dv], device=d)
+        move = self.full_step(h)
+        if not move > 0.0:
+            return False, phi0
+        self.cap_step(h, move)
+        pred = self._free_dot(nb["r"], self.dv)
+        if not pred > 0.0:  # not downhill at the new load
+            return False, phi0
+        self.save_iterate()
+        search = self.line_search(lambda alpha: self.potential(), phi0, pred, h, move_velocity=False,
+                                  slope=lambda: self.line_slope(h, 0.0, inertia=False), halvings=PREDICTOR_HALVINGS)
+        return search.accepted, search.merit
 
     def _stiffen_slack_fills(self) -> bool:
         """After a stalled line search: a slack fill's Jacobian (0) becomes its pushing
