@@ -126,7 +126,7 @@ SIMULATION = {
                                         "step cap) at equilibrium, beside equilibrium_tolerance: a soft mode (the "
                                         "expander sliding in its pocket) meets the force test still moving; 0: the "
                                         "force test alone", low=0.0),
-    "equilibrium_max_steps": Field("int", 50, "-", "quasi-static: Newton iterations per load step at most", low=1),
+    "equilibrium_max_steps": Field("int", 100, "-", "quasi-static: Newton iterations per load step at most", low=1),
     "equilibrium_step": Field("float", 1.0, "s", "quasi-static: the implicit step h; large: near Newton steps on "
                               "the elastic energy, smaller: more mass regularisation (slower, steadier)",
                               low=0.0, low_open=True),
