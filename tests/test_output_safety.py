@@ -19,6 +19,7 @@ import pytest
 from pxr import Usd, UsdGeom
 
 from voxcol.usd_writer import validate_stage
+from conftest import sigint_at_default
 
 SCENE = (Path(__file__).parent / "data" / "mini.toml").read_text()
 
@@ -159,7 +160,7 @@ def test_second_run_on_the_same_output_fails_at_once(previous, tmp_path, device)
     scene, _ = previous
     first = subprocess.Popen([sys.executable, "-m", "voxcol", "run", str(scene), "-o", "out.usdc", "--frames",
                               "100000", "--device", device, "-q"], cwd=tmp_path, stdout=subprocess.PIPE,
-                             stderr=subprocess.PIPE, text=True)
+                             stderr=subprocess.PIPE, text=True, preexec_fn=sigint_at_default)
     try:
         wait_for(tmp_path / f".out.csv.tmp-{first.pid}", first)  # its outputs are locked and open
         assert (tmp_path / "out.usdc.lock").read_text().strip() == str(first.pid)
@@ -197,7 +198,7 @@ def test_lock_of_a_killed_run_does_not_block_the_next(previous, tmp_path, device
     scene, _ = previous
     first = subprocess.Popen([sys.executable, "-m", "voxcol", "run", str(scene), "-o", "out.usdc", "--frames",
                               "100000", "--device", device, "-q"], cwd=tmp_path, stdout=subprocess.PIPE,
-                             stderr=subprocess.PIPE, text=True)
+                             stderr=subprocess.PIPE, text=True, preexec_fn=sigint_at_default)
     wait_for(tmp_path / f".out.csv.tmp-{first.pid}", first)
     first.kill()
     first.communicate(timeout=60)

@@ -13,6 +13,7 @@ from pxr import Usd, UsdGeom
 
 from voxcol.runner import run_scene
 from voxcol.usd_writer import validate_stage
+from conftest import sigint_at_default
 
 SCENE = (Path(__file__).parent / "data" / "mini.toml").read_text()
 
@@ -111,7 +112,8 @@ displacements = [[0.0, 0.0, 0.0], [0.0, 0.0, 0.008]]
 def test_interruption_keeps_a_valid_usd_and_the_metrics(tmp_path, signum, code):
     path = scene_file(tmp_path, SCENE.replace("frames = 4", "frames = 100000"))
     proc = subprocess.Popen([sys.executable, "-m", "voxcol", "run", str(path), "-o", "cut.usdc", "-q"],
-                            cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=sigint_at_default)
     deadline = time.monotonic() + 120
     while not list(tmp_path.glob(".cut.usdc.tmp-*")) and time.monotonic() < deadline:
         time.sleep(0.1)
