@@ -85,15 +85,3 @@ def pytest_collection_modifyitems(config, items):
                 item.add_marker(pytest.mark.xdist_group(f"{item.module.__name__}.{name}:{param}"))
     rank = {nodeid: i for i, nodeid in enumerate(LONGEST_FIRST)}
     items.sort(key=lambda item: rank.get(item.nodeid, len(rank)))  # stable: the rest keep their order
-
-
-def sigint_at_default():
-    """``preexec_fn`` for a run that a test interrupts with SIGINT: the child starts
-    with SIGINT at its default, as from a shell. A child inherits an ignored SIGINT,
-    and Python then leaves it ignored; the pytest worker can hold it ignored at the
-    moment it forks (C's ``system()`` in any thread ignores SIGINT process-wide while
-    its command runs: a child started then printed SIG_IGN here). Twice in full CI
-    runs the interrupted run never ended, while the same tests passed alone."""
-    import signal
-
-    signal.signal(signal.SIGINT, signal.SIG_DFL)

@@ -5,6 +5,7 @@ so a write past the limit fails with EFBIG ("File too large") in pxr's crate wri
 in the CSV, as a full disk does with ENOSPC; nothing is mocked.
 """
 
+import functools
 import os
 import resource
 import signal
@@ -19,9 +20,11 @@ import pytest
 from pxr import Usd, UsdGeom
 
 from voxcol.usd_writer import validate_stage
-from conftest import sigint_at_default
 
 SCENE = (Path(__file__).parent / "data" / "mini.toml").read_text()
+
+# A run a test interrupts with SIGINT starts with it at its default (why: test_reliability.py).
+SIGINT_AT_DEFAULT = functools.partial(signal.signal, signal.SIGINT, signal.SIG_DFL)
 
 
 def limit_file_size(nbytes):
@@ -160,7 +163,7 @@ def test_second_run_on_the_same_output_fails_at_once(previous, tmp_path, device)
     scene, _ = previous
     first = subprocess.Popen([sys.executable, "-m", "voxcol", "run", str(scene), "-o", "out.usdc", "--frames",
                               "100000", "--device", device, "-q"], cwd=tmp_path, stdout=subprocess.PIPE,
-                             stderr=subprocess.PIPE, text=True, preexec_fn=sigint_at_default)
+                             stderr=subprocess.PIPE, text=True, preexec_fn=SIGINT_AT_DEFAULT)
     try:
         wait_for(tmp_path / f".out.csv.tmp-{first.pid}", first)  # its outputs are locked and open
         assert (tmp_path / "out.usdc.lock").read_text().strip() == str(first.pid)
@@ -198,7 +201,7 @@ def test_lock_of_a_killed_run_does_not_block_the_next(previous, tmp_path, device
     scene, _ = previous
     first = subprocess.Popen([sys.executable, "-m", "voxcol", "run", str(scene), "-o", "out.usdc", "--frames",
                               "100000", "--device", device, "-q"], cwd=tmp_path, stdout=subprocess.PIPE,
-                             stderr=subprocess.PIPE, text=True, preexec_fn=sigint_at_default)
+                             stderr=subprocess.PIPE, text=True, preexec_fn=SIGINT_AT_DEFAULT)
     wait_for(tmp_path / f".out.csv.tmp-{first.pid}", first)
     first.kill()
     first.communicate(timeout=60)

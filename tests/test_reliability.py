@@ -1,5 +1,6 @@
 """Bad input, blow-up, interruption and reproducibility, as a user meets them."""
 
+import functools
 import os
 import signal
 import subprocess
@@ -13,9 +14,16 @@ from pxr import Usd, UsdGeom
 
 from voxcol.runner import run_scene
 from voxcol.usd_writer import validate_stage
-from conftest import sigint_at_default
 
 SCENE = (Path(__file__).parent / "data" / "mini.toml").read_text()
+
+# For a run a test interrupts with SIGINT: the child starts with SIGINT at its default,
+# as from a shell. A child inherits an ignored SIGINT and Python then leaves it ignored;
+# the pytest worker can hold it ignored at the moment it forks (C's system() in any
+# thread ignores SIGINT process-wide while its command runs: a child started then
+# printed SIG_IGN here). Twice in full CI runs the interrupted run never ended, while
+# the same tests passed alone.
+SIGINT_AT_DEFAULT = functools.partial(signal.signal, signal.SIGINT, signal.SIG_DFL)
 
 
 
@@ -113,7 +121,7 @@ def test_interruption_keeps_a_valid_usd_and_the_metrics(tmp_path, signum, code):
     path = scene_file(tmp_path, SCENE.replace("frames = 4", "frames = 100000"))
     proc = subprocess.Popen([sys.executable, "-m", "voxcol", "run", str(path), "-o", "cut.usdc", "-q"],
                             cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            preexec_fn=sigint_at_default)
+                            preexec_fn=SIGINT_AT_DEFAULT)
     deadline = time.monotonic() + 120
     while not list(tmp_path.glob(".cut.usdc.tmp-*")) and time.monotonic() < deadline:
         time.sleep(0.1)
