@@ -117,6 +117,17 @@ def _inside(d: np.ndarray) -> tuple[int, float, float]:
     return inside, inside / max(1, len(d)), float(d.max()) if len(d) else 0.0
 
 
+def _probe_both(probe: "PenetrationProbe", forces, own):
+    """(depths, gaps where ``forces`` is nonzero, gaps over the ``own`` vertices) of one
+    body: both selections from one query where both are asked (``probe_two``)."""
+    if own is None:
+        return (*probe.probe(forces), _NONE)
+    own_forces = _as_forces(own, probe.body_b)
+    if forces is None:
+        return (*probe.probe(forces), probe.probe(own_forces)[1])
+    return probe.probe_two(forces, own_forces)
+
+
 class PairProbe:
     """Both directions of one collision pair, once a frame: B's vertices inside A, A's
     inside B, and the contact gap of the vertices of either body that carry contact
@@ -140,16 +151,8 @@ class PairProbe:
         own_a, own_b: (N,) bool over A's and B's vertices, those whose own query found
         contact (``Collision.own_contacts``): the ``own_*`` columns, the same figures
         over those vertices (NaN and 0 when not given)."""
-        if force_b is not None and own_b is not None:  # both selections from one query
-            depth_b, gaps_b, own_b_gaps = self.b_in_a.probe_two(force_b, _as_forces(own_b, self.b_in_a.body_b))
-        else:
-            depth_b, gaps_b = self.b_in_a.probe(force_b)
-            own_b_gaps = self.b_in_a.probe(_as_forces(own_b, self.b_in_a.body_b))[1] if own_b is not None else _NONE
-        if force_a is not None and own_a is not None:
-            depth_a, gaps_a, own_a_gaps = self.a_in_b.probe_two(force_a, _as_forces(own_a, self.a_in_b.body_b))
-        else:
-            depth_a, gaps_a = self.a_in_b.probe(force_a)
-            own_a_gaps = self.a_in_b.probe(_as_forces(own_a, self.a_in_b.body_b))[1] if own_a is not None else _NONE
+        depth_b, gaps_b, own_b_gaps = _probe_both(self.b_in_a, force_b, own_b)
+        depth_a, gaps_a, own_a_gaps = _probe_both(self.a_in_b, force_a, own_a)
         gaps = np.concatenate([gaps_b, gaps_a])
         values = (*_inside(depth_b), *_inside(depth_a), len(gaps), *_spread(gaps), *_spread(gaps_b), *_spread(gaps_a))
         own = np.concatenate([own_b_gaps, own_a_gaps])
