@@ -60,8 +60,10 @@ saddle point) where the saddle lies in the minimum's plane or on its edge's line
 keeps its digits at a shallow crease where s - d loses them all, and d_b as
 d_a + B_a - B_b, consistent with them. What the blend does not cover: a minimum at a
 vertex (a convex corner), a minimum outside the fans of the closest triangle's corners,
-and three minima at once (it pairs the closest with one; where a third takes the
-partner's place the energy steps by beta (E_b - E_c): measured 1e-13 J, 6e-6 of E, at
+a query whose fans hold more than ``RING`` triangles (it takes no partner; none do on
+the bundled scenes' surfaces, at most 23, but a checkerboard of cells, meeting at edges
+and corners only, reaches 51), and three minima at once (it pairs the closest with one;
+where a third takes the partner's place the energy steps by beta (E_b - E_c): measured 1e-13 J, 6e-6 of E, at
 the press's corner of ``tests/test_crease_blend.py``, 5.8 um off the tie). The force is -grad E exactly
 (``crease_force``): the two contacts' forces weighted, plus (E_a - E_b) grad beta along
 grad d_a, grad d_b and grad s, each a force along a line through the query vertex
@@ -354,7 +356,8 @@ def barrier(r: wp.vec3, s: float, n: wp.vec3, d: float) -> float:
 
 
 RING = wp.constant(32)  # triangles at most in a query's neighbourhood (``crease_partner``): the fans of
-# the closest triangle's three corners, 12-20 triangles on the lattices' surfaces
+# the closest triangle's three corners, 13-23 triangles on the bundled scenes' surfaces; a query whose
+# fans hold more takes no partner
 ring_ints = wp.types.vector(length=32, dtype=wp.int32)
 ring_floats = wp.types.vector(length=32, dtype=float)
 NO_SADDLE = wp.constant(1.0e30)  # [m]: a triangle the bottleneck search has not reached
@@ -461,13 +464,22 @@ def crease_partner(x: wp.vec3, best: int, region_best: int, w_best: wp.vec3, n_b
     tri = side.triangles[best]
     ring[0] = best
     count = int(1)
+    overflow = int(0)
     for c in range(3):
         v = tri[c]
         for e in range(side.incident_offsets[v], side.incident_offsets[v + 1]):
             u = side.incident[e]
-            if count < RING and ring_find(ring, count, u) < 0:
-                ring[count] = u
-                count += 1
+            if ring_find(ring, count, u) < 0:
+                if count < RING:
+                    ring[count] = u
+                    count += 1
+                else:
+                    overflow = 1
+    # a neighbourhood that does not fit takes no partner: the triangles left out can hold the
+    # lowest pass, and a higher one found round the rest would not vanish with the partner
+    # (its energy would step there); the closest triangle alone has only the kink
+    if overflow != 0:
+        return
     # the candidates: a face interior, or an edge's interior over a ridge, that is not a's feature
     cand = ring_ints(0)
     regions = ring_ints(0)

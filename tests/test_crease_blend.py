@@ -268,25 +268,25 @@ PRESS_QUERY = np.array([-1.448990838e-05, -2.614222467e-05, 1.872312278e-04])
 PRESS_THICKNESS, PRESS_STIFFNESS = 2.0e-4, 1.0e4  # cylinder_press's surface law
 
 
-def _fan_side(device, verts):
+def _fan_side(device, verts, triangles=FAN):
     from voxcol.collision.surface import incident_triangles
     from voxcol.kernels import surface as sk
 
-    offsets, incident = incident_triangles(FAN, len(verts))
+    offsets, incident = incident_triangles(triangles, len(verts))
     side = sk.TriangleSide()
-    side.triangles = wp.array(FAN, dtype=wp.vec3i, device=device)
+    side.triangles = wp.array(triangles, dtype=wp.vec3i, device=device)
     side.incident_offsets = wp.array(offsets, dtype=wp.int32, device=device)
     side.incident = wp.array(incident, dtype=wp.int32, device=device)
     return side, wp.array(np.asarray(verts, np.float32), dtype=wp.vec3, device=device)
 
 
-def _fan_contact(device, verts, points, thickness, stiffness, blend=True):
+def _fan_contact(device, verts, points, thickness, stiffness, blend=True, triangles=FAN):
     """The probe query (every triangle tried, then the partner search) and the force and
     energy kernels on each point (one point per launch: its forces on the fan's vertices)."""
     from voxcol.collision.surface import new_hits
     from voxcol.kernels import surface as sk
 
-    side, xt = _fan_side(device, verts)
+    side, xt = _fan_side(device, verts, triangles)
     law = sk.SurfaceLaw()
     law.stiffness, law.damping, law.friction, law.slip_speed = stiffness, 0.0, 0.0, 1.0e-3
     law.thickness, law.crease_blend = thickness, 1 if blend else 0
@@ -490,3 +490,75 @@ def test_the_valley_term_holds_the_ridges_tie_against_a_sideways_move(device):
           f"central differences {fd:.4e} N/m")
     assert fd > 0.0
     assert valley + edges == pytest.approx(fd, rel=0.02)
+
+
+def _split_ridges(m):
+    """The ridges' fan with each of its six triangles split into m coplanar ones along its
+    outer edge (the same surface, 6 m triangles at p), numbered from the fan's third
+    triangle on, so that the quadrant between the ridges (where the lowest pass lies) comes
+    last in p's list: (vertices, triangles, each vertex's index in RIDGES or -1)."""
+    p, ring = RIDGES[0], RIDGES[1:]
+    points, original = [], []
+    for step in range(6):
+        k = (2 + step) % 6
+        for i in range(m):
+            points.append(ring[k] + (i / m) * (ring[(k + 1) % 6] - ring[k]))
+            original.append(1 + k if i == 0 else -1)
+    n = 6 * m
+    triangles = np.array([[0, 1 + i, 1 + (i + 1) % n] for i in range(n)], dtype=np.int32)
+    return np.vstack([p[None], points]), triangles, np.array([0] + original)
+
+
+def _closest_energy(y, k, delta):
+    """E(delta - d) (float64) of the query y[0] over the ridges' fan y[1:] without the
+    blend: d the distance to the nearer of its two ridge edges (p to ring vertices 0, 2)."""
+    x, p, ring = y[0], y[1], y[2:]
+    d = min(_segment_distance(x, p, ring[0]), _segment_distance(x, p, ring[2]))
+    return _gap_energy(delta - d, k, delta)
+
+
+@pytest.mark.parametrize("case", ["ridges, saddle at p", "ridges, saddle on the valley"])
+@pytest.mark.parametrize("offset", [-3.0e-6, 1.0e-6])
+@pytest.mark.parametrize("pieces", [5, 7])
+def test_a_fan_larger_than_the_search_holds_takes_no_partner_rather_than_a_wrong_saddle(device, case, offset,
+                                                                                          pieces):
+    """The ridges' fan split into 30 or 42 coplanar triangles is the same surface. The
+    partner search holds 32 triangles (``surface.RING``: the closest triangle's corner
+    fans): with 30 at p it finds the blend of the six-triangle fan, the forces minus the
+    central differences (float64) of the blended energy written out here; with 42 the
+    ones left out hold the lowest pass, and a saddle found the long way round would be a
+    higher one (measured before the fix: s 5.0972e-4 against 5.0895e-4 m on the valley, the
+    force 4.8e-3 of f off). There the search takes no partner: the closest triangle's
+    force, minus the central differences of its energy alone. (No bundled scene's surface
+    comes near 32: at most 23 on planning_teardrop's tissue; a checkerboard of cells, meeting
+    at edges and corners only, reaches 51.)"""
+    verts6, x, delta, k, minima = _tie_case(case, offset)
+    verts, triangles, original = _split_ridges(pieces)
+    got = _fan_contact(device, verts, x, delta, k, triangles=triangles)[0]
+    fits = pieces * 6 <= 32
+    assert (got["alt"] >= 0) == fits
+    # the kernels' forces gathered on the six-triangle fan's vertices; none on the others
+    ft = np.zeros((len(verts6), 3))
+    np.add.at(ft, original[original >= 0], got["ft"][original >= 0])
+    assert np.abs(got["ft"][original < 0]).max() == 0.0
+    y0 = np.vstack([np.asarray(x, np.float32)[None], np.asarray(verts6, np.float32)]).astype(np.float64)
+
+    def energy(y):
+        return _fan_blend_energy(y, minima, k, delta) if fits else _closest_energy(y, k, delta)
+
+    grad = np.zeros_like(y0)
+    eps = 1.0e-9  # [m]: float64, against a blend ~4-30 um wide
+    for m in range(len(y0)):
+        for c in range(3):
+            yp, ym = y0.copy(), y0.copy()
+            yp[m, c] += eps
+            ym[m, c] -= eps
+            grad[m, c] = (energy(yp) - energy(ym)) / (2 * eps)
+    kernel = np.vstack([got["fq"][None], ft])
+    scale = np.abs(grad).max()
+    print(f"{case} offset {offset:+.0e}, {6 * pieces} triangles at p: partner {got['alt']}, largest |dE/dy| "
+          f"{scale:.4e} N, kernel - (-grad) {np.abs(kernel + grad).max():.3e} N")
+    assert scale > 0.0
+    # the same bound as the six-triangle fan's (measured there at most 5e-7 of the largest
+    # component over the ridges): the wrong saddle is 4.8e-3 and 1.6e-3 of it
+    np.testing.assert_allclose(kernel, -grad, atol=5e-5 * scale)
