@@ -562,3 +562,105 @@ def test_a_fan_larger_than_the_search_holds_takes_no_partner_rather_than_a_wrong
     # the same bound as the six-triangle fan's (measured there at most 5e-7 of the largest
     # component over the ridges): the wrong saddle is 4.8e-3 and 1.6e-3 of it
     np.testing.assert_allclose(kernel, -grad, atol=5e-5 * scale)
+
+
+def _minimax_pass(x, verts, tris, allowed, start, starts_at, target):
+    """The lowest pass [m] (float64) from triangle ``start`` (and ``starts_at``'s others,
+    at the same height) to ``target`` over the triangles ``allowed``: Dijkstra on the
+    largest distance from x to an edge crossed, as the docstring defines the saddle."""
+    import heapq
+
+    by_edge = {}
+    for u in allowed:
+        for k in range(3):
+            by_edge.setdefault(tuple(sorted((tris[u][k], tris[u][(k + 1) % 3]))), []).append(u)
+    best = dict(starts_at)
+    heap = [(h, u) for u, h in best.items()]
+    heapq.heapify(heap)
+    while heap:
+        h, u = heapq.heappop(heap)
+        if h > best.get(u, np.inf):
+            continue
+        if u == target:
+            return h
+        for k in range(3):
+            e = tuple(sorted((tris[u][k], tris[u][(k + 1) % 3])))
+            cross = max(h, _segment_distance(x, verts[e[0]], verts[e[1]]))
+            for o in by_edge[e]:
+                if o != u and cross < best.get(o, np.inf):
+                    best[o] = cross
+                    heapq.heappush(heap, (cross, o))
+    return np.inf
+
+
+def _point_triangle_distance(x, a, b, c):
+    n = np.cross(b - a, c - a)
+    n = n / np.linalg.norm(n)
+    d = (x - a) @ n
+    p = x - d * n
+    if all(np.cross(v1 - v0, p - v0) @ n >= 0.0 for v0, v1 in ((a, b), (b, c), (c, a))):
+        return abs(d)
+    return min(_segment_distance(x, a, b), _segment_distance(x, b, c), _segment_distance(x, c, a))
+
+
+def test_the_saddle_is_the_lowest_pass_on_a_random_bumpy_surface(device):
+    """A 12 x 12 heightfield with random heights (+-0.3 h: concave and convex creases,
+    faces sharing only a vertex, ridges) and 1500 random queries up to 1.5 delta over it:
+    for every query that takes a partner, the kernels' saddle height (``Hits.alt_s``) is
+    the lowest pass between the two minima over the closest triangle's corner fans, by a
+    float64 Dijkstra on the largest crossed edge distance, and the partner's distance
+    (``alt_d``, from the barriers) is its triangle's distance by brute force."""
+    from voxcol.collision.surface import incident_triangles, new_hits
+    from voxcol.kernels import surface as sk
+
+    rng = np.random.default_rng(0)
+    n = 12
+    ii, jj = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
+    verts = np.stack([ii.ravel() * H, jj.ravel() * H, rng.uniform(-0.3, 0.3, n * n) * H], 1)
+    tris = []
+    for i in range(n - 1):
+        for j in range(n - 1):
+            a, b, c, d = i * n + j, (i + 1) * n + j, (i + 1) * n + j + 1, i * n + j + 1
+            tris += [[a, b, c], [a, c, d]] if (i + j) % 2 else [[a, b, d], [b, c, d]]
+    tris = np.array(tris, np.int32)
+    delta = 0.3 * H
+    m = 1500
+    q = np.stack([rng.uniform(2 * H, (n - 3) * H, m), rng.uniform(2 * H, (n - 3) * H, m),
+                  rng.uniform(-0.15, 0.45, m) * H], 1)
+    verts = verts.astype(np.float32).astype(np.float64)  # what the kernels see
+    q = q.astype(np.float32).astype(np.float64)
+    offsets, incident = incident_triangles(tris, len(verts))
+    side = sk.TriangleSide()
+    side.triangles = wp.array(tris, dtype=wp.vec3i, device=device)
+    side.incident_offsets = wp.array(offsets, dtype=wp.int32, device=device)
+    side.incident = wp.array(incident, dtype=wp.int32, device=device)
+    law = sk.SurfaceLaw()
+    law.stiffness, law.damping, law.friction, law.slip_speed = 200.0, 0.0, 0.0, 1.0e-3
+    law.thickness, law.crease_blend = delta, 1
+    hits = new_hits(m, device)
+    wp.launch(sk.probe_query, dim=m, device=device,
+              inputs=[side, wp.array(verts.astype(np.float32), dtype=wp.vec3, device=device),
+                      wp.array(q.astype(np.float32), dtype=wp.vec3, device=device), 2.0 * delta, law, hits])
+    best, region, alt = hits.triangle.numpy(), hits.region.numpy(), hits.alt.numpy()
+    alt_s, alt_d = hits.alt_s.numpy().astype(np.float64), hits.alt_d.numpy().astype(np.float64)
+    fan = [incident[offsets[v]:offsets[v + 1]] for v in range(len(verts))]
+    s_err, d_err, outside = [], [], 0
+    for t in np.flatnonzero(alt >= 0):
+        x, b = q[t], best[t]
+        starts = {b: _point_triangle_distance(x, *verts[tris[b]])}
+        if 1 <= region[t] <= 3:  # an edge minimum lies in the triangle across that edge too
+            i, j = tris[b][region[t] % 3], tris[b][(region[t] + 1) % 3]
+            starts.update({u: starts[b] for u in fan[i] if u != b and j in tris[u]})
+        ring = set(np.concatenate([fan[v] for v in tris[b]]))
+        s_ring = _minimax_pass(x, verts, tris, ring, b, starts, alt[t])
+        outside += _minimax_pass(x, verts, tris, range(len(tris)), b, starts, alt[t]) < s_ring
+        s_err.append(abs(alt_s[t] - s_ring))
+        d_err.append(abs(alt_d[t] - _point_triangle_distance(x, *verts[tris[alt[t]]])))
+    print(f"{len(s_err)} partners of {m} queries: |s - lowest pass| at most {max(s_err):.2e} m, |d_b - distance| "
+          f"{max(d_err):.2e} m; {outside} whose lowest pass leaves the fans")
+    assert len(s_err) > 100  # the surface has creases enough to test anything
+    # float32 positions up to 0.12 m (ulp 7.5e-9 m): measured 1.4e-9 m and 4.9e-9 m (2.2e-9
+    # and 5.5e-9 m at most with four other surfaces and 4000 queries each); a search that
+    # kept the last edge crossed instead of the highest (the positive control, run by hand)
+    # was 4.0e-4 m off
+    assert max(s_err) <= 3.0e-8 and max(d_err) <= 3.0e-8
