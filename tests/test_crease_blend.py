@@ -603,6 +603,46 @@ def _point_triangle_distance(x, a, b, c):
     return min(_segment_distance(x, a, b), _segment_distance(x, b, c), _segment_distance(x, c, a))
 
 
+def _saddle_errors(device, verts, tris, q, delta):
+    """The probe query and partner search of points q over triangles (verts, tris), and per
+    query with a partner: |alt_s - the lowest pass over the closest triangle's corner fans|
+    and |alt_d - the partner triangle's distance| [m] (float64 references), and how many
+    have a lower pass outside the fans."""
+    from voxcol.collision.surface import incident_triangles, new_hits
+    from voxcol.kernels import surface as sk
+
+    verts = np.asarray(verts, np.float32).astype(np.float64)  # what the kernels see
+    q = np.asarray(q, np.float32).astype(np.float64)
+    offsets, incident = incident_triangles(tris, len(verts))
+    side = sk.TriangleSide()
+    side.triangles = wp.array(tris, dtype=wp.vec3i, device=device)
+    side.incident_offsets = wp.array(offsets, dtype=wp.int32, device=device)
+    side.incident = wp.array(incident, dtype=wp.int32, device=device)
+    law = sk.SurfaceLaw()
+    law.stiffness, law.damping, law.friction, law.slip_speed = 200.0, 0.0, 0.0, 1.0e-3
+    law.thickness, law.crease_blend = delta, 1
+    hits = new_hits(len(q), device)
+    wp.launch(sk.probe_query, dim=len(q), device=device,
+              inputs=[side, wp.array(verts.astype(np.float32), dtype=wp.vec3, device=device),
+                      wp.array(q.astype(np.float32), dtype=wp.vec3, device=device), 2.0 * delta, law, hits])
+    best, region, alt = hits.triangle.numpy(), hits.region.numpy(), hits.alt.numpy()
+    alt_s, alt_d = hits.alt_s.numpy().astype(np.float64), hits.alt_d.numpy().astype(np.float64)
+    fan = [incident[offsets[v]:offsets[v + 1]] for v in range(len(verts))]
+    s_err, d_err, outside = [], [], 0
+    for t in np.flatnonzero(alt >= 0):
+        x, b = q[t], best[t]
+        starts = {b: _point_triangle_distance(x, *verts[tris[b]])}
+        if 1 <= region[t] <= 3:  # an edge minimum lies in the triangles across that edge too
+            i, j = tris[b][region[t] % 3], tris[b][(region[t] + 1) % 3]
+            starts.update({u: starts[b] for u in fan[i] if u != b and j in tris[u]})
+        ring = set(np.concatenate([fan[v] for v in tris[b]]))
+        s_ring = _minimax_pass(x, verts, tris, ring, b, starts, alt[t])
+        outside += _minimax_pass(x, verts, tris, range(len(tris)), b, starts, alt[t]) < s_ring
+        s_err.append(abs(alt_s[t] - s_ring))
+        d_err.append(abs(alt_d[t] - _point_triangle_distance(x, *verts[tris[alt[t]]])))
+    return np.array(s_err), np.array(d_err), outside
+
+
 def test_the_saddle_is_the_lowest_pass_on_a_random_bumpy_surface(device):
     """A 12 x 12 heightfield with random heights (+-0.3 h: concave and convex creases,
     faces sharing only a vertex, ridges) and 1500 random queries up to 1.5 delta over it:
@@ -610,9 +650,6 @@ def test_the_saddle_is_the_lowest_pass_on_a_random_bumpy_surface(device):
     the lowest pass between the two minima over the closest triangle's corner fans, by a
     float64 Dijkstra on the largest crossed edge distance, and the partner's distance
     (``alt_d``, from the barriers) is its triangle's distance by brute force."""
-    from voxcol.collision.surface import incident_triangles, new_hits
-    from voxcol.kernels import surface as sk
-
     rng = np.random.default_rng(0)
     n = 12
     ii, jj = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
@@ -623,44 +660,38 @@ def test_the_saddle_is_the_lowest_pass_on_a_random_bumpy_surface(device):
             a, b, c, d = i * n + j, (i + 1) * n + j, (i + 1) * n + j + 1, i * n + j + 1
             tris += [[a, b, c], [a, c, d]] if (i + j) % 2 else [[a, b, d], [b, c, d]]
     tris = np.array(tris, np.int32)
-    delta = 0.3 * H
     m = 1500
     q = np.stack([rng.uniform(2 * H, (n - 3) * H, m), rng.uniform(2 * H, (n - 3) * H, m),
                   rng.uniform(-0.15, 0.45, m) * H], 1)
-    verts = verts.astype(np.float32).astype(np.float64)  # what the kernels see
-    q = q.astype(np.float32).astype(np.float64)
-    offsets, incident = incident_triangles(tris, len(verts))
-    side = sk.TriangleSide()
-    side.triangles = wp.array(tris, dtype=wp.vec3i, device=device)
-    side.incident_offsets = wp.array(offsets, dtype=wp.int32, device=device)
-    side.incident = wp.array(incident, dtype=wp.int32, device=device)
-    law = sk.SurfaceLaw()
-    law.stiffness, law.damping, law.friction, law.slip_speed = 200.0, 0.0, 0.0, 1.0e-3
-    law.thickness, law.crease_blend = delta, 1
-    hits = new_hits(m, device)
-    wp.launch(sk.probe_query, dim=m, device=device,
-              inputs=[side, wp.array(verts.astype(np.float32), dtype=wp.vec3, device=device),
-                      wp.array(q.astype(np.float32), dtype=wp.vec3, device=device), 2.0 * delta, law, hits])
-    best, region, alt = hits.triangle.numpy(), hits.region.numpy(), hits.alt.numpy()
-    alt_s, alt_d = hits.alt_s.numpy().astype(np.float64), hits.alt_d.numpy().astype(np.float64)
-    fan = [incident[offsets[v]:offsets[v + 1]] for v in range(len(verts))]
-    s_err, d_err, outside = [], [], 0
-    for t in np.flatnonzero(alt >= 0):
-        x, b = q[t], best[t]
-        starts = {b: _point_triangle_distance(x, *verts[tris[b]])}
-        if 1 <= region[t] <= 3:  # an edge minimum lies in the triangle across that edge too
-            i, j = tris[b][region[t] % 3], tris[b][(region[t] + 1) % 3]
-            starts.update({u: starts[b] for u in fan[i] if u != b and j in tris[u]})
-        ring = set(np.concatenate([fan[v] for v in tris[b]]))
-        s_ring = _minimax_pass(x, verts, tris, ring, b, starts, alt[t])
-        outside += _minimax_pass(x, verts, tris, range(len(tris)), b, starts, alt[t]) < s_ring
-        s_err.append(abs(alt_s[t] - s_ring))
-        d_err.append(abs(alt_d[t] - _point_triangle_distance(x, *verts[tris[alt[t]]])))
-    print(f"{len(s_err)} partners of {m} queries: |s - lowest pass| at most {max(s_err):.2e} m, |d_b - distance| "
-          f"{max(d_err):.2e} m; {outside} whose lowest pass leaves the fans")
+    s_err, d_err, outside = _saddle_errors(device, verts, tris, q, 0.3 * H)
+    print(f"{len(s_err)} partners of {m} queries: |s - lowest pass| at most {s_err.max():.2e} m, |d_b - distance| "
+          f"{d_err.max():.2e} m; {outside} whose lowest pass leaves the fans")
     assert len(s_err) > 100  # the surface has creases enough to test anything
     # float32 positions up to 0.12 m (ulp 7.5e-9 m): measured 1.4e-9 m and 4.9e-9 m (2.2e-9
     # and 5.5e-9 m at most with four other surfaces and 4000 queries each); a search that
     # kept the last edge crossed instead of the highest (the positive control, run by hand)
     # was 4.0e-4 m off
-    assert max(s_err) <= 3.0e-8 and max(d_err) <= 3.0e-8
+    assert s_err.max() <= 3.0e-8 and d_err.max() <= 3.0e-8
+
+
+def test_the_saddle_crosses_an_edge_that_more_than_two_triangles_share(device):
+    """Four cells of a 2 x 2 x 2 block in a checkerboard (``Body.from_hex_mesh`` takes it):
+    they meet at edges that four surface triangles share and at the centre vertex (24
+    triangles there). A pass crosses such an edge into any of the others, so the kernels'
+    saddle must be the float64 Dijkstra's lowest pass (``_saddle_errors``), for queries
+    within 6 mm of the centre."""
+    v, c = hex_grid((2, 2, 2), H)
+    ijk = np.stack(np.meshgrid(*(np.arange(2),) * 3, indexing="ij"), -1).reshape(-1, 3)
+    body = Body.from_hex_mesh(v, c[ijk.sum(axis=1) % 2 == 0], Material(youngs_modulus=3e3), spacing=H,
+                              device=device, name="checkerboard")
+    tris = body.surface_triangles_np
+    edges = np.sort(np.concatenate([tris[:, [0, 1]], tris[:, [1, 2]], tris[:, [2, 0]]]), axis=1)
+    assert np.unique(edges, axis=0, return_counts=True)[1].max() == 4  # the case tested
+    rng = np.random.default_rng(1)
+    q = H + rng.uniform(-0.6 * H, 0.6 * H, (6000, 3))
+    s_err, d_err, outside = _saddle_errors(device, body.positions_np(), tris, q, 0.2 * H)
+    print(f"{len(s_err)} partners: |s - lowest pass| at most {s_err.max():.2e} m ({(s_err > 3e-8).sum()} over "
+          f"3e-8 m), |d_b - distance| {d_err.max():.2e} m; {outside} whose lowest pass leaves the fans")
+    assert len(s_err) > 100
+    # the same float32 bound as the heightfield's (positions up to 2 cm here)
+    assert s_err.max() <= 3.0e-8 and d_err.max() <= 3.0e-8
