@@ -351,6 +351,19 @@ def _fan_blend_energy(y, minima, k, delta):
     return (1 - beta) * _gap_energy(delta - d[0], k, delta) + beta * _gap_energy(delta - d[1], k, delta)
 
 
+def _central_gradient(energy, y0, eps=1.0e-9):
+    """Central differences (float64) of energy(y) at y0 over every coordinate; eps [m]
+    against a blend ~4-30 um wide."""
+    grad = np.zeros_like(y0)
+    for m in range(len(y0)):
+        for c in range(3):
+            yp, ym = y0.copy(), y0.copy()
+            yp[m, c] += eps
+            ym[m, c] -= eps
+            grad[m, c] = (energy(yp) - energy(ym)) / (2 * eps)
+    return grad
+
+
 def _ridge_query(a, offset):
     """Over the quadrant between the ridges, ``a`` [m] out along the valley and ``offset``
     [m] across it: the two ridges' distances tie at offset 0."""
@@ -390,14 +403,7 @@ def test_a_tie_of_two_edges_or_across_a_corner_is_blended_with_the_exact_force(d
     assert {got["tri"], got["alt"]} <= set(range(6))
     y0 = np.vstack([x[None], np.asarray(verts, np.float32).astype(np.float64)])
     y0[0] = np.asarray(x, np.float32)  # the kernels see float32 positions
-    grad = np.zeros_like(y0)
-    eps = 1.0e-9  # [m]: float64, against a blend ~4-30 um wide
-    for m in range(len(y0)):
-        for c in range(3):
-            yp, ym = y0.copy(), y0.copy()
-            yp[m, c] += eps
-            ym[m, c] -= eps
-            grad[m, c] = (_fan_blend_energy(yp, minima, k, delta) - _fan_blend_energy(ym, minima, k, delta)) / (2 * eps)
+    grad = _central_gradient(lambda y: _fan_blend_energy(y, minima, k, delta), y0)
     kernel = np.vstack([got["fq"][None], got["ft"]])
     scale = np.abs(grad).max()
     f = np.linalg.norm(got["fq"])
@@ -546,14 +552,7 @@ def test_a_fan_larger_than_the_search_holds_takes_no_partner_rather_than_a_wrong
     def energy(y):
         return _fan_blend_energy(y, minima, k, delta) if fits else _closest_energy(y, k, delta)
 
-    grad = np.zeros_like(y0)
-    eps = 1.0e-9  # [m]: float64, against a blend ~4-30 um wide
-    for m in range(len(y0)):
-        for c in range(3):
-            yp, ym = y0.copy(), y0.copy()
-            yp[m, c] += eps
-            ym[m, c] -= eps
-            grad[m, c] = (energy(yp) - energy(ym)) / (2 * eps)
+    grad = _central_gradient(energy, y0)
     kernel = np.vstack([got["fq"][None], ft])
     scale = np.abs(grad).max()
     print(f"{case} offset {offset:+.0e}, {6 * pieces} triangles at p: partner {got['alt']}, largest |dE/dy| "
