@@ -528,22 +528,26 @@ def crease_partner(x: wp.vec3, best: int, region_best: int, w_best: wp.vec3, n_b
                 for c in range(3):
                     i = tk[(c + 1) % 3]
                     j = tk[(c + 2) % 3]
-                    te, r, de = segment_point(x, positions_t[i], positions_t[j])
-                    pass_h = wp.max(h[k], de)
                     # into every other member with this edge: more than one where more than two
-                    # triangles share it (cells that meet only at an edge)
+                    # triangles share it (cells that meet only at an edge); its distance is
+                    # computed once, at the first
+                    de = float(-1.0)
                     for o in range(count):
-                        if o != k and pass_h < h[o]:
+                        if o != k:
                             to = side.triangles[ring[o]]
                             if has_vertex(to, i) and has_vertex(to, j):
-                                h[o] = pass_h
-                                if de >= h[k]:
-                                    s0[o] = i
-                                    s1[o] = j
-                                else:
-                                    s0[o] = s0[k]
-                                    s1[o] = s1[k]
-                                changed = 1
+                                if de < 0.0:
+                                    te, r, de = segment_point(x, positions_t[i], positions_t[j])
+                                pass_h = wp.max(h[k], de)
+                                if pass_h < h[o]:
+                                    h[o] = pass_h
+                                    if de >= h[k]:
+                                        s0[o] = i
+                                        s1[o] = j
+                                    else:
+                                        s0[o] = s0[k]
+                                        s1[o] = s1[k]
+                                    changed = 1
         if changed == 0:
             break
     q_a = w_best[0] * positions_t[tri[0]] + w_best[1] * positions_t[tri[1]] + w_best[2] * positions_t[tri[2]]
