@@ -268,25 +268,25 @@ PRESS_QUERY = np.array([-1.448990838e-05, -2.614222467e-05, 1.872312278e-04])
 PRESS_THICKNESS, PRESS_STIFFNESS = 2.0e-4, 1.0e4  # cylinder_press's surface law
 
 
-def _fan_side(device, verts):
+def _fan_side(device, verts, triangles=FAN):
     from voxcol.collision.surface import incident_triangles
     from voxcol.kernels import surface as sk
 
-    offsets, incident = incident_triangles(FAN, len(verts))
+    offsets, incident = incident_triangles(triangles, len(verts))
     side = sk.TriangleSide()
-    side.triangles = wp.array(FAN, dtype=wp.vec3i, device=device)
+    side.triangles = wp.array(triangles, dtype=wp.vec3i, device=device)
     side.incident_offsets = wp.array(offsets, dtype=wp.int32, device=device)
     side.incident = wp.array(incident, dtype=wp.int32, device=device)
     return side, wp.array(np.asarray(verts, np.float32), dtype=wp.vec3, device=device)
 
 
-def _fan_contact(device, verts, points, thickness, stiffness, blend=True):
+def _fan_contact(device, verts, points, thickness, stiffness, blend=True, triangles=FAN):
     """The probe query (every triangle tried, then the partner search) and the force and
     energy kernels on each point (one point per launch: its forces on the fan's vertices)."""
     from voxcol.collision.surface import new_hits
     from voxcol.kernels import surface as sk
 
-    side, xt = _fan_side(device, verts)
+    side, xt = _fan_side(device, verts, triangles)
     law = sk.SurfaceLaw()
     law.stiffness, law.damping, law.friction, law.slip_speed = stiffness, 0.0, 0.0, 1.0e-3
     law.thickness, law.crease_blend = thickness, 1 if blend else 0
@@ -351,6 +351,19 @@ def _fan_blend_energy(y, minima, k, delta):
     return (1 - beta) * _gap_energy(delta - d[0], k, delta) + beta * _gap_energy(delta - d[1], k, delta)
 
 
+def _central_gradient(energy, y0, eps=1.0e-9):
+    """Central differences (float64) of energy(y) at y0 over every coordinate; eps [m]
+    against a blend ~4-30 um wide."""
+    grad = np.zeros_like(y0)
+    for m in range(len(y0)):
+        for c in range(3):
+            yp, ym = y0.copy(), y0.copy()
+            yp[m, c] += eps
+            ym[m, c] -= eps
+            grad[m, c] = (energy(yp) - energy(ym)) / (2 * eps)
+    return grad
+
+
 def _ridge_query(a, offset):
     """Over the quadrant between the ridges, ``a`` [m] out along the valley and ``offset``
     [m] across it: the two ridges' distances tie at offset 0."""
@@ -390,14 +403,7 @@ def test_a_tie_of_two_edges_or_across_a_corner_is_blended_with_the_exact_force(d
     assert {got["tri"], got["alt"]} <= set(range(6))
     y0 = np.vstack([x[None], np.asarray(verts, np.float32).astype(np.float64)])
     y0[0] = np.asarray(x, np.float32)  # the kernels see float32 positions
-    grad = np.zeros_like(y0)
-    eps = 1.0e-9  # [m]: float64, against a blend ~4-30 um wide
-    for m in range(len(y0)):
-        for c in range(3):
-            yp, ym = y0.copy(), y0.copy()
-            yp[m, c] += eps
-            ym[m, c] -= eps
-            grad[m, c] = (_fan_blend_energy(yp, minima, k, delta) - _fan_blend_energy(ym, minima, k, delta)) / (2 * eps)
+    grad = _central_gradient(lambda y: _fan_blend_energy(y, minima, k, delta), y0)
     kernel = np.vstack([got["fq"][None], got["ft"]])
     scale = np.abs(grad).max()
     f = np.linalg.norm(got["fq"])
@@ -490,3 +496,201 @@ def test_the_valley_term_holds_the_ridges_tie_against_a_sideways_move(device):
           f"central differences {fd:.4e} N/m")
     assert fd > 0.0
     assert valley + edges == pytest.approx(fd, rel=0.02)
+
+
+def _split_ridges(m):
+    """The ridges' fan with each of its six triangles split into m coplanar ones along its
+    outer edge (the same surface, 6 m triangles at p), numbered from the fan's third
+    triangle on, so that the quadrant between the ridges (where the lowest pass lies) comes
+    last in p's list: (vertices, triangles, each vertex's index in RIDGES or -1)."""
+    p, ring = RIDGES[0], RIDGES[1:]
+    points, original = [], []
+    for step in range(6):
+        k = (2 + step) % 6
+        for i in range(m):
+            points.append(ring[k] + (i / m) * (ring[(k + 1) % 6] - ring[k]))
+            original.append(1 + k if i == 0 else -1)
+    n = 6 * m
+    triangles = np.array([[0, 1 + i, 1 + (i + 1) % n] for i in range(n)], dtype=np.int32)
+    return np.vstack([p[None], points]), triangles, np.array([0] + original)
+
+
+def _closest_energy(y, k, delta):
+    """E(delta - d) (float64) of the query y[0] over the ridges' fan y[1:] without the
+    blend: d the distance to the nearer of its two ridge edges (p to ring vertices 0, 2)."""
+    x, p, ring = y[0], y[1], y[2:]
+    d = min(_segment_distance(x, p, ring[0]), _segment_distance(x, p, ring[2]))
+    return _gap_energy(delta - d, k, delta)
+
+
+@pytest.mark.parametrize("case", ["ridges, saddle at p", "ridges, saddle on the valley"])
+@pytest.mark.parametrize("offset", [-3.0e-6, 1.0e-6])
+@pytest.mark.parametrize("pieces", [5, 7])
+def test_a_fan_larger_than_the_search_holds_takes_no_partner_rather_than_a_wrong_saddle(device, case, offset,
+                                                                                          pieces):
+    """The ridges' fan split into 30 or 42 coplanar triangles is the same surface. The
+    partner search holds 32 triangles (``surface.RING``: the closest triangle's corner
+    fans): with 30 at p it finds the blend of the six-triangle fan, the forces minus the
+    central differences (float64) of the blended energy written out here; with 42 the
+    ones left out hold the lowest pass, and a saddle found the long way round would be a
+    higher one (measured before the fix: s 5.0972e-4 against 5.0895e-4 m on the valley, the
+    force 4.8e-3 of f off). There the search takes no partner: the closest triangle's
+    force, minus the central differences of its energy alone. (No bundled scene's surface
+    comes near 32: at most 23 on planning_teardrop's tissue; a checkerboard of cells, meeting
+    at edges and corners only, reaches 51.)"""
+    verts6, x, delta, k, minima = _tie_case(case, offset)
+    verts, triangles, original = _split_ridges(pieces)
+    got = _fan_contact(device, verts, x, delta, k, triangles=triangles)[0]
+    fits = pieces * 6 <= 32
+    assert (got["alt"] >= 0) == fits
+    # the kernels' forces gathered on the six-triangle fan's vertices; none on the others
+    ft = np.zeros((len(verts6), 3))
+    np.add.at(ft, original[original >= 0], got["ft"][original >= 0])
+    assert np.abs(got["ft"][original < 0]).max() == 0.0
+    y0 = np.vstack([np.asarray(x, np.float32)[None], np.asarray(verts6, np.float32)]).astype(np.float64)
+
+    def energy(y):
+        return _fan_blend_energy(y, minima, k, delta) if fits else _closest_energy(y, k, delta)
+
+    grad = _central_gradient(energy, y0)
+    kernel = np.vstack([got["fq"][None], ft])
+    scale = np.abs(grad).max()
+    print(f"{case} offset {offset:+.0e}, {6 * pieces} triangles at p: partner {got['alt']}, largest |dE/dy| "
+          f"{scale:.4e} N, kernel - (-grad) {np.abs(kernel + grad).max():.3e} N")
+    assert scale > 0.0
+    # the same bound as the six-triangle fan's (measured there at most 5e-7 of the largest
+    # component over the ridges): the wrong saddle is 4.8e-3 and 1.6e-3 of it
+    np.testing.assert_allclose(kernel, -grad, atol=5e-5 * scale)
+
+
+def _minimax_pass(x, verts, tris, allowed, start, starts_at, target):
+    """The lowest pass [m] (float64) from triangle ``start`` (and ``starts_at``'s others,
+    at the same height) to ``target`` over the triangles ``allowed``: Dijkstra on the
+    largest distance from x to an edge crossed, as the docstring defines the saddle."""
+    import heapq
+
+    by_edge = {}
+    for u in allowed:
+        for k in range(3):
+            by_edge.setdefault(tuple(sorted((tris[u][k], tris[u][(k + 1) % 3]))), []).append(u)
+    best = dict(starts_at)
+    heap = [(h, u) for u, h in best.items()]
+    heapq.heapify(heap)
+    while heap:
+        h, u = heapq.heappop(heap)
+        if h > best.get(u, np.inf):
+            continue
+        if u == target:
+            return h
+        for k in range(3):
+            e = tuple(sorted((tris[u][k], tris[u][(k + 1) % 3])))
+            cross = max(h, _segment_distance(x, verts[e[0]], verts[e[1]]))
+            for o in by_edge[e]:
+                if o != u and cross < best.get(o, np.inf):
+                    best[o] = cross
+                    heapq.heappush(heap, (cross, o))
+    return np.inf
+
+
+def _point_triangle_distance(x, a, b, c):
+    n = np.cross(b - a, c - a)
+    n = n / np.linalg.norm(n)
+    d = (x - a) @ n
+    p = x - d * n
+    if all(np.cross(v1 - v0, p - v0) @ n >= 0.0 for v0, v1 in ((a, b), (b, c), (c, a))):
+        return abs(d)
+    return min(_segment_distance(x, a, b), _segment_distance(x, b, c), _segment_distance(x, c, a))
+
+
+def _saddle_errors(device, verts, tris, q, delta):
+    """The probe query and partner search of points q over triangles (verts, tris), and per
+    query with a partner: |alt_s - the lowest pass over the closest triangle's corner fans|
+    and |alt_d - the partner triangle's distance| [m] (float64 references), and how many
+    have a lower pass outside the fans."""
+    from voxcol.collision.surface import incident_triangles, new_hits
+    from voxcol.kernels import surface as sk
+
+    verts = np.asarray(verts, np.float32).astype(np.float64)  # what the kernels see
+    q = np.asarray(q, np.float32).astype(np.float64)
+    offsets, incident = incident_triangles(tris, len(verts))
+    side = sk.TriangleSide()
+    side.triangles = wp.array(tris, dtype=wp.vec3i, device=device)
+    side.incident_offsets = wp.array(offsets, dtype=wp.int32, device=device)
+    side.incident = wp.array(incident, dtype=wp.int32, device=device)
+    law = sk.SurfaceLaw()
+    law.stiffness, law.damping, law.friction, law.slip_speed = 200.0, 0.0, 0.0, 1.0e-3
+    law.thickness, law.crease_blend = delta, 1
+    hits = new_hits(len(q), device)
+    wp.launch(sk.probe_query, dim=len(q), device=device,
+              inputs=[side, wp.array(verts.astype(np.float32), dtype=wp.vec3, device=device),
+                      wp.array(q.astype(np.float32), dtype=wp.vec3, device=device), 2.0 * delta, law, hits])
+    best, region, alt = hits.triangle.numpy(), hits.region.numpy(), hits.alt.numpy()
+    alt_s, alt_d = hits.alt_s.numpy().astype(np.float64), hits.alt_d.numpy().astype(np.float64)
+    fan = [incident[offsets[v]:offsets[v + 1]] for v in range(len(verts))]
+    s_err, d_err, outside = [], [], 0
+    for t in np.flatnonzero(alt >= 0):
+        x, b = q[t], best[t]
+        starts = {b: _point_triangle_distance(x, *verts[tris[b]])}
+        if 1 <= region[t] <= 3:  # an edge minimum lies in the triangles across that edge too
+            i, j = tris[b][region[t] % 3], tris[b][(region[t] + 1) % 3]
+            starts.update({u: starts[b] for u in fan[i] if u != b and j in tris[u]})
+        ring = set(np.concatenate([fan[v] for v in tris[b]]))
+        s_ring = _minimax_pass(x, verts, tris, ring, b, starts, alt[t])
+        outside += _minimax_pass(x, verts, tris, range(len(tris)), b, starts, alt[t]) < s_ring
+        s_err.append(abs(alt_s[t] - s_ring))
+        d_err.append(abs(alt_d[t] - _point_triangle_distance(x, *verts[tris[alt[t]]])))
+    return np.array(s_err), np.array(d_err), outside
+
+
+def test_the_saddle_is_the_lowest_pass_on_a_random_bumpy_surface(device):
+    """A 12 x 12 heightfield with random heights (+-0.3 h: concave and convex creases,
+    faces sharing only a vertex, ridges) and 1500 random queries up to 1.5 delta over it:
+    for every query that takes a partner, the kernels' saddle height (``Hits.alt_s``) is
+    the lowest pass between the two minima over the closest triangle's corner fans, by a
+    float64 Dijkstra on the largest crossed edge distance, and the partner's distance
+    (``alt_d``, from the barriers) is its triangle's distance by brute force."""
+    rng = np.random.default_rng(0)
+    n = 12
+    ii, jj = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
+    verts = np.stack([ii.ravel() * H, jj.ravel() * H, rng.uniform(-0.3, 0.3, n * n) * H], 1)
+    tris = []
+    for i in range(n - 1):
+        for j in range(n - 1):
+            a, b, c, d = i * n + j, (i + 1) * n + j, (i + 1) * n + j + 1, i * n + j + 1
+            tris += [[a, b, c], [a, c, d]] if (i + j) % 2 else [[a, b, d], [b, c, d]]
+    tris = np.array(tris, np.int32)
+    m = 1500
+    q = np.stack([rng.uniform(2 * H, (n - 3) * H, m), rng.uniform(2 * H, (n - 3) * H, m),
+                  rng.uniform(-0.15, 0.45, m) * H], 1)
+    s_err, d_err, outside = _saddle_errors(device, verts, tris, q, 0.3 * H)
+    print(f"{len(s_err)} partners of {m} queries: |s - lowest pass| at most {s_err.max():.2e} m, |d_b - distance| "
+          f"{d_err.max():.2e} m; {outside} whose lowest pass leaves the fans")
+    assert len(s_err) > 100  # the surface has creases enough to test anything
+    # float32 positions up to 0.12 m (ulp 7.5e-9 m): measured 1.4e-9 m and 4.9e-9 m (2.2e-9
+    # and 5.5e-9 m at most with four other surfaces and 4000 queries each); a search that
+    # kept the last edge crossed instead of the highest (the positive control, run by hand)
+    # was 4.0e-4 m off
+    assert s_err.max() <= 3.0e-8 and d_err.max() <= 3.0e-8
+
+
+def test_the_saddle_crosses_an_edge_that_more_than_two_triangles_share(device):
+    """Four cells of a 2 x 2 x 2 block in a checkerboard (``Body.from_hex_mesh`` takes it):
+    they meet at edges that four surface triangles share and at the centre vertex (24
+    triangles there). A pass crosses such an edge into any of the others, so the kernels'
+    saddle must be the float64 Dijkstra's lowest pass (``_saddle_errors``), for queries
+    within 6 mm of the centre."""
+    v, c = hex_grid((2, 2, 2), H)
+    ijk = np.stack(np.meshgrid(*(np.arange(2),) * 3, indexing="ij"), -1).reshape(-1, 3)
+    body = Body.from_hex_mesh(v, c[ijk.sum(axis=1) % 2 == 0], Material(youngs_modulus=3e3), spacing=H,
+                              device=device, name="checkerboard")
+    tris = body.surface_triangles_np
+    edges = np.sort(np.concatenate([tris[:, [0, 1]], tris[:, [1, 2]], tris[:, [2, 0]]]), axis=1)
+    assert np.unique(edges, axis=0, return_counts=True)[1].max() == 4  # the case tested
+    rng = np.random.default_rng(1)
+    q = H + rng.uniform(-0.6 * H, 0.6 * H, (6000, 3))
+    s_err, d_err, outside = _saddle_errors(device, body.positions_np(), tris, q, 0.2 * H)
+    print(f"{len(s_err)} partners: |s - lowest pass| at most {s_err.max():.2e} m ({(s_err > 3e-8).sum()} over "
+          f"3e-8 m), |d_b - distance| {d_err.max():.2e} m; {outside} whose lowest pass leaves the fans")
+    assert len(s_err) > 100
+    # the same float32 bound as the heightfield's (positions up to 2 cm here)
+    assert s_err.max() <= 3.0e-8 and d_err.max() <= 3.0e-8
