@@ -306,11 +306,13 @@ def test_scene_pressure_on_both_bodies_and_gap_from_the_usd(press):
     """Read back with pxr: both bodies carry contact pressure once in contact; the
     vertices with pressure are the contacting vertices, and their distances to the
     other body's triangles (numpy brute force on the USD's own points) give the
-    row's median and p95."""
+    row's median and p95; all frames' distances pooled give the run's (``run_gaps``,
+    the summary's first figures)."""
     result, stage = press
     meshes = {name: UsdGeom.Mesh.Get(stage, f"/World/{name}") for name in ("indenter", "tissue")}
     tris = {n: np.array(m.GetFaceVertexIndicesAttr().Get()).reshape(-1, 3) for n, m in meshes.items()}
     touching = 0
+    pooled = {"": [], "b_": [], "a_": []}
     for row in result.metrics:
         t = row["frame"]
         pts = {n: np.array(m.GetPointsAttr().Get(t), dtype=np.float64) for n, m in meshes.items()}
@@ -328,7 +330,19 @@ def test_scene_pressure_on_both_bodies_and_gap_from_the_usd(press):
             # 1e-7 m is 0.002 % of the 5 mm gaps.
             assert row[f"press.{side}gap_median_m"] == pytest.approx(np.median(gaps), abs=1e-7), (t, side)
             assert row[f"press.{side}gap_p95_m"] == pytest.approx(np.percentile(gaps, 95.0), abs=1e-7), (t, side)
+            pooled[side].append(gaps)
     assert touching >= 3  # frames 2..5 press (measured: 4)
+    for side, parts in pooled.items():
+        gaps = np.concatenate(parts)
+        median, p95 = result.run_gaps["press"][side]
+        assert median == pytest.approx(np.median(gaps), abs=1e-7), side
+        assert p95 == pytest.approx(np.percentile(gaps, 95.0), abs=1e-7), side
+        # pooled, not the median of the frames' figures (they differ here: a positive
+        # control that the pooling is what is tested)
+        frames_p95 = np.median([np.percentile(g, 95.0) for g in parts])
+        assert abs(p95 - frames_p95) > 1e-6, side
+    text = result.summary()
+    assert f"median {result.run_gaps['press'][''][0] * 1e3:.3f} mm, p95 {result.run_gaps['press'][''][1] * 1e3:.3f} mm; frames' median" in text
 
 
 def test_summary_says_no_contact(tmp_path):

@@ -68,6 +68,7 @@ class RunResult:
     metrics: list[dict] = field(default_factory=list)
     message: str = ""
     exit_code: int = EXIT_OK
+    run_gaps: dict = field(default_factory=dict)  # {pair: PairProbe.run_gaps()}: every frame's gaps pooled
 
     @property
     def real_time_factor(self) -> float:
@@ -75,8 +76,9 @@ class RunResult:
         return self.simulated_time / self.wall_time if self.wall_time > 0 else math.inf
 
     def _gap_lines(self, name: str) -> list[str]:
-        """The contact gap over the frames in contact: the median of the frames' medians and
-        of their 95th percentiles, and the worst frame's 95th percentile; then each body's
+        """The contact gap over the frames in contact: the median and 95th percentile of all
+        frames' gaps pooled, the median of the frames' medians and of their 95th
+        percentiles, and the worst frame's 95th percentile; then each body's
         contacting vertices alone. First the vertices in contact by their own query, then
         all vertices carrying contact force (with triangle corners that take only a share
         of a reaction)."""
@@ -84,7 +86,9 @@ class RunResult:
         if not touching:
             return [f"  contact gap   {name}: no contact in any frame"]
         c = self.world.collisions[name]
-        lines = [f"  contact gap   {name}: over the {len(touching)} frames in contact (medians of the frames' figures)"]
+        pooled = self.run_gaps.get(name, {})
+        lines = [f"  contact gap   {name}: over the {len(touching)} frames in contact (all frames' vertices pooled; "
+                 "medians of the frames' figures)"]
         for kind, what in (("own_", "within the contact band by their own query"), ("", "carrying contact force")):
             lines.append(f"                vertices {what}:")
             for side, who in (("", "both bodies"), ("b_", f"{c.body_b.name}'s vertices"),
@@ -94,8 +98,10 @@ class RunResult:
                 if frames:
                     med = float(np.median([r[f"{key}_median_m"] for r in frames]))
                     p95 = [r[f"{key}_p95_m"] for r in frames]
-                    lines.append(f"                  {who}: median {med * 1e3:.3f} mm, p95 {float(np.median(p95)) * 1e3:.3f} "
-                                 f"mm (worst frame p95 {max(p95) * 1e3:.3f} mm)")
+                    all_med, all_p95 = pooled.get(f"{side}{kind}", (math.nan, math.nan))
+                    lines.append(f"                  {who}: median {all_med * 1e3:.3f} mm, p95 {all_p95 * 1e3:.3f} mm; "
+                                 f"frames' median {med * 1e3:.3f} mm, p95 {float(np.median(p95)) * 1e3:.3f} mm (worst "
+                                 f"frame p95 {max(p95) * 1e3:.3f} mm)")
         return lines
 
     def summary(self) -> str:
@@ -471,4 +477,5 @@ def _run(scene: Scene, usd_path: Path, metrics_path: Path, n_frames: int, device
                 metrics_out.abort()
                 raise
     return RunResult(scene, world, status, len(rows), wall_time, len(rows) / scene.simulation["frame_rate"],
-                     usd_path, metrics_path, rows, message, code)
+                     usd_path, metrics_path, rows, message, code,
+                     {name: probe.run_gaps() for name, probe in measure.probes.items()})
