@@ -171,3 +171,14 @@ def test_auto_preconditioner_is_the_multigrid_for_load_steps_only():
     assert resolved("simulation.quasi_static=true") == "multigrid"
     assert resolved("simulation.quasi_static=true", "simulation.preconditioner=two_level") == "two_level"
     assert resolved("simulation.preconditioner=jacobi") == "jacobi"
+
+
+def test_an_a_thickness_above_the_thickness_is_refused_by_key():
+    """A's vertices act within at most B's thickness: a scene asking more is refused
+    when it is built, naming the key and both values (no output: nothing is written
+    before the build)."""
+    scene = load_scene("cylinder_press", ["collisions.press.a_thickness=0.0003"])
+    with pytest.raises(SceneError) as info:
+        scene.build("cpu")
+    assert info.value.key == "collisions.press.a_thickness"
+    assert "0.0003 m exceeds the pair's thickness 0.0002 m" in info.value.problem

@@ -181,21 +181,30 @@ def test_signed_distance_and_normal_follow_the_outward_surface(device):
     np.testing.assert_allclose(x - q, d[:, None] * n, atol=3e-8)
 
 
-def _pressed_pair(device, jitter=0.1 * H, depth=0.6):
+def _pressed_pair(device, jitter=0.1 * H, depth=0.6, a_thickness=None):
     """A jittered slab A and a finer block B pressed into A's top by ``depth``
-    thicknesses, B's vertices offset from A's so that most hits are face interiors."""
+    thicknesses, B's vertices offset from A's so that most hits are face interiors;
+    ``a_thickness``: A's vertices' own thickness on B's triangles, as a fraction of
+    the thickness (None: the same)."""
     thickness = 0.1 * H
     a = _block((4, 4, 2), jitter=jitter, seed=7, device=device)
     b = _block((3, 3, 2), spacing=0.7 * H, origin=(0.0083, 0.0061, 0.02 + thickness * (1.0 - depth)),
                jitter=jitter, seed=8, device=device)
-    col = Collision(a, b, H, stiffness=200.0, damping=0.05, eliminator="surface", thickness=thickness)
+    col = Collision(a, b, H, stiffness=200.0, damping=0.05, eliminator="surface", thickness=thickness,
+                    a_thickness=None if a_thickness is None else a_thickness * thickness)
     return a, b, col
 
 
-def test_forces_are_minus_the_gradient_of_the_energy(device):
+# A's vertices with their own thickness (half B's): each direction's energy, force and
+# Hessian with its own law.
+TWO_THICKNESSES = pytest.mark.parametrize("a_thickness", [None, 0.5], ids=["one_thickness", "a_half"])
+
+
+@TWO_THICKNESSES
+def test_forces_are_minus_the_gradient_of_the_energy(device, a_thickness):
     """Central differences of the rule's energy along a random direction of every
     vertex of both bodies equal -F . p (F the recorded contact forces)."""
-    a, b, col = _pressed_pair(device)
+    a, b, col = _pressed_pair(device, a_thickness=a_thickness)
     rng = np.random.default_rng(9)
     x0 = [body.positions_np().copy() for body in (a, b)]
     p = [rng.normal(size=x.shape) for x in x0]
@@ -306,13 +315,14 @@ def test_jacobian_matches_finite_differences_on_both_bodies(device):
         assert err < 0.3, err
 
 
-def test_exact_hessian_matches_finite_differences_on_both_bodies(device):
+@TWO_THICKNESSES
+def test_exact_hessian_matches_finite_differences_on_both_bodies(device, a_thickness):
     """The same pair and direction with the operator's exact contact Hessian
     (``exact_contact_hessian``, unprojected: psd off): the normal's and the weights'
     derivatives are in, so the product follows the force's central differences
     where the fixed-normal Jacobian above is 0.14-0.19 off; projected (psd on), it
     is a PSD matrix that differs from them by what the projection removes."""
-    a, b, col = _pressed_pair(device)
+    a, b, col = _pressed_pair(device, a_thickness=a_thickness)
     bare = ImplicitSimulator([a, b], dt=1e-3, psd=False)
     sim = ImplicitSimulator([a, b], [col], dt=1e-3, psd=False)
     sim.operator.exact_contact_hessian = True
@@ -509,17 +519,19 @@ def test_the_margin_sees_motion_across_frames_of_one_step(device):
     assert any(grew) and col.eliminator.margin >= 3 * col.eliminator.thickness > margin0
 
 
-def test_own_contacts_are_the_vertices_within_the_thickness_by_brute_force(device):
+@TWO_THICKNESSES
+def test_own_contacts_are_the_vertices_within_the_thickness_by_brute_force(device, a_thickness):
     """``own_contacts`` marks exactly the surface vertices of either body whose own
-    closest-point distance to the other surface is under the thickness (numpy brute
-    force, outside the other body); the triangle corners that only take a share of a
-    reaction carry force but are not marked; ``num_contacts`` (a device count) is the
-    number marked."""
-    a, b, col = _pressed_pair(device)
+    closest-point distance to the other surface is under its direction's thickness
+    (numpy brute force, outside the other body); the triangle corners that only take a
+    share of a reaction carry force but are not marked; ``num_contacts`` (a device
+    count) is the number marked."""
+    a, b, col = _pressed_pair(device, a_thickness=a_thickness)
     col.apply()
     own_a, own_b = col.own_contacts()
-    delta = col.eliminator.thickness
-    for body, other, own, force in ((b, a, own_b, col.contact_force_b), (a, b, own_a, col.contact_force_a)):
+    el = col.eliminator
+    for body, other, own, force, delta in ((b, a, own_b, col.contact_force_b, el.thickness),
+                                           (a, b, own_a, col.contact_force_a, el.a_thickness)):
         sv = body.surface_vertices_np
         x = body.positions_np().astype(np.float64)
         xo = other.positions_np().astype(np.float64)
@@ -587,3 +599,34 @@ def test_a_detection_at_the_same_positions_is_skipped_and_changes_nothing(monkey
     col.eliminator.law.stiffness = 2.0 * col.eliminator.law.stiffness  # any field of the law detects anew
     col.apply()
     assert len(calls) == 4
+
+
+@pytest.mark.parametrize("a_thickness", [None, 0.5], ids=["one_thickness", "a_half"])
+def test_a_vertices_take_their_own_thickness(device, a_thickness):
+    """A's vertices against B's triangles act within ``a_thickness``: one small cell A
+    held with its four bottom corners at d = 0.75 and 0.25 thickness over the interior
+    of B's top face (no B vertex near A's triangles), the force on each corner against
+    the closed form f = k g^2 / (2 delta_A), g = delta_A - d (zero for d >= delta_A),
+    along B's outward normal +z."""
+    thickness, k = 0.1 * H, 200.0
+    delta_a = thickness if a_thickness is None else a_thickness * thickness
+    for ratio in (0.75, 0.25):
+        d = ratio * thickness
+        b = _block((3, 3, 1), device=device, name="slab")
+        a = _block((1, 1, 1), spacing=0.36 * H, origin=(0.0122, 0.0131, H + d), device=device, name="cell")
+        col = Collision(a, b, H, stiffness=k, eliminator="surface", thickness=thickness,
+                        a_thickness=None if a_thickness is None else delta_a)
+        col.apply()
+        hits = col.eliminator.hits()
+        assert len(hits["b_on_a"][0]) == 0  # one direction only: A's bottom corners on B's face
+        bottom = np.flatnonzero(np.isclose(a.positions_np()[:, 2], H + d, atol=1e-7))
+        assert len(bottom) == 4
+        f = col.contact_force_a.numpy().astype(np.float64)
+        g = max(delta_a - d, 0.0)
+        expect = k * g * g / (2.0 * delta_a)
+        # float32 positions: d is exact to ~1e-9 m of 2.5e-4 m, so f to ~1e-5 relative
+        np.testing.assert_allclose(f[bottom, 2], expect, rtol=1e-4, atol=1e-9)
+        np.testing.assert_allclose(f[bottom, :2], 0.0, atol=1e-6 * max(expect, 1e-3))
+        # the reaction on B balances it
+        np.testing.assert_allclose(col.contact_force_b.numpy().astype(np.float64).sum(axis=0)[2], -4 * expect,
+                                   rtol=1e-4, atol=1e-8)

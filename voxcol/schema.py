@@ -228,8 +228,10 @@ COLLISION = {
     "growth": Field("float", 1.0, "-", "grid sized for the largest box A reaches in the run (its drivers) times this", low=1.0),
     "mode": Field("str", "radius", "", "detector rule", choices=("radius", "voxel")),
     "eliminator": Field("str", "line", "", "force rule", choices=ELIMINATORS),
-    "thickness": Field("float", 2.0e-4, "m", "contact thickness delta of the 'surface' rule", low=0.0,
-                       low_open=True),
+    "thickness": Field("float", 2.0e-4, "m", "contact thickness delta of the 'surface' rule (B's vertices on "
+                                             "A's triangles)", low=0.0, low_open=True),
+    "a_thickness": Field("float", 0.0, "m", "the 'surface' rule's thickness for A's vertices on B's triangles, "
+                                            "at most thickness (0: thickness)", low=0.0),
     "check_radius": Field("bool", True, "", "refuse a radius below what the vertex rule needs on A's measured "
                                             "largest surface face (README: the radius rule)"),
 }

@@ -78,8 +78,8 @@ class Collision(ForceTerm):
     def __init__(self, body_a, body_b, radius, *, stiffness, damping=0.0, friction=0.0, slip_speed=1.0e-3,
                  voxel_size=None, power_of_two: bool = True, half: bool = False, mode: str = "radius",
                  eliminator: str = "line", growth=1.0, extent=None, voxel_budget=DEFAULT_VOXEL_BUDGET,
-                 capacity=None, copy_positions: bool = True, thickness=DEFAULT_THICKNESS, margin=None,
-                 check_radius: bool = True):
+                 capacity=None, copy_positions: bool = True, thickness=DEFAULT_THICKNESS, a_thickness=None,
+                 margin=None, check_radius: bool = True):
         for label, body in (("body_a", body_a), ("body_b", body_b)):
             if not isinstance(body, Body):
                 raise ValueError(f"{label} must be a voxcol.Body, got {type(body).__name__}")
@@ -113,9 +113,9 @@ class Collision(ForceTerm):
         self.reach = self.radius if mode == "radius" else math.sqrt(3.0) * self.data.voxel_size
         self.eliminator = make_eliminator(eliminator, stiffness, damping=damping, friction=friction,
                                           slip_speed=slip_speed, reach=self.reach, thickness=thickness,
-                                          margin=margin)
+                                          a_thickness=a_thickness, margin=margin)
         if eliminator == "surface":
-            check_thickness(self.eliminator.thickness, body_a, body_b)
+            check_thickness(min(self.eliminator.thickness, self.eliminator.a_thickness), body_a, body_b)
         if check_radius:  # after the arguments' own checks, so that their errors come first
             face_size.check_radius(self.radius, eliminator, body_a, mode)
             if eliminator == "surface":  # below it the rule misses B's triangles, silently

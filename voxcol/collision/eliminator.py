@@ -111,8 +111,8 @@ class _Penalty:
     uses_pairs = True  # reads the detector's vertex pairs / nearest partners
 
     def __init__(self, stiffness, *, damping=0.0, friction=0.0, slip_speed=1.0e-3, reach, thickness=None,
-                 margin=None):
-        # thickness, margin: the surface rule's; the radius rules measure against reach.
+                 a_thickness=None, margin=None):
+        # thickness, a_thickness, margin: the surface rule's; the radius rules measure against reach.
         self.params = penalty_parameters(stiffness, damping, friction, slip_speed, reach)
         self._normals = None
 
@@ -237,13 +237,13 @@ ELIMINATORS = tuple(REGISTRY)
 
 
 def make_eliminator(name: str, stiffness, *, damping=0.0, friction=0.0, slip_speed=1.0e-3, reach,
-                    thickness=DEFAULT_THICKNESS, margin=None):
-    """The eliminator called ``name`` (a key of ``REGISTRY``); ``thickness`` and
-    ``margin`` [m] are the surface rule's (``voxcol.collision.surface``)."""
+                    thickness=DEFAULT_THICKNESS, a_thickness=None, margin=None):
+    """The eliminator called ``name`` (a key of ``REGISTRY``); ``thickness``,
+    ``a_thickness`` and ``margin`` [m] are the surface rule's (``voxcol.collision.surface``)."""
     if name not in REGISTRY:
         raise ValueError(f"eliminator must be one of {ELIMINATORS}, got {name!r}")
     return REGISTRY[name](stiffness, damping=damping, friction=friction, slip_speed=slip_speed, reach=reach,
-                          thickness=thickness, margin=margin)
+                          thickness=thickness, a_thickness=a_thickness, margin=margin)
 
 
 def partner_estimate(mode: str, eliminator: str, reach: float, spacing_a: float, spacing_b: float) -> int:

@@ -23,6 +23,21 @@ similar lattices is held by about twice that. The implicit integrator takes such
 stiffness at any step; the explicit one bounds it as the other rules (2 k P in the
 Gershgorin row, ``Collision.stability_stiffness``).
 
+Two thicknesses
+---------------
+``thickness`` delta is B's (the tissue's vertices on A's triangles) and ``a_thickness``
+delta_A <= delta A's (A's vertices on B's triangles), each direction with its own law
+(``side_law``). With one thickness both directions claim a flat contact of two
+lattices whose vertices do not line up: A's vertices reach delta of B's triangles
+first, carry the load, and B's surface, held only at those points, tents between
+them, its vertices off A's surface by up to 2 delta (``cylinder_press``, frame 15: 52
+of the tissue's 59 force-carrying vertices took only a corner's share, 96 % of the
+force, 0.42 mm off the indenter). With delta_A < delta, B's vertices come to rest
+within delta of A first and carry a flat contact; A's vertices act where they reach
+closer than delta_A, at A's convex corners, so none still passes through B's faces. A
+vertex of A then holds F < k delta_A / 2 without penetration (take k >= 2 F / delta_A
+for A's most loaded corner); the bundled scenes take delta_A = delta / 2.
+
 The grid
 --------
 Only vertices inside the pair's grid take part as triangle corners (the grid covers
@@ -162,8 +177,10 @@ class SurfaceEliminator:
     """Vertex-triangle penalty both ways (see the module docstring).
 
     stiffness: k [N/m]; damping: c [N*s/m] on the approach speed; friction: mu [-];
-    slip_speed: [m/s]; thickness: delta [m]; margin: the initial detection margin m
-    [m] (default delta); reach: unused (the radius rules' overlap distance).
+    slip_speed: [m/s]; thickness: delta [m], for B's vertices against A's triangles;
+    a_thickness: delta_A [m] for A's vertices against B's triangles (default delta;
+    see "Two thicknesses" in the module docstring); margin: the initial detection
+    margin m [m] (default delta); reach: unused (the radius rules' overlap distance).
     """
 
     kind = Eliminator.SURFACE
@@ -171,7 +188,7 @@ class SurfaceEliminator:
     uses_pairs = False  # the detector's vertex pairs are not needed, only A's sort
 
     def __init__(self, stiffness, *, damping=0.0, friction=0.0, slip_speed=1.0e-3, reach=None,
-                 thickness=DEFAULT_THICKNESS, margin=None):
+                 thickness=DEFAULT_THICKNESS, a_thickness=None, margin=None):
         law = surface_kernels.SurfaceLaw()
         law.stiffness = _checks.positive("stiffness", stiffness)
         law.damping = _checks.non_negative("damping", damping)
@@ -179,7 +196,11 @@ class SurfaceEliminator:
         law.slip_speed = _checks.positive("slip_speed", slip_speed)
         law.thickness = _checks.positive("thickness", thickness)
         law.crease_blend = 0  # on for quasi-static load steps (``QuasiStatic.solve_equilibrium``)
-        self.law = law
+        self.law = law  # B's vertices on A's triangles; A's on B's take a copy with a_thickness (side_law)
+        self.a_thickness = law.thickness if a_thickness is None else _checks.positive("a_thickness", a_thickness)
+        if self.a_thickness > law.thickness:
+            raise ValueError(f"a_thickness must not exceed thickness ({law.thickness!r} m), got {self.a_thickness!r}")
+        self._law_a, self._law_a_key = None, None
         self.params = law  # what Collision.stability_damping reads
         self.margin = law.thickness if margin is None else _checks.positive("margin", margin)
         self.margin_growths = 0
@@ -192,6 +213,25 @@ class SurfaceEliminator:
     @property
     def thickness(self) -> float:
         return float(self.law.thickness)
+
+    def side_law(self, side) -> "surface_kernels.SurfaceLaw":
+        """The law of one direction: ``law`` for B's vertices on A's triangles, and for
+        A's on B's a copy of it with ``a_thickness`` (rebuilt when a field of ``law``
+        changed, so a change of its stiffness or blend reaches both directions)."""
+        if side is self._pair.to_b or self.a_thickness == self.law.thickness:
+            return self.law
+        key = tuple(getattr(self.law, name) for name in self.law._cls.vars) + (self.a_thickness,)
+        if key != self._law_a_key:
+            law_a = surface_kernels.SurfaceLaw()
+            for name in self.law._cls.vars:
+                setattr(law_a, name, getattr(self.law, name))
+            law_a.thickness = self.a_thickness
+            self._law_a, self._law_a_key = law_a, key
+        return self._law_a
+
+    def side_thickness(self, side) -> float:
+        """delta [m] of one direction (``side_law``)."""
+        return self.thickness if side is self._pair.to_b else float(self.a_thickness)
 
     @property
     def band(self) -> float:
@@ -260,10 +300,10 @@ class SurfaceEliminator:
                       inputs=[body_b.positions, body_b.surface_vertices, grid_b.cell_of, grid_b.rank,
                               grid_b.offsets, 1],
                       outputs=[grid_b.sorted_index, grid_b.sorted_positions])
-        to_b.query(data, data.sorted, self.band, self.law)
+        to_b.query(data, data.sorted, self.band, self.side_law(to_b))
         # B's triangles: the reach of those at corners in the grid only (B is the large
         # body; A's few triangles are all measured).
-        to_a.query(data, grid_b.sorted, self.band, self.law, cell_of=grid_b.cell_of if nb else None)
+        to_a.query(data, grid_b.sorted, self.band, self.side_law(to_a), cell_of=grid_b.cell_of if nb else None)
 
     # -- the eliminator interface -----------------------------------------------------
     def apply(self, detector, body_a, body_b, record_a, record_b):
@@ -275,7 +315,7 @@ class SurfaceEliminator:
         field of the law (conservative: a field the query does not read only costs a
         detection when it changes). ``Collision`` skips a detection where this, the
         grid and the positions are those of the last one."""
-        return (self.band,) + tuple(getattr(self.law, name) for name in self.law._cls.vars)
+        return (self.band, self.a_thickness) + tuple(getattr(self.law, name) for name in self.law._cls.vars)
 
     def forces(self, body_a, body_b, record_a, record_b):
         """The contact forces [N] of the last detection at the current velocities, into
@@ -286,7 +326,7 @@ class SurfaceEliminator:
                 q, t = side.query_body, side.tri_body
                 wp.launch(surface_kernels.surface_forces, dim=side.num_queries, device=q.device,
                           inputs=[side.hits, side.side, side.queries, q.positions, q.velocities, t.velocities,
-                                  self.law],
+                                  self.side_law(side)],
                           outputs=[q.forces, t.forces, rec_q, rec_t])
 
     def slot_count(self, detector) -> int:
@@ -306,11 +346,13 @@ class SurfaceEliminator:
                 if exact:
                     wp.launch(surface_hessian_kernels.surface_hessians, dim=side.num_queries, device=op.device,
                               inputs=[side.hits, side.side, side.queries, q.positions, t.positions, q.velocities,
-                                      t.velocities, self.law, q.offset, t.offset, base, 1 if op.psd else 0, base_alt,
+                                      t.velocities, self.side_law(side), q.offset, t.offset, base, 1 if op.psd else 0,
+                                      base_alt,
                                       ck, cc, op.contact_jac, op.pdiag])
                 else:
                     wp.launch(surface_kernels.surface_jacobians, dim=side.num_queries, device=op.device,
-                              inputs=[side.hits, side.side, side.queries, q.velocities, t.velocities, self.law,
+                              inputs=[side.hits, side.side, side.queries, q.velocities, t.velocities,
+                                      self.side_law(side),
                                       q.offset, t.offset, base, base_alt, ck, cc, op.contact_jac, op.pdiag])
             base += side.num_queries
             base_alt += side.num_queries
@@ -325,7 +367,7 @@ class SurfaceEliminator:
         for side in self._pair.sides:
             if side.num_queries:
                 wp.launch(surface_kernels.count_within, dim=side.num_queries, device=count.device,
-                          inputs=[side.hits, self.law.thickness, count])
+                          inputs=[side.hits, self.side_thickness(side), count])
         return int(count.numpy()[0])
 
     def own_contacts(self, detector, body_a, body_b) -> tuple[np.ndarray, np.ndarray]:
@@ -334,8 +376,8 @@ class SurfaceEliminator:
         query (a triangle corner that only takes a share of a reaction is not)."""
         own = [np.zeros(body_a.num_vertices, dtype=bool), np.zeros(body_b.num_vertices, dtype=bool)]
         if self._pair is not None:
-            for mask, (verts, _, d, _, _) in zip(own[::-1], self.hits().values()):
-                mask[verts[d < self.thickness]] = True
+            for mask, side, (verts, _, d, _, _) in zip(own[::-1], self._pair.sides, self.hits().values()):
+                mask[verts[d < self.side_thickness(side)]] = True
         return own[0], own[1]
 
     def energy(self, collision) -> float:
@@ -349,7 +391,7 @@ class SurfaceEliminator:
                 # needs no zeroing; called at every line-search trial of a Newton solve.
                 out = side.energies
                 wp.launch(surface_kernels.surface_energies, dim=side.num_queries,
-                          inputs=[side.hits, self.law, out], device=collision.body_a.device)
+                          inputs=[side.hits, self.side_law(side), out], device=collision.body_a.device)
                 total += float(out.numpy()[: side.num_queries].astype(np.float64).sum())
         return total
 
