@@ -76,7 +76,8 @@ def contact_setup(rule: str, spacing: float, youngs_modulus: float) -> dict:
 
     Also the height [m] the punch starts at (``start``, 5 % of h beyond the standoff).
     line: r = h, k = 5 E h, standoff r (vertices repel within r). surface: the
-    thickness 0.2 mm at every spacing, standoff 0; the stiffness from the rule k >=
+    thickness 0.2 mm at every spacing, the punch's own vertices' half that (the
+    bundled scenes' ``a_thickness``), standoff 0; the stiffness from the rule k >=
     2 F / delta (``voxcol.collision.surface``), F the load of one slab vertex, p h^2:
     at the deepest point (2 mm) the mean pressure is p = 0.16 E and the flat punch's rim
     carries about 3x the mean, so k = 4 (3 * 0.16 E h^2) / delta ~ 2 E h^2 / delta keeps
@@ -88,8 +89,8 @@ def contact_setup(rule: str, spacing: float, youngs_modulus: float) -> dict:
                     start=1.05 * spacing)
     if rule == "surface":
         k = 2.0 * youngs_modulus * spacing ** 2 / SURFACE_THICKNESS
-        return dict(radius=spacing, stiffness=k, eliminator="surface", thickness=SURFACE_THICKNESS, standoff=0.0,
-                    start=0.05 * spacing)
+        return dict(radius=spacing, stiffness=k, eliminator="surface", thickness=SURFACE_THICKNESS,
+                    a_thickness=0.5 * SURFACE_THICKNESS, standoff=0.0, start=0.05 * spacing)
     raise ValueError(f"rule must be one of {RULES}, got {rule!r}")
 
 
