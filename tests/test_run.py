@@ -95,15 +95,17 @@ def test_cylinder_indents_the_tissue(press):
     sink_under = (rest[under, 2] - now[under, 2]).mean()
     sink_far = np.abs(rest[far, 2] - now[far, 2]).mean()
     # The indenter went 3.0 mm past touching (its bottom at -2.98 mm at frame 5, implicit);
-    # measured 3.414 mm (explicit) and 3.405 mm (implicit) under it: with the surface
+    # measured 3.339 mm (explicit) and 3.332 mm (implicit) under it: with the surface
     # rule's 0.2 mm contact the tissue under the decelerating indenter runs about 0.35 mm
     # ahead of it on its own momentum at frame 5 (the line rule's 5 mm standoff, 2.96 mm,
-    # hid that). The band holds both paths with 0.04 mm to spare.
-    assert sink_under == pytest.approx(3.41e-3, abs=0.05e-3)
-    assert sink_far < 0.1 * sink_under  # measured 0.087-0.089: the dent is local
-    # Measured 0.748 N (explicit) and 0.774 N (implicit) at frame 5, the two paths'
-    # difference; the band holds both with 3 % to spare.
-    assert 0.725 < result.metrics[-1]["press.force_on_a_z_N"] < 0.80  # the tissue pushes the indenter up
+    # hid that). The band holds both paths with 0.04 mm to spare. (With one thickness
+    # both ways, before the indenter's vertices took a_thickness = 0.1 mm: 3.414 and
+    # 3.405 mm.)
+    assert sink_under == pytest.approx(3.335e-3, abs=0.05e-3)
+    assert sink_far < 0.1 * sink_under  # measured 0.086-0.087: the dent is local
+    # Measured 0.722 N (explicit) and 0.749 N (implicit) at frame 5, the two paths'
+    # difference; the band holds both with 3 % to spare (one thickness: 0.748, 0.774 N).
+    assert 0.70 < result.metrics[-1]["press.force_on_a_z_N"] < 0.775  # the tissue pushes the indenter up
     assert tissue.positions.numpy()[:, 2].max() < 0.7e-3  # the bulge beside the indenter: measured 0.55-0.58 mm
 
 
@@ -138,13 +140,15 @@ def test_implant_fills_on_schedule(tmp_path, integrator):
         # Measured |V - target| / target from the USD, on the projection-shaped shell of
         # issue 15: at most 0.04 % from frame 2 on (explicit, 1500 substeps) and 0.33 %
         # (implicit: backward Euler lags the fill); 0.5 % holds both with 50 % to spare.
-        # Frame 1, explicit: +0.88 % (193.35 ml against 191.67): the 6 mm lattice's cavity
+        # Frame 1, explicit: +1.28 % (194.13 ml against 191.67): the 6 mm lattice's cavity
         # is built holding 177.94 ml, not the 180 ml scheduled at t = 0, so the fill starts
         # with a pressure step, and the shell's momentum carries it past the target where
         # the one-sided fill law (no pull below p = 0) cannot stop it; it is back within
-        # 0.04 % by frame 2. 1.2 % holds that overshoot with a quarter to spare. (The
-        # driver's own volume_ml is taken a step earlier, before the last move.)
-        tolerance = 0.012 if frame == 1 else 0.005
+        # 0.04 % by frame 2. 1.6 % holds that overshoot with a quarter to spare. (+0.88 %
+        # with one contact thickness both ways: the shell's vertices now meet the tissue's
+        # triangles within a_thickness = 0.1 mm. The driver's own volume_ml is taken a step
+        # earlier, before the last move.)
+        tolerance = 0.016 if frame == 1 else 0.005
         assert v * 1e6 == pytest.approx(row["fill.target_ml"], rel=tolerance), frame
         # Measured: no tissue vertex inside the expander in any frame.
         assert row["pocket.inside"] == 0 and row["pocket.max_penetration_m"] == 0.0
