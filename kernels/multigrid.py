@@ -44,9 +44,10 @@ def put(k: int, r: int, c: int, m: wp.mat33, keep: float, rows: wp.array(dtype=w
 def spring_triplets(pairs: wp.array(dtype=wp.vec2i), n: wp.array(dtype=wp.vec3), ks: wp.array(dtype=float),
                     kg: wp.array(dtype=float), c: wp.array(dtype=float), mask: wp.array(dtype=float), ck: float,
                     cc: float, base: int, rows: wp.array(dtype=wp.int32), cols: wp.array(dtype=wp.int32),
-                    vals: wp.array(dtype=wp.mat33)):
-    """The spring's blocks +B on (i, i), (j, j) and -B on (i, j), (j, i)."""
-    t = wp.tid()
+                    vals: wp.array(dtype=wp.mat33), first: int):
+    """The spring's blocks +B on (i, i), (j, j) and -B on (i, j), (j, i) (springs from
+    ``first``: each writes its own four triplets, so any split gives the same)."""
+    t = wp.tid() + first
     ij = pairs[t]
     i = ij[0]
     j = ij[1]
@@ -63,10 +64,10 @@ def spring_triplets(pairs: wp.array(dtype=wp.vec2i), n: wp.array(dtype=wp.vec3),
 @wp.kernel
 def cell_triplets(corners: wp.array2d(dtype=wp.int32), grad: wp.array2d(dtype=wp.vec3), kv: wp.array(dtype=float),
                   mask: wp.array(dtype=float), ck: float, base: int, rows: wp.array(dtype=wp.int32),
-                  cols: wp.array(dtype=wp.int32), vals: wp.array(dtype=wp.mat33)):
+                  cols: wp.array(dtype=wp.int32), vals: wp.array(dtype=wp.mat33), first: int):
     """ck (K/V0) g_a g_b^T for every pair of the cell's corners (the PSD part the
-    operator keeps)."""
-    cell = wp.tid()
+    operator keeps; cells from ``first``, each its own 64 triplets)."""
+    cell = wp.tid() + first
     k = ck * kv[cell]
     for a in range(8):
         ia = corners[cell, a]
@@ -113,6 +114,36 @@ def scatter_blocks(index: wp.array(dtype=wp.int32), vals: wp.array(dtype=wp.mat3
     """out[index[k]] += vals[k]: triplets summed into their compacted blocks."""
     k = wp.tid()
     wp.atomic_add(out, index[k], vals[k])
+
+
+@wp.kernel
+def sum_blocks(ends: wp.array(dtype=wp.int32), src: wp.array(dtype=wp.int32), vals: wp.array(dtype=wp.mat33),
+               out: wp.array(dtype=wp.mat33), first: int):
+    """out[k] = the sum of vals[src[e]] over e in [ends[k-1], ends[k]) from zero, in that
+    order (rows from ``first``): ``scatter_blocks`` as a gather, with each block's
+    triplets listed in ascending order it adds them as the sequential scatter does,
+    bit for bit, and splits over threads by blocks."""
+    k = wp.tid() + first
+    start = int(0)
+    if k > 0:
+        start = ends[k - 1]
+    s = wp.mat33(0.0)
+    for e in range(start, ends[k]):
+        s = s + vals[src[e]]
+    out[k] = s
+
+
+@wp.kernel
+def nonzero_blocks(vals: wp.array(dtype=wp.mat33), base: int, flags: wp.array(dtype=wp.int32)):
+    """flags[k] = 1 where block base + k has an entry != 0 (NaN counts), else 0."""
+    k = wp.tid()
+    m = vals[base + k]
+    f = int(0)
+    for i in range(3):
+        for j in range(3):
+            if not (m[i, j] == 0.0):
+                f = 1
+    flags[k] = f
 
 
 @wp.kernel

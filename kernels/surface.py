@@ -590,16 +590,20 @@ def surface_query(
     band: float,
     law: SurfaceLaw,
     hits: Hits,
+    first: int,
+    stride: int,
 ):
     """One query vertex per thread: its closest triangle within ``band`` [m] and the
     signed distance, normal and weights (``Hits``); -1 when none is within the band.
-    With ``law.crease_blend`` also its crease partner, if any.
+    With ``law.crease_blend`` also its crease partner, if any. Thread i takes query
+    first + i * stride (a launch over every query: 0, 1; split over CPU threads,
+    each its own residue, so the queries near the other body spread evenly).
 
     Visits the voxels overlapping the cube of half-width reach[0] around x (clamped
     to the grid, so a query outside the grid still finds triangles inside it) and
     the incident triangles of every triangle-body vertex within reach[0] of x.
     """
-    t = wp.tid()
+    t = wp.tid() * stride + first
     hits.triangle[t] = -1
     hits.alt[t] = -1
     x = positions_q[vertices_q[t]]

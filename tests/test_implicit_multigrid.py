@@ -312,9 +312,9 @@ def test_stale_levels_out_of_budget_are_rebuilt_and_cg_goes_on(tmp_path, monkeyp
     mg._direction_with_staleness(h)  # the first: rebuilt, its pace measured
     calls, solve = [], mg.pcg.solve
 
-    def recording(b, dv, cm, ck, cc, warm):
+    def recording(b, dv, cm, ck, cc, warm, **kw):  # kw: zero_start, the first direction's hint
         calls.append((warm, np.abs(dv.numpy()).max(), level.rebuilds))
-        out = solve(b, dv, cm, ck, cc, warm)
+        out = solve(b, dv, cm, ck, cc, warm, **kw)
         calls[-1] += out
         return out
 
@@ -336,3 +336,67 @@ def test_stale_levels_out_of_budget_are_rebuilt_and_cg_goes_on(tmp_path, monkeyp
     # the true residual, not CG's recurrence: measured 0.77 tol (CG's own 7.7e-5 after
     # 1 + 21 iterations); 1 % for the recurrence's float32 drift
     assert np.linalg.norm(r) <= 1.01 * mg.pcg.tolerance * np.linalg.norm(b)
+
+
+def test_scalar_transfers_are_the_block_transfers_bit_for_bit(tmp_path):
+    """P and R through their scalar weights (``kernels/transfer.py``) give the same
+    vectors as the block-sparse products they replace, bit for bit, on every level of
+    a scene in contact; the largest weight 1e-6 off (about 8 ulp) is seen (the
+    positive control)."""
+    from voxcol.kernels import multigrid as mgk
+    from voxcol.kernels import transfer as tk
+
+    level = _multigrid(_in_contact(tmp_path)).operator.coarse_level
+    rng = np.random.default_rng(7)
+    checked = 0
+    for lv in level.levels[:-1]:
+        for m, w, add in ((lv.p, lv.p_weights, True), (lv.r, lv.r_weights, False)):
+            x = wp.array(rng.normal(size=(m.ncol, 3)).astype(np.float32), dtype=wp.vec3)
+            y0 = rng.normal(size=(m.nrow, 3)).astype(np.float32)
+            ya, yb = wp.array(y0, dtype=wp.vec3), wp.array(y0, dtype=wp.vec3)
+            block_kernel, scalar_kernel = ((mgk.bsr_product_add, tk.weighted_product_add) if add
+                                           else (mgk.bsr_product, tk.weighted_product))
+            wp.launch(block_kernel, dim=m.nrow, inputs=[m.offsets, m.columns, m.values, x, ya, 0])
+            wp.launch(scalar_kernel, dim=m.nrow, inputs=[m.offsets, m.columns, w, x, yb, 0])
+            assert np.array_equal(ya.numpy(), yb.numpy())
+            off = w.numpy().copy()
+            off[np.argmax(off)] *= np.float32(1.0 + 1e-6)
+            wp.launch(scalar_kernel, dim=m.nrow, inputs=[m.offsets, m.columns, wp.array(off, dtype=float), x,
+                                                         yc := wp.array(y0, dtype=wp.vec3), 0])
+            assert not np.array_equal(ya.numpy(), yc.numpy())
+            checked += 1
+    assert checked >= 4
+
+
+def test_rebuild_sums_are_the_scatter_bit_for_bit(tmp_path):
+    """The elastic blocks' sum as a gather split over threads (``sum_blocks``) against
+    the sequential scatter it replaces, bit for bit; the contact slots' non-zero flags
+    against numpy's test."""
+    from voxcol.kernels import multigrid as mgk
+
+    mg = _multigrid(_in_contact(tmp_path), threads=2)
+    level = mg.operator.coarse_level
+    _, _, vals_e, index, unique_rows, _ = level._elastic
+    rows, cols, vals = level._triplets
+    u = len(unique_rows)
+    ref = wp.zeros(u, dtype=wp.mat33)
+    wp.launch(mgk.scatter_blocks, dim=index.shape[0], inputs=[index, vals_e, ref])
+    assert np.array_equal(vals.numpy()[:u], ref.numpy())
+    count = rows.shape[0] - u
+    flags = wp.zeros(count, dtype=wp.int32)
+    wp.launch(mgk.nonzero_blocks, dim=count, inputs=[vals, u, flags])
+    expected = np.any(vals.numpy()[u:] != 0.0, axis=(1, 2))
+    assert expected.any() and not expected.all()  # both kinds present: the comparison can fail
+    assert np.array_equal(flags.numpy() != 0, expected)
+
+
+def test_recorded_cycle_follows_the_rebuilds(tmp_path):
+    """The V-cycle's recorded launches are kept between solves on the same levels and
+    recorded again after a rebuild (which replaces the levels' matrices)."""
+    mg = _multigrid(_in_contact(tmp_path))
+    level, ws = mg.operator.coarse_level, mg.pcg.ws
+    first = level._ops(ws.r, ws.z)
+    assert level._ops(ws.r, ws.z) is first
+    level.stale = True
+    mg.assemble(1.0, mg.dt ** 2, mg.dt)
+    assert level._ops(ws.r, ws.z) is not first

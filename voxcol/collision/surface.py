@@ -95,6 +95,11 @@ def new_hits(n: int, device) -> "surface_kernels.Hits":
     return h
 
 
+# Fewer queries than this run on one thread: the fork-join (~10-20 us) would cost about
+# what the second thread saves.
+MIN_SPLIT_QUERIES = 256
+
+
 class _Side:
     """One direction's data: the triangle body, its CSR, its reach and the hits of
     the other body's surface vertices."""
@@ -116,12 +121,15 @@ class _Side:
         self.reach = wp.zeros(1, dtype=float, device=d)
         self.energies = wp.zeros(n, dtype=float, device=d)  # energy()'s per-vertex scratch [J]
 
-    def query(self, data, sorted_side, band: float, law, cell_of=None):
+    def query(self, data, sorted_side, band: float, law, cell_of=None, pool=None):
         """The query body's surface vertices against the triangles found through the
         triangle body's vertices in ``sorted_side``; ``cell_of`` (per triangle-body
         surface vertex, -1 outside the grid) limits the reach to the triangles at
         corners inside the grid (what a query can find) instead of all of them; ``law``
-        (``SurfaceLaw``) says whether to seek crease partners."""
+        (``SurfaceLaw``) says whether to seek crease partners; ``pool`` (a
+        ``WorkerPool``, CPU) splits the queries over its threads, thread k taking
+        queries k, k + T, ... (each query is written by one thread alone and reads
+        nothing another writes, so the hits are the same bit for bit)."""
         d = self.tri_body.device
         wp.launch(surface_kernels.reset_reach, dim=1, inputs=[self.reach, band], device=d)
         if cell_of is not None:
@@ -133,10 +141,17 @@ class _Side:
         elif self.num_triangles:
             wp.launch(surface_kernels.accumulate_reach, dim=self.num_triangles, device=d,
                       inputs=[self.side, self.tri_body.positions, band, self.reach])
-        if self.num_queries:
-            wp.launch(surface_kernels.surface_query, dim=self.num_queries, device=d,
-                      inputs=[data.grid, data.bounds, sorted_side, self.side, self.tri_body.positions,
-                              self.query_body.positions, self.queries, self.reach, band, law, self.hits])
+        if not self.num_queries:
+            return
+        inputs = [data.grid, data.bounds, sorted_side, self.side, self.tri_body.positions, self.query_body.positions,
+                  self.queries, self.reach, band, law, self.hits]
+        n = self.num_queries
+        if pool is None or pool.size == 1 or n < MIN_SPLIT_QUERIES:
+            wp.launch(surface_kernels.surface_query, dim=n, inputs=inputs + [0, 1], device=d)
+            return
+        stride = pool.size
+        pool.run([lambda k=k: wp.launch(surface_kernels.surface_query, dim=len(range(k, n, stride)),
+                                        inputs=inputs + [k, stride], device=d) for k in range(stride)])
 
 
 @dataclass
@@ -184,6 +199,11 @@ class SurfaceEliminator:
         self.margin = law.thickness if margin is None else _checks.positive("margin", margin)
         self.margin_growths = 0
         self._pair = None
+        # A callable returning a ``WorkerPool`` to split the queries over (CPU), or None:
+        # set by the implicit simulator, whose calls come from its own thread alone (the
+        # explicit step detects inside a pool job, where a nested fork-join would wait
+        # on itself).
+        self.query_pool = None
 
     @property
     def stiffness(self) -> float:
@@ -260,10 +280,11 @@ class SurfaceEliminator:
                       inputs=[body_b.positions, body_b.surface_vertices, grid_b.cell_of, grid_b.rank,
                               grid_b.offsets, 1],
                       outputs=[grid_b.sorted_index, grid_b.sorted_positions])
-        to_b.query(data, data.sorted, self.band, self.law)
+        pool = self.query_pool() if self.query_pool is not None else None
+        to_b.query(data, data.sorted, self.band, self.law, pool=pool)
         # B's triangles: the reach of those at corners in the grid only (B is the large
         # body; A's few triangles are all measured).
-        to_a.query(data, grid_b.sorted, self.band, self.law, cell_of=grid_b.cell_of if nb else None)
+        to_a.query(data, grid_b.sorted, self.band, self.law, cell_of=grid_b.cell_of if nb else None, pool=pool)
 
     # -- the eliminator interface -----------------------------------------------------
     def apply(self, detector, body_a, body_b, record_a, record_b):

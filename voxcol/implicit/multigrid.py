@@ -44,6 +44,7 @@ from threadpoolctl import ThreadpoolController
 
 from ..kernels import cg as cgk
 from ..kernels import multigrid as mgk
+from ..kernels import transfer as tk
 from .coarse import RebuildSchedule
 
 
@@ -198,6 +199,16 @@ def merge_layout(part_keys: list[np.ndarray]):
     return merged, [first_pos] + [np.searchsorted(merged, k) for k in part_keys[1:]]
 
 
+def _scalar_weights(a) -> wp.array:
+    """The weights w of a BSR matrix whose every block is w I (the trilinear P and R),
+    one float a block in its order (``voxcol.kernels.transfer``)."""
+    v = a.values.numpy()[: a.nnz]
+    w = v[:, 0, 0].copy()
+    if not (np.array_equal(v, w[:, None, None] * np.eye(3, dtype=v.dtype)[None])):
+        raise ValueError("a transfer block is not a multiple of the identity")
+    return wp.array(w, dtype=float, device=a.values.device)
+
+
 class _Level:
     """One level: its matrix ``a`` (``BlockRows``, after the first assembly), smoother ``dinv``, the
     prolongation ``p`` from the next level and restriction ``r`` (None at the
@@ -211,6 +222,7 @@ class _Level:
         self.x = wp.zeros(size, dtype=wp.vec3, device=device)
         self.y = wp.zeros(size, dtype=wp.vec3, device=device)
         self.p = self.r = None
+        self.p_weights = self.r_weights = None  # P's and R's blocks' weights (``_scalar_weights``)
 
 
 class Multigrid(RebuildSchedule):
@@ -244,6 +256,10 @@ class Multigrid(RebuildSchedule):
         self.host_updates: list = []  # terms.RankOne, from the rank-one terms' coarse()
         self._triplets = None
         self._elastic = None
+        self._elastic_sum = None  # (host ends, device ends, triplet order) of the elastic blocks' sum
+        self._nonzero = None  # the contact slots' blocks' non-zero flags (``_contact_blocks``)
+        self._version = 0  # bumped when the levels' matrices are replaced (``_ops``)
+        self._cycle = None  # ((r, z, version, pool), recorded cycle) of the last ``_ops``
         self._maps = None  # the elastic parts' GalerkinMap a level, found once after build_levels
         self._prolongations = []  # P of each level as (rows, cols, weights)
 
@@ -268,6 +284,7 @@ class Multigrid(RebuildSchedule):
         self.mask = free.copy()
         self.levels = [_Level(op.num_dofs, d)]
         self._maps, self._prolongations = None, []
+        self._version += 1
         # Per body: its level-l node positions and their global index at that level.
         bodies = []
         for b in op.model.bodies:
@@ -302,6 +319,8 @@ class Multigrid(RebuildSchedule):
             fine_level.r = wps.bsr_transposed(fine_level.p)
             fine_level.p_offsets = fine_level.p.offsets.numpy()[: fine + 1].copy()
             fine_level.r_offsets = fine_level.r.offsets.numpy()[: count + 1].copy()
+            fine_level.p_weights = _scalar_weights(fine_level.p)
+            fine_level.r_weights = _scalar_weights(fine_level.r)
             self.levels.append(coarse)
             bodies = grown
             if 3 * count <= self.max_unknowns:
@@ -323,20 +342,27 @@ class Multigrid(RebuildSchedule):
         self._launch_elastic(1.0, 1.0, 1.0, rows, cols, vals)
         keys = rows.numpy().astype(np.int64) * n + cols.numpy()
         unique, index = np.unique(keys, return_inverse=True)
-        self._elastic = (rows, cols, vals, wp.array(index.reshape(-1).astype(np.int32), dtype=wp.int32, device=d),
+        index = index.reshape(-1)
+        self._elastic = (rows, cols, vals, wp.array(index.astype(np.int32), dtype=wp.int32, device=d),
                          (unique // n).astype(np.int32), (unique % n).astype(np.int32))
+        # The sum of the triplets into their blocks as a gather (``sum_blocks``): each
+        # block's triplets in ascending order, as the sequential scatter adds them.
+        ends = np.concatenate([[0], np.cumsum(np.bincount(index, minlength=len(unique)))])
+        self._elastic_sum = (ends, wp.array(ends[1:].astype(np.int32), dtype=wp.int32, device=d),
+                             wp.array(np.argsort(index, kind="stable").astype(np.int32), dtype=wp.int32, device=d))
 
     def _launch_elastic(self, cm, ck, cc, rows, cols, vals):
         op, d, n = self.op, self.op.device, self.op.num_dofs
         m, sj = op.model, op.spring_jac
         wp.launch(mgk.mass_triplets, dim=n, inputs=[op.mass, op.mask, cm, rows, cols, vals], device=d)
+        # Each element writes its own triplets: split over the threads by triplets.
         if m.num_springs:
-            wp.launch(mgk.spring_triplets, dim=m.num_springs, device=d,
-                      inputs=[m.springs.pairs, sj.n, sj.ks, sj.kg, sj.c, op.mask, ck, cc, n, rows, cols, vals])
+            self._row_kernel(mgk.spring_triplets, 4 * np.arange(m.num_springs + 1),
+                             [m.springs.pairs, sj.n, sj.ks, sj.kg, sj.c, op.mask, ck, cc, n, rows, cols, vals], False)
         if m.num_cells:
-            wp.launch(mgk.cell_triplets, dim=m.num_cells, device=d,
-                      inputs=[m.cells.corners, op.cell_grad, op.cell_kv, op.mask, ck, n + 4 * m.num_springs,
-                              rows, cols, vals])
+            self._row_kernel(mgk.cell_triplets, 64 * np.arange(m.num_cells + 1),
+                             [m.cells.corners, op.cell_grad, op.cell_kv, op.mask, ck, n + 4 * m.num_springs,
+                              rows, cols, vals], False)
 
     def _level_maps(self):
         """Each level's elastic part R A_el P through a map found once (level 1 from the
@@ -398,8 +424,9 @@ class Multigrid(RebuildSchedule):
                               wp.zeros(total, dtype=wp.mat33, device=d))
         rows, cols, vals = self._triplets
         self._launch_elastic(cm, ck, cc, rows_e, cols_e, vals_e)
-        vals.zero_()
-        wp.launch(mgk.scatter_blocks, dim=index.shape[0], inputs=[index, vals_e, vals], device=d)
+        # Every elastic block is written by the sum, every slot block by contact_triplets.
+        ends, ends_d, src = self._elastic_sum
+        self._row_kernel(mgk.sum_blocks, ends, [ends_d, src, vals_e, vals], False)
         if op.num_slots:
             wp.launch(mgk.contact_triplets, dim=op.num_slots, device=d,
                       inputs=[op.contact_jac, op.mask, ck, cc, u, rows, cols, vals])
@@ -410,13 +437,19 @@ class Multigrid(RebuildSchedule):
         rows, cols, vals = self._triplets
         if rows.shape[0] == u:
             return np.zeros(0, np.int64), np.zeros(0, np.int64), None
-        v = vals[u:].numpy()  # the slots' part only: on CUDA a copy
-        keep = np.flatnonzero(np.any(v != 0.0, axis=(1, 2)))
+        d, count = self.op.device, rows.shape[0] - u
+        # The non-zero test on the device: on the host, numpy's any over the 16 blocks a
+        # slot (mostly empty) took 10 ms a rebuild on implant_inflate.
+        if self._nonzero is None or self._nonzero.shape[0] != count:
+            self._nonzero = wp.empty(count, dtype=wp.int32, device=d)
+        wp.launch(mgk.nonzero_blocks, dim=count, inputs=[vals, u, self._nonzero], device=d)
+        keep = np.flatnonzero(self._nonzero.numpy())
         if not len(keep):
             return np.zeros(0, np.int64), np.zeros(0, np.int64), None
-        d = self.op.device
-        return (rows[u:].numpy()[keep].astype(np.int64), cols[u:].numpy()[keep].astype(np.int64),
-                wp.array(v[keep], dtype=wp.mat33, device=d))
+        kept = wp.empty(len(keep), dtype=wp.mat33, device=d)
+        wp.launch(mgk.gather_blocks, dim=len(keep), device=d,
+                  inputs=[wp.array((keep + u).astype(np.int32), dtype=wp.int32, device=d), vals, kept])
+        return rows[u:].numpy()[keep].astype(np.int64), cols[u:].numpy()[keep].astype(np.int64), kept
 
     def _merged(self, level: int, parts: list) -> BlockRows:
         """A level's matrix from its parts [(sorted unique keys, device values)] with
@@ -470,6 +503,7 @@ class Multigrid(RebuildSchedule):
         self._coarsest_inverse = spd_inverse(0.5 * (a + a.T))
         self.assemble_coarsest(cm, ck, cc)
         self.rebuilds += 1
+        self._version += 1  # new level matrices: a recorded cycle reads the old ones
         self.rebuild_seconds += time.perf_counter() - start
 
     def assemble_coarsest(self, cm, ck, cc):
@@ -549,12 +583,14 @@ class Multigrid(RebuildSchedule):
                 launch(mgk.jacobi_sweep, level.a.row_offsets, bsr(level.a) + [level.dinv, b, x, y])
                 x, y = y, x
             launch(mgk.bsr_residual, level.a.row_offsets, bsr(level.a) + [x, b, y])
-            launch(mgk.bsr_product, level.r_offsets, bsr(level.r) + [y, bs[k + 1]])
+            launch(tk.weighted_product, level.r_offsets,
+                   [level.r.offsets, level.r.columns, level.r_weights, y, bs[k + 1]])
             current[k], spare[k] = x, y
         ops.append(self._coarse_solve_op(levels[-1]))
         for k in range(len(levels) - 2, -1, -1):
             level, b, x, y = levels[k], bs[k], current[k], spare[k]
-            launch(mgk.bsr_product_add, level.p_offsets, bsr(level.p) + [current[k + 1], x])
+            launch(tk.weighted_product_add, level.p_offsets,
+                   [level.p.offsets, level.p.columns, level.p_weights, current[k + 1], x])
             for sweep in range(self.sweeps):
                 out = z if (k == 0 and sweep == self.sweeps - 1) else y
                 launch(mgk.jacobi_sweep, level.a.row_offsets, bsr(level.a) + [level.dinv, b, x, out])
@@ -563,10 +599,23 @@ class Multigrid(RebuildSchedule):
         return ops
 
     def _ops(self, r, z) -> list:
+        """The cycle z = V r as recorded launches, kept while the levels' matrices are
+        those they were recorded on (``_version``, bumped by every rebuild): a solve
+        needs it twice (its first direction and its iterations), and recording the
+        cycle's launches took 1.4-1.6 ms each time (implant_inflate), more than a
+        tenth of a CG iteration."""
+        cached = self._cycle
+        if cached is not None:
+            (r0, z0, version, pool), ops = cached
+            if r0 is r and z0 is z and version == self._version and pool is self.op.pool:
+                return ops
         if len(self.levels) == 1:  # nothing coarser: the dense solve is the whole cycle
             only = self.levels[0]
-            return [lambda: wp.copy(only.b, r), self._coarse_solve_op(only), lambda: wp.copy(z, only.x)]
-        return self.cycle_ops(r, z)
+            ops = [lambda: wp.copy(only.b, r), self._coarse_solve_op(only), lambda: wp.copy(z, only.x)]
+        else:
+            ops = self.cycle_ops(r, z)
+        self._cycle = ((r, z, self._version, self.op.pool), ops)
+        return ops
 
     def apply(self, r, z):
         """z = V r, now (tests, and the Newton fallback's checks)."""

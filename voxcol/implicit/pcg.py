@@ -62,18 +62,25 @@ class PCG:
         wp.launch(cgk.residual_start, dim=op.num_dofs, device=op.device,
                   inputs=[b, ws.ap, op.mask, op.pinv, reference, ws.r, ws.z, ws.p, ws.sc])
 
-    def solve(self, b, dv, cm: float, ck: float, cc: float, warm: bool) -> tuple[int, float, bool]:
+    def solve(self, b, dv, cm: float, ck: float, cc: float, warm: bool,
+              zero_start: bool = False) -> tuple[int, float, bool]:
         """dv: on entry the prescribed velocity changes of constrained vertices and the
         start value of the free ones; on exit the solution. Returns (iterations,
         relative residual, converged). The reference norm is that of the right-hand
-        side less the prescribed part alone."""
+        side less the prescribed part alone. zero_start: the caller zeroed dv and
+        prescribed nothing (a load step's direction), so A z_p = 0 is not formed (a
+        product of zeros: the same residual, up to the sign of a zero)."""
         op, ws = self.op, self.ws
         d, n = op.device, op.num_dofs
         # |S (b - A z_p)|^2, z_p = the constrained part of dv.
-        wp.copy(ws.z, dv)
-        wp.launch(cgk.mask_vector, dim=n, inputs=[ws.z, op.mask, 0], device=d)
         wp.launch(cgk.zero_scalars, dim=1, inputs=[ws.sc, ws.count], device=d)
-        self._start(b, ws.z, 1, cm, ck, cc)
+        if zero_start:
+            ws.ap.zero_()
+            self._start(b, None, 1, cm, ck, cc)
+        else:
+            wp.copy(ws.z, dv)
+            wp.launch(cgk.mask_vector, dim=n, inputs=[ws.z, op.mask, 0], device=d)
+            self._start(b, ws.z, 1, cm, ck, cc)
         ref_sq = ws.scalar(CGScalar.REFERENCE)
         if not ref_sq > self.atol ** 2:
             wp.launch(cgk.mask_vector, dim=n, inputs=[dv, op.mask, 0], device=d)

@@ -124,6 +124,10 @@ class ImplicitSimulator(QuasiStatic, Newton, Simulator):
                                                                                       multigrid_sweeps))
             elif self.preconditioner == "two_level" and self.coarse:
                 op.coarse_level = TwoLevel(op, self.coarse, self.max_coarse_unknowns, self.coarse_refresh)
+            if d.is_cpu and self.threads > 1:  # detections run from this thread: their queries split over the pool
+                for col in self.collisions:
+                    if hasattr(col.eliminator, "query_pool"):
+                        col.eliminator.query_pool = op.worker_pool
             self.pcg = PCG(op, tolerance=self.tolerance, atol=self.atol, max_iterations=self.max_iterations,
                            check_every=self.check_every, solver=solver)
             self.num_dofs = n = op.num_dofs
@@ -242,10 +246,12 @@ class ImplicitSimulator(QuasiStatic, Newton, Simulator):
             wp.launch(cgk.mask_vector, dim=n, inputs=[self.dv, op.mask, 1], device=d)
         else:
             self.dv.zero_()
-        if t0 is not None and t1 is not None and t1 > t0:
+        warm = self.warm_start and not quasi_static
+        prescribed = t0 is not None and t1 is not None and t1 > t0
+        if prescribed:
             for drv in self.drivers:
                 drv.prescribe(self.dv, t0, t1)
-        it, res, ok = self.pcg.solve(self.b, self.dv, cm, ck, cc, warm=self.warm_start and not quasi_static)
+        it, res, ok = self.pcg.solve(self.b, self.dv, cm, ck, cc, warm=warm, zero_start=not warm and not prescribed)
         wp.copy(self.dv_prev, self.dv)
         if integrate:
             wp.launch(cgk.integrate, dim=n, inputs=[m.positions, m.velocities, self.dv, op.mask, h], device=d)
