@@ -112,6 +112,17 @@ def filter_dot(y: wp.array(dtype=wp.vec3), p: wp.array(dtype=wp.vec3), mask: wp.
     wp.atomic_add(sc, PAP, wp.dot(p[i], yi))
 
 
+@wp.kernel
+def add_filter_dot(y: wp.array(dtype=wp.vec3), b: wp.array(dtype=wp.vec3), p: wp.array(dtype=wp.vec3),
+                   mask: wp.array(dtype=float), sc: wp.array(dtype=float)):
+    """y = S (y + b); p.y into sc[PAP]: ``add_vectors`` then ``filter_dot`` in one pass
+    (the same operations in the same order)."""
+    i = wp.tid()
+    yi = mask[i] * (y[i] + b[i])
+    y[i] = yi
+    wp.atomic_add(sc, PAP, wp.dot(p[i], yi))
+
+
 @wp.func
 def cg_step_vertex(
     i: int,

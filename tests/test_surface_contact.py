@@ -587,3 +587,32 @@ def test_a_detection_at_the_same_positions_is_skipped_and_changes_nothing(monkey
     col.eliminator.law.stiffness = 2.0 * col.eliminator.law.stiffness  # any field of the law detects anew
     col.apply()
     assert len(calls) == 4
+
+
+def test_queries_split_over_threads_find_the_same_hits_bit_for_bit(monkeypatch):
+    """The surface queries split over a worker pool (``query_pool``: query k + i T on
+    thread k) write every field of the hits exactly as one launch over all queries
+    does, with and without the crease blend, on a pressed pair with hits on both
+    sides."""
+    from voxcol.collision import surface as surface_module
+    from voxcol.parallel import WorkerPool
+
+    monkeypatch.setattr(surface_module, "MIN_SPLIT_QUERIES", 1)  # the pair is small: split it anyway
+    a, b, col = _pressed_pair("cpu")
+    pool = WorkerPool(2)
+    el = col.eliminator
+    try:
+        for blend in (0, 1):
+            el.law.crease_blend = blend
+            found = []
+            for query_pool in (None, lambda: pool):
+                el.query_pool = query_pool
+                col._forget_detection()
+                col.apply()
+                found.append([getattr(side.hits, name).numpy().copy() for side in el._pair.sides
+                              for name in side.hits._cls.vars])
+            assert all(np.array_equal(x, y) for x, y in zip(*found))
+            tri = [h for h in found[1][::len(found[1]) // 2]]  # each side's triangle ids
+            assert all((t >= 0).sum() > 5 for t in tri)
+    finally:
+        pool.close()

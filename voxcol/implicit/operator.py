@@ -160,12 +160,17 @@ class Operator:
             ops += term.product_ops(self, t, p, y, ck, cc, record)
         return [op for op in ops if op is not None]
 
-    def product_ops(self, p, y, cm, ck, cc, record: bool) -> list:
+    def product_ops(self, p, y, cm, ck, cc, record: bool, filter_dot=None) -> list:
         """The product y = cm M p + ck K p + cc C p (unfiltered): run now when not
         ``record``, else returned as replays. Threads run their parts at once, then
-        the private buffers are added in thread order."""
+        the private buffers are added in thread order. filter_dot: (q, sc), recording
+        only: then y = S y and q.y into sc[PAP] as well (CG's ``filter_dot``, fused
+        into the last buffer's addition where there are threads)."""
         if self.threads == 1:
-            return self._thread_ops(0, p, y, cm, ck, cc, record)
+            ops = self._thread_ops(0, p, y, cm, ck, cc, record)
+            if filter_dot is not None:
+                ops.append(self.op(cgk.filter_dot, self.num_dofs, [y, filter_dot[0], self.mask, filter_dot[1]], True))
+            return ops
         pool = self.worker_pool()
         if not record:
             pool.run([lambda t=t: self._thread_ops(t, p, y, cm, ck, cc, False) for t in range(self.threads)])
@@ -174,8 +179,11 @@ class Operator:
             return []
         parts = [self._thread_ops(t, p, y, cm, ck, cc, True) for t in range(self.threads)]
         jobs = [lambda ops=ops: [op() for op in ops] for ops in parts]
-        return [lambda: pool.run(jobs)] + [self.op(cgk.add_vectors, self.num_dofs, [y, partial], True)
-                                                 for partial in self.partials]
+        adds = [self.op(cgk.add_vectors, self.num_dofs, [y, partial], True) for partial in self.partials]
+        if filter_dot is not None:  # one pass less an iteration
+            q, sc = filter_dot
+            adds[-1] = self.op(cgk.add_filter_dot, self.num_dofs, [y, self.partials[-1], q, self.mask, sc], True)
+        return [lambda: pool.run(jobs)] + adds
 
     def worker_pool(self) -> WorkerPool:
         """The CPU threads (``threads``) the product and the multigrid's row kernels are

@@ -99,8 +99,7 @@ class PCG:
             return 0, math.sqrt(rr / ref_sq), True
         # One iteration's launches, recorded once per solve and replayed.
         iteration = [op.op(cgk.cg_roll, 1, [ws.sc], True)]
-        iteration += op.product_ops(ws.p, ws.ap, cm, ck, cc, record=True)
-        iteration.append(op.op(cgk.filter_dot, n, [ws.ap, ws.p, op.mask, ws.sc], True))
+        iteration += op.product_ops(ws.p, ws.ap, cm, ck, cc, record=True, filter_dot=(ws.p, ws.sc))
         if level is not None:
             iteration += level.iteration_ops(ws, dv)
         else:
