@@ -396,3 +396,23 @@ def test_a_load_step_starts_from_the_last_two_extrapolated(device):
     # both within 1e-6 N of the same equilibrium: measured 3.6e-8 m apart, the load steps
     # having moved vertices 5.4e-5 m
     assert np.abs(x - y).max() < 1e-6 < 1e-5 < moved
+
+
+def test_spring_energy_split_over_threads_is_the_one_launch_sum_bit_for_bit():
+    """The implicit simulator splits the springs' energies over its threads
+    (``SpringTerm.energy_pool``): the sum is the single launch's bit for bit, and a
+    1e-6 m move of one vertex changes it (the comparison can fail)."""
+    sim = _pressed("cpu", threads=2)
+    term = sim.spring_term
+    assert term.energy_pool is not None
+    split = term.energy()
+    pool, term.energy_pool = term.energy_pool, None
+    single = term.energy()
+    assert split == single and split > 0.0
+    x = sim.model.positions.numpy().copy()
+    x[-1, 2] += 1e-6
+    sim.model.positions.assign(x)
+    moved = term.energy()
+    term.energy_pool = pool
+    assert term.energy() == moved != single
+    sim.close()

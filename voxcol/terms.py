@@ -34,6 +34,7 @@ from .kernels import cells as cell_kernels
 from .kernels import coarse as coarse_kernels
 from .kernels import implicit as ik
 from .kernels import springs as spring_kernels
+from .parallel import split_range
 
 
 class RankOne:
@@ -126,6 +127,10 @@ class SpringTerm(ForceTerm):
 
     def __init__(self, model):
         self.model = model
+        # A callable returning a ``WorkerPool`` to split ``energy`` over (CPU), or None:
+        # set by the implicit simulator, which calls it from its own thread alone.
+        self.energy_pool = None
+        self._energies = None
 
     def bodies(self) -> tuple:
         return tuple(self.model.bodies)
@@ -142,8 +147,22 @@ class SpringTerm(ForceTerm):
             self.launch_range(0, self.model.num_springs, self.model.forces)
 
     def energy(self) -> float:
+        """Every spring's energy [J], summed in float64 in spring order; with
+        ``energy_pool`` the springs' energies are computed in ranges, one a thread (each
+        spring writes its own entry: the same sum bit for bit)."""
         m = self.model
-        return summed_energy(spring_kernels.spring_energies, m.num_springs, [m.springs, m.positions], m.device)
+        pool = self.energy_pool() if self.energy_pool is not None else None
+        if pool is None or pool.size == 1 or m.num_springs < pool.size:
+            return summed_energy(spring_kernels.spring_energies, m.num_springs, [m.springs, m.positions], m.device)
+        if self._energies is None:
+            self._energies = wp.zeros(m.num_springs, dtype=float, device=m.device)
+        out = self._energies
+        ranges = split_range(m.num_springs, [1.0] * pool.size)
+        pool.run([lambda lo=lo, hi=hi: wp.launch(spring_kernels.spring_energies, dim=hi - lo, device=m.device,
+                                                 inputs=[spring_slice(m.springs, lo, hi), m.positions],
+                                                 outputs=[out[lo:hi]]) if hi > lo else None
+                  for lo, hi in ranges])
+        return float(out.numpy().astype(np.float64).sum())
 
     def stability_rows(self, body):
         """Per vertex: sum of 2 k_t and 2 c over its springs, k_t each spring's tangent

@@ -124,10 +124,11 @@ class ImplicitSimulator(QuasiStatic, Newton, Simulator):
                                                                                       multigrid_sweeps))
             elif self.preconditioner == "two_level" and self.coarse:
                 op.coarse_level = TwoLevel(op, self.coarse, self.max_coarse_unknowns, self.coarse_refresh)
-            if d.is_cpu and self.threads > 1:  # detections run from this thread: their queries split over the pool
+            if d.is_cpu and self.threads > 1:  # called from this thread: detections and spring energies split
                 for col in self.collisions:
                     if hasattr(col.eliminator, "query_pool"):
                         col.eliminator.query_pool = op.worker_pool
+                self.spring_term.energy_pool = op.worker_pool
             self.pcg = PCG(op, tolerance=self.tolerance, atol=self.atol, max_iterations=self.max_iterations,
                            check_every=self.check_every, solver=solver)
             self.num_dofs = n = op.num_dofs
@@ -236,7 +237,10 @@ class ImplicitSimulator(QuasiStatic, Newton, Simulator):
         cm, ck, cc = 1.0 + h * beta, h * h, h
         self.assemble(cm, ck, cc)  # adds the spring forces into f
         ws = self.pcg.ws  # K v0 for the right-hand side, in the CG's product vector
-        self.product(m.velocities, ws.ap, 0.0, 1.0, 0.0)
+        if quasi_static:  # from rest: K 0 is zero (up to the sign of a zero), not formed
+            ws.ap.zero_()
+        else:
+            self.product(m.velocities, ws.ap, 0.0, 1.0, 0.0)
         wp.launch(cgk.rhs, dim=n, device=d,
                   inputs=[m.forces, m.masses, m.velocities, ws.ap, m.velocities, wp.vec3(*self.gravity), beta, 0.0, h,
                           self.b])
