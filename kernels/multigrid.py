@@ -147,16 +147,19 @@ def nonzero_blocks(vals: wp.array(dtype=wp.mat33), base: int, flags: wp.array(dt
 
 
 @wp.kernel
-def gather_blocks(index: wp.array(dtype=wp.int32), vals: wp.array(dtype=wp.mat33), out: wp.array(dtype=wp.mat33)):
-    """out[k] = vals[index[k]]: a subset of blocks, compacted."""
-    k = wp.tid()
+def gather_blocks(index: wp.array(dtype=wp.int32), vals: wp.array(dtype=wp.mat33), out: wp.array(dtype=wp.mat33),
+                  first: int):
+    """out[k] = vals[index[k]]: a subset of blocks, compacted (k from ``first``)."""
+    k = wp.tid() + first
     out[k] = vals[index[k]]
 
 
 @wp.kernel
-def place_blocks(position: wp.array(dtype=wp.int32), vals: wp.array(dtype=wp.mat33), out: wp.array(dtype=wp.mat33)):
-    """out[position[k]] = vals[k]: a part's blocks into their places in a merged pattern."""
-    k = wp.tid()
+def place_blocks(position: wp.array(dtype=wp.int32), vals: wp.array(dtype=wp.mat33), out: wp.array(dtype=wp.mat33),
+                 first: int):
+    """out[position[k]] = vals[k]: a part's blocks into their places in a merged pattern
+    (k from ``first``; positions are distinct, so any split writes the same)."""
+    k = wp.tid() + first
     out[position[k]] = vals[k]
 
 
@@ -179,12 +182,13 @@ def galerkin_gather(ends: wp.array(dtype=wp.int32), src: wp.array(dtype=wp.int32
 # -- per-level work on block-sparse rows -------------------------------------------------
 @wp.kernel
 def l1_inverse(offsets: wp.array(dtype=wp.int32), columns: wp.array(dtype=wp.int32),
-               values: wp.array(dtype=wp.mat33), dinv: wp.array(dtype=wp.mat33)):
+               values: wp.array(dtype=wp.mat33), dinv: wp.array(dtype=wp.mat33), first: int):
     """The l1 block-Jacobi smoother (Baker, Falgout, Kolev, Yang 2011): the inverse of
     A_ii + sum_{j != i} |A_ij|_F I. D_l1 - A is positive semi-definite (each pair i, j
     adds |A_ij| (|x_i|^2 + |x_j|^2) - 2 x_i.A_ij x_j >= 0), so the smoother converges
-    in the A-norm with no eigenvalue estimate and the V-cycle is SPD."""
-    i = wp.tid()
+    in the A-norm with no eigenvalue estimate and the V-cycle is SPD (rows from
+    ``first``)."""
+    i = wp.tid() + first
     d = wp.mat33(0.0)
     off = float(0.0)
     for k in range(offsets[i], offsets[i + 1]):

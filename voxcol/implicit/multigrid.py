@@ -111,6 +111,14 @@ def _expand(off: np.ndarray, r: np.ndarray):
     return item, np.repeat(off[r], lens) + within
 
 
+def sorted_prolongation(p_rows, p_cols, p_weights, n_fine: int) -> tuple:
+    """P's triplets in row order (stable) and its row offsets: (rows, cols, weights,
+    offsets), what ``GalerkinMap`` expands a fine block's rows through."""
+    order = np.argsort(p_rows, kind="stable")
+    pr = p_rows[order]
+    return pr, p_cols[order], p_weights[order], np.concatenate([[0], np.cumsum(np.bincount(pr, minlength=n_fine))])
+
+
 class GalerkinMap:
     """R A P for A's blocks at (rows, cols) (in any order, repeats allowed) and the
     trilinear P given as triplets (p_rows, p_cols, p_weights), found once from the
@@ -120,10 +128,8 @@ class GalerkinMap:
     (row * n_coarse + col, sorted). Entries are summed in the order they are generated
     (rows of P in order), so a product is the same whichever threads run it."""
 
-    def __init__(self, rows, cols, p_rows, p_cols, p_weights, n_fine: int, n_coarse: int, device):
-        order = np.argsort(p_rows, kind="stable")
-        pr, pc, pw = p_rows[order], p_cols[order], p_weights[order]
-        off = np.concatenate([[0], np.cumsum(np.bincount(pr, minlength=n_fine))])
+    def __init__(self, rows, cols, p_rows, p_cols, p_weights, n_fine: int, n_coarse: int, device, p_sorted=None):
+        pr, pc, pw, off = p_sorted if p_sorted is not None else sorted_prolongation(p_rows, p_cols, p_weights, n_fine)
         e1, a = _expand(off, np.asarray(rows, dtype=np.int64))
         e2, b = _expand(off, np.asarray(cols, dtype=np.int64)[e1])
         src, a = e1[e2], a[e2]
@@ -261,6 +267,7 @@ class Multigrid(RebuildSchedule):
         self._version = 0  # bumped when the levels' matrices are replaced (``_ops``)
         self._cycle = None  # ((r, z, version, pool), recorded cycle) of the last ``_ops``
         self._maps = None  # the elastic parts' GalerkinMap a level, found once after build_levels
+        self._p_sorted = []  # each level's P in row order (``sorted_prolongation``), with the maps
         self._prolongations = []  # P of each level as (rows, cols, weights)
 
     # -- when to rebuild ----------------------------------------------------------------
@@ -375,9 +382,11 @@ class Multigrid(RebuildSchedule):
         self._fine_elastic = (unique_rows[kept].astype(np.int64) * n + unique_cols[kept],
                               wp.array(kept.astype(np.int32), dtype=wp.int32, device=d))
         maps, rows, cols = [], unique_rows, unique_cols
+        self._p_sorted = []
         for k, (pr, pc, pw) in enumerate(self._prolongations):
             fine, coarse = self.levels[k].size, self.levels[k + 1].size
-            maps.append(GalerkinMap(rows, cols, pr, pc, pw, fine, coarse, d))
+            self._p_sorted.append(sorted_prolongation(pr, pc, pw, fine))
+            maps.append(GalerkinMap(rows, cols, pr, pc, pw, fine, coarse, d, p_sorted=self._p_sorted[-1]))
             rows, cols = maps[-1].keys // coarse, maps[-1].keys % coarse
         self._maps = maps
 
@@ -448,7 +457,7 @@ class Multigrid(RebuildSchedule):
             return np.zeros(0, np.int64), np.zeros(0, np.int64), None
         kept = wp.empty(len(keep), dtype=wp.mat33, device=d)
         wp.launch(mgk.gather_blocks, dim=len(keep), device=d,
-                  inputs=[wp.array((keep + u).astype(np.int32), dtype=wp.int32, device=d), vals, kept])
+                  inputs=[wp.array((keep + u).astype(np.int32), dtype=wp.int32, device=d), vals, kept, 0])
         return rows[u:].numpy()[keep].astype(np.int64), cols[u:].numpy()[keep].astype(np.int64), kept
 
     def _merged(self, level: int, parts: list) -> BlockRows:
@@ -461,8 +470,10 @@ class Multigrid(RebuildSchedule):
             if not len(keys):
                 continue
             index = wp.array(pos.astype(np.int32), dtype=wp.int32, device=d)
-            kernel = mgk.place_blocks if k == 0 else mgk.scatter_blocks
-            wp.launch(kernel, dim=len(keys), inputs=[index, vals, a.values], device=d)
+            if k == 0:  # distinct places: split over the threads
+                self._row_kernel(mgk.place_blocks, np.arange(len(keys) + 1), [index, vals, a.values], False)
+            else:  # added in their order
+                wp.launch(mgk.scatter_blocks, dim=len(keys), inputs=[index, vals, a.values], device=d)
         return a
 
     def assemble(self, cm, ck, cc):
@@ -478,7 +489,7 @@ class Multigrid(RebuildSchedule):
         u = len(self._elastic[4])
         fine_keys, kept = self._fine_elastic
         kept_vals = wp.empty(len(fine_keys), dtype=wp.mat33, device=d)
-        wp.launch(mgk.gather_blocks, dim=len(fine_keys), inputs=[kept, vals, kept_vals], device=d)
+        self._row_kernel(mgk.gather_blocks, np.arange(len(fine_keys) + 1), [kept, vals, kept_vals], False)
         c_rows, c_cols, c_vals = self._contact_blocks(u)
         self.levels[0].a = self._merged(0, [(fine_keys, kept_vals), (c_rows * n + c_cols, c_vals)])
         elastic_vals = vals  # level 0's elastic blocks, the first u of the triplets
@@ -489,7 +500,9 @@ class Multigrid(RebuildSchedule):
             parts = [(m.keys, e_next)]
             if len(c_rows):
                 pr, pc, pw = self._prolongations[k]
-                cm_ = GalerkinMap(c_rows, c_cols, pr, pc, pw, self.levels[k].size, coarse, d)
+                # P's sort is the same at every rebuild: found once (_level_maps)
+                cm_ = GalerkinMap(c_rows, c_cols, pr, pc, pw, self.levels[k].size, coarse, d,
+                                  p_sorted=self._p_sorted[k])
                 c_next = wp.empty(len(cm_.keys), dtype=wp.mat33, device=d)
                 self._gather(cm_, c_vals, c_next)
                 c_rows, c_cols, c_vals = cm_.keys // coarse, cm_.keys % coarse, c_next
@@ -497,8 +510,8 @@ class Multigrid(RebuildSchedule):
             self.levels[k + 1].a = self._merged(k + 1, parts)
             elastic_vals = e_next
         for level in self.levels:
-            wp.launch(mgk.l1_inverse, dim=level.size, inputs=[level.a.offsets, level.a.columns, level.a.values,
-                                                               level.dinv], device=d)
+            self._row_kernel(mgk.l1_inverse, level.a.row_offsets,  # each row its own: split by blocks
+                             [level.a.offsets, level.a.columns, level.a.values, level.dinv], False)
         a = self._dense(self.levels[-1].a)
         self._coarsest_inverse = spd_inverse(0.5 * (a + a.T))
         self.assemble_coarsest(cm, ck, cc)
