@@ -278,6 +278,19 @@ def cg_update_residual(p: wp.array(dtype=wp.vec3), ap: wp.array(dtype=wp.vec3), 
 
 
 @wp.kernel
+def cg_update_residual_smooth(p: wp.array(dtype=wp.vec3), ap: wp.array(dtype=wp.vec3), sc: wp.array(dtype=float),
+                              x: wp.array(dtype=wp.vec3), r: wp.array(dtype=wp.vec3),
+                              dinv: wp.array(dtype=wp.mat33), x0: wp.array(dtype=wp.vec3)):
+    """``cg_update_residual`` and the V-cycle's first smoothing step x0 = D^-1 r
+    (``jacobi_start`` on the finest level) at the same vertex: one pass instead of two,
+    the same numbers."""
+    i = wp.tid()
+    ri = cg_step_vertex(i, p, ap, sc, x, r)
+    wp.atomic_add(sc, RR, wp.dot(ri, ri))
+    x0[i] = dinv[i] * ri
+
+
+@wp.kernel
 def clear_rz(sc: wp.array(dtype=float)):
     sc[RZ_NEW] = 0.0
 

@@ -400,3 +400,25 @@ def test_recorded_cycle_follows_the_rebuilds(tmp_path):
     level.stale = True
     mg.assemble(1.0, mg.dt ** 2, mg.dt)
     assert level._ops(ws.r, ws.z) is not first
+
+
+def test_cycle_started_by_the_cg_update_is_the_whole_cycle_bit_for_bit(tmp_path):
+    """CG's update writes the finest level's first sweep D^-1 r itself
+    (``cg_update_residual_smooth``) and the cycle skips it: z is the whole cycle's bit
+    for bit (here with alpha = 0, p.Ap = 0, so r is left as it is)."""
+    from voxcol.kernels import multigrid as mgk
+
+    mg = _multigrid(_in_contact(tmp_path))
+    level, ws, n = mg.operator.coarse_level, mg.pcg.ws, mg.num_dofs
+    rng = np.random.default_rng(3)
+    ws.r.assign(rng.normal(size=(n, 3)).astype(np.float32))
+    level.apply(ws.r, ws.z)
+    whole = ws.z.numpy().copy()
+    ws.z.zero_()
+    level.levels[0].x.zero_()
+    ws.sc.zero_()
+    wp.launch(mgk.cg_update_residual_smooth, dim=n,
+              inputs=[ws.p, ws.ap, ws.sc, mg.dv, ws.r, level.levels[0].dinv, level.levels[0].x])
+    for step in level._ops(ws.r, ws.z, started=True):
+        step()
+    assert np.array_equal(ws.z.numpy(), whole) and np.abs(whole).max() > 0.0

@@ -265,7 +265,7 @@ class Multigrid(RebuildSchedule):
         self._elastic_sum = None  # (host ends, device ends, triplet order) of the elastic blocks' sum
         self._nonzero = None  # the contact slots' blocks' non-zero flags (``_contact_blocks``)
         self._version = 0  # bumped when the levels' matrices are replaced (``_ops``)
-        self._cycle = None  # ((r, z, version, pool), recorded cycle) of the last ``_ops``
+        self._cycle = {}  # started -> ((r, z, version, pool), recorded cycle) of the last ``_ops``
         self._maps = None  # the elastic parts' GalerkinMap a level, found once after build_levels
         self._p_sorted = []  # each level's P in row order (``sorted_prolongation``), with the maps
         self._prolongations = []  # P of each level as (rows, cols, weights)
@@ -571,10 +571,12 @@ class Multigrid(RebuildSchedule):
         return wp.launch(mgk.dense_solve, dim=level.size, inputs=[self.inverse, level.b, level.x], device=d,
                          record_cmd=True).launch
 
-    def cycle_ops(self, r, z) -> list:
+    def cycle_ops(self, r, z, started: bool = False) -> list:
         """z = V r: the recorded launches of one V-cycle from the fine residual r.
         ``sweeps`` Jacobi sweeps down (the first from zero: D^-1 b) and as many up, so
-        the cycle is symmetric; each level ping-pongs between its ``x`` and ``y``."""
+        the cycle is symmetric; each level ping-pongs between its ``x`` and ``y``.
+        started: the finest level's first sweep D^-1 r is already in its ``x`` (CG's
+        update writes it, ``iteration_ops``)."""
         op, levels = self.op, self.levels
         ops = []
 
@@ -591,7 +593,8 @@ class Multigrid(RebuildSchedule):
         current, spare = [lv.x for lv in levels], [lv.y for lv in levels]
         for k, level in enumerate(levels[:-1]):
             b, x, y = bs[k], current[k], spare[k]
-            launch(mgk.jacobi_start, uniform(level.size), [level.dinv, b, x])
+            if not (started and k == 0):
+                launch(mgk.jacobi_start, uniform(level.size), [level.dinv, b, x])
             for _ in range(self.sweeps - 1):
                 launch(mgk.jacobi_sweep, level.a.row_offsets, bsr(level.a) + [level.dinv, b, x, y])
                 x, y = y, x
@@ -611,13 +614,13 @@ class Multigrid(RebuildSchedule):
             current[k] = x
         return ops
 
-    def _ops(self, r, z) -> list:
+    def _ops(self, r, z, started: bool = False) -> list:
         """The cycle z = V r as recorded launches, kept while the levels' matrices are
         those they were recorded on (``_version``, bumped by every rebuild): a solve
         needs it twice (its first direction and its iterations), and recording the
         cycle's launches took 1.4-1.6 ms each time (implant_inflate), more than a
         tenth of a CG iteration."""
-        cached = self._cycle
+        cached = self._cycle.get(started)
         if cached is not None:
             (r0, z0, version, pool), ops = cached
             if r0 is r and z0 is z and version == self._version and pool is self.op.pool:
@@ -626,8 +629,8 @@ class Multigrid(RebuildSchedule):
             only = self.levels[0]
             ops = [lambda: wp.copy(only.b, r), self._coarse_solve_op(only), lambda: wp.copy(z, only.x)]
         else:
-            ops = self.cycle_ops(r, z)
-        self._cycle = ((r, z, self._version, self.op.pool), ops)
+            ops = self.cycle_ops(r, z, started)
+        self._cycle[started] = ((r, z, self._version, self.op.pool), ops)
         return ops
 
     def apply(self, r, z):
@@ -645,7 +648,14 @@ class Multigrid(RebuildSchedule):
     def iteration_ops(self, ws, dv) -> list:
         """The recorded update and direction of one CG iteration with z = V r."""
         op, n = self.op, self.op.num_dofs
-        return ([op.op(mgk.cg_update_residual, n, [ws.p, ws.ap, ws.sc, dv, ws.r], True)]
-                + self._ops(ws.r, ws.z)
+        if len(self.levels) > 1:  # the cycle's first sweep fused into the update: one pass less
+            fine = self.levels[0]
+            update = [op.op(mgk.cg_update_residual_smooth, n, [ws.p, ws.ap, ws.sc, dv, ws.r, fine.dinv, fine.x],
+                            True)]
+            cycle = self._ops(ws.r, ws.z, started=True)
+        else:
+            update = [op.op(mgk.cg_update_residual, n, [ws.p, ws.ap, ws.sc, dv, ws.r], True)]
+            cycle = self._ops(ws.r, ws.z)
+        return (update + cycle
                 + [op.op(mgk.rz_dot, n, [ws.r, ws.z, ws.sc], True),
                    op.op(cgk.cg_direction, n, [ws.z, ws.sc, ws.p], True)])
