@@ -196,10 +196,13 @@ def merge_layout(part_keys: list[np.ndarray]):
     at = np.searchsorted(keys, others).clip(0, max(len(keys) - 1, 0))
     extra = others[keys[at] != others] if len(keys) else others
     if len(extra):
+        ins = np.searchsorted(keys, extra)  # the keys below each extra one (none is equal)
         merged = np.empty(len(keys) + len(extra), np.int64)
-        first_pos = np.arange(len(keys)) + np.searchsorted(extra, keys)
+        # key i moves up by the extras below it, those inserted at or before i: a count,
+        # where searchsorted(extra, keys) took 5-10 ms a merge at level 0 (452 000 keys)
+        first_pos = np.arange(len(keys)) + np.cumsum(np.bincount(ins, minlength=len(keys) + 1))[: len(keys)]
         merged[first_pos] = keys
-        merged[np.searchsorted(keys, extra) + np.arange(len(extra))] = extra
+        merged[ins + np.arange(len(extra))] = extra
     else:
         merged, first_pos = keys, np.arange(len(keys))
     return merged, [first_pos] + [np.searchsorted(merged, k) for k in part_keys[1:]]
@@ -364,12 +367,13 @@ class Multigrid(RebuildSchedule):
         wp.launch(mgk.mass_triplets, dim=n, inputs=[op.mass, op.mask, cm, rows, cols, vals], device=d)
         # Each element writes its own triplets: split over the threads by triplets.
         if m.num_springs:
-            self._row_kernel(mgk.spring_triplets, 4 * np.arange(m.num_springs + 1),
-                             [m.springs.pairs, sj.n, sj.ks, sj.kg, sj.c, op.mask, ck, cc, n, rows, cols, vals], False)
+            self._row_kernel(mgk.spring_triplets, m.num_springs,
+                             [m.springs.pairs, sj.n, sj.ks, sj.kg, sj.c, op.mask, ck, cc, n, rows, cols, vals], False,
+                             weight=4)
         if m.num_cells:
-            self._row_kernel(mgk.cell_triplets, 64 * np.arange(m.num_cells + 1),
+            self._row_kernel(mgk.cell_triplets, m.num_cells,
                              [m.cells.corners, op.cell_grad, op.cell_kv, op.mask, ck, n + 4 * m.num_springs,
-                              rows, cols, vals], False)
+                              rows, cols, vals], False, weight=64)
 
     def _level_maps(self):
         """Each level's elastic part R A_el P through a map found once (level 1 from the
@@ -390,15 +394,23 @@ class Multigrid(RebuildSchedule):
             rows, cols = maps[-1].keys // coarse, maps[-1].keys % coarse
         self._maps = maps
 
-    def _row_kernel(self, kernel, row_offsets: np.ndarray, args: list, record: bool):
+    def _row_kernel(self, kernel, row_offsets, args: list, record: bool, weight: int = 1):
         """``kernel`` over rows [0, n) (its last argument the first row), split over the
-        operator's CPU threads by the rows' cost (``row_offsets``, n + 1): each row is
-        computed by one thread alone, so the result is the same for any split. Run now,
-        or returned as one callable of recorded launches."""
+        operator's CPU threads by the rows' cost (``row_offsets``, n + 1; or the row
+        count n, each row costing ``weight`` blocks): each row is computed by one thread
+        alone, so the result is the same for any split. Run now, or returned as one
+        callable of recorded launches."""
         op, d = self.op, self.op.device
-        n = len(row_offsets) - 1
-        threads = op.threads if (d.is_cpu and row_offsets[-1] >= MIN_SPLIT_BLOCKS) else 1
-        cuts = balanced_cuts(row_offsets, threads) if threads > 1 else [0, n]
+        uniform = isinstance(row_offsets, (int, np.integer))
+        n = int(row_offsets) if uniform else len(row_offsets) - 1
+        cost = n * weight if uniform else row_offsets[-1]
+        threads = op.threads if (d.is_cpu and cost >= MIN_SPLIT_BLOCKS) else 1
+        if threads == 1:
+            cuts = [0, n]
+        elif uniform:
+            cuts = [n * t // threads for t in range(threads + 1)]
+        else:
+            cuts = balanced_cuts(row_offsets, threads)
         launches = [wp.launch(kernel, dim=hi - lo, inputs=args + [lo], device=d, record_cmd=True).launch
                     if hi > lo else None for lo, hi in zip(cuts[:-1], cuts[1:])]
         if threads == 1:
@@ -471,7 +483,7 @@ class Multigrid(RebuildSchedule):
                 continue
             index = wp.array(pos.astype(np.int32), dtype=wp.int32, device=d)
             if k == 0:  # distinct places: split over the threads
-                self._row_kernel(mgk.place_blocks, np.arange(len(keys) + 1), [index, vals, a.values], False)
+                self._row_kernel(mgk.place_blocks, len(keys), [index, vals, a.values], False)
             else:  # added in their order
                 wp.launch(mgk.scatter_blocks, dim=len(keys), inputs=[index, vals, a.values], device=d)
         return a
@@ -489,7 +501,7 @@ class Multigrid(RebuildSchedule):
         u = len(self._elastic[4])
         fine_keys, kept = self._fine_elastic
         kept_vals = wp.empty(len(fine_keys), dtype=wp.mat33, device=d)
-        self._row_kernel(mgk.gather_blocks, np.arange(len(fine_keys) + 1), [kept, vals, kept_vals], False)
+        self._row_kernel(mgk.gather_blocks, len(fine_keys), [kept, vals, kept_vals], False)
         c_rows, c_cols, c_vals = self._contact_blocks(u)
         self.levels[0].a = self._merged(0, [(fine_keys, kept_vals), (c_rows * n + c_cols, c_vals)])
         elastic_vals = vals  # level 0's elastic blocks, the first u of the triplets
@@ -584,7 +596,7 @@ class Multigrid(RebuildSchedule):
             ops.append(self._row_kernel(kernel, row_offsets, args, True))
 
         def uniform(size):
-            return np.arange(size + 1)
+            return size  # rows of one block's cost each
 
         def bsr(m):
             return [m.offsets, m.columns, m.values]
