@@ -422,3 +422,18 @@ def test_cycle_started_by_the_cg_update_is_the_whole_cycle_bit_for_bit(tmp_path)
     for step in level._ops(ws.r, ws.z, started=True):
         step()
     assert np.array_equal(ws.z.numpy(), whole) and np.abs(whole).max() > 0.0
+
+
+def test_stable_order_is_numpys_stable_argsort():
+    """The Galerkin maps' sort by distinct composite keys against numpy's stable
+    argsort, on keys with many repeats (where an unstable sort of the keys alone would
+    differ: the positive control) and past the overflow guard."""
+    from voxcol.implicit.multigrid import stable_order
+
+    rng = np.random.default_rng(11)
+    keys = rng.integers(0, 50, 20000).astype(np.int64)
+    ref = np.argsort(keys, kind="stable")
+    assert np.array_equal(stable_order(keys, 50), ref)
+    assert not np.array_equal(np.argsort(keys, kind="quicksort"), ref)
+    assert np.array_equal(stable_order(keys, 2 ** 60), ref)  # the guard: numpy's stable sort itself
+    assert len(stable_order(np.zeros(0, np.int64), 10)) == 0
