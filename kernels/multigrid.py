@@ -44,9 +44,10 @@ def put(k: int, r: int, c: int, m: wp.mat33, keep: float, rows: wp.array(dtype=w
 def spring_triplets(pairs: wp.array(dtype=wp.vec2i), n: wp.array(dtype=wp.vec3), ks: wp.array(dtype=float),
                     kg: wp.array(dtype=float), c: wp.array(dtype=float), mask: wp.array(dtype=float), ck: float,
                     cc: float, base: int, rows: wp.array(dtype=wp.int32), cols: wp.array(dtype=wp.int32),
-                    vals: wp.array(dtype=wp.mat33)):
-    """The spring's blocks +B on (i, i), (j, j) and -B on (i, j), (j, i)."""
-    t = wp.tid()
+                    vals: wp.array(dtype=wp.mat33), first: int):
+    """The spring's blocks +B on (i, i), (j, j) and -B on (i, j), (j, i) (springs from
+    ``first``: each writes its own four triplets, so any split gives the same)."""
+    t = wp.tid() + first
     ij = pairs[t]
     i = ij[0]
     j = ij[1]
@@ -63,10 +64,10 @@ def spring_triplets(pairs: wp.array(dtype=wp.vec2i), n: wp.array(dtype=wp.vec3),
 @wp.kernel
 def cell_triplets(corners: wp.array2d(dtype=wp.int32), grad: wp.array2d(dtype=wp.vec3), kv: wp.array(dtype=float),
                   mask: wp.array(dtype=float), ck: float, base: int, rows: wp.array(dtype=wp.int32),
-                  cols: wp.array(dtype=wp.int32), vals: wp.array(dtype=wp.mat33)):
+                  cols: wp.array(dtype=wp.int32), vals: wp.array(dtype=wp.mat33), first: int):
     """ck (K/V0) g_a g_b^T for every pair of the cell's corners (the PSD part the
-    operator keeps)."""
-    cell = wp.tid()
+    operator keeps; cells from ``first``, each its own 64 triplets)."""
+    cell = wp.tid() + first
     k = ck * kv[cell]
     for a in range(8):
         ia = corners[cell, a]
@@ -116,16 +117,49 @@ def scatter_blocks(index: wp.array(dtype=wp.int32), vals: wp.array(dtype=wp.mat3
 
 
 @wp.kernel
-def gather_blocks(index: wp.array(dtype=wp.int32), vals: wp.array(dtype=wp.mat33), out: wp.array(dtype=wp.mat33)):
-    """out[k] = vals[index[k]]: a subset of blocks, compacted."""
+def sum_blocks(ends: wp.array(dtype=wp.int32), src: wp.array(dtype=wp.int32), vals: wp.array(dtype=wp.mat33),
+               out: wp.array(dtype=wp.mat33), first: int):
+    """out[k] = the sum of vals[src[e]] over e in [ends[k-1], ends[k]) from zero, in that
+    order (rows from ``first``): ``scatter_blocks`` as a gather, with each block's
+    triplets listed in ascending order it adds them as the sequential scatter does,
+    bit for bit, and splits over threads by blocks."""
+    k = wp.tid() + first
+    start = int(0)
+    if k > 0:
+        start = ends[k - 1]
+    s = wp.mat33(0.0)
+    for e in range(start, ends[k]):
+        s = s + vals[src[e]]
+    out[k] = s
+
+
+@wp.kernel
+def nonzero_blocks(vals: wp.array(dtype=wp.mat33), base: int, flags: wp.array(dtype=wp.int32)):
+    """flags[k] = 1 where block base + k has an entry != 0 (NaN counts), else 0."""
     k = wp.tid()
+    m = vals[base + k]
+    f = int(0)
+    for i in range(3):
+        for j in range(3):
+            if not (m[i, j] == 0.0):
+                f = 1
+    flags[k] = f
+
+
+@wp.kernel
+def gather_blocks(index: wp.array(dtype=wp.int32), vals: wp.array(dtype=wp.mat33), out: wp.array(dtype=wp.mat33),
+                  first: int):
+    """out[k] = vals[index[k]]: a subset of blocks, compacted (k from ``first``)."""
+    k = wp.tid() + first
     out[k] = vals[index[k]]
 
 
 @wp.kernel
-def place_blocks(position: wp.array(dtype=wp.int32), vals: wp.array(dtype=wp.mat33), out: wp.array(dtype=wp.mat33)):
-    """out[position[k]] = vals[k]: a part's blocks into their places in a merged pattern."""
-    k = wp.tid()
+def place_blocks(position: wp.array(dtype=wp.int32), vals: wp.array(dtype=wp.mat33), out: wp.array(dtype=wp.mat33),
+                 first: int):
+    """out[position[k]] = vals[k]: a part's blocks into their places in a merged pattern
+    (k from ``first``; positions are distinct, so any split writes the same)."""
+    k = wp.tid() + first
     out[position[k]] = vals[k]
 
 
@@ -148,12 +182,13 @@ def galerkin_gather(ends: wp.array(dtype=wp.int32), src: wp.array(dtype=wp.int32
 # -- per-level work on block-sparse rows -------------------------------------------------
 @wp.kernel
 def l1_inverse(offsets: wp.array(dtype=wp.int32), columns: wp.array(dtype=wp.int32),
-               values: wp.array(dtype=wp.mat33), dinv: wp.array(dtype=wp.mat33)):
+               values: wp.array(dtype=wp.mat33), dinv: wp.array(dtype=wp.mat33), first: int):
     """The l1 block-Jacobi smoother (Baker, Falgout, Kolev, Yang 2011): the inverse of
     A_ii + sum_{j != i} |A_ij|_F I. D_l1 - A is positive semi-definite (each pair i, j
     adds |A_ij| (|x_i|^2 + |x_j|^2) - 2 x_i.A_ij x_j >= 0), so the smoother converges
-    in the A-norm with no eigenvalue estimate and the V-cycle is SPD."""
-    i = wp.tid()
+    in the A-norm with no eigenvalue estimate and the V-cycle is SPD (rows from
+    ``first``)."""
+    i = wp.tid() + first
     d = wp.mat33(0.0)
     off = float(0.0)
     for k in range(offsets[i], offsets[i + 1]):
@@ -240,6 +275,19 @@ def cg_update_residual(p: wp.array(dtype=wp.vec3), ap: wp.array(dtype=wp.vec3), 
     the V-cycle)."""
     ri = cg_step_vertex(wp.tid(), p, ap, sc, x, r)
     wp.atomic_add(sc, RR, wp.dot(ri, ri))
+
+
+@wp.kernel
+def cg_update_residual_smooth(p: wp.array(dtype=wp.vec3), ap: wp.array(dtype=wp.vec3), sc: wp.array(dtype=float),
+                              x: wp.array(dtype=wp.vec3), r: wp.array(dtype=wp.vec3),
+                              dinv: wp.array(dtype=wp.mat33), x0: wp.array(dtype=wp.vec3)):
+    """``cg_update_residual`` and the V-cycle's first smoothing step x0 = D^-1 r
+    (``jacobi_start`` on the finest level) at the same vertex: one pass instead of two,
+    the same numbers."""
+    i = wp.tid()
+    ri = cg_step_vertex(i, p, ap, sc, x, r)
+    wp.atomic_add(sc, RR, wp.dot(ri, ri))
+    x0[i] = dinv[i] * ri
 
 
 @wp.kernel

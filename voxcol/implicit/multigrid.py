@@ -44,6 +44,7 @@ from threadpoolctl import ThreadpoolController
 
 from ..kernels import cg as cgk
 from ..kernels import multigrid as mgk
+from ..kernels import transfer as tk
 from .coarse import RebuildSchedule
 
 
@@ -110,6 +111,25 @@ def _expand(off: np.ndarray, r: np.ndarray):
     return item, np.repeat(off[r], lens) + within
 
 
+def stable_order(keys: np.ndarray, bound: int) -> np.ndarray:
+    """np.argsort(keys, kind="stable") for non-negative int64 keys below ``bound``: the
+    keys made distinct as key * len + index and sorted by numpy's quicksort, which
+    took 19-22 ms where the stable sort took 35-38 ms (300 000 keys); the stable sort
+    where that product could overflow."""
+    n = len(keys)
+    if n == 0 or bound * n + n >= 2 ** 62:
+        return np.argsort(keys, kind="stable")
+    return np.argsort(keys * n + np.arange(n, dtype=np.int64))
+
+
+def sorted_prolongation(p_rows, p_cols, p_weights, n_fine: int) -> tuple:
+    """P's triplets in row order (stable) and its row offsets: (rows, cols, weights,
+    offsets), what ``GalerkinMap`` expands a fine block's rows through."""
+    order = np.argsort(p_rows, kind="stable")
+    pr = p_rows[order]
+    return pr, p_cols[order], p_weights[order], np.concatenate([[0], np.cumsum(np.bincount(pr, minlength=n_fine))])
+
+
 class GalerkinMap:
     """R A P for A's blocks at (rows, cols) (in any order, repeats allowed) and the
     trilinear P given as triplets (p_rows, p_cols, p_weights), found once from the
@@ -119,15 +139,13 @@ class GalerkinMap:
     (row * n_coarse + col, sorted). Entries are summed in the order they are generated
     (rows of P in order), so a product is the same whichever threads run it."""
 
-    def __init__(self, rows, cols, p_rows, p_cols, p_weights, n_fine: int, n_coarse: int, device):
-        order = np.argsort(p_rows, kind="stable")
-        pr, pc, pw = p_rows[order], p_cols[order], p_weights[order]
-        off = np.concatenate([[0], np.cumsum(np.bincount(pr, minlength=n_fine))])
+    def __init__(self, rows, cols, p_rows, p_cols, p_weights, n_fine: int, n_coarse: int, device, p_sorted=None):
+        pr, pc, pw, off = p_sorted if p_sorted is not None else sorted_prolongation(p_rows, p_cols, p_weights, n_fine)
         e1, a = _expand(off, np.asarray(rows, dtype=np.int64))
         e2, b = _expand(off, np.asarray(cols, dtype=np.int64)[e1])
         src, a = e1[e2], a[e2]
         keys = pc[a].astype(np.int64) * n_coarse + pc[b]
-        order = np.argsort(keys, kind="stable")
+        order = stable_order(keys, int(n_coarse) ** 2)
         keys = keys[order]
         first = np.concatenate([[True], keys[1:] != keys[:-1]]) if len(keys) else np.zeros(0, bool)
         self.keys = keys[first]
@@ -189,13 +207,26 @@ def merge_layout(part_keys: list[np.ndarray]):
     at = np.searchsorted(keys, others).clip(0, max(len(keys) - 1, 0))
     extra = others[keys[at] != others] if len(keys) else others
     if len(extra):
+        ins = np.searchsorted(keys, extra)  # the keys below each extra one (none is equal)
         merged = np.empty(len(keys) + len(extra), np.int64)
-        first_pos = np.arange(len(keys)) + np.searchsorted(extra, keys)
+        # key i moves up by the extras below it, those inserted at or before i: a count,
+        # where searchsorted(extra, keys) took 5-10 ms a merge at level 0 (452 000 keys)
+        first_pos = np.arange(len(keys)) + np.cumsum(np.bincount(ins, minlength=len(keys) + 1))[: len(keys)]
         merged[first_pos] = keys
-        merged[np.searchsorted(keys, extra) + np.arange(len(extra))] = extra
+        merged[ins + np.arange(len(extra))] = extra
     else:
         merged, first_pos = keys, np.arange(len(keys))
     return merged, [first_pos] + [np.searchsorted(merged, k) for k in part_keys[1:]]
+
+
+def _scalar_weights(a) -> wp.array:
+    """The weights w of a BSR matrix whose every block is w I (the trilinear P and R),
+    one float a block in its order (``voxcol.kernels.transfer``)."""
+    v = a.values.numpy()[: a.nnz]
+    w = v[:, 0, 0].copy()
+    if not (np.array_equal(v, w[:, None, None] * np.eye(3, dtype=v.dtype)[None])):
+        raise ValueError("a transfer block is not a multiple of the identity")
+    return wp.array(w, dtype=float, device=a.values.device)
 
 
 class _Level:
@@ -211,6 +242,7 @@ class _Level:
         self.x = wp.zeros(size, dtype=wp.vec3, device=device)
         self.y = wp.zeros(size, dtype=wp.vec3, device=device)
         self.p = self.r = None
+        self.p_weights = self.r_weights = None  # P's and R's blocks' weights (``_scalar_weights``)
 
 
 class Multigrid(RebuildSchedule):
@@ -244,7 +276,12 @@ class Multigrid(RebuildSchedule):
         self.host_updates: list = []  # terms.RankOne, from the rank-one terms' coarse()
         self._triplets = None
         self._elastic = None
+        self._elastic_sum = None  # (host ends, device ends, triplet order) of the elastic blocks' sum
+        self._nonzero = None  # the contact slots' blocks' non-zero flags (``_contact_blocks``)
+        self._version = 0  # bumped when the levels' matrices are replaced (``_ops``)
+        self._cycle = {}  # started -> ((r, z, version, pool), recorded cycle) of the last ``_ops``
         self._maps = None  # the elastic parts' GalerkinMap a level, found once after build_levels
+        self._p_sorted = []  # each level's P in row order (``sorted_prolongation``), with the maps
         self._prolongations = []  # P of each level as (rows, cols, weights)
 
     # -- when to rebuild ----------------------------------------------------------------
@@ -268,6 +305,7 @@ class Multigrid(RebuildSchedule):
         self.mask = free.copy()
         self.levels = [_Level(op.num_dofs, d)]
         self._maps, self._prolongations = None, []
+        self._version += 1
         # Per body: its level-l node positions and their global index at that level.
         bodies = []
         for b in op.model.bodies:
@@ -302,6 +340,8 @@ class Multigrid(RebuildSchedule):
             fine_level.r = wps.bsr_transposed(fine_level.p)
             fine_level.p_offsets = fine_level.p.offsets.numpy()[: fine + 1].copy()
             fine_level.r_offsets = fine_level.r.offsets.numpy()[: count + 1].copy()
+            fine_level.p_weights = _scalar_weights(fine_level.p)
+            fine_level.r_weights = _scalar_weights(fine_level.r)
             self.levels.append(coarse)
             bodies = grown
             if 3 * count <= self.max_unknowns:
@@ -323,20 +363,28 @@ class Multigrid(RebuildSchedule):
         self._launch_elastic(1.0, 1.0, 1.0, rows, cols, vals)
         keys = rows.numpy().astype(np.int64) * n + cols.numpy()
         unique, index = np.unique(keys, return_inverse=True)
-        self._elastic = (rows, cols, vals, wp.array(index.reshape(-1).astype(np.int32), dtype=wp.int32, device=d),
+        index = index.reshape(-1)
+        self._elastic = (rows, cols, vals, wp.array(index.astype(np.int32), dtype=wp.int32, device=d),
                          (unique // n).astype(np.int32), (unique % n).astype(np.int32))
+        # The sum of the triplets into their blocks as a gather (``sum_blocks``): each
+        # block's triplets in ascending order, as the sequential scatter adds them.
+        ends = np.concatenate([[0], np.cumsum(np.bincount(index, minlength=len(unique)))])
+        self._elastic_sum = (ends, wp.array(ends[1:].astype(np.int32), dtype=wp.int32, device=d),
+                             wp.array(np.argsort(index, kind="stable").astype(np.int32), dtype=wp.int32, device=d))
 
     def _launch_elastic(self, cm, ck, cc, rows, cols, vals):
         op, d, n = self.op, self.op.device, self.op.num_dofs
         m, sj = op.model, op.spring_jac
         wp.launch(mgk.mass_triplets, dim=n, inputs=[op.mass, op.mask, cm, rows, cols, vals], device=d)
+        # Each element writes its own triplets: split over the threads by triplets.
         if m.num_springs:
-            wp.launch(mgk.spring_triplets, dim=m.num_springs, device=d,
-                      inputs=[m.springs.pairs, sj.n, sj.ks, sj.kg, sj.c, op.mask, ck, cc, n, rows, cols, vals])
+            self._row_kernel(mgk.spring_triplets, m.num_springs,
+                             [m.springs.pairs, sj.n, sj.ks, sj.kg, sj.c, op.mask, ck, cc, n, rows, cols, vals], False,
+                             weight=4)
         if m.num_cells:
-            wp.launch(mgk.cell_triplets, dim=m.num_cells, device=d,
-                      inputs=[m.cells.corners, op.cell_grad, op.cell_kv, op.mask, ck, n + 4 * m.num_springs,
-                              rows, cols, vals])
+            self._row_kernel(mgk.cell_triplets, m.num_cells,
+                             [m.cells.corners, op.cell_grad, op.cell_kv, op.mask, ck, n + 4 * m.num_springs,
+                              rows, cols, vals], False, weight=64)
 
     def _level_maps(self):
         """Each level's elastic part R A_el P through a map found once (level 1 from the
@@ -349,21 +397,31 @@ class Multigrid(RebuildSchedule):
         self._fine_elastic = (unique_rows[kept].astype(np.int64) * n + unique_cols[kept],
                               wp.array(kept.astype(np.int32), dtype=wp.int32, device=d))
         maps, rows, cols = [], unique_rows, unique_cols
+        self._p_sorted = []
         for k, (pr, pc, pw) in enumerate(self._prolongations):
             fine, coarse = self.levels[k].size, self.levels[k + 1].size
-            maps.append(GalerkinMap(rows, cols, pr, pc, pw, fine, coarse, d))
+            self._p_sorted.append(sorted_prolongation(pr, pc, pw, fine))
+            maps.append(GalerkinMap(rows, cols, pr, pc, pw, fine, coarse, d, p_sorted=self._p_sorted[-1]))
             rows, cols = maps[-1].keys // coarse, maps[-1].keys % coarse
         self._maps = maps
 
-    def _row_kernel(self, kernel, row_offsets: np.ndarray, args: list, record: bool):
+    def _row_kernel(self, kernel, row_offsets, args: list, record: bool, weight: int = 1):
         """``kernel`` over rows [0, n) (its last argument the first row), split over the
-        operator's CPU threads by the rows' cost (``row_offsets``, n + 1): each row is
-        computed by one thread alone, so the result is the same for any split. Run now,
-        or returned as one callable of recorded launches."""
+        operator's CPU threads by the rows' cost (``row_offsets``, n + 1; or the row
+        count n, each row costing ``weight`` blocks): each row is computed by one thread
+        alone, so the result is the same for any split. Run now, or returned as one
+        callable of recorded launches."""
         op, d = self.op, self.op.device
-        n = len(row_offsets) - 1
-        threads = op.threads if (d.is_cpu and row_offsets[-1] >= MIN_SPLIT_BLOCKS) else 1
-        cuts = balanced_cuts(row_offsets, threads) if threads > 1 else [0, n]
+        uniform = isinstance(row_offsets, (int, np.integer))
+        n = int(row_offsets) if uniform else len(row_offsets) - 1
+        cost = n * weight if uniform else row_offsets[-1]
+        threads = op.threads if (d.is_cpu and cost >= MIN_SPLIT_BLOCKS) else 1
+        if threads == 1:
+            cuts = [0, n]
+        elif uniform:
+            cuts = [n * t // threads for t in range(threads + 1)]
+        else:
+            cuts = balanced_cuts(row_offsets, threads)
         launches = [wp.launch(kernel, dim=hi - lo, inputs=args + [lo], device=d, record_cmd=True).launch
                     if hi > lo else None for lo, hi in zip(cuts[:-1], cuts[1:])]
         if threads == 1:
@@ -398,8 +456,9 @@ class Multigrid(RebuildSchedule):
                               wp.zeros(total, dtype=wp.mat33, device=d))
         rows, cols, vals = self._triplets
         self._launch_elastic(cm, ck, cc, rows_e, cols_e, vals_e)
-        vals.zero_()
-        wp.launch(mgk.scatter_blocks, dim=index.shape[0], inputs=[index, vals_e, vals], device=d)
+        # Every elastic block is written by the sum, every slot block by contact_triplets.
+        ends, ends_d, src = self._elastic_sum
+        self._row_kernel(mgk.sum_blocks, ends, [ends_d, src, vals_e, vals], False)
         if op.num_slots:
             wp.launch(mgk.contact_triplets, dim=op.num_slots, device=d,
                       inputs=[op.contact_jac, op.mask, ck, cc, u, rows, cols, vals])
@@ -410,13 +469,19 @@ class Multigrid(RebuildSchedule):
         rows, cols, vals = self._triplets
         if rows.shape[0] == u:
             return np.zeros(0, np.int64), np.zeros(0, np.int64), None
-        v = vals[u:].numpy()  # the slots' part only: on CUDA a copy
-        keep = np.flatnonzero(np.any(v != 0.0, axis=(1, 2)))
+        d, count = self.op.device, rows.shape[0] - u
+        # The non-zero test on the device: on the host, numpy's any over the 16 blocks a
+        # slot (mostly empty) took 10 ms a rebuild on implant_inflate.
+        if self._nonzero is None or self._nonzero.shape[0] != count:
+            self._nonzero = wp.empty(count, dtype=wp.int32, device=d)
+        wp.launch(mgk.nonzero_blocks, dim=count, inputs=[vals, u, self._nonzero], device=d)
+        keep = np.flatnonzero(self._nonzero.numpy())
         if not len(keep):
             return np.zeros(0, np.int64), np.zeros(0, np.int64), None
-        d = self.op.device
-        return (rows[u:].numpy()[keep].astype(np.int64), cols[u:].numpy()[keep].astype(np.int64),
-                wp.array(v[keep], dtype=wp.mat33, device=d))
+        kept = wp.empty(len(keep), dtype=wp.mat33, device=d)
+        wp.launch(mgk.gather_blocks, dim=len(keep), device=d,
+                  inputs=[wp.array((keep + u).astype(np.int32), dtype=wp.int32, device=d), vals, kept, 0])
+        return rows[u:].numpy()[keep].astype(np.int64), cols[u:].numpy()[keep].astype(np.int64), kept
 
     def _merged(self, level: int, parts: list) -> BlockRows:
         """A level's matrix from its parts [(sorted unique keys, device values)] with
@@ -428,8 +493,10 @@ class Multigrid(RebuildSchedule):
             if not len(keys):
                 continue
             index = wp.array(pos.astype(np.int32), dtype=wp.int32, device=d)
-            kernel = mgk.place_blocks if k == 0 else mgk.scatter_blocks
-            wp.launch(kernel, dim=len(keys), inputs=[index, vals, a.values], device=d)
+            if k == 0:  # distinct places: split over the threads
+                self._row_kernel(mgk.place_blocks, len(keys), [index, vals, a.values], False)
+            else:  # added in their order
+                wp.launch(mgk.scatter_blocks, dim=len(keys), inputs=[index, vals, a.values], device=d)
         return a
 
     def assemble(self, cm, ck, cc):
@@ -445,7 +512,7 @@ class Multigrid(RebuildSchedule):
         u = len(self._elastic[4])
         fine_keys, kept = self._fine_elastic
         kept_vals = wp.empty(len(fine_keys), dtype=wp.mat33, device=d)
-        wp.launch(mgk.gather_blocks, dim=len(fine_keys), inputs=[kept, vals, kept_vals], device=d)
+        self._row_kernel(mgk.gather_blocks, len(fine_keys), [kept, vals, kept_vals], False)
         c_rows, c_cols, c_vals = self._contact_blocks(u)
         self.levels[0].a = self._merged(0, [(fine_keys, kept_vals), (c_rows * n + c_cols, c_vals)])
         elastic_vals = vals  # level 0's elastic blocks, the first u of the triplets
@@ -456,7 +523,9 @@ class Multigrid(RebuildSchedule):
             parts = [(m.keys, e_next)]
             if len(c_rows):
                 pr, pc, pw = self._prolongations[k]
-                cm_ = GalerkinMap(c_rows, c_cols, pr, pc, pw, self.levels[k].size, coarse, d)
+                # P's sort is the same at every rebuild: found once (_level_maps)
+                cm_ = GalerkinMap(c_rows, c_cols, pr, pc, pw, self.levels[k].size, coarse, d,
+                                  p_sorted=self._p_sorted[k])
                 c_next = wp.empty(len(cm_.keys), dtype=wp.mat33, device=d)
                 self._gather(cm_, c_vals, c_next)
                 c_rows, c_cols, c_vals = cm_.keys // coarse, cm_.keys % coarse, c_next
@@ -464,12 +533,13 @@ class Multigrid(RebuildSchedule):
             self.levels[k + 1].a = self._merged(k + 1, parts)
             elastic_vals = e_next
         for level in self.levels:
-            wp.launch(mgk.l1_inverse, dim=level.size, inputs=[level.a.offsets, level.a.columns, level.a.values,
-                                                               level.dinv], device=d)
+            self._row_kernel(mgk.l1_inverse, level.a.row_offsets,  # each row its own: split by blocks
+                             [level.a.offsets, level.a.columns, level.a.values, level.dinv], False)
         a = self._dense(self.levels[-1].a)
         self._coarsest_inverse = spd_inverse(0.5 * (a + a.T))
         self.assemble_coarsest(cm, ck, cc)
         self.rebuilds += 1
+        self._version += 1  # new level matrices: a recorded cycle reads the old ones
         self.rebuild_seconds += time.perf_counter() - start
 
     def assemble_coarsest(self, cm, ck, cc):
@@ -524,10 +594,12 @@ class Multigrid(RebuildSchedule):
         return wp.launch(mgk.dense_solve, dim=level.size, inputs=[self.inverse, level.b, level.x], device=d,
                          record_cmd=True).launch
 
-    def cycle_ops(self, r, z) -> list:
+    def cycle_ops(self, r, z, started: bool = False) -> list:
         """z = V r: the recorded launches of one V-cycle from the fine residual r.
         ``sweeps`` Jacobi sweeps down (the first from zero: D^-1 b) and as many up, so
-        the cycle is symmetric; each level ping-pongs between its ``x`` and ``y``."""
+        the cycle is symmetric; each level ping-pongs between its ``x`` and ``y``.
+        started: the finest level's first sweep D^-1 r is already in its ``x`` (CG's
+        update writes it, ``iteration_ops``)."""
         op, levels = self.op, self.levels
         ops = []
 
@@ -535,7 +607,7 @@ class Multigrid(RebuildSchedule):
             ops.append(self._row_kernel(kernel, row_offsets, args, True))
 
         def uniform(size):
-            return np.arange(size + 1)
+            return size  # rows of one block's cost each
 
         def bsr(m):
             return [m.offsets, m.columns, m.values]
@@ -544,17 +616,20 @@ class Multigrid(RebuildSchedule):
         current, spare = [lv.x for lv in levels], [lv.y for lv in levels]
         for k, level in enumerate(levels[:-1]):
             b, x, y = bs[k], current[k], spare[k]
-            launch(mgk.jacobi_start, uniform(level.size), [level.dinv, b, x])
+            if not (started and k == 0):
+                launch(mgk.jacobi_start, uniform(level.size), [level.dinv, b, x])
             for _ in range(self.sweeps - 1):
                 launch(mgk.jacobi_sweep, level.a.row_offsets, bsr(level.a) + [level.dinv, b, x, y])
                 x, y = y, x
             launch(mgk.bsr_residual, level.a.row_offsets, bsr(level.a) + [x, b, y])
-            launch(mgk.bsr_product, level.r_offsets, bsr(level.r) + [y, bs[k + 1]])
+            launch(tk.weighted_product, level.r_offsets,
+                   [level.r.offsets, level.r.columns, level.r_weights, y, bs[k + 1]])
             current[k], spare[k] = x, y
         ops.append(self._coarse_solve_op(levels[-1]))
         for k in range(len(levels) - 2, -1, -1):
             level, b, x, y = levels[k], bs[k], current[k], spare[k]
-            launch(mgk.bsr_product_add, level.p_offsets, bsr(level.p) + [current[k + 1], x])
+            launch(tk.weighted_product_add, level.p_offsets,
+                   [level.p.offsets, level.p.columns, level.p_weights, current[k + 1], x])
             for sweep in range(self.sweeps):
                 out = z if (k == 0 and sweep == self.sweeps - 1) else y
                 launch(mgk.jacobi_sweep, level.a.row_offsets, bsr(level.a) + [level.dinv, b, x, out])
@@ -562,11 +637,24 @@ class Multigrid(RebuildSchedule):
             current[k] = x
         return ops
 
-    def _ops(self, r, z) -> list:
+    def _ops(self, r, z, started: bool = False) -> list:
+        """The cycle z = V r as recorded launches, kept while the levels' matrices are
+        those they were recorded on (``_version``, bumped by every rebuild): a solve
+        needs it twice (its first direction and its iterations), and recording the
+        cycle's launches took 1.4-1.6 ms each time (implant_inflate), more than a
+        tenth of a CG iteration."""
+        cached = self._cycle.get(started)
+        if cached is not None:
+            (r0, z0, version, pool), ops = cached
+            if r0 is r and z0 is z and version == self._version and pool is self.op.pool:
+                return ops
         if len(self.levels) == 1:  # nothing coarser: the dense solve is the whole cycle
             only = self.levels[0]
-            return [lambda: wp.copy(only.b, r), self._coarse_solve_op(only), lambda: wp.copy(z, only.x)]
-        return self.cycle_ops(r, z)
+            ops = [lambda: wp.copy(only.b, r), self._coarse_solve_op(only), lambda: wp.copy(z, only.x)]
+        else:
+            ops = self.cycle_ops(r, z, started)
+        self._cycle[started] = ((r, z, self._version, self.op.pool), ops)
+        return ops
 
     def apply(self, r, z):
         """z = V r, now (tests, and the Newton fallback's checks)."""
@@ -583,7 +671,14 @@ class Multigrid(RebuildSchedule):
     def iteration_ops(self, ws, dv) -> list:
         """The recorded update and direction of one CG iteration with z = V r."""
         op, n = self.op, self.op.num_dofs
-        return ([op.op(mgk.cg_update_residual, n, [ws.p, ws.ap, ws.sc, dv, ws.r], True)]
-                + self._ops(ws.r, ws.z)
+        if len(self.levels) > 1:  # the cycle's first sweep fused into the update: one pass less
+            fine = self.levels[0]
+            update = [op.op(mgk.cg_update_residual_smooth, n, [ws.p, ws.ap, ws.sc, dv, ws.r, fine.dinv, fine.x],
+                            True)]
+            cycle = self._ops(ws.r, ws.z, started=True)
+        else:
+            update = [op.op(mgk.cg_update_residual, n, [ws.p, ws.ap, ws.sc, dv, ws.r], True)]
+            cycle = self._ops(ws.r, ws.z)
+        return (update + cycle
                 + [op.op(mgk.rz_dot, n, [ws.r, ws.z, ws.sc], True),
                    op.op(cgk.cg_direction, n, [ws.z, ws.sc, ws.p], True)])
