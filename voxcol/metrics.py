@@ -138,12 +138,11 @@ class PairProbe:
                "b_gap_p95_m", "a_gap_median_m", "a_gap_p95_m", "own_contacting_vertices", "own_gap_median_m",
                "own_gap_p95_m", "b_own_gap_median_m", "b_own_gap_p95_m", "a_own_gap_median_m", "a_own_gap_p95_m")
 
-    GAP_SETS = ("", "b_", "a_", "own_", "b_own_", "a_own_")  # the gap columns' prefixes, in measure's order
-
     def __init__(self, body_a: Body, body_b: Body):
         self.b_in_a = PenetrationProbe(body_a, body_b)
         self.a_in_b = PenetrationProbe(body_b, body_a)
-        self._run_gaps = {key: [] for key in self.GAP_SETS}  # every measure's gaps [m], for run_gaps
+        # every measure's gaps [m] per body, for run_gaps (the pooled sets are their unions)
+        self._run_gaps = {key: [] for key in ("b_", "a_", "b_own_", "a_own_")}
 
     def measure(self, force_a=None, force_b=None, own_a=None, own_b=None) -> dict:
         """{column: value} at the current positions. force_a, force_b: (N,) vec3 contact
@@ -160,15 +159,19 @@ class PairProbe:
         values = (*_inside(depth_b), *_inside(depth_a), len(gaps), *_spread(gaps), *_spread(gaps_b), *_spread(gaps_a))
         own = np.concatenate([own_b_gaps, own_a_gaps])
         values += (len(own), *_spread(own), *_spread(own_b_gaps), *_spread(own_a_gaps))
-        for key, g in zip(self.GAP_SETS, (gaps, gaps_b, gaps_a, own, own_b_gaps, own_a_gaps)):
+        for key, g in zip(("b_", "a_", "b_own_", "a_own_"), (gaps_b, gaps_a, own_b_gaps, own_a_gaps)):
             self._run_gaps[key].append(g)
         return dict(zip(self.COLUMNS, values))
 
     def run_gaps(self) -> dict:
-        """{prefix of ``GAP_SETS``: (median, 95th percentile) [m]} of the gaps of every
-        ``measure`` so far pooled (each frame's contacting vertices, all frames
-        together: the run's distribution of the contact gap), NaN without any."""
-        return {key: _spread(np.concatenate(parts) if parts else _NONE) for key, parts in self._run_gaps.items()}
+        """{column prefix ("", "b_", "a_", "own_", "b_own_", "a_own_"): (median, 95th
+        percentile) [m]} of the gaps of every ``measure`` so far pooled (each frame's
+        contacting vertices, all frames together: the run's distribution of the contact
+        gap; "" and "own_" both bodies'), NaN without any."""
+        pooled = {key: np.concatenate(parts) if parts else _NONE for key, parts in self._run_gaps.items()}
+        pooled[""] = np.concatenate([pooled["b_"], pooled["a_"]])
+        pooled["own_"] = np.concatenate([pooled["b_own_"], pooled["a_own_"]])
+        return {key: _spread(g) for key, g in pooled.items()}
 
 
 _NONE = np.zeros(0)

@@ -250,8 +250,8 @@ class SurfaceEliminator:
         return self._law_a
 
     def side_thickness(self, side) -> float:
-        """delta [m] of one direction (``side_law``)."""
-        return self.thickness if side is self._pair.to_b else float(self.a_thickness)
+        """delta [m] of one direction: its law's (``side_law``)."""
+        return float(self.side_law(side).thickness)
 
     @property
     def band(self) -> float:
