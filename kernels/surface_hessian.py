@@ -39,6 +39,8 @@ one that far; d = 0 itself has no Hessian), so CG never meets an infinite stiffn
 Damping and friction keep the fixed-normal blocks of ``surface.surface_jacobians``.
 """
 
+from typing import Any
+
 import warp as wp
 
 from .geometry import REGION_EDGE, REGION_FACE, REGION_VERTEX
@@ -295,10 +297,12 @@ def add_face_gradient(m: mat53, scale: float, n: wp.vec3, tri: wp.vec3i, w: wp.v
 
 
 @wp.func
-def mat53_dot(a: mat53, b: mat53) -> float:
+def matrix_dot(a: Any, b: Any) -> float:
+    """The sum of a[r, c] b[r, c] over every entry, row by row (one loop for the
+    gradient matrices of any shape: mat53, mat93)."""
     total = float(0.0)
-    for r in range(5):
-        for c in range(3):
+    for r in range(len(a)):
+        for c in range(len(a[r])):
             total = total + a[r, c] * b[r, c]
     return total
 
@@ -344,14 +348,14 @@ def crease_valley(hits: Hits, side: TriangleSide, law: SurfaceLaw, t: int):
     q = mat53(0.0)  # g = f_a grad d_a - f_b grad d_b
     q = add_face_gradient(q, gap_force(law.thickness - d_a, law), n_a, ta, w_a, i, j, 3)
     q = add_face_gradient(q, -gap_force(law.thickness - d_b, law), n_b, tb, w_b, i, j, 4)
-    pp = wp.sqrt(mat53_dot(p, p))
-    qq = wp.sqrt(mat53_dot(q, q))
+    pp = wp.sqrt(matrix_dot(p, p))
+    qq = wp.sqrt(matrix_dot(q, q))
     e = mat53(0.0)
     lam = float(0.0)
     if pp > 0.0 and qq > 0.0:
-        lam = mat53_dot(p, q) + pp * qq
+        lam = matrix_dot(p, q) + pp * qq
         e = p / pp + q / qq
-        norm = wp.sqrt(mat53_dot(e, e))
+        norm = wp.sqrt(matrix_dot(e, e))
         if norm > 0.0:
             e = e / norm
         else:
@@ -367,15 +371,6 @@ def crease_valley(hits: Hits, side: TriangleSide, law: SurfaceLaw, t: int):
 
 vec9i = wp.types.vector(length=9, dtype=wp.int32)
 mat93 = wp.types.matrix(shape=(9, 3), dtype=float)  # a gradient over (x, saddle edge, a's corners, b's corners)
-
-
-@wp.func
-def mat93_dot(a: mat93, b: mat93) -> float:
-    total = float(0.0)
-    for r in range(9):
-        for c in range(3):
-            total = total + a[r, c] * b[r, c]
-    return total
 
 
 @wp.func
@@ -430,15 +425,15 @@ def crease_valley_general(hits: Hits, side: TriangleSide, law: SurfaceLaw, t: in
                 p[k, c] = 0.0
                 q[k, c] = 0.0
             ids[k] = -2 - k
-    pp = wp.sqrt(mat93_dot(p, p))
-    qq = wp.sqrt(mat93_dot(q, q))
+    pp = wp.sqrt(matrix_dot(p, p))
+    qq = wp.sqrt(matrix_dot(q, q))
     lam = float(0.0)
     e_x = wp.vec3(0.0)
     if pp > 0.0 and qq > 0.0:
         e = p / pp + q / qq
-        norm = wp.sqrt(mat93_dot(e, e))
+        norm = wp.sqrt(matrix_dot(e, e))
         if norm > 0.0:
-            lam = mat93_dot(p, q) + pp * qq
+            lam = matrix_dot(p, q) + pp * qq
             e_x = wp.vec3(e[0, 0], e[0, 1], e[0, 2]) / norm
     return lam, e_x
 
