@@ -182,3 +182,23 @@ def test_an_a_thickness_above_the_thickness_is_refused_by_key():
         scene.build("cpu")
     assert info.value.key == "collisions.press.a_thickness"
     assert "0.0003 m exceeds the pair's thickness 0.0002 m" in info.value.problem
+
+
+def test_an_unset_a_thickness_is_half_the_thickness_and_zero_is_refused_by_key():
+    """A scene that leaves ``collisions.NAME.a_thickness`` out gets delta / 2 (the
+    rule's default, ``surface.A_THICKNESS_FRACTION``), one that sets it gets its value
+    (= thickness: one thickness both ways), and 0, a band that holds nothing, is
+    refused naming the key and the value."""
+    from pathlib import Path
+
+    mini = Path(__file__).parent / "data" / "mini.toml"
+    surface = ["collisions.touch.eliminator=surface", "collisions.touch.thickness=0.0004"]
+    assert load_scene(mini, surface).config["collisions"]["touch"]["a_thickness"] is None
+    el = load_scene(mini, surface).build("cpu").collisions["touch"].eliminator
+    assert (el.thickness, el.a_thickness) == (0.0004, 0.0002)
+    el = load_scene(mini, surface + ["collisions.touch.a_thickness=0.0004"]).build("cpu").collisions["touch"].eliminator
+    assert (el.thickness, el.a_thickness) == (0.0004, 0.0004)
+    with pytest.raises(SceneError) as info:
+        load_scene(mini, surface + ["collisions.touch.a_thickness=0.0"])
+    assert info.value.key == "collisions.touch.a_thickness"
+    assert info.value.problem == "must be > 0, got 0.0"

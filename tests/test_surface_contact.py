@@ -185,7 +185,7 @@ def _pressed_pair(device, jitter=0.1 * H, depth=0.6, a_thickness=None):
     """A jittered slab A and a finer block B pressed into A's top by ``depth``
     thicknesses, B's vertices offset from A's so that most hits are face interiors;
     ``a_thickness``: A's vertices' own thickness on B's triangles, as a fraction of
-    the thickness (None: the same)."""
+    the thickness (None: not given, the rule's default, half)."""
     thickness = 0.1 * H
     a = _block((4, 4, 2), jitter=jitter, seed=7, device=device)
     b = _block((3, 3, 2), spacing=0.7 * H, origin=(0.0083, 0.0061, 0.02 + thickness * (1.0 - depth)),
@@ -195,9 +195,10 @@ def _pressed_pair(device, jitter=0.1 * H, depth=0.6, a_thickness=None):
     return a, b, col
 
 
-# A's vertices with their own thickness (half B's): each direction's energy, force and
+# One thickness both ways (given explicitly: the old default) and A's vertices with
+# their own, half B's (the default, not given): each direction's energy, force and
 # Hessian with its own law.
-TWO_THICKNESSES = pytest.mark.parametrize("a_thickness", [None, 0.5], ids=["one_thickness", "a_half"])
+TWO_THICKNESSES = pytest.mark.parametrize("a_thickness", [1.0, None], ids=["one_thickness", "a_half_default"])
 
 
 @TWO_THICKNESSES
@@ -552,12 +553,16 @@ def test_own_contacts_are_the_vertices_within_the_thickness_by_brute_force(devic
 
 def test_a_thickness_below_float32_resolution_is_refused(device):
     """At 10 m from the origin float32 steps are 9.5e-7 m: a thickness of 1e-6 m is
-    within rounding of the distances the rule measures, and is refused by name."""
+    within rounding of the distances the rule measures, and is refused by name; so is
+    an a_thickness there, by its own name (10 steps, 9.5e-6 m, is the least taken)."""
     a = _block((2, 2, 2), origin=(10.0, 0.0, 0.0), device=device, name="far_a")
     b = _block((2, 2, 2), origin=(10.0, 0.0, 0.021), device=device, name="far_b")
-    with pytest.raises(ValueError, match=r"thickness 1e-06 m is below the float32 resolution"):
+    with pytest.raises(ValueError, match=r"^thickness 1e-06 m is below the float32 resolution"):
         Collision(a, b, H, stiffness=100.0, eliminator="surface", thickness=1e-6)
-    Collision(a, b, H, stiffness=100.0, eliminator="surface", thickness=2e-5)  # 21 steps: accepted
+    with pytest.raises(ValueError, match=r"^a_thickness 5e-06 m is below the float32 resolution"):
+        Collision(a, b, H, stiffness=100.0, eliminator="surface", thickness=2e-5, a_thickness=5e-6)
+    # 21 steps, and its default a_thickness half that, 10.5 steps: accepted.
+    Collision(a, b, H, stiffness=100.0, eliminator="surface", thickness=2e-5)
 
 
 def test_a_detection_at_the_same_positions_is_skipped_and_changes_nothing(monkeypatch):
@@ -601,7 +606,7 @@ def test_a_detection_at_the_same_positions_is_skipped_and_changes_nothing(monkey
     assert len(calls) == 4
 
 
-@pytest.mark.parametrize("a_thickness", [None, 0.5], ids=["one_thickness", "a_half"])
+@pytest.mark.parametrize("a_thickness", [1.0, 0.5, None], ids=["one_thickness", "a_half", "a_default"])
 def test_a_vertices_take_their_own_thickness(device, a_thickness):
     """A's vertices against B's triangles act within ``a_thickness``: one small cell A
     held with its four bottom corners at d = 0.75 and 0.25 thickness over the interior
@@ -609,7 +614,7 @@ def test_a_vertices_take_their_own_thickness(device, a_thickness):
     the closed form f = k g^2 / (2 delta_A), g = delta_A - d (zero for d >= delta_A),
     along B's outward normal +z."""
     thickness, k = 0.1 * H, 200.0
-    delta_a = thickness if a_thickness is None else a_thickness * thickness
+    delta_a = 0.5 * thickness if a_thickness is None else a_thickness * thickness  # the default: half
     for ratio in (0.75, 0.25):
         d = ratio * thickness
         b = _block((3, 3, 1), device=device, name="slab")
@@ -630,6 +635,44 @@ def test_a_vertices_take_their_own_thickness(device, a_thickness):
         # the reaction on B balances it
         np.testing.assert_allclose(col.contact_force_b.numpy().astype(np.float64).sum(axis=0)[2], -4 * expect,
                                    rtol=1e-4, atol=1e-8)
+
+
+def test_a_pair_without_a_thickness_takes_half_the_thickness(monkeypatch):
+    """The default delta_A is delta / 2 (``surface.A_THICKNESS_FRACTION``): a pair built
+    without ``a_thickness`` (Collision, SurfaceEliminator, make_eliminator) has it, and
+    its forces are those of a pair given delta / 2, bit for bit. The control: a pair
+    given ``a_thickness = thickness`` reproduces bit for bit the forces of the old
+    default, one law both ways (the default rule put back to delta, monkeypatched at
+    its one place), and those differ from the new default's (A's vertices push within
+    a band twice as thick), so the comparison can fail."""
+    from voxcol.collision import SurfaceEliminator, make_eliminator
+    from voxcol.collision import surface as surface_module
+
+    assert surface_module.A_THICKNESS_FRACTION == 0.5
+    for el in (SurfaceEliminator(100.0, thickness=3e-4), make_eliminator("surface", 100.0, reach=H, thickness=3e-4)):
+        assert el.a_thickness == 1.5e-4 and el.thickness == 3e-4
+
+    def forces(a_thickness):
+        a, b, col = _pressed_pair("cpu", a_thickness=a_thickness)
+        col.apply()
+        hits = col.eliminator.hits()
+        assert len(hits["a_on_b"][0]) > 0 and len(hits["b_on_a"][0]) > 0  # both directions act
+        return col, col.contact_force_a.numpy(), col.contact_force_b.numpy()
+
+    col, fa, fb = forces(None)
+    el = col.eliminator
+    assert el.a_thickness == 0.5 * el.thickness
+    assert el.side_thickness(el._pair.to_a) == 0.5 * el.thickness and el.side_thickness(el._pair.to_b) == el.thickness
+    _, fa_half, fb_half = forces(0.5)
+    assert np.array_equal(fa, fa_half) and np.array_equal(fb, fb_half)
+
+    col_one, fa_one, fb_one = forces(1.0)
+    assert col_one.eliminator.side_law(col_one.eliminator._pair.to_a) is col_one.eliminator.law
+    with monkeypatch.context() as m:
+        m.setattr(surface_module, "default_a_thickness", lambda thickness: thickness)  # the old rule
+        _, fa_old, fb_old = forces(None)
+    assert np.array_equal(fa_one, fa_old) and np.array_equal(fb_one, fb_old)
+    assert not np.array_equal(fa_one, fa) and not np.array_equal(fb_one, fb)
 
 
 def test_queries_split_over_threads_find_the_same_hits_bit_for_bit(monkeypatch):

@@ -597,7 +597,7 @@ def build_world(scene: Scene, device: str | None = None) -> World:
                 face_size.check_radius(c["radius"], c["eliminator"], bodies[c["body_a"]], c["mode"])
             except ValueError as e:
                 raise SceneError(src, f"collisions.{name}.radius", str(e)) from None
-        if c["a_thickness"] > c["thickness"]:
+        if c["a_thickness"] is not None and c["a_thickness"] > c["thickness"]:
             raise SceneError(src, f"collisions.{name}.a_thickness", f"{c['a_thickness']:g} m exceeds the pair's "
                              f"thickness {c['thickness']:g} m (A's vertices act within at most B's thickness)")
         lo, hi = bodies[c["body_a"]].bounds()
@@ -608,7 +608,7 @@ def build_world(scene: Scene, device: str | None = None) -> World:
             f"collisions.{name}", Collision, bodies[c["body_a"]], bodies[c["body_b"]], c["radius"],
             stiffness=c["stiffness"], damping=c["damping"], friction=c["friction"],
             voxel_size=c["voxel_size"] or None, power_of_two=c["power_of_two"], half=c["half"], mode=c["mode"],
-            eliminator=c["eliminator"], thickness=c["thickness"], a_thickness=c["a_thickness"] or None,
+            eliminator=c["eliminator"], thickness=c["thickness"], a_thickness=c["a_thickness"],
             check_radius=False, **grid)
 
     walls = {name: build(f"walls.{name}", PlaneWall, bodies[w["body"]], np.asarray(w["point"]) + shift, w["normal"],

@@ -230,8 +230,9 @@ COLLISION = {
     "eliminator": Field("str", "line", "", "force rule", choices=ELIMINATORS),
     "thickness": Field("float", 2.0e-4, "m", "contact thickness delta of the 'surface' rule (B's vertices on "
                                              "A's triangles)", low=0.0, low_open=True),
-    "a_thickness": Field("float", 0.0, "m", "the 'surface' rule's thickness for A's vertices on B's triangles, "
-                                            "at most thickness (0: thickness)", low=0.0),
+    "a_thickness": Field("float", None, "m", "the 'surface' rule's thickness for A's vertices on B's triangles, "
+                                             "at most thickness (unset: half the thickness; = thickness for one "
+                                             "thickness both ways)", low=0.0, low_open=True),
     "check_radius": Field("bool", True, "", "refuse a radius below what the vertex rule needs on A's measured "
                                             "largest surface face (README: the radius rule)"),
 }

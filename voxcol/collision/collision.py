@@ -27,15 +27,16 @@ class GridOverflowError(RuntimeError):
 FLOAT32_ULPS = 10  # the least thickness, in float32 spacings of the bodies' coordinates
 
 
-def check_thickness(thickness: float, body_a, body_b) -> None:
-    """ValueError when the surface rule's thickness [m] is under FLOAT32_ULPS float32
+def check_thickness(thickness: float, body_a, body_b, name: str = "thickness") -> None:
+    """ValueError, naming the argument ``name``, when the surface rule's thickness
+    [m] (``thickness`` or ``a_thickness``) is under FLOAT32_ULPS float32
     spacings at the largest coordinate of either body: a signed distance the rule
     measures there carries a rounding error of a few spacings, so a thinner band is
     noise (vertices flicker in and out of contact, or pass through)."""
     largest = max(float(np.abs(b.positions.numpy()).max(initial=0.0)) for b in (body_a, body_b))
     least = FLOAT32_ULPS * float(np.spacing(np.float32(largest)))
     if thickness < least:
-        raise ValueError(f"thickness {thickness:g} m is below the float32 resolution of the bodies' coordinates "
+        raise ValueError(f"{name} {thickness:g} m is below the float32 resolution of the bodies' coordinates "
                          f"({FLOAT32_ULPS} x {least / FLOAT32_ULPS:.3g} m at |x| up to {largest:.3g} m): take at "
                          f"least {least:.3g} m")
 
@@ -58,7 +59,9 @@ class Collision(ForceTerm):
         "surface" (vertex-triangle both ways within ``thickness``, see
         ``voxcol.collision.surface``; r then sizes the grid: at least the search band
         plus B's largest triangle reach, see ``check_radius``); thickness: the surface
-        rule's contact thickness delta [m]; margin: its initial detection margin [m]
+        rule's contact thickness delta [m]; a_thickness: A's vertices' own, delta_A [m]
+        (default delta / 2, ``surface.default_a_thickness``; delta for one thickness
+        both ways); margin: its initial detection margin [m]
         (default delta); capacity: pairs held per substep (grown on overflow, see
         ``check_overflow``);
     check_radius: refuse (ValueError) a radius below what a vertex rule needs on A's
@@ -115,7 +118,10 @@ class Collision(ForceTerm):
                                           slip_speed=slip_speed, reach=self.reach, thickness=thickness,
                                           a_thickness=a_thickness, margin=margin)
         if eliminator == "surface":
-            check_thickness(min(self.eliminator.thickness, self.eliminator.a_thickness), body_a, body_b)
+            # Each by its own name: a thickness the user gave would otherwise be refused as
+            # the default a_thickness (its half) it implies.
+            check_thickness(self.eliminator.thickness, body_a, body_b)
+            check_thickness(self.eliminator.a_thickness, body_a, body_b, name="a_thickness")
         if check_radius:  # after the arguments' own checks, so that their errors come first
             face_size.check_radius(self.radius, eliminator, body_a, mode)
             if eliminator == "surface":  # below it the rule misses B's triangles, silently

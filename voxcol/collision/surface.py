@@ -36,7 +36,16 @@ force, 0.42 mm off the indenter). With delta_A < delta, B's vertices come to res
 within delta of A first and carry a flat contact; A's vertices act where they reach
 closer than delta_A, at A's convex corners, so none still passes through B's faces. A
 vertex of A then holds F < k delta_A / 2 without penetration (take k >= 2 F / delta_A
-for A's most loaded corner); the bundled scenes take delta_A = delta / 2.
+for A's most loaded corner).
+
+The default is delta_A = A_THICKNESS_FRACTION * delta = delta / 2 (``a_thickness``
+None here, in ``Collision`` and ``make_eliminator``, and a scene that leaves
+``collisions.NAME.a_thickness`` out), the bundled scenes' value, so that a new scene
+or script gets their flat contact. Measured on ``cylinder_press`` (the tissue's
+force-carrying gap over all frames, median / p95): delta_A = delta 0.339 / 0.705 mm,
+delta / 2 0.236 / 0.581 mm; delta / 4 was worse (a force spike at the press's stop,
+0.26 % of the indenter 0.003 mm inside the tissue). One thickness both ways is still
+``a_thickness = thickness``, given explicitly.
 
 The grid
 --------
@@ -74,6 +83,14 @@ from .voxel_data import VoxelData
 log = logging.getLogger("voxcol.collision")
 
 DEFAULT_THICKNESS = 2.0e-4  # [m]
+# delta_A / delta where a_thickness is not given: half, as measured ("Two thicknesses").
+A_THICKNESS_FRACTION = 0.5
+
+
+def default_a_thickness(thickness: float) -> float:
+    """delta_A [m] of a pair whose ``a_thickness`` is not given: A_THICKNESS_FRACTION
+    times its ``thickness`` delta [m] (the rule's one statement of the default)."""
+    return A_THICKNESS_FRACTION * thickness
 
 
 def incident_triangles(triangles: np.ndarray, num_vertices: int) -> tuple[np.ndarray, np.ndarray]:
@@ -193,8 +210,9 @@ class SurfaceEliminator:
 
     stiffness: k [N/m]; damping: c [N*s/m] on the approach speed; friction: mu [-];
     slip_speed: [m/s]; thickness: delta [m], for B's vertices against A's triangles;
-    a_thickness: delta_A [m] for A's vertices against B's triangles (default delta;
-    see "Two thicknesses" in the module docstring); margin: the initial detection
+    a_thickness: delta_A [m] for A's vertices against B's triangles, 0 < delta_A <= delta
+    (default ``default_a_thickness(delta)`` = delta / 2; delta for one thickness both
+    ways; see "Two thicknesses" in the module docstring); margin: the initial detection
     margin m [m] (default delta); reach: unused (the radius rules' overlap distance).
     """
 
@@ -212,7 +230,8 @@ class SurfaceEliminator:
         law.thickness = _checks.positive("thickness", thickness)
         law.crease_blend = 0  # on for quasi-static load steps (``QuasiStatic.solve_equilibrium``)
         self.law = law  # B's vertices on A's triangles; A's on B's take a copy with a_thickness (side_law)
-        self.a_thickness = law.thickness if a_thickness is None else _checks.positive("a_thickness", a_thickness)
+        self.a_thickness = (default_a_thickness(float(law.thickness)) if a_thickness is None
+                            else _checks.positive("a_thickness", a_thickness))
         if self.a_thickness > law.thickness:
             raise ValueError(f"a_thickness must not exceed thickness ({law.thickness!r} m), got {self.a_thickness!r}")
         self._law_a, self._law_a_key = None, None
