@@ -239,8 +239,10 @@ def test_forces_and_torques_balance(device):
     force = fa.sum(axis=0) + fb.sum(axis=0)
     torque = np.cross(xa, fa).sum(axis=0) + np.cross(xb, fb).sum(axis=0)
     # float32 sums of ~100 contributions: measured 2e-8 of the force scale and
-    # 5e-8 of scale * H for the torque; a reaction at the wrong point (equal thirds,
-    # the nearest corner) would be ~0.1 of scale * H.
+    # 5e-8 of scale * H for the torque (CPU, with A's default half thickness:
+    # 1.6e-8 and 1.9e-8; with one thickness both ways 1.8e-9 and 1.8e-8); a
+    # reaction at the wrong point (equal thirds, the nearest corner) would be ~0.1
+    # of scale * H.
     assert np.abs(force).max() <= 1e-5 * scale
     assert np.abs(torque).max() <= 1e-5 * scale * H
 
@@ -309,7 +311,8 @@ def test_jacobian_matches_finite_differences_on_both_bodies(device):
     for rows in (slice(0, a.num_vertices), slice(a.num_vertices, None)):
         assert np.linalg.norm(fd[rows]) > 1.0
         err = np.linalg.norm(jp[rows] - fd[rows]) / np.linalg.norm(fd[rows])
-        # Measured 0.19 on A's rows, 0.14 on B's (g up to 2 mm with the jitter
+        # Measured 0.19 on A's rows, 0.12 on B's with A's default half thickness
+        # (0.19 and 0.14 with one thickness both ways) (g up to 2 mm with the jitter
         # against 7-10 mm faces, and hits on edges and corners, whose transverse
         # stiffness f/|x - q| is left out too); a wrong sign or a missing body
         # would be >= 1.
@@ -392,8 +395,12 @@ def test_block_over_face_centres_does_not_slip_through_a_stretched_slab(device):
         assert not winding_inside(xa[a.surface_vertices_np], xb, b.surface_triangles_np).any()
         gap = xb[:, 2].min() - xa[:, 2].max()
         # k = 8 F / delta holds a vertex's mean load F at g = delta / 2; the bottom
-        # vertices carry unequal shares and A gives way: measured gaps 0.28 delta
-        # (0.02 h) and 0.56 delta (0.3 h) after 0.3 s.
+        # vertices carry unequal shares and A gives way: measured gaps 0.22 delta
+        # (0.02 h) and 0.48 delta (0.3 h) after 0.3 s with A's default half thickness
+        # (0.28 and 0.56 delta with one thickness both ways: the slab's vertices push
+        # only within delta / 2 now, so the block's vertices take more of its weight,
+        # deeper in their band). The band is the test's point, not a measure: resting
+        # within the thickness and not through.
         assert 0.0 < gap < thickness, (thickness, gap)
     # Positive controls: the winding test sees a point in the slab, and the line rule
     # at r = 0.72 h, which the scene loader accepts, lets the block fall through.

@@ -298,5 +298,7 @@ def test_the_two_level_coarse_matrix_takes_the_exact_hessians(tmp_path):
         for d in range(3):
             P[3 * i + d, 3 * agg[i] + d] = 1.0
     ref = P.T @ _dense_operator(sim, coefficients) @ P
-    # float32 sums in another order: measured 5e-8 of the largest entry.
+    # float32 sums in another order: measured 9e-8 of the largest entry with the
+    # surface rule's default a_thickness, half the thickness (5e-8 with one thickness
+    # both ways); 2e-5 leaves room for other orders and CUDA.
     np.testing.assert_allclose(level.matrix.numpy().astype(np.float64), ref, atol=2e-5 * np.abs(ref).max())
