@@ -76,9 +76,10 @@ class Newton:
         if getattr(self, "_nb", None) is None:
             d, n = self.device, self.num_dofs
             f3 = lambda: wp.zeros(n, dtype=wp.vec3, device=d)  # noqa: E731
-            # iterate x, v at the line's start; the step's x0, v0; a residual; C dv
-            self._nb = {"x": f3(), "v": f3(), "x0": f3(), "v0": f3(), "r": f3(), "cdv": f3(), "zero": f3(),
-                        "dots": wp.zeros(4, dtype=float, device=d)}
+            # iterate x, v at the line's start; the step's x0, v0; a residual and the one at the
+            # line's start (``QuasiStatic._settle_overshoots``); C dv
+            self._nb = {"x": f3(), "v": f3(), "x0": f3(), "v0": f3(), "r": f3(), "r_start": f3(), "cdv": f3(),
+                        "zero": f3(), "dots": wp.zeros(4, dtype=float, device=d)}
         return self._nb
 
     # -- the potential -----------------------------------------------------------------

@@ -9,11 +9,13 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import warp as wp
 
 from .. import _checks
 from ..kernels import cg as cgk
 from ..kernels.types import Eliminator
+from .newton import ENERGY_NOISE
 
 
 # Reusing a multigrid's levels between the Newton iterates of a load step: measured on
@@ -28,6 +30,19 @@ STALE_SLACK = 10.0  # ... plus 10 a decade rebuilds the levels for the next one
 # The predictor's line search: alpha = 1 or 1/2, then it is dropped (an energy
 # evaluation costs about a tenth of a Newton iterate).
 PREDICTOR_HALVINGS = 1
+# A contact vertex whose closest point lies on a shallow crease of the other surface
+# (two faces at an angle theta, the bundled meshes' 1-2 degrees) meets a force that turns
+# by theta within a sliver d theta wide (about 1 um at d = 0.1 mm): Newton's model, from
+# either face, has no tangential curvature there, so the vertex steps over the sliver to
+# the other face and back, its net force held at about f theta / 2 (measured on
+# implant_inflate: 1.8e-4-6e-4 N on vertices carrying 0.02-0.03 N, for 14 of frame 17's
+# 19 Newton iterations and 47 of frame 30's 52). After an iterate that leaves the
+# largest net force above STAGNATION times the one before, each free vertex still above
+# the tolerance whose force now points back along its last move, and forward at the
+# move's start, is bisected along that move to where its force turns
+# (``_settle_overshoots``).
+STAGNATION = 0.5
+OVERSHOOT_BISECTIONS = 10  # the move's 2^-10: 16 nm of a 16 um overshoot
 
 
 def _decades(relative_residual: float) -> float:
@@ -129,7 +144,7 @@ class QuasiStatic:
     def _solve_equilibrium(self, tol: float, max_steps: int, h: float, step_tol: float | None,
                            predictor: float | None = None) -> dict:
         history, steps_m = [], []
-        iterations = trials = by_slope = 0
+        iterations = trials = by_slope = settled_overshoots = 0
         cg_ok, stalled, stiffened = True, False, False
         self._newton_buffers()
         self._nb["v0"].zero_()
@@ -157,6 +172,7 @@ class QuasiStatic:
             if phi is None:
                 phi, _ = self.potential()
             self.save_iterate()
+            wp.copy(self._nb["r_start"], self._nb["r"])  # the net force where this line starts
             self.pcg.tolerance = self.forcing(res, previous)
             try:
                 it, cg_res, ok = self._direction_with_staleness(h)
@@ -186,6 +202,11 @@ class QuasiStatic:
             phi = search.merit
             previous, res = res, self.newton_residual(h, 0.0, inertia=False)
             history.append(res)
+            if not settled() and res > STAGNATION * previous:
+                kept, res, phi = self._settle_overshoots(h, tol, res, phi)
+                if kept:
+                    settled_overshoots += 1
+                    history.append(res)
         for b in self.bodies:
             b.velocities.zero_()
         self._sample_end_of_step()
@@ -194,7 +215,54 @@ class QuasiStatic:
                 "step_m": step if steps_m else math.nan, "step_history_m": steps_m,
                 "converged": settled(), "cg_converged": cg_ok,
                 "stalled": stalled, "line_search_trials": trials, "accepted_by_slope": by_slope,
-                "stiffened_fill": stiffened, "predicted": predicted}
+                "stiffened_fill": stiffened, "predicted": predicted, "settled_overshoots": settled_overshoots}
+
+    def _settle_overshoots(self, h: float, tol: float, res: float, phi: float) -> tuple[bool, float, float]:
+        """After an accepted Newton iterate whose net force fell by less than
+        ``STAGNATION``, where the vertex with the largest net force overshot (else
+        nothing is done: a vertex creeping along a slow mode gains nothing from it,
+        measured at implant_inflate's frame 32, which then spent 10 force evaluations
+        an iterate for nothing): the free vertices whose net force is above ``tol``
+        [N] and points back along their last move (f . dx < 0, dx from the line's
+        start, saved by ``save_iterate``), where it pointed forward at the start
+        (f0 . dx > 0), are moved back along dx together, each by bisection on the sign of its own f . dx
+        (``OVERSHOOT_BISECTIONS`` force evaluations, contacts detected at each), to
+        where that component turns: the minimum of the potential along its move, so
+        each such move lowers it. Kept where the largest net force fell and the
+        potential did not rise beyond its rounding noise (``ENERGY_NOISE``), else the
+        iterate is restored. Returns (kept, the largest net force [N], the potential)
+        at the state left. On CUDA the arrays are copied to the host: a few
+        transfers of the positions, in stagnating load steps only."""
+        nb, pos = self._nb, self.model.positions
+        x_end = pos.numpy().copy()
+        move = x_end - nb["x"].numpy()
+        free = self.operator.mask.numpy() > 0.0
+        force = nb["r"].numpy()  # h f at the iterate (``newton_residual``)
+        along = np.einsum("ij,ij->i", force, move)
+        along0 = np.einsum("ij,ij->i", nb["r_start"].numpy(), move)
+        size = np.where(free, np.linalg.norm(force, axis=1), 0.0)
+        reversed_ = free & (size > tol * h) & (along < 0.0) & (along0 > 0.0)
+        if not reversed_[int(np.argmax(size))]:  # the largest net force is not an overshoot: a slow mode
+            return False, res, phi
+        picked = np.nonzero(reversed_)[0]
+        start, dx = nb["x"].numpy()[picked].copy(), move[picked]
+        lo, hi = np.zeros(picked.size), np.ones(picked.size)
+        trial = x_end.copy()
+        for _ in range(OVERSHOOT_BISECTIONS):
+            mid = 0.5 * (lo + hi)
+            trial[picked] = start + mid[:, None].astype(np.float32) * dx
+            pos.assign(trial)
+            self.newton_residual(h, 0.0, inertia=False)
+            forward = np.einsum("ij,ij->i", nb["r"].numpy()[picked], dx) > 0.0
+            lo, hi = np.where(forward, mid, lo), np.where(forward, hi, mid)
+        trial[picked] = start + (0.5 * (lo + hi))[:, None].astype(np.float32) * dx
+        pos.assign(trial)
+        settled_res = self.newton_residual(h, 0.0, inertia=False)
+        settled_phi, scale = self.potential()
+        if settled_res < res and settled_phi <= phi + ENERGY_NOISE * scale:
+            return True, settled_res, settled_phi
+        pos.assign(x_end)
+        return False, self.newton_residual(h, 0.0, inertia=False), phi
 
     def _direction_with_staleness(self, h: float) -> tuple[int, float, bool]:
         """The Newton direction (``implicit_step`` from rest, left in ``dv``), with a
