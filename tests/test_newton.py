@@ -416,3 +416,50 @@ def test_spring_energy_split_over_threads_is_the_one_launch_sum_bit_for_bit():
     term.energy_pool = pool
     assert term.energy() == moved != single
     sim.close()
+
+
+# -- the slow mode's extended line (``QuasiStatic._extend_line``) ---------------------------
+
+
+def _newton_line(device, shrink):
+    """The pressed slab and block (``_pressed``), one quasi-static Newton direction at the
+    perturbed state, scaled by ``shrink`` (a model ``1/shrink`` times too stiff along it),
+    and the state moved to alpha = 1 on it: (sim, pred, phi at alpha = 1, the potential's
+    scale)."""
+    sim = _pressed(device)
+    pred, _ = _direction(sim)
+    wp.launch(newton_module.cgk.scale_vectors, dim=sim.num_dofs, inputs=[sim.dv, shrink], device=sim.device)
+    nb = sim._nb
+    wp.launch(newton_module.cgk.line_point, dim=sim.num_dofs, device=sim.device,
+              inputs=[sim.model.positions, sim.model.velocities, nb["x"], nb["v"], sim.dv, sim.operator.mask, 1.0,
+                      1.0, 0])
+    phi, scale = sim.potential()
+    return sim, pred * shrink, phi, scale
+
+
+def test_a_line_whose_minimum_lies_far_beyond_alpha_one_is_extended(device):
+    """A direction an eighth of the Newton step (the minimum along it near alpha = 8):
+    alpha doubles while the slope stays above half its start, to 4 (the quadratic's
+    slope pred (1 - alpha / 8) is half of pred at 4), each doubling lowering the
+    potential."""
+    sim, pred, phi1, scale = _newton_line(device, 0.125)
+    alpha, phi = sim._extend_line(1.0, pred, phi1, max_alpha=64.0)
+    print(f"alpha {alpha}, potential {phi1:.9e} -> {phi:.9e} J (scale {scale:.3e})")
+    assert alpha in (4.0, 8.0)  # 4 for the quadratic; the energy's cubic parts may take it one further
+    assert phi < phi1 - newton_module.ENERGY_NOISE * scale  # a real decrease, not within the noise
+    assert sim.potential()[0] == phi  # the state left is the point returned
+
+
+def test_a_line_at_its_newton_step_and_the_step_limit_are_not_extended(device):
+    """The control: the whole Newton direction (minimum near alpha = 1) stays at 1, bit
+    for bit where alpha = 1 put it; and with room for no doubling (max_alpha < 2) nothing
+    is evaluated."""
+    sim, pred, phi1, _ = _newton_line(device, 1.0)
+    at_one = sim.model.positions.numpy().copy()
+    alpha, phi = sim._extend_line(1.0, pred, phi1, max_alpha=64.0)
+    assert alpha == 1.0 and phi == phi1
+    np.testing.assert_array_equal(sim.model.positions.numpy(), at_one)
+    sim, pred, phi1, _ = _newton_line(device, 0.125)
+    at_one = sim.model.positions.numpy().copy()
+    assert sim._extend_line(1.0, pred, phi1, max_alpha=1.9) == (1.0, phi1)
+    np.testing.assert_array_equal(sim.model.positions.numpy(), at_one)

@@ -148,3 +148,4 @@ def test_a_load_step_settles_sooner_and_never_raises_the_energy(device, hex_mesh
     print(f"Newton iterations: {info['steps']} with {info['settled_overshoots']} settles, {without['steps']} without")
     assert without["converged"] and not bare_log
     assert info["steps"] < without["steps"]
+

@@ -42,7 +42,14 @@ PREDICTOR_HALVINGS = 1
 # move's start, is bisected along that move to where its force turns
 # (``_settle_overshoots``).
 STAGNATION = 0.5
-OVERSHOOT_BISECTIONS = 10  # the move's 2^-10: 16 nm of a 16 um overshoot
+OVERSHOOT_BISECTIONS = 6  # the move's 2^-6: 0.25 um of a 16 um overshoot, within the ~1 um sliver
+# A stagnating iterate that was no overshoot is a slow mode (a vertex creeping along a
+# flat contact, implant_inflate's frame 32: 0.06-0.2 mm a Newton step in one direction
+# for 40 iterations): the projected Hessian is stiffer there than the energy, and the
+# next line goes on doubling alpha past 1 while the slope at alpha is still above
+# EXTEND_SLOPE of its start (a quadratic along the line then has its minimum beyond 2
+# alpha), within the step limit (``_extend_line``).
+EXTEND_SLOPE = 0.5
 
 
 def _decades(relative_residual: float) -> float:
@@ -105,7 +112,9 @@ class QuasiStatic:
         solved), "step_history_m", "converged" (both tests at the end), "cg_converged",
         "stalled", "line_search_trials", "accepted_by_slope", "stiffened_fill" (a stall
         at a slack fill's kink was retried with its stiff side, ``_stiffen_slack_fills``),
-        "predicted" (the predictor's move was kept)}.
+        "predicted" (the predictor's move was kept), "settled_overshoots" (iterates whose
+        overshoots over a crease were bisected back, ``_settle_overshoots``),
+        "extended_lines" (lines of a slow mode whose alpha went past 1, ``_extend_line``)}.
         """
         tol = _checks.positive("tol", tol)
         max_steps = _checks.positive_int("max_steps", max_steps)
@@ -144,7 +153,8 @@ class QuasiStatic:
     def _solve_equilibrium(self, tol: float, max_steps: int, h: float, step_tol: float | None,
                            predictor: float | None = None) -> dict:
         history, steps_m = [], []
-        iterations = trials = by_slope = settled_overshoots = 0
+        iterations = trials = by_slope = settled_overshoots = extended = 0
+        creeping = False
         cg_ok, stalled, stiffened = True, False, False
         self._newton_buffers()
         self._nb["v0"].zero_()
@@ -185,7 +195,7 @@ class QuasiStatic:
             self.descent_direction(self.b)
             step = self.full_step(h)
             steps_m.append(step)
-            self.cap_step(h, step)
+            kept_move = self.cap_step(h, step)
             pred = self._free_dot(self.b, self.dv)
             search = self.line_search(lambda alpha: self.potential(), phi, pred, h, move_velocity=False,
                                       slope=lambda: self.line_slope(h, 0.0, inertia=False))
@@ -200,13 +210,18 @@ class QuasiStatic:
                 history.append(res)
                 break
             phi = search.merit
+            if creeping and search.alpha == 1.0 and not search.by_slope:
+                alpha, phi = self._extend_line(h, pred, phi, self.step_limit() / kept_move if kept_move > 0.0 else 1.0)
+                extended += alpha > 1.0
             previous, res = res, self.newton_residual(h, 0.0, inertia=False)
             history.append(res)
+            creeping = False
             if not settled() and res > STAGNATION * previous:
                 kept, res, phi = self._settle_overshoots(h, tol, res, phi)
                 if kept:
                     settled_overshoots += 1
                     history.append(res)
+                creeping = not kept
         for b in self.bodies:
             b.velocities.zero_()
         self._sample_end_of_step()
@@ -215,7 +230,7 @@ class QuasiStatic:
                 "step_m": step if steps_m else math.nan, "step_history_m": steps_m,
                 "converged": settled(), "cg_converged": cg_ok,
                 "stalled": stalled, "line_search_trials": trials, "accepted_by_slope": by_slope,
-                "stiffened_fill": stiffened, "predicted": predicted, "settled_overshoots": settled_overshoots}
+                "stiffened_fill": stiffened, "predicted": predicted, "settled_overshoots": settled_overshoots, "extended_lines": extended}
 
     def _settle_overshoots(self, h: float, tol: float, res: float, phi: float) -> tuple[bool, float, float]:
         """After an accepted Newton iterate whose net force fell by less than
@@ -263,6 +278,33 @@ class QuasiStatic:
             return True, settled_res, settled_phi
         pos.assign(x_end)
         return False, self.newton_residual(h, 0.0, inertia=False), phi
+
+    def _extend_line(self, h: float, pred: float, phi: float, max_alpha: float) -> tuple[float, float]:
+        """From alpha = 1 accepted on the line along ``dv`` (its start in the Newton
+        buffers, ``pred`` = b . dv there): double alpha while the slope b(alpha) . dv is
+        above ``EXTEND_SLOPE`` pred and 2 alpha is within ``max_alpha`` (the step limit
+        over the move at alpha = 1), keeping the doubled point where the slope there is
+        still positive (the potential descended all along the segment where it is
+        convex on the line) and the potential is not above the last kept one beyond its
+        rounding noise. Returns (alpha, the potential) at the point left."""
+        nb, m, n, d = self._nb, self.model, self.num_dofs, self.device
+        alpha, best = 1.0, phi
+
+        def place(a):
+            wp.launch(cgk.line_point, dim=n, device=d,
+                      inputs=[m.positions, m.velocities, nb["x"], nb["v"], self.dv, self.operator.mask, a, h, 0])
+
+        slope = self.line_slope(h, 0.0, inertia=False)
+        while 2.0 * alpha <= max_alpha and slope > EXTEND_SLOPE * pred:
+            place(2.0 * alpha)
+            trial, scale = self.potential()
+            trial_slope = self.line_slope(h, 0.0, inertia=False)
+            if trial <= best + ENERGY_NOISE * scale and trial_slope > 0.0:
+                alpha, best, slope = 2.0 * alpha, trial, trial_slope
+                continue
+            place(alpha)
+            break
+        return alpha, best
 
     def _direction_with_staleness(self, h: float) -> tuple[int, float, bool]:
         """The Newton direction (``implicit_step`` from rest, left in ``dv``), with a
