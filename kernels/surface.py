@@ -120,11 +120,13 @@ class Hits:
     n: wp.array(dtype=wp.vec3)
     d: wp.array(dtype=float)
     region: wp.array(dtype=wp.int32)
-    # The crease partner (``crease_partner``; alt = -1 without one): the neighbour across
-    # an edge of the closest triangle whose own closest point is also in its face, its
-    # weights, normal and signed distance, and the shared edge (its two vertices, the
-    # parameter t of its closest point from edge[0], the unit direction m from that
-    # point to the query vertex and the distance s [m]).
+    # The crease partner (``crease_partner``; alt = -1 without one): a second local minimum
+    # of the distance near the closest one, on a triangle of the fans of the closest
+    # triangle's corners (its face or, over a ridge, one of its edges: alt_region), its
+    # weights, normal and signed distance, and the saddle between the two minima, a point
+    # on an edge of that neighbourhood (not necessarily one the two triangles share: its
+    # two vertices, the parameter t of the point from edge[0], the unit direction m from
+    # it to the query vertex and the saddle's height s [m]).
     alt: wp.array(dtype=wp.int32)
     alt_w: wp.array(dtype=wp.vec3)
     alt_n: wp.array(dtype=wp.vec3)
@@ -322,8 +324,9 @@ def outside_ramp(d: float, law: SurfaceLaw):
 @wp.func
 def crease_weights(d_a: float, d_b: float, b_a: float, b_b: float, law: SurfaceLaw):
     """The blend of a crease (module docstring) from the signed distances d_a, d_b [m]
-    to the closest face and its partner and their barriers B_a = s - d_a, B_b = s - d_b
-    [m] (s the distance to their edge): (beta, k_s, k_a, k_b) with
+    to the closest minimum and its partner and their barriers B_a = s - d_a, B_b = s - d_b
+    [m] (s the saddle's height, the lowest pass between them, ``crease_partner``; for two
+    faces across their edge the distance to it): (beta, k_s, k_a, k_b) with
     grad beta = k_s grad s + k_a grad d_a + k_b grad d_b.
     beta = B'^2 / (B_a^2 + B'^2), B_a = s - d_a, B' = rho(d_a) rho(d_b) (s - d_b): 0 unless
     both minima are outside (a vertex behind a far face's plane, over a fold, is no
@@ -784,10 +787,11 @@ def crease_energy(hits: Hits, law: SurfaceLaw, t: int) -> float:
 def crease_force(hits: Hits, side: TriangleSide, v_q: wp.vec3, velocities_t: wp.array(dtype=wp.vec3),
                  law: SurfaceLaw, t: int):
     """-grad E of a query with a crease partner, as three balanced parts (module
-    docstring): F_a [N] on the query vertex with -w_a,k F_a on the closest triangle's
-    corners, F_b likewise on the partner's, and F_e on the query vertex with
-    -(1 - t) F_e, -t F_e on the shared edge's two ends. Damping and friction act per
-    face, weighted as its energy."""
+    docstring): F_a [N] on the query vertex with -w_a,k F_a on the closest minimum's
+    triangle corners (its barycentric weights: an edge minimum's fall on that edge's two
+    ends), F_b likewise on the partner's, and F_e on the query vertex with -(1 - t) F_e,
+    -t F_e on the two ends of the saddle's edge (``Hits.alt_edge``). Damping and
+    friction act per face, weighted as its energy."""
     d_a = hits.d[t]
     d_b = hits.alt_d[t]
     beta, k_s, k_a, k_b = crease_weights(d_a, d_b, hits.alt_ba[t], hits.alt_bb[t], law)
