@@ -149,3 +149,75 @@ def test_a_load_step_settles_sooner_and_never_raises_the_energy(device, hex_mesh
     assert without["converged"] and not bare_log
     assert info["steps"] < without["steps"]
 
+
+
+def test_a_settle_either_guard_refuses_leaves_the_iterate_bit_for_bit(device, hex_mesh):
+    """The refused path: the same overshoot as above, judged against a potential 1 J
+    below the iterate's (no move can reach it: the energy guard refuses) and then against
+    a net force of 0 N (no move can beat it: the force guard refuses). Either way the
+    iterate is restored bit for bit, and the net force returned and left in the Newton
+    buffer are those evaluated there afresh (the potential returned is the one passed:
+    the caller's, of the state left)."""
+    sim, corner = _groove(device, hex_mesh)
+    bottom = 2 * H
+    res, phi = _stepped(sim, corner, bottom - OVERSHOOT, bottom + OVERSHOOT)
+    x_end = sim.model.positions.numpy().copy()
+    r_end = sim._nb["r"].numpy().copy()
+    for passed_res, passed_phi in ((res, phi - 1.0), (0.0, phi)):
+        kept, out_res, out_phi = sim._settle_overshoots(1.0, 1e-6, passed_res, passed_phi)
+        assert not kept and out_phi == passed_phi
+        np.testing.assert_array_equal(sim.model.positions.numpy(), x_end)
+        assert out_res == res  # re-evaluated at the restored iterate: the forces are a function of the positions
+        np.testing.assert_array_equal(sim._nb["r"].numpy(), r_end)
+
+
+def test_a_move_up_a_flank_against_its_force_is_no_overshoot(device, hex_mesh):
+    """The control for the start's test (f0 . dx > 0): a move away from the bottom line
+    up one flank, the force pointing back along it at both ends (a vertex carried uphill
+    by its neighbours), crossed no turn: nothing is bisected, bit for bit. Without the
+    start's test the corner would be walked back to the move's start."""
+    sim, corner = _groove(device, hex_mesh)
+    bottom = 2 * H
+    res, phi = _stepped(sim, corner, bottom + OVERSHOOT, bottom + 3 * OVERSHOOT)
+    assert sim._nb["r"].numpy()[corner, 0] < 0.0 and sim._nb["r_start"].numpy()[corner, 0] < 0.0
+    before = sim.model.positions.numpy().copy()
+    kept, out_res, out_phi = sim._settle_overshoots(1.0, 1e-6, res, phi)
+    assert not kept and out_res == res and out_phi == phi
+    np.testing.assert_array_equal(sim.model.positions.numpy(), before)
+
+
+def test_the_line_start_force_is_the_iterates_after_a_refused_predictor(device, hex_mesh, monkeypatch):
+    """The settle reads the net force at each line's start ("r_start"): a predictor whose
+    line search is refused after reading a trial's slope leaves "r" at that trial (the
+    state restored). The first Newton line's "r_start" is still the start's net force,
+    bit for bit as evaluated there afresh."""
+    sim, corner = _groove(device, hex_mesh)
+    x = sim.model.positions.numpy().copy()
+    x[corner, 0] += 1e-3
+    sim.model.positions.assign(x)
+
+    def refused(scale, h, phi0):  # what a refused line search does: a trial's slope read, the start restored
+        start = sim.model.positions.numpy().copy()
+        trial = start.copy()
+        trial[corner, 0] -= 2e-4
+        sim.model.positions.assign(trial)
+        sim.newton_residual(h, 0.0, inertia=False)
+        sim.model.positions.assign(start)
+        return False, phi0
+
+    seen = []
+    original = sim._direction_with_staleness
+
+    def direction(h):
+        if not seen:
+            r_start = sim._nb["r_start"].numpy().copy()
+            sim.newton_residual(h, 0.0, inertia=False)
+            seen.append((r_start, sim._nb["r"].numpy().copy()))
+        return original(h)
+
+    monkeypatch.setattr(sim, "_predict", refused)
+    monkeypatch.setattr(sim, "_direction_with_staleness", direction)
+    sim._solve_equilibrium(1e-7, 2, 1.0, None, predictor=1.0)
+    r_start, at_start = seen[0]
+    assert np.abs(at_start[corner]).max() > 0.0
+    np.testing.assert_array_equal(r_start, at_start)

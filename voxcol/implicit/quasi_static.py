@@ -162,6 +162,10 @@ class QuasiStatic:
         self.widen_surface_margins()
         res = self.newton_residual(h, 0.0, inertia=False)
         history.append(res)
+        # The net force where the next line starts (``_settle_overshoots``), copied where it
+        # is evaluated at the iterate: a line search that is refused (the predictor's, or one
+        # retried with a stiffened fill) leaves "r" at the last trial whose slope it read.
+        wp.copy(self._nb["r_start"], self._nb["r"])
         steps = 0
         phi = previous = None
         step = math.inf  # the last direction's full step [m]: none solved yet
@@ -177,12 +181,12 @@ class QuasiStatic:
                 predicted, phi = True, merit
                 res = self.newton_residual(h, 0.0, inertia=False)
                 history.append(res)
+                wp.copy(self._nb["r_start"], self._nb["r"])
 
         while not settled() and steps < max_steps:
             if phi is None:
                 phi, _ = self.potential()
             self.save_iterate()
-            wp.copy(self._nb["r_start"], self._nb["r"])  # the net force where this line starts
             self.pcg.tolerance = self.forcing(res, previous)
             try:
                 it, cg_res, ok = self._direction_with_staleness(h)
@@ -222,6 +226,7 @@ class QuasiStatic:
                     settled_overshoots += 1
                     history.append(res)
                 creeping = not kept
+            wp.copy(self._nb["r_start"], self._nb["r"])  # "r" is at the iterate left: the next line's start
         for b in self.bodies:
             b.velocities.zero_()
         self._sample_end_of_step()
