@@ -19,6 +19,7 @@ import warp as wp
 from voxcol import Collision, Material
 from voxcol.implicit import ImplicitSimulator
 from voxcol.implicit import newton as newton_module
+from voxcol.implicit import quasi_static
 from voxcol.lattice import slab
 
 H = 0.004
@@ -463,3 +464,56 @@ def test_a_line_at_its_newton_step_and_the_step_limit_are_not_extended(device):
     at_one = sim.model.positions.numpy().copy()
     assert sim._extend_line(1.0, pred, phi1, max_alpha=1.9) == (1.0, phi1)
     np.testing.assert_array_equal(sim.model.positions.numpy(), at_one)
+
+
+def test_a_doubling_past_the_lines_minimum_is_refused_and_the_state_left_at_the_last_kept(device, monkeypatch):
+    """With the slope test at 0 (double while the potential still descends), the eighth
+    of the Newton step doubles to alpha = 8 (slope there measured 0.054 of its start)
+    and on to 16, past the minimum (slope -0.74 of its start, potential 3.8e-4 J above
+    alpha = 8's at a scale of 7.8e-4 J): that doubling is refused, and the state left is
+    alpha = 8's, bit for bit where the line point puts it, its potential the one returned."""
+    monkeypatch.setattr(quasi_static, "EXTEND_SLOPE", 0.0)
+    sim, pred, phi1, _ = _newton_line(device, 0.125)
+    alpha, phi = sim._extend_line(1.0, pred, phi1, max_alpha=64.0)
+    assert alpha == 8.0
+    left = sim.model.positions.numpy().copy()
+    nb = sim._nb
+    wp.launch(newton_module.cgk.line_point, dim=sim.num_dofs, device=sim.device,
+              inputs=[sim.model.positions, sim.model.velocities, nb["x"], nb["v"], sim.dv, sim.operator.mask, 8.0,
+                      1.0, 0])
+    np.testing.assert_array_equal(left, sim.model.positions.numpy())
+    assert sim.potential()[0] == phi
+
+
+def test_a_load_steps_extended_lines_stay_within_the_step_limit(device, monkeypatch):
+    """The wiring of ``_extend_line`` in a load step (the pressed slab and block from
+    rest, measured: 7 Newton iterates, two stagnating ones whose next lines are offered an
+    extension, with room for alpha up to 5.2 and 29.6): each offer's max_alpha times the
+    largest free move at alpha = 1 (measured here from the positions, not the solver's
+    figure) is within the step limit, and the point left is within it of the line's
+    start. A max_alpha that ignored the step limit (64) fails the first; a load step that
+    never offered one fails the count."""
+    sim = _pressed(device)
+    offers = []
+    original = sim._extend_line
+    nb = sim._newton_buffers()
+
+    def free_move():
+        free = sim.operator.mask.numpy() > 0.0
+        return float(np.linalg.norm((sim.model.positions.numpy() - nb["x"].numpy())[free], axis=1).max())
+
+    def spy(h, pred, phi, max_alpha):
+        at_one = free_move()
+        out = original(h, pred, phi, max_alpha)
+        offers.append((max_alpha, at_one, free_move()))
+        return out
+
+    monkeypatch.setattr(sim, "_extend_line", spy)
+    info = sim.solve_equilibrium(1e-6, 60)
+    limit = sim.step_limit()
+    print(f"offers (max_alpha, move at 1, move left) {offers}, step limit {limit}")
+    assert info["converged"] and offers
+    for max_alpha, at_one, left in offers:
+        # float32 positions: the moves measured carry ~1e-7 relative rounding
+        assert max_alpha * at_one <= limit * (1.0 + 1e-5)
+        assert left <= limit * (1.0 + 1e-5)
