@@ -440,9 +440,9 @@ def _newton_line(device, shrink):
 
 def test_a_line_whose_minimum_lies_far_beyond_alpha_one_is_extended(device):
     """A direction an eighth of the Newton step (the minimum along it near alpha = 8):
-    alpha doubles while the slope stays above half its start, to 4 (the quadratic's
-    slope pred (1 - alpha / 8) is half of pred at 4), each doubling lowering the
-    potential."""
+    alpha doubles while the slope stays above half its start, to 4 for the quadratic
+    (slope pred (1 - alpha / 8), half of pred at 4); measured 8, the cubic law's slope at
+    4 being 0.525 of its start (0.054 at 8), each doubling lowering the potential."""
     sim, pred, phi1, scale = _newton_line(device, 0.125)
     alpha, phi = sim._extend_line(1.0, pred, phi1, max_alpha=64.0)
     print(f"alpha {alpha}, potential {phi1:.9e} -> {phi:.9e} J (scale {scale:.3e})")

@@ -81,7 +81,9 @@ def test_a_step_over_the_crease_is_bisected_back_to_where_the_force_turns(device
     print(f"net force {res:.3e} -> {settled_res:.3e} N, potential {phi:.6e} -> {settled_phi:.6e} J, "
           f"corner {(x - bottom) * 1e6:+.4f} um off the bottom line")
     assert kept
-    # Bisection over the 40 um step to 2^-10 of it (39 nm), plus float32's 1.9e-9 m at 20 mm:
+    # Bisection over the 40 um step to 2^-6 of it (0.625 um: the last interval's width, twice
+    # the midpoint's worst error; measured 0.30 um, t = 0.4922 against the turn's 0.4998 from a
+    # 4001-point scan of the force along the move), plus float32's 1.9e-9 m at 20 mm:
     # the jump is on the bisector by the groove's symmetry (the corner's springs pull it
     # nowhere across: its rest position is on the line).
     assert abs(x - bottom) <= 2 * OVERSHOOT * 2.0 ** -quasi_static.OVERSHOOT_BISECTIONS + 4e-9
