@@ -43,12 +43,15 @@ PREDICTOR_HALVINGS = 1
 # (``_settle_overshoots``).
 STAGNATION = 0.5
 OVERSHOOT_BISECTIONS = 6  # the move's 2^-6: 0.25 um of a 16 um overshoot, within the ~1 um sliver
-# A stagnating iterate that was no overshoot is a slow mode (a vertex creeping along a
-# flat contact, implant_inflate's frame 32: 0.06-0.2 mm a Newton step in one direction
-# for 40 iterations): the projected Hessian is stiffer there than the energy, and the
-# next line goes on doubling alpha past 1 while the slope at alpha is still above
-# EXTEND_SLOPE of its start (a quadratic along the line then has its minimum beyond 2
-# alpha), within the step limit (``_extend_line``).
+# A stagnating iterate that the settle did not mend (no overshoot, or a settle refused)
+# is taken for a slow mode (a vertex creeping along a flat contact, implant_inflate's
+# frame 32: 0.06-0.2 mm a Newton step in one direction for 40 iterations): the projected
+# Hessian is stiffer there than the energy, and the next line goes on doubling alpha
+# past 1 while the slope at alpha is still above EXTEND_SLOPE of its start (a quadratic
+# along the line then has its minimum beyond 2 alpha), within the step limit
+# (``_extend_line``; each doubling judged against the last one kept, so rises within
+# the rounding noise could add up over its at most log2(max_alpha) doublings, each
+# still on a descending slope).
 EXTEND_SLOPE = 0.5
 
 
