@@ -158,6 +158,13 @@ def test_quasi_static_run_reports_each_load_step(mini, tmp_path):
     assert "equilibrium_residual_N" in header and "equilibrium_step_m" in header
     assert "load steps, quasi-static" in result.summary() and "equilibrium" in result.summary()
     assert "largest final Newton step" in result.summary()
+    assert "that took a Newton iteration" not in result.summary()  # every load step took one here
+    # A load step already settled at its start (no iteration, a few ms) counts in the median of
+    # all; the summary then gives the median of those that moved beside it.
+    rows[0]["equilibrium_steps"], rows[0]["wall_time_s"] = 0, 1e-3
+    walls = [r["wall_time_s"] for r in rows]
+    moving = f"{float(np.median(walls[1:])):.3g} s over the 3 that took a Newton iteration"
+    assert f"median wall time per load step {float(np.median(walls)):.3g} s ({moving})" in result.summary()
     stage = Usd.Stage.Open(str(tmp_path / "q.usda"))
     assert dict(stage.GetRootLayer().customLayerData)["quasi_static"] is True
 

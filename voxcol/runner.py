@@ -163,7 +163,8 @@ class RunResult:
                          f"at most {max(steps)}; largest final residual force "
                          f"{max(r['equilibrium_residual_N'] for r in rows):.3g} N (tolerance {tol:g} N), largest "
                          f"final Newton step {step} ({step_test}); "
-                         f"median wall time per load step {float(np.median([r['wall_time_s'] for r in rows])):.3g} s")
+                         f"median wall time per load step {float(np.median([r['wall_time_s'] for r in rows])):.3g} s"
+                         + _moving_median(rows))
             unsettled = [r["frame"] for r in rows if not r["equilibrium_converged"] and not r.get("equilibrium_stalled")]
             stalled = [r["frame"] for r in rows if r.get("equilibrium_stalled") and not r["equilibrium_converged"]]
             if stalled:
@@ -177,6 +178,17 @@ class RunResult:
         lines.append(f"  wrote         {result.usd_path}")
         lines.append(f"                {result.metrics_path}")
         return "\n".join(lines)
+
+
+def _moving_median(rows: list[dict]) -> str:
+    """The median wall time [s] of the load steps that took a Newton iteration, where some
+    took none (already settled at their start: implant_inflate's frames before the
+    expander touches and after the fill ends), which the median of all of them counts
+    at about 0.01 s each."""
+    moving = [r["wall_time_s"] for r in rows if r["equilibrium_steps"] > 0]
+    if not moving or len(moving) == len(rows):
+        return ""
+    return f" ({float(np.median(moving)):.3g} s over the {len(moving)} that took a Newton iteration)"
 
 
 def frame_snapshot(world: World) -> dict:
