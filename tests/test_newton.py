@@ -430,10 +430,7 @@ def _newton_line(device, shrink):
     sim = _pressed(device)
     pred, _ = _direction(sim)
     wp.launch(newton_module.cgk.scale_vectors, dim=sim.num_dofs, inputs=[sim.dv, shrink], device=sim.device)
-    nb = sim._nb
-    wp.launch(newton_module.cgk.line_point, dim=sim.num_dofs, device=sim.device,
-              inputs=[sim.model.positions, sim.model.velocities, nb["x"], nb["v"], sim.dv, sim.operator.mask, 1.0,
-                      1.0, 0])
+    sim.place_on_line(1.0, 1.0)
     phi, scale = sim.potential()
     return sim, pred * shrink, phi, scale
 
@@ -477,10 +474,7 @@ def test_a_doubling_past_the_lines_minimum_is_refused_and_the_state_left_at_the_
     alpha, phi = sim._extend_line(1.0, pred, phi1, max_alpha=64.0)
     assert alpha == 8.0
     left = sim.model.positions.numpy().copy()
-    nb = sim._nb
-    wp.launch(newton_module.cgk.line_point, dim=sim.num_dofs, device=sim.device,
-              inputs=[sim.model.positions, sim.model.velocities, nb["x"], nb["v"], sim.dv, sim.operator.mask, 8.0,
-                      1.0, 0])
+    sim.place_on_line(8.0, 1.0)
     np.testing.assert_array_equal(left, sim.model.positions.numpy())
     assert sim.potential()[0] == phi
 

@@ -183,6 +183,16 @@ class Newton:
         return move
 
     # -- the line search ---------------------------------------------------------------
+    def place_on_line(self, alpha: float, h: float, move_velocity: bool = False):
+        """The free vertices at alpha on the line from the iterate saved in the Newton
+        buffers ("x", "v") along ``self.dv``: x = x_start + alpha h dv and, with
+        move_velocity, v = v_start + alpha dv."""
+        nb = self._nb
+        m = self.model
+        wp.launch(cgk.line_point, dim=self.num_dofs, device=self.device,
+                  inputs=[m.positions, m.velocities, nb["x"], nb["v"], self.dv, self.operator.mask, alpha, h,
+                          1 if move_velocity else 0])
+
     def line_search(self, merit, phi0: float, pred: float, h: float, *, move_velocity: bool,
                     slope=None, halvings: int = MAX_HALVINGS) -> LineSearchResult:
         """From the iterate saved in the Newton buffers ("x", "v") along ``self.dv``:
@@ -192,12 +202,10 @@ class Newton:
         times Phi's slope), for a change within the rounding noise (accepted when > 0).
         The state is left at the point accepted, or at the start when none is."""
         nb = self._nb
-        m, d, n = self.model, self.device, self.num_dofs
+        m = self.model
         alpha = 1.0
         for trial in range(1, halvings + 2):
-            wp.launch(cgk.line_point, dim=n, device=d,
-                      inputs=[m.positions, m.velocities, nb["x"], nb["v"], self.dv, self.operator.mask, alpha, h,
-                              1 if move_velocity else 0])
+            self.place_on_line(alpha, h, move_velocity)
             phi, scale = merit(alpha)
             if phi <= phi0 - ARMIJO * alpha * pred:
                 return LineSearchResult(True, alpha, phi, trial, False)

@@ -295,22 +295,16 @@ class QuasiStatic:
         still positive (the potential descended all along the segment where it is
         convex on the line) and the potential is not above the last kept one beyond its
         rounding noise. Returns (alpha, the potential) at the point left."""
-        nb, m, n, d = self._nb, self.model, self.num_dofs, self.device
         alpha, best = 1.0, phi
-
-        def place(a):
-            wp.launch(cgk.line_point, dim=n, device=d,
-                      inputs=[m.positions, m.velocities, nb["x"], nb["v"], self.dv, self.operator.mask, a, h, 0])
-
         slope = self.line_slope(h, 0.0, inertia=False)
         while 2.0 * alpha <= max_alpha and slope > EXTEND_SLOPE * pred:
-            place(2.0 * alpha)
+            self.place_on_line(2.0 * alpha, h)
             trial, scale = self.potential()
             trial_slope = self.line_slope(h, 0.0, inertia=False)
             if trial <= best + ENERGY_NOISE * scale and trial_slope > 0.0:
                 alpha, best, slope = 2.0 * alpha, trial, trial_slope
                 continue
-            place(alpha)
+            self.place_on_line(alpha, h)
             break
         return alpha, best
 
