@@ -238,7 +238,8 @@ class QuasiStatic:
                 "step_m": step if steps_m else math.nan, "step_history_m": steps_m,
                 "converged": settled(), "cg_converged": cg_ok,
                 "stalled": stalled, "line_search_trials": trials, "accepted_by_slope": by_slope,
-                "stiffened_fill": stiffened, "predicted": predicted, "settled_overshoots": settled_overshoots, "extended_lines": extended}
+                "stiffened_fill": stiffened, "predicted": predicted, "settled_overshoots": settled_overshoots,
+                "extended_lines": extended}
 
     def _settle_overshoots(self, h: float, tol: float, res: float, phi: float) -> tuple[bool, float, float]:
         """After an accepted Newton iterate whose net force fell by less than
@@ -268,7 +269,7 @@ class QuasiStatic:
         if not reversed_[int(np.argmax(size))]:  # the largest net force is not an overshoot: a slow mode
             return False, res, phi
         picked = np.nonzero(reversed_)[0]
-        start, dx = nb["x"].numpy()[picked].copy(), move[picked]
+        start, dx = nb["x"].numpy()[picked], move[picked]  # indexing by an array copies
         lo, hi = np.zeros(picked.size), np.ones(picked.size)
         trial = x_end.copy()
         for _ in range(OVERSHOOT_BISECTIONS):
