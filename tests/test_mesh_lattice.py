@@ -352,3 +352,20 @@ def test_a_box_s_edges_are_drawn_in_by_crease_fitting():
     assert gap.max() < 1e-7 and np.abs(gap).min(axis=1).max() < 1e-7  # none outside, each on a face
     assert r.hausdorff <= 0.3 * h and abs(r.volume_error) < 0.01  # measured 0.244 h, -0.16 %
     assert r0.hausdorff > 1.0 * h and abs(r0.volume_error) > 0.05  # the positive control: 1.177 h, -6.08 %
+
+
+def test_a_missed_ray_reads_max_distance_exactly():
+    # The kernel returns its float32 copy of max_distance for a miss: 3 h at 2.5 mm is
+    # 0.00749999983 there, and ``t < 3 h`` took the miss for a hit 3 h along the ray
+    # (the bunny's outer vertices put 1.7 h inside its ears at 2.5 mm, none at 2 mm)
+    from voxcol.mesh_lattice import SurfaceQuery
+
+    assert float(np.float32(0.0075)) < 0.0075  # the premise: why the host must map it back
+    s = _sphere()
+    q = SurfaceQuery(s.vertices, s.triangles, winding=False)
+    origins = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 0.04]])  # a hit at R, and a ray pointing away
+    t = q.rays(origins, np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]), 0.0075)
+    assert t[1] == 0.0075 and not t[1] < 0.0075
+    assert t[0] == 0.0075  # the sphere (R = 30 mm) lies beyond 7.5 mm: a miss too
+    assert abs(q.rays(origins[:1], np.array([[1.0, 0.0, 0.0]]), 0.05)[0] - R) < 2e-4  # a hit, at the facets
+

@@ -190,7 +190,11 @@ class SurfaceQuery:
                   inputs=[self.mesh.id, wp.array((origins - self.reference).astype(np.float32), dtype=wp.vec3, device=d),
                           wp.array(directions.astype(np.float32), dtype=wp.vec3, device=d), float(max_distance)],
                   outputs=[out], device=d)
-        return out.numpy().astype(np.float64)
+        # A miss reads max_distance exactly: the kernel's float32 copy of it can lie below the float64 one
+        # (3 h at 2.5 mm: 0.0075 -> 0.00749999983), and a caller's ``t < max_distance`` then took a miss for
+        # a hit at max_distance (the bunny's outer vertices 1.7 h inside its ears at 2.5 mm)
+        t = out.numpy().astype(np.float64)
+        return np.where(t >= np.float32(max_distance), float(max_distance), t)
 
 
 def thinnest_part(surface: Surface, query: SurfaceQuery | None = None) -> float:
