@@ -222,17 +222,22 @@ def test_the_bunny_builds_at_two_spacings():
         d = SurfaceQuery(x, body.outer_surface_triangles_np, winding=False).distance(s.vertices[below_ears]) / h
         assert np.percentile(d, 95) <= 0.15 and d.max() <= 0.6
         assert r.inverted_cells == 0
-        assert abs(r.volume_error) < 0.02  # measured -0.25 % at 2.5 mm, -0.18 % at 2 mm
-        # The body's surface stays near the bunny's everywhere (measured 1.74 h and 1.73 h
-        # at its worst sample, in the ears); the other way round the ears' tips are reached
-        # to 1.14 h and 1.40 h (4.77 h and 6.78 h before the thin parts' core and the guard
-        # that leaves folded cells as they are; see README): 0.15 h is not met there
-        assert r.hausdorff_body_to_mesh <= 2.0 * h  # room for the ears' worst sample to move with h
-        assert r.hausdorff_mesh_to_body <= 1.75 * h  # fails the old builder's 4.77 h
+        assert abs(r.volume_error) < 0.02  # measured -0.24 % at 2.5 mm, -0.13 % at 2 mm
+        # The body's surface stays near the bunny's everywhere (measured 1.65 h and 1.73 h
+        # at its worst sample, in the ears: a rim face whose corners' surface points fall
+        # on both flanks; 1.75 h at 2.5 mm with outer vertices left 3 h along a missed ray);
+        # the other way round the ears' tips are reached to 1.02 h and 1.39 h (1.15 h and
+        # 1.40 h with one outer vertex per core vertex; 4.77 h and 6.78 h before the thin
+        # parts' core and the guard that leaves folded cells as they are; see README): 0.15 h
+        # is not met there
+        assert r.hausdorff_body_to_mesh <= 1.8 * h  # room for the ears' worst sample to move with h
+        assert r.hausdorff_mesh_to_body <= 1.45 * h  # fails the old builder's 4.77 h
         # Folded cells left out (holes in the pillow: the core face is the surface there):
-        # measured 117 of 116 648 and 108 of 225 343 cells (352 of 115 800 with the old
-        # guard); the builder itself refuses 5 % of the outer faces
-        assert r.pillow_cells_removed <= 0.002 * r.cells
+        # measured 90 of 116 675 and 88 of 225 363 cells with per-side corners where the core is
+        # one cell thin (91 and 54 second outer vertices; 117 and 108 without, 352 of 115 800
+        # with the old guard); the builder itself refuses 5 % of the outer faces
+        assert r.pillow_cells_removed <= 0.001 * r.cells
+        assert r.outer_vertices_split > 0
     assert abs(reports[0.002].volume_error) < abs(reports[0.0025].volume_error)  # converging
 
 
@@ -369,3 +374,23 @@ def test_a_missed_ray_reads_max_distance_exactly():
     assert t[0] == 0.0075  # the sphere (R = 30 mm) lies beyond 7.5 mm: a miss too
     assert abs(q.rays(origins[:1], np.array([[1.0, 0.0, 0.0]]), 0.05)[0] - R) < 2e-4  # a hit, at the facets
 
+
+def test_a_one_cell_thin_core_gets_a_pillow_corner_per_side(monkeypatch):
+    # A disc 2.3 h thick (2 mm spacing), tilted off the grid: the thin parts' core is one
+    # cell thin, and where a core vertex's pillow cells lie on both sides of the sheet its
+    # one outer vertex serves only one; the others fold and are left out.
+    import voxcol.mesh_lattice as ml
+
+    h = 0.002
+    m = trimesh.creation.cylinder(radius=0.015, height=2.3 * h, sections=64)
+    m.apply_transform(trimesh.transformations.euler_matrix(*np.radians((15, 50, 20))))
+    s = surface_from_arrays(m.vertices, m.faces, name="disc")
+    r = body_from_surface(s, h, SOFT, name="disc", embed=False).mesh_report
+    assert r.inverted_cells == 0
+    assert r.outer_vertices_split >= 2  # measured 4
+    assert r.pillow_cells_removed <= 8  # measured 7
+    assert r.hausdorff <= 0.7 * h  # measured 0.641 h (mesh -> body, the disc's rim), the same without the split
+    # Positive control: one outer vertex per core vertex (measured 10 left out)
+    monkeypatch.setattr(ml, "SPLIT_TWO_SIDED", False)
+    r0 = body_from_surface(s, h, SOFT, name="disc", embed=False).mesh_report
+    assert r0.outer_vertices_split == 0 and r0.pillow_cells_removed >= r.pillow_cells_removed + 2

@@ -14,7 +14,9 @@ exactly one face on the surface. Where a pillow cell comes out thin (a staircase
 riser under a gently sloping surface), the staircase under it is relaxed off the grid
 (``_relax_pillow``: outer vertices smoothed along the surface, inner ones put
 ``PILLOW_DEPTH`` h below them, nearby core vertices relaxed), so that the pillow
-spans two roughly parallel surfaces. Where a rim or a fillet turns within a cell or two,
+spans two roughly parallel surfaces. Where the core is one cell thin and a core
+vertex's pillow cells lie on both sides of the sheet, those on the side its surface
+point is not on get a second outer vertex there (``_split_two_sided``). Where a rim or a fillet turns within a cell or two,
 the outer vertices whose faces cut a chord across it get their surface point
 re-chosen (``_fit_rims``: closest point, the hit along the core's normal, or the
 point between their neighbours, by cell quality and then chord); then the outer
@@ -108,6 +110,8 @@ THIN_REACH = 2  # [cells]
 THIN_CENTRE = 0.3  # [h] in a thin part a cell whose centre lies this deep joins the core, its shallow corners
 # moved in (0: corners up to 0.8 h out, squashed to a median quality of 0.10 and mostly backed off; with THIN_BELOW
 # at 1.6 h the bunny's mesh->body at 2.5 mm was 1.77, 2.03 and 1.84 h for 0.2, 0.3 and 0.4 h: not tuned further)
+SPLIT_TWO_SIDED = True  # per-side pillow corners where the core is one cell thin (_split_two_sided); False for
+# comparison (the bunny at 2.5 mm: 90 pillow cells left out instead of 114, mesh->body 1.015 h instead of 1.389 h)
 _HEX_EDGES = np.array([(c, c | (1 << a)) for c in range(8) for a in range(3) if not (c >> a) & 1])
 KUHN_TETS = ((0, 1, 3, 7), (0, 1, 7, 5), (0, 2, 7, 3), (0, 2, 6, 7), (0, 4, 5, 7), (0, 4, 7, 6))
 
@@ -249,6 +253,7 @@ class MeshReport:
     cells_dropped: int = 0  # in pieces not connected to the largest by faces
     cells_eroded: int = 0  # core cells taken out under pillow cells that came out bad
     pillow_cells_removed: int = 0  # pillow cells still folded at the end, left out
+    outer_vertices_split: int = 0  # second outer vertices where the core is one cell thin (_split_two_sided)
     pocket_cells: int = 0
     notes: list = field(default_factory=list)
 
@@ -1134,6 +1139,74 @@ def _thin_corners_in(q_in, grid, depth_g, labels, thin_cells, cells_all, h) -> t
     return x, rows[short[cells_all[rows]].any(axis=1)]
 
 
+def _split_two_sided(q_in, x, stair, pillow, target, h, on_crease):
+    """Per-side pillow corners where the core is one cell thin. An outer vertex serves
+    every pillow cell round its core vertex, at one surface point; where the core is
+    one cell thin (a sheet 2-3 h thick: the bunny's ears) some of those cells' core faces
+    point against the surface there (the sheet's other side), and they fold or cut across
+    the sheet. Those cells get a second outer vertex of their own, shared among them:
+    the surface hit from the core vertex (``x``, the relaxed positions) along their faces'
+    mean normal or against the first point's surface normal (across the sheet; the
+    first ray runs along the sheet where the faces are a rim's), whichever leaves the
+    cells round the vertex the higher smallest quality; kept where that raises their
+    smallest quality or leaves it at least RELAX_FLOOR. The two sides' pillow cells then
+    share the core vertex only (the outer surface opens by a sliver between them, as
+    where a folded cell is left out).
+    Returns (stair, target, pillow, on_crease, how many split), a row appended to
+    ``stair`` (the core vertex once more) and ``target`` per second outer vertex."""
+    n = len(x)
+    qx = x[pillow[:, [0, 1, 3, 2]]]  # each pillow cell's core face, outward
+    fn = np.cross(qx[:, 2] - qx[:, 0], qx[:, 3] - qx[:, 1])
+    fn /= np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-300)
+    rows = pillow[:, 4:] - n  # (F, 4) rows into stair / target
+    _, face, bary, _ = q_in.query(target, signed=False)
+    tn = q_in.normals(face, bary)
+    # A corner's cell whose core face points against the surface at the corner's point
+    # (-0.2: not a rim face, which stands square to both sides)
+    against = np.einsum("fi,fci->fc", fn, tn[rows]) < -0.2
+    serves_own = np.zeros(len(stair), dtype=bool)
+    serves_own[rows[~against]] = True  # only a vertex with cells on both sides is split
+    f_idx, c_idx = np.nonzero(against & serves_own[rows])
+    if len(f_idx) == 0:
+        return stair, target, pillow, on_crease, 0
+    verts, inv = np.unique(rows[f_idx, c_idx], return_inverse=True)
+    side_n = np.zeros((len(verts), 3))
+    np.add.at(side_n, inv, fn[f_idx])
+    side_n /= np.maximum(np.linalg.norm(side_n, axis=1, keepdims=True), 1e-300)
+    origin = x[stair[verts]]
+    new_rows = len(stair) + np.arange(len(verts))
+    split = pillow.copy()
+    split[f_idx, 4 + c_idx] = n + new_rows[inv]
+    touched = np.zeros(len(stair), dtype=bool)
+    touched[verts] = True
+    cell_rows = np.flatnonzero(touched[rows].any(axis=1))
+
+    def worst_of(t, cells):  # per outer vertex, its smallest quality over ``cells`` (rows of cell_rows)
+        worst = np.full(len(t), np.inf)
+        cq = cell_quality(np.concatenate([x, t]), cells, h)
+        for c in range(4):
+            np.minimum.at(worst, cells[:, 4 + c] - n, cq)
+        return worst
+
+    worst_old = worst_of(target, pillow[cell_rows])[verts]
+    best_t, worst_new = np.zeros((len(verts), 3)), np.full(len(verts), -np.inf)
+    for direction in (side_n, -tn[verts]):
+        t_hit = q_in.rays(origin, direction, 3.0 * h)
+        cand = origin + t_hit[:, None] * direction
+        w = worst_of(np.concatenate([target, cand]), split[cell_rows])
+        w = np.where(t_hit < 3.0 * h, np.minimum(w[new_rows], w[verts]), -np.inf)  # both sides' cells
+        better = w > worst_new
+        best_t[better], worst_new[better] = cand[better], w[better]
+    ok = np.isfinite(worst_new) & ((worst_new > worst_old) | (worst_new >= RELAX_FLOOR))
+    renumber = np.full(len(verts), -1)
+    renumber[ok] = n + len(stair) + np.arange(int(ok.sum()))
+    use = ok[inv]
+    pillow = pillow.copy()
+    pillow[f_idx[use], 4 + c_idx[use]] = renumber[inv[use]]
+    return (np.concatenate([stair, stair[verts[ok]]]), np.concatenate([target, best_t[ok]]), pillow,
+            np.concatenate([on_crease, np.zeros(int(ok.sum()), dtype=bool)]), int(ok.sum()))
+
+
 # -- the builder ---------------------------------------------------------------------
 def body_from_surface(
     surface: Surface,
@@ -1284,6 +1357,11 @@ def body_from_surface(
     if creases:
         chains, corners = feature_lines(surface.vertices, surface.triangles, min_length=CREASE_MIN_LENGTH * h)
         target, on_crease = _fit_creases(q_in, positions, q, stair, pillow, target, h, ijk, chains, corners)
+    split = 0
+    if SPLIT_TWO_SIDED:
+        stair, target, pillow, on_crease, split = _split_two_sided(q_in, positions, stair, pillow, target, h,
+                                                                   on_crease)
+        vertices = np.concatenate([positions, target])
     alpha = np.ones(len(stair))
     vertices[len(grid):] = target
     # A pillow cell folded with its corners on the surface (54 of the bunny's 56 have a corner
@@ -1355,7 +1433,8 @@ def body_from_surface(
         body.inner_surface_triangles = wp.array(cavity, dtype=wp.int32, device=body.device)
         body.shell_thickness = (shell_layers + SHELL_EXTRA) * h  # the depth the shell keeps cells to [m]
         cavity_volume = signed_volume(x_body - q_in.reference, cavity)
-    outer_quads = slot[q]  # the pillow's outer faces, outward
+    # the pillow's outer faces, outward (from the pillow, not slot[q]: a split vertex has a second outer vertex)
+    outer_quads = (pillow[keep_pillow] if folded_pillow.any() else pillow)[:, [4, 5, 7, 6]]
     # Each outer face's diagonal: along a crease or a fillet where the default one cuts across it.
     swap = _choose_diagonals(q_in, vertices, outer_quads, h, on_crease[outer_quads - len(grid)].any(axis=1)) \
         if creases else np.zeros(len(q), dtype=bool)
@@ -1378,7 +1457,7 @@ def body_from_surface(
         min_cell_volume=float(vol.min()), median_cell_volume=float(np.median(vol)), inverted_cells=inverted,
         vertices_moved=int((alpha > 0.0).sum()), vertices_held_back=held_back, thinnest=thin,
         cells_dropped=dropped, cells_eroded=eroded, pillow_cells_removed=int(folded_pillow.sum()),
-        pocket_cells=pocket_cells,
+        outer_vertices_split=split, pocket_cells=pocket_cells,
     )
     if pocket is not None:
         report.notes.append(f"the pocket took {pocket_cells} cells ({pocket_cells * h ** 3 * 1e6:.1f} ml of grid) out of "
