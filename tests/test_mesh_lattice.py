@@ -223,19 +223,20 @@ def test_the_bunny_builds_at_two_spacings():
         assert np.percentile(d, 95) <= 0.15 and d.max() <= 0.6
         assert r.inverted_cells == 0
         assert abs(r.volume_error) < 0.02  # measured -0.24 % at 2.5 mm, -0.13 % at 2 mm
-        # The body's surface stays near the bunny's everywhere (measured 1.65 h and 1.73 h
+        # The body's surface stays near the bunny's everywhere (measured 1.65 h and 1.63 h
         # at its worst sample, in the ears: a rim face whose corners' surface points fall
-        # on both flanks; 1.75 h at 2.5 mm with outer vertices left 3 h along a missed ray);
-        # the other way round the ears' tips are reached to 1.02 h and 1.39 h (1.15 h and
-        # 1.40 h with one outer vertex per core vertex; 4.77 h and 6.78 h before the thin
-        # parts' core and the guard that leaves folded cells as they are; see README): 0.15 h
-        # is not met there
-        assert r.hausdorff_body_to_mesh <= 1.8 * h  # room for the ears' worst sample to move with h
-        assert r.hausdorff_mesh_to_body <= 1.45 * h  # fails the old builder's 4.77 h
+        # on both flanks; 1.65 h and 1.73 h with the relaxation guard's outer vertices left
+        # on chords up to 0.75 h inside the ears, 1.75 h at 2.5 mm with outer vertices left
+        # 3 h along a missed ray); the other way round the ears' tips are reached to 1.02 h
+        # and 1.36 h (1.39 h at 2 mm with the chords; 1.15 h and 1.40 h with one outer vertex
+        # per core vertex; 4.77 h and 6.78 h before the thin parts' core and the guard that
+        # leaves folded cells as they are; see README): 0.15 h is not met there
+        assert r.hausdorff_body_to_mesh <= 1.7 * h  # room for the ears' worst sample to move with h
+        assert r.hausdorff_mesh_to_body <= 1.4 * h  # fails the old builder's 4.77 h
         # Folded cells left out (holes in the pillow: the core face is the surface there):
-        # measured 90 of 116 675 and 88 of 225 363 cells with per-side corners where the core is
-        # one cell thin (91 and 54 second outer vertices; 117 and 108 without, 352 of 115 800
-        # with the old guard); the builder itself refuses 5 % of the outer faces
+        # measured 94 of 116 671 and 90 of 225 361 cells with per-side corners where the core is
+        # one cell thin (90 and 88 with the guard's chords, 117 and 108 without the per-side
+        # corners, 352 of 115 800 with the old guard); the builder itself refuses 5 % of the outer faces
         assert r.pillow_cells_removed <= 0.001 * r.cells
         assert r.outer_vertices_split > 0
     assert abs(reports[0.002].volume_error) < abs(reports[0.0025].volume_error)  # converging
@@ -394,3 +395,36 @@ def test_a_one_cell_thin_core_gets_a_pillow_corner_per_side(monkeypatch):
     monkeypatch.setattr(ml, "SPLIT_TWO_SIDED", False)
     r0 = body_from_surface(s, h, SOFT, name="disc", embed=False).mesh_report
     assert r0.outer_vertices_split == 0 and r0.pillow_cells_removed >= r.pillow_cells_removed + 2
+
+
+def test_the_relaxation_guard_s_chord_points_go_back_onto_the_surface():
+    # _relax_pillow's guard backs a move off part way: the outer vertex then lies on the
+    # chord between two surface points (the bunny's ears: 25 of them 0.15-0.75 h off at
+    # 2.5 mm, all its outer vertices beyond 0.15 h). One pillow cell under the top of the
+    # sphere (R = 30 mm, h = 2 mm): corner 4's chord point 10 deg either side of its
+    # surface point sags R (1 - cos 10 deg) = 0.23 h inside; corner 5's, 2 deg, 0.009 h.
+    from voxcol.mesh_lattice import ON_SURFACE_TOL, SurfaceQuery, _guard_on_surface
+
+    h = 0.002
+    s = _sphere()
+    q = SurfaceQuery(s.vertices, s.triangles, winding=False)
+    xy = h * np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0], [1.0, 1.0]]) - 0.5 * h
+    x = np.c_[xy, np.full(4, R - 1.5 * h)]  # the inner (core) corners, bit order
+    on_sphere, _, _, _ = q.query(np.c_[xy, np.full(4, R)], signed=False)
+    t = on_sphere.copy()
+    t[0] *= math.cos(math.radians(10.0))  # (radially in: the chord's midpoint)
+    t[1] *= math.cos(math.radians(2.0))
+    cells = np.arange(8)[None, :]
+    beta = np.array([0.5, 0.5, 1.0, 1.0])
+    q_chord = cell_quality(np.concatenate([x, t]), cells, h)[0]
+    assert q.distance(t[:1])[0] > 0.2 * h and q.distance(t[1:2])[0] < ON_SURFACE_TOL * h  # the premise
+    out = _guard_on_surface(q, x, t, beta, cells, np.array([0.05]), h)
+    assert q.distance(out[:1])[0] < 0.01 * h  # on the facets (the closest point: 0 up to float32)
+    assert np.array_equal(out[1:], t[1:])  # within ON_SURFACE_TOL, and not moved by the guard: as they were
+    q_on = cell_quality(np.concatenate([x, out]), cells, h)[0]
+    assert q_on > q_chord  # measured 1.22 -> 1.45: the cell taller at that corner
+    # Positive control: a floor the moved cell does not reach keeps the chord point
+    kept = _guard_on_surface(q, x, t, beta, cells, np.array([q_on + 1e-3]), h)
+    assert np.array_equal(kept, t)
+    # and a vertex the guard did not back off (beta 1: its own surface point) is not its business
+    assert np.array_equal(_guard_on_surface(q, x, t, np.ones(4), cells, np.array([0.05]), h), t)

@@ -103,6 +103,13 @@ PILLOW_DEPTH = 0.75  # [h] the relaxed inner vertices lie this far below their o
 CORE_RINGS = 2  # core vertices this many edges from a moved inner vertex are relaxed (Jacobi)
 CORE_ROUNDS = 4
 RELAX_FLOOR = 0.05  # no relaxed cell (core or pillow) is left below this quality (or below what it was)
+# [h] a relaxed outer vertex whose guard left it further than this off the surface (on a chord
+# between two surface points) is put back on it (_guard_on_surface). 0.15: the issue's Hausdorff
+# bar; 0 would also move the bunny's ~18000 vertices within a few hundredths of h of it (and
+# every other body with them): moved together (not one at a time) that left 98 of its cells out
+# at 2.5 mm (90 before) and body->mesh at 1.716 h (1.645): a vertex moved onto the surface
+# lengthened a chord across a rim beside it
+ON_SURFACE_TOL = 0.15
 THIN_BELOW = 1.9  # [h] a thin part: no grid vertex within THIN_REACH cells lies deeper than this (the bunny's
 # mesh->body at 2.5 / 2 mm: 1.25 h 3.4 h / -, 1.6 h 2.0 h / -, 1.8 h 1.57 / 2.36 h, 1.9 h 1.14 / 1.40 h; 2.0 h also
 # took in the hollow ball's 4-cell wall at 2 mm (smallest cell 0.259 -> 0.239 of the median), 2.5 h the teardrop's rim)
@@ -992,7 +999,9 @@ def _relax_pillow(q_in, grid, q, stair, core, pillow, target, h, floor, held):
     vertices within ``CORE_RINGS`` edges of them relaxed by Jacobi rounds: the pillow
     cells then span two roughly parallel surfaces. A vertex whose move leaves any of
     its cells (core or pillow) below ``floor`` (or below what it was) is backed off,
-    halving, six times, then not moved.
+    halving, six times, then not moved; an outer vertex the guard left on a chord more
+    than ``ON_SURFACE_TOL`` h off the surface goes back onto it where its cells allow
+    (``_guard_on_surface``).
     Grid vertices in ``held`` (N,) bool (a shell's cavity wall, the pocket's) stay where
     they are: the cavity's volume is the fill's starting point.
     Returns (positions of the grid vertices (N, 3) [m], targets (S, 3) [m])."""
@@ -1046,11 +1055,46 @@ def _relax_pillow(q_in, grid, q, stair, core, pillow, target, h, floor, held):
         t = target + beta[stair][:, None] * (goal_t - target)
         bad = cell_quality(np.concatenate([x, t]), cells[rows], h) < np.minimum(floor, before)
         if not bad.any():
-            return x, t
+            break
         v = core_or_inner(cells[rows[bad]].ravel())
         v = v[changed[v]]
         beta[v] = 0.0 if attempt >= 6 else 0.5 * beta[v]
         attempt += 1
+    return x, _guard_on_surface(q_in, x, t, beta[stair], cells[rows], np.minimum(floor, before), h)
+
+
+def _guard_on_surface(q_in, x, t, beta, cells, floor, h):
+    """The outer vertices that ``_relax_pillow``'s guard backed off part way (0 < ``beta``
+    < 1) lie on the chord between two surface points, off the surface by its sag: where
+    that is more than ``ON_SURFACE_TOL`` h (the bunny's ears: 38 vertices 0.15-0.75 h off at
+    2.5 mm; all of its body's outer vertices beyond 0.15 h came from here) each goes to the
+    surface point closest to it, one vertex at a time, the farthest off first, kept where
+    its cells (rows ``cells`` of the core and pillow, over grid then outer vertices) stay
+    at least ``floor`` (per cell: the guard's own, below zero for a cell folded before the
+    relaxation). One at a time: moved together, neighbours on a fold failed where each
+    alone passed (at 2.5 mm 22 of the 38 moved together, 28 one at a time; 94 cells left
+    out, 98 together, 90 before).
+    Returns the targets (S, 3) [m]."""
+    n = len(x)
+    part = np.flatnonzero((beta > 0.0) & (beta < 1.0))
+    if len(part) == 0:
+        return t
+    closest, _, _, _ = q_in.query(t[part], max_distance=h, signed=False)
+    sag = np.linalg.norm(closest - t[part], axis=1)
+    on = np.flatnonzero((sag > ON_SURFACE_TOL * h) & (sag < h))  # h: the query's reach, a miss reads no closer
+    if len(on) == 0:
+        return t
+    near = np.isin(cells[:, 4:] - n, part[on]).any(axis=1)  # the cells a move can change
+    cells, floor = cells[near], floor[near]
+    t = t.copy()
+    for k in on[np.argsort(-sag[on], kind="stable")]:
+        v = part[k]
+        rows = np.flatnonzero((cells[:, 4:] - n == v).any(axis=1))
+        chord = t[v].copy()
+        t[v] = closest[k]
+        if (cell_quality(np.concatenate([x, t]), cells[rows], h) < floor[rows]).any():
+            t[v] = chord
+    return t
 
 
 def _max_filter(values: np.ndarray, reach: int) -> np.ndarray:
