@@ -222,17 +222,23 @@ def test_the_bunny_builds_at_two_spacings():
         d = SurfaceQuery(x, body.outer_surface_triangles_np, winding=False).distance(s.vertices[below_ears]) / h
         assert np.percentile(d, 95) <= 0.15 and d.max() <= 0.6
         assert r.inverted_cells == 0
-        assert abs(r.volume_error) < 0.02  # measured -0.25 % at 2.5 mm, -0.18 % at 2 mm
-        # The body's surface stays near the bunny's everywhere (measured 1.74 h and 1.73 h
-        # at its worst sample, in the ears); the other way round the ears' tips are reached
-        # to 1.14 h and 1.40 h (4.77 h and 6.78 h before the thin parts' core and the guard
-        # that leaves folded cells as they are; see README): 0.15 h is not met there
-        assert r.hausdorff_body_to_mesh <= 2.0 * h  # room for the ears' worst sample to move with h
-        assert r.hausdorff_mesh_to_body <= 1.75 * h  # fails the old builder's 4.77 h
+        assert abs(r.volume_error) < 0.02  # measured -0.24 % at 2.5 mm, -0.13 % at 2 mm
+        # The body's surface stays near the bunny's everywhere (measured 1.65 h and 1.63 h
+        # at its worst sample, in the ears: a rim face whose corners' surface points fall
+        # on both flanks; 1.65 h and 1.73 h with the relaxation guard's outer vertices left
+        # on chords up to 0.75 h inside the ears, 1.75 h at 2.5 mm with outer vertices left
+        # 3 h along a missed ray); the other way round the ears' tips are reached to 1.02 h
+        # and 1.36 h (1.39 h at 2 mm with the chords; 1.15 h and 1.40 h with one outer vertex
+        # per core vertex; 4.77 h and 6.78 h before the thin parts' core and the guard that
+        # leaves folded cells as they are; see README): 0.15 h is not met there
+        assert r.hausdorff_body_to_mesh <= 1.7 * h  # room for the ears' worst sample to move with h
+        assert r.hausdorff_mesh_to_body <= 1.4 * h  # fails the old builder's 4.77 h
         # Folded cells left out (holes in the pillow: the core face is the surface there):
-        # measured 117 of 116 648 and 108 of 225 343 cells (352 of 115 800 with the old
-        # guard); the builder itself refuses 5 % of the outer faces
-        assert r.pillow_cells_removed <= 0.002 * r.cells
+        # measured 94 of 116 671 and 90 of 225 361 cells with per-side corners where the core is
+        # one cell thin (90 and 88 with the guard's chords, 117 and 108 without the per-side
+        # corners, 352 of 115 800 with the old guard); the builder itself refuses 5 % of the outer faces
+        assert r.pillow_cells_removed <= 0.001 * r.cells
+        assert r.outer_vertices_split > 0
     assert abs(reports[0.002].volume_error) < abs(reports[0.0025].volume_error)  # converging
 
 
@@ -352,3 +358,73 @@ def test_a_box_s_edges_are_drawn_in_by_crease_fitting():
     assert gap.max() < 1e-7 and np.abs(gap).min(axis=1).max() < 1e-7  # none outside, each on a face
     assert r.hausdorff <= 0.3 * h and abs(r.volume_error) < 0.01  # measured 0.244 h, -0.16 %
     assert r0.hausdorff > 1.0 * h and abs(r0.volume_error) > 0.05  # the positive control: 1.177 h, -6.08 %
+
+
+def test_a_missed_ray_reads_max_distance_exactly():
+    # The kernel returns its float32 copy of max_distance for a miss: 3 h at 2.5 mm is
+    # 0.00749999983 there, and ``t < 3 h`` took the miss for a hit 3 h along the ray
+    # (the bunny's outer vertices put 1.7 h inside its ears at 2.5 mm, none at 2 mm)
+    from voxcol.mesh_lattice import SurfaceQuery
+
+    assert float(np.float32(0.0075)) < 0.0075  # the premise: why the host must map it back
+    s = _sphere()
+    q = SurfaceQuery(s.vertices, s.triangles, winding=False)
+    origins = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 0.04]])  # a hit at R, and a ray pointing away
+    t = q.rays(origins, np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]), 0.0075)
+    assert t[1] == 0.0075 and not t[1] < 0.0075
+    assert t[0] == 0.0075  # the sphere (R = 30 mm) lies beyond 7.5 mm: a miss too
+    assert abs(q.rays(origins[:1], np.array([[1.0, 0.0, 0.0]]), 0.05)[0] - R) < 2e-4  # a hit, at the facets
+
+
+def test_a_one_cell_thin_core_gets_a_pillow_corner_per_side(monkeypatch):
+    # A disc 2.3 h thick (2 mm spacing), tilted off the grid: the thin parts' core is one
+    # cell thin, and where a core vertex's pillow cells lie on both sides of the sheet its
+    # one outer vertex serves only one; the others fold and are left out.
+    import voxcol.mesh_lattice as ml
+
+    h = 0.002
+    m = trimesh.creation.cylinder(radius=0.015, height=2.3 * h, sections=64)
+    m.apply_transform(trimesh.transformations.euler_matrix(*np.radians((15, 50, 20))))
+    s = surface_from_arrays(m.vertices, m.faces, name="disc")
+    r = body_from_surface(s, h, SOFT, name="disc", embed=False).mesh_report
+    assert r.inverted_cells == 0
+    assert r.outer_vertices_split >= 2  # measured 4
+    assert r.pillow_cells_removed <= 8  # measured 7
+    assert r.hausdorff <= 0.7 * h  # measured 0.641 h (mesh -> body, the disc's rim), the same without the split
+    # Positive control: one outer vertex per core vertex (measured 10 left out)
+    monkeypatch.setattr(ml, "SPLIT_TWO_SIDED", False)
+    r0 = body_from_surface(s, h, SOFT, name="disc", embed=False).mesh_report
+    assert r0.outer_vertices_split == 0 and r0.pillow_cells_removed >= r.pillow_cells_removed + 2
+
+
+def test_the_relaxation_guard_s_chord_points_go_back_onto_the_surface():
+    # _relax_pillow's guard backs a move off part way: the outer vertex then lies on the
+    # chord between two surface points (the bunny's ears: 25 of them 0.15-0.75 h off at
+    # 2.5 mm, all its outer vertices beyond 0.15 h). One pillow cell under the top of the
+    # sphere (R = 30 mm, h = 2 mm): corner 4's chord point 10 deg either side of its
+    # surface point sags R (1 - cos 10 deg) = 0.23 h inside; corner 5's, 2 deg, 0.009 h.
+    from voxcol.mesh_lattice import ON_SURFACE_TOL, SurfaceQuery, _guard_on_surface
+
+    h = 0.002
+    s = _sphere()
+    q = SurfaceQuery(s.vertices, s.triangles, winding=False)
+    xy = h * np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0], [1.0, 1.0]]) - 0.5 * h
+    x = np.c_[xy, np.full(4, R - 1.5 * h)]  # the inner (core) corners, bit order
+    on_sphere, _, _, _ = q.query(np.c_[xy, np.full(4, R)], signed=False)
+    t = on_sphere.copy()
+    t[0] *= math.cos(math.radians(10.0))  # (radially in: the chord's midpoint)
+    t[1] *= math.cos(math.radians(2.0))
+    cells = np.arange(8)[None, :]
+    beta = np.array([0.5, 0.5, 1.0, 1.0])
+    q_chord = cell_quality(np.concatenate([x, t]), cells, h)[0]
+    assert q.distance(t[:1])[0] > 0.2 * h and q.distance(t[1:2])[0] < ON_SURFACE_TOL * h  # the premise
+    out = _guard_on_surface(q, x, t, beta, cells, np.array([0.05]), h)
+    assert q.distance(out[:1])[0] < 0.01 * h  # on the facets (the closest point: 0 up to float32)
+    assert np.array_equal(out[1:], t[1:])  # within ON_SURFACE_TOL, and not moved by the guard: as they were
+    q_on = cell_quality(np.concatenate([x, out]), cells, h)[0]
+    assert q_on > q_chord  # measured 1.22 -> 1.45: the cell taller at that corner
+    # Positive control: a floor the moved cell does not reach keeps the chord point
+    kept = _guard_on_surface(q, x, t, beta, cells, np.array([q_on + 1e-3]), h)
+    assert np.array_equal(kept, t)
+    # and a vertex the guard did not back off (beta 1: its own surface point) is not its business
+    assert np.array_equal(_guard_on_surface(q, x, t, np.ones(4), cells, np.array([0.05]), h), t)

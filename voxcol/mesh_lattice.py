@@ -14,7 +14,9 @@ exactly one face on the surface. Where a pillow cell comes out thin (a staircase
 riser under a gently sloping surface), the staircase under it is relaxed off the grid
 (``_relax_pillow``: outer vertices smoothed along the surface, inner ones put
 ``PILLOW_DEPTH`` h below them, nearby core vertices relaxed), so that the pillow
-spans two roughly parallel surfaces. Where a rim or a fillet turns within a cell or two,
+spans two roughly parallel surfaces. Where the core is one cell thin and a core
+vertex's pillow cells lie on both sides of the sheet, those on the side its surface
+point is not on get a second outer vertex there (``_split_two_sided``). Where a rim or a fillet turns within a cell or two,
 the outer vertices whose faces cut a chord across it get their surface point
 re-chosen (``_fit_rims``: closest point, the hit along the core's normal, or the
 point between their neighbours, by cell quality and then chord); then the outer
@@ -101,6 +103,13 @@ PILLOW_DEPTH = 0.75  # [h] the relaxed inner vertices lie this far below their o
 CORE_RINGS = 2  # core vertices this many edges from a moved inner vertex are relaxed (Jacobi)
 CORE_ROUNDS = 4
 RELAX_FLOOR = 0.05  # no relaxed cell (core or pillow) is left below this quality (or below what it was)
+# [h] a relaxed outer vertex whose guard left it further than this off the surface (on a chord
+# between two surface points) is put back on it (_guard_on_surface). 0.15: the issue's Hausdorff
+# bar; 0 would also move the bunny's ~18000 vertices within a few hundredths of h of it (and
+# every other body with them): moved together (not one at a time) that left 98 of its cells out
+# at 2.5 mm (90 before) and body->mesh at 1.716 h (1.645): a vertex moved onto the surface
+# lengthened a chord across a rim beside it
+ON_SURFACE_TOL = 0.15
 THIN_BELOW = 1.9  # [h] a thin part: no grid vertex within THIN_REACH cells lies deeper than this (the bunny's
 # mesh->body at 2.5 / 2 mm: 1.25 h 3.4 h / -, 1.6 h 2.0 h / -, 1.8 h 1.57 / 2.36 h, 1.9 h 1.14 / 1.40 h; 2.0 h also
 # took in the hollow ball's 4-cell wall at 2 mm (smallest cell 0.259 -> 0.239 of the median), 2.5 h the teardrop's rim)
@@ -108,6 +117,8 @@ THIN_REACH = 2  # [cells]
 THIN_CENTRE = 0.3  # [h] in a thin part a cell whose centre lies this deep joins the core, its shallow corners
 # moved in (0: corners up to 0.8 h out, squashed to a median quality of 0.10 and mostly backed off; with THIN_BELOW
 # at 1.6 h the bunny's mesh->body at 2.5 mm was 1.77, 2.03 and 1.84 h for 0.2, 0.3 and 0.4 h: not tuned further)
+SPLIT_TWO_SIDED = True  # per-side pillow corners where the core is one cell thin (_split_two_sided); False for
+# comparison (the bunny at 2.5 mm: 90 pillow cells left out instead of 114, mesh->body 1.015 h instead of 1.389 h)
 _HEX_EDGES = np.array([(c, c | (1 << a)) for c in range(8) for a in range(3) if not (c >> a) & 1])
 KUHN_TETS = ((0, 1, 3, 7), (0, 1, 7, 5), (0, 2, 7, 3), (0, 2, 6, 7), (0, 4, 5, 7), (0, 4, 7, 6))
 
@@ -190,7 +201,11 @@ class SurfaceQuery:
                   inputs=[self.mesh.id, wp.array((origins - self.reference).astype(np.float32), dtype=wp.vec3, device=d),
                           wp.array(directions.astype(np.float32), dtype=wp.vec3, device=d), float(max_distance)],
                   outputs=[out], device=d)
-        return out.numpy().astype(np.float64)
+        # A miss reads max_distance exactly: the kernel's float32 copy of it can lie below the float64 one
+        # (3 h at 2.5 mm: 0.0075 -> 0.00749999983), and a caller's ``t < max_distance`` then took a miss for
+        # a hit at max_distance (the bunny's outer vertices 1.7 h inside its ears at 2.5 mm)
+        t = out.numpy().astype(np.float64)
+        return np.where(t >= np.float32(max_distance), float(max_distance), t)
 
 
 def thinnest_part(surface: Surface, query: SurfaceQuery | None = None) -> float:
@@ -245,6 +260,7 @@ class MeshReport:
     cells_dropped: int = 0  # in pieces not connected to the largest by faces
     cells_eroded: int = 0  # core cells taken out under pillow cells that came out bad
     pillow_cells_removed: int = 0  # pillow cells still folded at the end, left out
+    outer_vertices_split: int = 0  # second outer vertices where the core is one cell thin (_split_two_sided)
     pocket_cells: int = 0
     notes: list = field(default_factory=list)
 
@@ -983,7 +999,9 @@ def _relax_pillow(q_in, grid, q, stair, core, pillow, target, h, floor, held):
     vertices within ``CORE_RINGS`` edges of them relaxed by Jacobi rounds: the pillow
     cells then span two roughly parallel surfaces. A vertex whose move leaves any of
     its cells (core or pillow) below ``floor`` (or below what it was) is backed off,
-    halving, six times, then not moved.
+    halving, six times, then not moved; an outer vertex the guard left on a chord more
+    than ``ON_SURFACE_TOL`` h off the surface goes back onto it where its cells allow
+    (``_guard_on_surface``).
     Grid vertices in ``held`` (N,) bool (a shell's cavity wall, the pocket's) stay where
     they are: the cavity's volume is the fill's starting point.
     Returns (positions of the grid vertices (N, 3) [m], targets (S, 3) [m])."""
@@ -1037,11 +1055,46 @@ def _relax_pillow(q_in, grid, q, stair, core, pillow, target, h, floor, held):
         t = target + beta[stair][:, None] * (goal_t - target)
         bad = cell_quality(np.concatenate([x, t]), cells[rows], h) < np.minimum(floor, before)
         if not bad.any():
-            return x, t
+            break
         v = core_or_inner(cells[rows[bad]].ravel())
         v = v[changed[v]]
         beta[v] = 0.0 if attempt >= 6 else 0.5 * beta[v]
         attempt += 1
+    return x, _guard_on_surface(q_in, x, t, beta[stair], cells[rows], np.minimum(floor, before), h)
+
+
+def _guard_on_surface(q_in, x, t, beta, cells, floor, h):
+    """The outer vertices that ``_relax_pillow``'s guard backed off part way (0 < ``beta``
+    < 1) lie on the chord between two surface points, off the surface by its sag: where
+    that is more than ``ON_SURFACE_TOL`` h (the bunny's ears: 38 vertices 0.15-0.75 h off at
+    2.5 mm; all of its body's outer vertices beyond 0.15 h came from here) each goes to the
+    surface point closest to it, one vertex at a time, the farthest off first, kept where
+    its cells (rows ``cells`` of the core and pillow, over grid then outer vertices) stay
+    at least ``floor`` (per cell: the guard's own, below zero for a cell folded before the
+    relaxation). One at a time: moved together, neighbours on a fold failed where each
+    alone passed (at 2.5 mm 22 of the 38 moved together, 28 one at a time; 94 cells left
+    out, 98 together, 90 before).
+    Returns the targets (S, 3) [m]."""
+    n = len(x)
+    part = np.flatnonzero((beta > 0.0) & (beta < 1.0))
+    if len(part) == 0:
+        return t
+    closest, _, _, _ = q_in.query(t[part], max_distance=h, signed=False)
+    sag = np.linalg.norm(closest - t[part], axis=1)
+    on = np.flatnonzero((sag > ON_SURFACE_TOL * h) & (sag < h))  # h: the query's reach, a miss reads no closer
+    if len(on) == 0:
+        return t
+    near = np.isin(cells[:, 4:] - n, part[on]).any(axis=1)  # the cells a move can change
+    cells, floor = cells[near], floor[near]
+    t = t.copy()
+    for k in on[np.argsort(-sag[on], kind="stable")]:
+        v = part[k]
+        rows = np.flatnonzero((cells[:, 4:] - n == v).any(axis=1))
+        chord = t[v].copy()
+        t[v] = closest[k]
+        if (cell_quality(np.concatenate([x, t]), cells[rows], h) < floor[rows]).any():
+            t[v] = chord
+    return t
 
 
 def _max_filter(values: np.ndarray, reach: int) -> np.ndarray:
@@ -1128,6 +1181,74 @@ def _thin_corners_in(q_in, grid, depth_g, labels, thin_cells, cells_all, h) -> t
     short = np.zeros(len(grid), dtype=bool)
     short[v[beta < 1.0]] = True
     return x, rows[short[cells_all[rows]].any(axis=1)]
+
+
+def _split_two_sided(q_in, x, stair, pillow, target, h, on_crease):
+    """Per-side pillow corners where the core is one cell thin. An outer vertex serves
+    every pillow cell round its core vertex, at one surface point; where the core is
+    one cell thin (a sheet 2-3 h thick: the bunny's ears) some of those cells' core faces
+    point against the surface there (the sheet's other side), and they fold or cut across
+    the sheet. Those cells get a second outer vertex of their own, shared among them:
+    the surface hit from the core vertex (``x``, the relaxed positions) along their faces'
+    mean normal or against the first point's surface normal (across the sheet; the
+    first ray runs along the sheet where the faces are a rim's), whichever leaves the
+    cells round the vertex the higher smallest quality; kept where that raises their
+    smallest quality or leaves it at least RELAX_FLOOR. The two sides' pillow cells then
+    share the core vertex only (the outer surface opens by a sliver between them, as
+    where a folded cell is left out).
+    Returns (stair, target, pillow, on_crease, how many split), a row appended to
+    ``stair`` (the core vertex once more) and ``target`` per second outer vertex."""
+    n = len(x)
+    qx = x[pillow[:, [0, 1, 3, 2]]]  # each pillow cell's core face, outward
+    fn = np.cross(qx[:, 2] - qx[:, 0], qx[:, 3] - qx[:, 1])
+    fn /= np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-300)
+    rows = pillow[:, 4:] - n  # (F, 4) rows into stair / target
+    _, face, bary, _ = q_in.query(target, signed=False)
+    tn = q_in.normals(face, bary)
+    # A corner's cell whose core face points against the surface at the corner's point
+    # (-0.2: not a rim face, which stands square to both sides)
+    against = np.einsum("fi,fci->fc", fn, tn[rows]) < -0.2
+    serves_own = np.zeros(len(stair), dtype=bool)
+    serves_own[rows[~against]] = True  # only a vertex with cells on both sides is split
+    f_idx, c_idx = np.nonzero(against & serves_own[rows])
+    if len(f_idx) == 0:
+        return stair, target, pillow, on_crease, 0
+    verts, inv = np.unique(rows[f_idx, c_idx], return_inverse=True)
+    side_n = np.zeros((len(verts), 3))
+    np.add.at(side_n, inv, fn[f_idx])
+    side_n /= np.maximum(np.linalg.norm(side_n, axis=1, keepdims=True), 1e-300)
+    origin = x[stair[verts]]
+    new_rows = len(stair) + np.arange(len(verts))
+    split = pillow.copy()
+    split[f_idx, 4 + c_idx] = n + new_rows[inv]
+    touched = np.zeros(len(stair), dtype=bool)
+    touched[verts] = True
+    cell_rows = np.flatnonzero(touched[rows].any(axis=1))
+
+    def worst_of(t, cells):  # per outer vertex, its smallest quality over ``cells`` (rows of cell_rows)
+        worst = np.full(len(t), np.inf)
+        cq = cell_quality(np.concatenate([x, t]), cells, h)
+        for c in range(4):
+            np.minimum.at(worst, cells[:, 4 + c] - n, cq)
+        return worst
+
+    worst_old = worst_of(target, pillow[cell_rows])[verts]
+    best_t, worst_new = np.zeros((len(verts), 3)), np.full(len(verts), -np.inf)
+    for direction in (side_n, -tn[verts]):
+        t_hit = q_in.rays(origin, direction, 3.0 * h)
+        cand = origin + t_hit[:, None] * direction
+        w = worst_of(np.concatenate([target, cand]), split[cell_rows])
+        w = np.where(t_hit < 3.0 * h, np.minimum(w[new_rows], w[verts]), -np.inf)  # both sides' cells
+        better = w > worst_new
+        best_t[better], worst_new[better] = cand[better], w[better]
+    ok = np.isfinite(worst_new) & ((worst_new > worst_old) | (worst_new >= RELAX_FLOOR))
+    renumber = np.full(len(verts), -1)
+    renumber[ok] = n + len(stair) + np.arange(int(ok.sum()))
+    use = ok[inv]
+    pillow = pillow.copy()
+    pillow[f_idx[use], 4 + c_idx[use]] = renumber[inv[use]]
+    return (np.concatenate([stair, stair[verts[ok]]]), np.concatenate([target, best_t[ok]]), pillow,
+            np.concatenate([on_crease, np.zeros(int(ok.sum()), dtype=bool)]), int(ok.sum()))
 
 
 # -- the builder ---------------------------------------------------------------------
@@ -1280,6 +1401,11 @@ def body_from_surface(
     if creases:
         chains, corners = feature_lines(surface.vertices, surface.triangles, min_length=CREASE_MIN_LENGTH * h)
         target, on_crease = _fit_creases(q_in, positions, q, stair, pillow, target, h, ijk, chains, corners)
+    split = 0
+    if SPLIT_TWO_SIDED:
+        stair, target, pillow, on_crease, split = _split_two_sided(q_in, positions, stair, pillow, target, h,
+                                                                   on_crease)
+        vertices = np.concatenate([positions, target])
     alpha = np.ones(len(stair))
     vertices[len(grid):] = target
     # A pillow cell folded with its corners on the surface (54 of the bunny's 56 have a corner
@@ -1351,7 +1477,8 @@ def body_from_surface(
         body.inner_surface_triangles = wp.array(cavity, dtype=wp.int32, device=body.device)
         body.shell_thickness = (shell_layers + SHELL_EXTRA) * h  # the depth the shell keeps cells to [m]
         cavity_volume = signed_volume(x_body - q_in.reference, cavity)
-    outer_quads = slot[q]  # the pillow's outer faces, outward
+    # the pillow's outer faces, outward (from the pillow, not slot[q]: a split vertex has a second outer vertex)
+    outer_quads = (pillow[keep_pillow] if folded_pillow.any() else pillow)[:, [4, 5, 7, 6]]
     # Each outer face's diagonal: along a crease or a fillet where the default one cuts across it.
     swap = _choose_diagonals(q_in, vertices, outer_quads, h, on_crease[outer_quads - len(grid)].any(axis=1)) \
         if creases else np.zeros(len(q), dtype=bool)
@@ -1374,7 +1501,7 @@ def body_from_surface(
         min_cell_volume=float(vol.min()), median_cell_volume=float(np.median(vol)), inverted_cells=inverted,
         vertices_moved=int((alpha > 0.0).sum()), vertices_held_back=held_back, thinnest=thin,
         cells_dropped=dropped, cells_eroded=eroded, pillow_cells_removed=int(folded_pillow.sum()),
-        pocket_cells=pocket_cells,
+        outer_vertices_split=split, pocket_cells=pocket_cells,
     )
     if pocket is not None:
         report.notes.append(f"the pocket took {pocket_cells} cells ({pocket_cells * h ** 3 * 1e6:.1f} ml of grid) out of "
