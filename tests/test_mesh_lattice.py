@@ -182,7 +182,8 @@ def test_a_rim_within_a_cell_or_two_is_followed():
     # The teardrop's rim turns within about two cells at 4 mm: closest points alone put
     # neighbouring outer vertices on its two flanks and the face between them spanned
     # it, 0.649 h off the surface (before _fit_rims); re-choosing those vertices'
-    # points measured 0.215 h. 0.3 h fails the old builder and leaves room for rounding.
+    # points measured 0.215 h, then 0.174 h with the relaxed pillow, and with the
+    # slides along the surface 0.105 h (0.174 h without them: the criterion fails).
     import os
 
     from voxcol.mesh_input import read_surface
@@ -190,9 +191,9 @@ def test_a_rim_within_a_cell_or_two_is_followed():
     s = read_surface(os.path.join(os.path.dirname(__file__), "..", "scenes", "meshes", "teardrop_implant.ply"),
                      units="mm")
     r = body_from_surface(s, 0.004, SOFT, shell_layers=1, name="teardrop", embed=False).mesh_report
-    assert r.hausdorff <= 0.3 * 0.004
+    assert r.hausdorff <= 0.15 * 0.004
     assert r.inverted_cells == 0
-    assert abs(r.volume_error) < 0.02  # measured -0.84 %
+    assert abs(r.volume_error) < 0.02  # measured -0.71 %
 
 
 @pytest.mark.slow
@@ -216,11 +217,12 @@ def test_the_bunny_builds_at_two_spacings():
         body = body_from_surface(s, h, SOFT, name="bunny", embed=False)
         r = reports[h] = body.mesh_report
         # The input's vertices below the ears against the body's outer surface (measured
-        # 95th percentile 0.092 h and 0.088 h, worst 0.43 h and 0.35 h; before crease
+        # 95th percentile 0.088 h and 0.085 h, worst 0.330 h and 0.331 h; before the rim
+        # fit's slides 0.092 h and 0.088 h, worst 0.429 h and 0.349 h; before crease
         # fitting and the diagonal choice 0.133 h and 0.126 h, worst 0.48 h and 0.42 h)
         x = body.rest_positions.numpy().astype(np.float64)
         d = SurfaceQuery(x, body.outer_surface_triangles_np, winding=False).distance(s.vertices[below_ears]) / h
-        assert np.percentile(d, 95) <= 0.15 and d.max() <= 0.6
+        assert np.percentile(d, 95) <= 0.15 and d.max() <= 0.4  # 0.4 h fails the 2.5 mm build without slides
         assert r.inverted_cells == 0
         assert abs(r.volume_error) < 0.02  # measured -0.25 % at 2.5 mm, -0.18 % at 2 mm
         # The body's surface stays near the bunny's everywhere (measured 1.74 h and 1.73 h
@@ -312,14 +314,18 @@ def test_crease_fitting_leaves_a_smooth_surface_as_it_was():
     assert np.array_equal(a.cells_np, b.cells_np)
 
 
-def test_the_diagonal_choice_follows_the_fillet():
+def test_the_diagonal_choice_follows_the_fillet(monkeypatch):
     # The breast mound's 10 mm fillets turn within two or three cells at 4 mm: split along
     # 0-2 everywhere its outer faces measured 0.195 h off (body -> mesh); each face split
     # along its diagonal nearer the surface, 0.107 h (no crease there: its edges bend by
-    # 14.1 deg at most, so this is the diagonal choice alone)
+    # 14.1 deg at most, so this is the diagonal choice alone; the rim fit's slides, which
+    # move outer vertices, are off here: with them 0.113 h, body -> mesh 0.100 h)
     import os
 
+    import voxcol.mesh_lattice as ml
     from voxcol.mesh_input import read_surface
+
+    monkeypatch.setattr(ml, "RIM_SLIDES", ())
 
     s = read_surface(os.path.join(os.path.dirname(__file__), "..", "scenes", "meshes", "breast_mound.stl"), units="mm")
     assert feature_lines(s.vertices, s.triangles)[0] == []
@@ -352,3 +358,66 @@ def test_a_box_s_edges_are_drawn_in_by_crease_fitting():
     assert gap.max() < 1e-7 and np.abs(gap).min(axis=1).max() < 1e-7  # none outside, each on a face
     assert r.hausdorff <= 0.3 * h and abs(r.volume_error) < 0.01  # measured 0.244 h, -0.16 %
     assert r0.hausdorff > 1.0 * h and abs(r0.volume_error) > 0.05  # the positive control: 1.177 h, -6.08 %
+
+
+def test_a_cylinder_s_right_angled_rims_are_followed(monkeypatch):
+    # A cylinder (R = 20 mm, 30 mm tall, 128 sections) at 4 mm: its two rims are 90 deg
+    # creases, circles known exactly. Crease fitting snaps the rim's nearest outer vertices
+    # onto it, but the outer vertices are closest points of core corners, spaced along the
+    # flanks as the staircase left them, so between the snapped ones the outer faces still
+    # cut across the rim (measured 0.550 h, the rim circles 0.568 h off). The rim fit's
+    # slides (each vertex of a chord more than 0.1 h off moved along the surface towards
+    # a neighbour, where that shortens its chords under the cell and triangle guard) bring
+    # more of them onto and near the rim: measured 0.077 h, the rim circles 0.078 h off.
+    import voxcol.mesh_lattice as ml
+    from voxcol.mesh_lattice import SurfaceQuery
+
+    h = 0.004
+    m = trimesh.creation.cylinder(radius=0.02, height=0.03, sections=128)
+    s = surface_from_arrays(m.vertices, m.faces, name="cylinder")
+    phi = np.linspace(0.0, 2 * np.pi, 2000, endpoint=False)
+    rims = np.concatenate([np.stack([0.02 * np.cos(phi), 0.02 * np.sin(phi), np.full_like(phi, z)], axis=1)
+                           for z in (-0.015, 0.015)])
+
+    def build():
+        body = body_from_surface(s, h, SOFT, name="cylinder", embed=False)
+        x = body.rest_positions.numpy().astype(np.float64)
+        return body.mesh_report, SurfaceQuery(x, body.outer_surface_triangles_np, winding=False).distance(rims).max() / h
+
+    r, rim_off = build()
+    assert r.hausdorff <= 0.15 * h and rim_off <= 0.15  # the criterion; measured 0.077 h and 0.078 h
+    assert r.inverted_cells == 0 and r.pillow_cells_removed == 0
+    assert abs(r.volume_error) < 0.01  # measured -0.74 % (-1.60 % without the slides)
+    # Positive control: without the slides (crease fitting still on)
+    monkeypatch.setattr(ml, "RIM_SLIDES", ())
+    r0, rim_off0 = build()
+    assert r0.hausdorff > 0.4 * h and rim_off0 > 0.4  # measured 0.550 h and 0.568 h
+    assert r0.inverted_cells == 0
+
+
+def test_the_planning_implant_s_rim_is_followed(monkeypatch):
+    # planning_teardrop's implant (the teardrop at 0.8 scale, a 1-cell shell at 4 mm): near
+    # its upper pole the rim's meridian radius is about 1.4 h, and the pillow cell at the tip
+    # of the core's thin edge wraps it, one outer edge spanning some 75 deg of its arc
+    # (0.407 h off, the worst input points at the rim's apex). Sliding the outer vertices
+    # along the surface towards their neighbours spreads them along the arc: measured 0.111 h.
+    import os
+
+    import voxcol.mesh_lattice as ml
+    from voxcol.mesh_input import read_surface
+
+    s = read_surface(os.path.join(os.path.dirname(__file__), "..", "scenes", "meshes", "teardrop_implant.ply"),
+                     units="mm", scale=0.8)
+    h = 0.004
+
+    def build():
+        return body_from_surface(s, h, SOFT, shell_layers=1, name="implant", embed=False).mesh_report
+
+    r = build()
+    assert r.hausdorff <= 0.15 * h  # the criterion; measured 0.111 h
+    assert r.inverted_cells == 0 and r.pillow_cells_removed == 0
+    assert r.min_cell_volume > 0.15 * r.median_cell_volume  # measured 0.209 (0.210 without the slides)
+    assert abs(r.volume_error) < 0.02  # measured -1.18 % (-1.20 % without)
+    monkeypatch.setattr(ml, "RIM_SLIDES", ())  # positive control
+    r0 = build()
+    assert r0.hausdorff > 0.3 * h and r0.inverted_cells == 0  # measured 0.407 h

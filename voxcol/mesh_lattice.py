@@ -19,9 +19,11 @@ the outer vertices whose faces cut a chord across it get their surface point
 re-chosen (``_fit_rims``: closest point, the hit along the core's normal, or the
 point between their neighbours, by cell quality and then chord); then the outer
 vertices nearest to the surface's creases (``feature_lines``: edges bent by more than
-``CREASE_ANGLE``, chained) are snapped onto them (``_fit_creases``), and an outer face
-whose default diagonal cuts a chord across a crease or a fillet is split along its other
-one (``_choose_diagonals``). Quality
+``CREASE_ANGLE``, chained) are snapped onto them (``_fit_creases``); the rim fit runs again
+with the snapped vertices held and slides along the surface towards each neighbour among
+its candidates (``RIM_SLIDES``), which spread the outer vertices along a fillet's arc or
+towards a crease where one chord spanned it; and an outer face whose default diagonal cuts
+a chord across a crease or a fillet is split along its other one (``_choose_diagonals``). Quality
 (``cell_quality``: smallest corner Jacobian
 or Kuhn tetrahedron against a cube's): a pillow cell at most ``ERODE_BELOW`` within
 ``POCKET_REACH`` cells of a pocket has the core cell under it taken out and the pillow rebuilt (``EROSION_ROUNDS``); what is still
@@ -81,6 +83,16 @@ CHORD_REFIT = 0.1  # [h] outer vertices with a chord farther than this off the s
 QUALITY_ENOUGH = 0.05  # pillow cell quality above which the re-choice looks only at the chords
 TRIANGLE_FLOOR = 0.1  # (triangle_quality) the re-choice keeps outer triangles above this, or as they were
 RIM_SWEEPS = 4
+RIM_SLIDES = (0.125, 0.25, 0.5)  # after the crease fit, the rim fit again with these slides: each vertex also
+# tries the surface point nearest to the point this fraction of the way to each neighbour. Empty: no second
+# pass. Measured (teardrop08_4 / cylinder 4 mm / 3 mm / mound5, Hausdorff [h]): none 0.407 / 0.550 / 0.665 / 0.151;
+# (0.5,) 0.168 / - / - / 0.137; (0.1, 0.2, 0.4) 0.126 / 0.081 / 0.422 / 0.126; these 0.111 / 0.077 / 0.455 / 0.108.
+# Slides in the first rim fit instead (before the crease fit) took the box at 3 mm 0.244 -> 0.315 h and the
+# mound's smallest cell 0.191 -> 0.156 of the median; after it, with the snapped vertices held, neither changes
+SLIDE_SWEEPS = 8  # sweeps of the sliding pass (4: the cylinder at 4 mm 0.107 h; 12: as 8)
+SLIDE_HOLD_BELOW = 0.05  # the sliding pass leaves the outer vertices of pillow cells below this quality as they
+# are (what the quality guard pulls back and leaves out): with all of them free the bunny at 2.5 mm left 130 cells
+# out instead of 117, its smallest 0.074 of the median instead of 0.082
 CREASE_ANGLE = 18.0  # [deg] an edge is a crease where its triangles' normals differ by more: a face diagonal
 # (sqrt(2) h) across a crease of this angle sags 0.11 h, past CHORD_REFIT. The smooth references' edges reach
 # 2.9 deg (icospheres), 8.5 (teardrop), 14.1 (the mound's fillet facets); Warp's faceted sphere's 18.8-22.8
@@ -607,7 +619,8 @@ def _grow(mask: np.ndarray, edges: np.ndarray, rings: int) -> np.ndarray:
 
 
 def _fit_rims(q_in: SurfaceQuery, grid: np.ndarray, q: np.ndarray, stair: np.ndarray, pillow: np.ndarray,
-              target: np.ndarray, h: float, ijk: np.ndarray) -> np.ndarray:
+              target: np.ndarray, h: float, ijk: np.ndarray, slides: tuple = (), held: np.ndarray | None = None,
+              sweeps: int = RIM_SWEEPS) -> np.ndarray:
     """Re-chooses the surface point of the outer vertices where the pillow's outer faces
     cut a chord (an edge's midpoint or a face's centre) more than ``CHORD_REFIT`` h from
     the surface, and of their neighbours: where a rim or a fillet turns within a cell or
@@ -620,7 +633,15 @@ def _fit_rims(q_in: SurfaceQuery, grid: np.ndarray, q: np.ndarray, stair: np.nda
     the one that keeps its pillow cells' smallest quality highest up to ``QUALITY_ENOUGH``
     and then makes its chords shortest. Vertices move one colour at a time (grid
     parity: a face's four corners have four colours), so each trial is measured on
-    exactly the cells and faces it changes."""
+    exactly the cells and faces it changes.
+
+    ``slides`` (fractions): each vertex also tries the surface point nearest to the point
+    that fraction of the way to each of its neighbours. Where a fillet turns within a
+    cell or two, or between the vertices snapped onto a crease, one chord spans most of
+    the arc and every candidate above keeps its ends on the flanks; sliding its ends
+    towards each other (and their other neighbours after them, sweep by sweep) spreads
+    the outer vertices along the arc. ``held`` (S,) bool: vertices left where they are
+    (those snapped onto a crease). ``sweeps``: at most this many sweeps."""
     _, ql, edges, degree = _outer_face_graph(len(grid), q, stair)
     outer = pillow[:, 4:] - len(grid)
     colour = (ijk[:, 0] % 2) + 2 * (ijk[:, 1] % 2) + 4 * (ijk[:, 2] % 2)
@@ -650,6 +671,8 @@ def _fit_rims(q_in: SurfaceQuery, grid: np.ndarray, q: np.ndarray, stair: np.nda
 
     _, _, chord = measures(target, np.zeros(0, dtype=np.int64), edges, ql)
     active = _grow(chord > CHORD_REFIT * h, edges, 1)
+    if held is not None:
+        active &= ~held
     if not active.any():
         return target
     cell_rows = np.flatnonzero(active[outer].any(axis=1))
@@ -661,12 +684,18 @@ def _fit_rims(q_in: SurfaceQuery, grid: np.ndarray, q: np.ndarray, stair: np.nda
     target = target.copy()
     worst, tri, chord = measures(target, cell_rows, e_near, f_near)
     tri_floor = np.minimum(tri, TRIANGLE_FLOOR)  # no re-choice makes a face's triangle skinnier than this
+    # Each vertex's neighbours on the outer faces, padded with itself (S, largest degree).
+    e2 = np.concatenate([edges, edges[:, ::-1]])
+    e2 = e2[np.lexsort((e2[:, 1], e2[:, 0]))]
+    rank = np.arange(len(e2)) - np.searchsorted(e2[:, 0], e2[:, 0])
+    nbr = np.repeat(np.arange(len(stair))[:, None], int(degree.max()), axis=1)
+    nbr[e2[:, 0], rank] = e2[:, 1]
     by_colour = []  # each colour's vertices, and the cells, edges and faces they touch
     for col in range(8):
         m = (colour == col) & active
         by_colour.append((m, (cell_rows[m[outer[cell_rows]].any(axis=1)], e_near[m[e_near].any(axis=1)],
                               f_near[m[f_near].any(axis=1)])))
-    for _ in range(RIM_SWEEPS):
+    for _ in range(sweeps):
         mean = _neighbour_sum(target, edges)
         mean /= degree[:, None]
         between, _, _, _ = q_in.query(mean, signed=False)
@@ -675,7 +704,18 @@ def _fit_rims(q_in: SurfaceQuery, grid: np.ndarray, q: np.ndarray, stair: np.nda
         changed = 0
         for col, (m, near) in enumerate(by_colour):
             best, best_worst, best_chord = target[m], worst[m], chord[m]
-            for candidate in (closest, along, between):
+            candidates = [closest, along, between]
+            if slides:  # along the surface towards each neighbour (a padded one is the vertex itself)
+                idx = np.flatnonzero(m)
+                for j in range(nbr.shape[1]):
+                    for fraction in slides:
+                        goal = target[idx] + fraction * (target[nbr[idx, j]] - target[idx])
+                        slid, sface, _, _ = q_in.query(goal, max_distance=h, signed=False)
+                        slid[sface < 0] = target[idx][sface < 0]
+                        candidate = target.copy()
+                        candidate[idx] = slid
+                        candidates.append(candidate)
+            for candidate in candidates:
                 trial = target.copy()
                 trial[m] = candidate[m]
                 w, tq, c = measures(trial, *near)
@@ -1165,7 +1205,8 @@ def body_from_surface(
     embed: attach ``body.imported_surface`` (the input, embedded; for the USD)
     creases: snap outer vertices onto the surface's creases (``feature_lines``,
         ``_fit_creases``) and split outer faces along them (``_choose_diagonals``);
-        False builds as before both (for comparison)
+        then the rim fit's sliding pass (``RIM_SLIDES``); False builds as before all three
+        (for comparison)
 
     vertex_sets: "surface" (outer boundary), "inner" (a shell's cavity wall), "pocket"
     (the pocket's wall), and one per region. ``body.mesh_report`` holds the measures.
@@ -1280,6 +1321,13 @@ def body_from_surface(
     if creases:
         chains, corners = feature_lines(surface.vertices, surface.triangles, min_length=CREASE_MIN_LENGTH * h)
         target, on_crease = _fit_creases(q_in, positions, q, stair, pillow, target, h, ijk, chains, corners)
+    if creases and RIM_SLIDES:  # the chords left across fillets and between the snapped crease vertices
+        poor = np.zeros(len(stair), dtype=bool)
+        if SLIDE_HOLD_BELOW > 0.0:
+            bad_cells = cell_quality(np.concatenate([positions, target]), pillow, h) < SLIDE_HOLD_BELOW
+            poor[pillow[bad_cells][:, 4:].ravel() - len(grid)] = True
+        target = _fit_rims(q_in, positions, q, stair, pillow, target, h, ijk, slides=RIM_SLIDES, held=on_crease | poor,
+                           sweeps=SLIDE_SWEEPS)
     alpha = np.ones(len(stair))
     vertices[len(grid):] = target
     # A pillow cell folded with its corners on the surface (54 of the bunny's 56 have a corner
