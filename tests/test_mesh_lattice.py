@@ -217,7 +217,7 @@ def test_the_bunny_builds_at_two_spacings():
         body = body_from_surface(s, h, SOFT, name="bunny", embed=False)
         r = reports[h] = body.mesh_report
         # The input's vertices below the ears against the body's outer surface (measured
-        # 95th percentile 0.088 h and 0.085 h, worst 0.330 h and 0.331 h; before the rim
+        # 95th percentile 0.087 h and 0.084 h, worst 0.333 h and 0.331 h; before the rim
         # fit's slides 0.092 h and 0.088 h, worst 0.429 h and 0.349 h; before crease
         # fitting and the diagonal choice 0.133 h and 0.126 h, worst 0.48 h and 0.42 h)
         x = body.rest_positions.numpy().astype(np.float64)
@@ -336,13 +336,18 @@ def test_the_diagonal_choice_follows_the_fillet(monkeypatch):
     assert r.volume_lattice == r0.volume_lattice  # the cells are the same: only the surface's split differs
 
 
-def test_a_box_s_edges_are_drawn_in_by_crease_fitting():
+@pytest.mark.parametrize("h", [0.004, 0.003])
+def test_a_box_s_edges_are_drawn_in_by_crease_fitting(h, monkeypatch):
     # A box's edges and corners are 90 deg creases: the outer vertices are closest points
     # of core corners, which all land on its faces, so without crease fitting the body
-    # cuts every edge and corner off (measured at 3 mm Hausdorff 1.177 h, volume -6.08 %).
-    # With it, 0.244 h and -0.16 %: not the 0.15 h criterion (see README: a 90 deg crease
-    # is followed at some spacings only; 0.757 h at 4 mm), so this guards the improvement.
-    h, extent = 0.003, np.array([0.04, 0.03, 0.025])
+    # cuts every edge and corner off (measured Hausdorff 1.210 h at 4 mm, 1.177 h at 3 mm,
+    # volume -10.13 % and -6.08 %). Crease fitting alone: 0.757 h and 0.244 h (at 4 mm one
+    # corner whose four nearest vertices the guard refused); with the rim fit's slides
+    # after it, the crease fit again and the slides again, 0.000 h and 0.132 h, volume
+    # +0.03 % both.
+    import voxcol.mesh_lattice as ml
+
+    extent = np.array([0.04, 0.03, 0.025])
     m = trimesh.creation.box(extents=extent)
     s = surface_from_arrays(m.vertices, m.faces, name="box")
     chains, corners = feature_lines(s.vertices, s.triangles)
@@ -356,8 +361,11 @@ def test_a_box_s_edges_are_drawn_in_by_crease_fitting():
     x = reports[True].rest_positions.numpy().astype(np.float64)
     gap = np.abs(x[np.unique(reports[True].outer_surface_triangles_np)]) - 0.5 * extent
     assert gap.max() < 1e-7 and np.abs(gap).min(axis=1).max() < 1e-7  # none outside, each on a face
-    assert r.hausdorff <= 0.3 * h and abs(r.volume_error) < 0.01  # measured 0.244 h, -0.16 %
-    assert r0.hausdorff > 1.0 * h and abs(r0.volume_error) > 0.05  # the positive control: 1.177 h, -6.08 %
+    assert r.hausdorff <= 0.15 * h and abs(r.volume_error) < 0.01  # measured 0.000 h / 0.132 h, +0.03 %
+    assert r0.hausdorff > 1.0 * h and abs(r0.volume_error) > 0.05  # the positive control: >= 1.177 h, <= -6.08 %
+    monkeypatch.setattr(ml, "RIM_SLIDES", ())  # the crease fit once, no slides: measured 0.757 h / 0.244 h
+    r1 = body_from_surface(s, h, SOFT, name="box", embed=False).mesh_report
+    assert r1.hausdorff > 0.2 * h and r1.inverted_cells == 0
 
 
 def test_a_cylinder_s_right_angled_rims_are_followed(monkeypatch):
@@ -367,8 +375,9 @@ def test_a_cylinder_s_right_angled_rims_are_followed(monkeypatch):
     # flanks as the staircase left them, so between the snapped ones the outer faces still
     # cut across the rim (measured 0.550 h, the rim circles 0.568 h off). The rim fit's
     # slides (each vertex of a chord more than 0.1 h off moved along the surface towards
-    # a neighbour, where that shortens its chords under the cell and triangle guard) bring
-    # more of them onto and near the rim: measured 0.077 h, the rim circles 0.078 h off.
+    # a neighbour, where that shortens its chords under the cell and triangle guard), then
+    # the crease fit and the slides once more, bring more of them onto and near the rim:
+    # measured 0.088 h, the rim circles 0.094 h off.
     import voxcol.mesh_lattice as ml
     from voxcol.mesh_lattice import SurfaceQuery
 
@@ -385,9 +394,9 @@ def test_a_cylinder_s_right_angled_rims_are_followed(monkeypatch):
         return body.mesh_report, SurfaceQuery(x, body.outer_surface_triangles_np, winding=False).distance(rims).max() / h
 
     r, rim_off = build()
-    assert r.hausdorff <= 0.15 * h and rim_off <= 0.15  # the criterion; measured 0.077 h and 0.078 h
+    assert r.hausdorff <= 0.15 * h and rim_off <= 0.15  # the criterion; measured 0.088 h and 0.094 h
     assert r.inverted_cells == 0 and r.pillow_cells_removed == 0
-    assert abs(r.volume_error) < 0.01  # measured -0.74 % (-1.60 % without the slides)
+    assert abs(r.volume_error) < 0.01  # measured -0.69 % (-1.60 % without the slides)
     # Positive control: without the slides (crease fitting still on)
     monkeypatch.setattr(ml, "RIM_SLIDES", ())
     r0, rim_off0 = build()

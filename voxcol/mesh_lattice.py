@@ -89,6 +89,10 @@ RIM_SLIDES = (0.125, 0.25, 0.5)  # after the crease fit, the rim fit again with 
 # (0.5,) 0.168 / - / - / 0.137; (0.1, 0.2, 0.4) 0.126 / 0.081 / 0.422 / 0.126; these 0.111 / 0.077 / 0.455 / 0.108.
 # Slides in the first rim fit instead (before the crease fit) took the box at 3 mm 0.244 -> 0.315 h and the
 # mound's smallest cell 0.191 -> 0.156 of the median; after it, with the snapped vertices held, neither changes
+AGAIN_RINGS = 2
+CREASES_AGAIN = 1  # then the crease fit again, and the sliding pass within AGAIN_RINGS edges of what it snapped
+# (box at 4 mm: 0.757 -> 0.000 h, at 3 mm 0.244 -> 0.132 h, the faceted sphere 0.144 -> 0.127 h; a second time
+# changed none of the crease shapes; the second sliding pass over every vertex gave the same figures there)
 SLIDE_SWEEPS = 8  # sweeps of the sliding pass (4: the cylinder at 4 mm 0.107 h; 12: as 8)
 SLIDE_HOLD_BELOW = 0.05  # the sliding pass leaves the outer vertices of pillow cells below this quality as they
 # are (what the quality guard pulls back and leaves out): with all of them free the bunny at 2.5 mm left 130 cells
@@ -651,7 +655,9 @@ def _fit_rims(q_in: SurfaceQuery, grid: np.ndarray, q: np.ndarray, stair: np.nda
         of the triangles of its faces ``f`` (the body's outer triangles; a skinny one
         skews the skin's stretch), and the largest chord [m] of its edges ``e`` and ``f``."""
         worst = np.full(len(stair), np.inf)
-        cq = cell_quality(np.concatenate([grid, t]), pillow[cell_rows], h)
+        cells = pillow[cell_rows]  # their own corners only: all the grid copied per trial took most of the fit
+        corner_x = np.concatenate([grid[cells[:, :4]], t[cells[:, 4:] - len(grid)]], axis=1).reshape(-1, 3)
+        cq = cell_quality(corner_x, np.arange(len(corner_x)).reshape(-1, 8), h)
         for c in range(4):
             np.minimum.at(worst, outer[cell_rows, c], cq)
         tri = np.full(len(stair), np.inf)
@@ -715,13 +721,21 @@ def _fit_rims(q_in: SurfaceQuery, grid: np.ndarray, q: np.ndarray, stair: np.nda
                         candidate = target.copy()
                         candidate[idx] = slid
                         candidates.append(candidate)
+            cr, en, fn = near
             for candidate in candidates:
+                # Measured where it moves a vertex only (where it leaves one where it is, that
+                # one cannot come out better: its cells and faces hold no other vertex of its colour)
+                moving = m & np.any(candidate != target, axis=1)
+                if not moving.any():
+                    continue
                 trial = target.copy()
-                trial[m] = candidate[m]
-                w, tq, c = measures(trial, *near)
+                trial[moving] = candidate[moving]
+                w, tq, c = measures(trial, cr[moving[outer[cr]].any(axis=1)], en[moving[en].any(axis=1)],
+                                    fn[moving[fn].any(axis=1)])
                 w, tq, c = w[m], tq[m], c[m]
                 a, b = np.minimum(w, QUALITY_ENOUGH), np.minimum(best_worst, QUALITY_ENOUGH)
                 better = ((a > b + 1e-9) | ((a >= b - 1e-9) & (c < best_chord - 1e-3 * h))) & (tq >= tri_floor[m])
+                better &= moving[m]
                 best, best_worst, best_chord = (np.where(better[:, None], candidate[m], best),
                                                 np.where(better, w, best_worst), np.where(better, c, best_chord))
                 changed += int(better.sum())
@@ -1326,8 +1340,17 @@ def body_from_surface(
         if SLIDE_HOLD_BELOW > 0.0:
             bad_cells = cell_quality(np.concatenate([positions, target]), pillow, h) < SLIDE_HOLD_BELOW
             poor[pillow[bad_cells][:, 4:].ravel() - len(grid)] = True
-        target = _fit_rims(q_in, positions, q, stair, pillow, target, h, ijk, slides=RIM_SLIDES, held=on_crease | poor,
-                           sweeps=SLIDE_SWEEPS)
+        free = np.ones(len(stair), dtype=bool)
+        for again in range(1 + CREASES_AGAIN):
+            if again:  # the slides made room: the corners and samples the guard refused before
+                target, snapped = _fit_creases(q_in, positions, q, stair, pillow, target, h, ijk, chains, corners)
+                new = snapped & ~on_crease
+                if not new.any():
+                    break
+                on_crease |= new
+                free = _grow(new, _outer_face_graph(len(grid), q, stair)[2], AGAIN_RINGS)  # slides round those only
+            target = _fit_rims(q_in, positions, q, stair, pillow, target, h, ijk, slides=RIM_SLIDES,
+                               held=on_crease | poor | ~free, sweeps=SLIDE_SWEEPS)
     alpha = np.ones(len(stair))
     vertices[len(grid):] = target
     # A pillow cell folded with its corners on the surface (54 of the bunny's 56 have a corner
