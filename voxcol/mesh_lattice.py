@@ -653,27 +653,39 @@ def _fit_rims(q_in: SurfaceQuery, grid: np.ndarray, q: np.ndarray, stair: np.nda
     def measures(t, cell_rows, e, f):
         """Per vertex: the smallest quality of its pillow cells among ``cell_rows``, that
         of the triangles of its faces ``f`` (the body's outer triangles; a skinny one
-        skews the skin's stretch), and the largest chord [m] of its edges ``e`` and ``f``."""
-        worst = np.full(len(stair), np.inf)
-        cells = pillow[cell_rows]  # their own corners only: all the grid copied per trial took most of the fit
-        corner_x = np.concatenate([grid[cells[:, :4]], t[cells[:, 4:] - len(grid)]], axis=1).reshape(-1, 3)
+        skews the skin's stretch), and the largest chord [m] of its edges ``e`` and ``f``.
+        ``t`` (S, 3) gives (S,) each; a stack of trials (K, S, 3) gives (K, S) each, measured
+        together (one call per colour and sweep: per trial, the calls' overhead was most of
+        the fit's time)."""
+        single = t.ndim == 2
+        ts = t[None] if single else t
+        k, n = len(ts), len(stair)
+        flat = ts.reshape(-1, 3)
+        off = (np.arange(k) * n)[:, None]  # trial k's vertex v is row k n + v of ``flat``
+        cells = pillow[cell_rows]  # their own corners only (not the whole grid copied per trial)
+        inner = np.broadcast_to(grid[cells[:, :4]], (k,) + cells[:, :4].shape + (3,))
+        corner_x = np.concatenate([inner, flat[off[:, :, None] + (cells[:, 4:] - len(grid))[None]]], axis=2)
+        corner_x = corner_x.reshape(-1, 3)
         cq = cell_quality(corner_x, np.arange(len(corner_x)).reshape(-1, 8), h)
+        worst = np.full(k * n, np.inf)
         for c in range(4):
-            np.minimum.at(worst, outer[cell_rows, c], cq)
-        tri = np.full(len(stair), np.inf)
+            np.minimum.at(worst, (off + outer[cell_rows, c][None]).ravel(), cq)
+        tri = np.full(k * n, np.inf)
         for corners in ((0, 1, 2), (0, 2, 3)):
-            tq = triangle_quality(t[f[:, list(corners)]])
+            tq = triangle_quality(flat[off[:, :, None] + f[:, list(corners)][None]].reshape(-1, 3, 3))
             for c in corners:
-                np.minimum.at(tri, f[:, c], tq)
-        mid = np.concatenate([0.5 * (t[e[:, 0]] + t[e[:, 1]]), t[f].mean(axis=1)])
+                np.minimum.at(tri, (off + f[:, c][None]).ravel(), tq)
+        mid = np.concatenate([0.5 * (flat[off + e[:, 0][None]] + flat[off + e[:, 1][None]]),
+                              flat[off[:, :, None] + f[None]].mean(axis=2)], axis=1).reshape(-1, 3)
         closest, face, _, _ = q_in.query(mid, max_distance=h, signed=False)
-        d = np.where(face >= 0, np.linalg.norm(mid - closest, axis=1), h)
-        chord = np.zeros(len(stair))
-        np.maximum.at(chord, e[:, 0], d[:len(e)])
-        np.maximum.at(chord, e[:, 1], d[:len(e)])
+        d = np.where(face >= 0, np.linalg.norm(mid - closest, axis=1), h).reshape(k, -1)
+        chord = np.zeros(k * n)
+        np.maximum.at(chord, (off + e[:, 0][None]).ravel(), d[:, :len(e)].ravel())
+        np.maximum.at(chord, (off + e[:, 1][None]).ravel(), d[:, :len(e)].ravel())
         for c in range(4):
-            np.maximum.at(chord, f[:, c], d[len(e):])
-        return worst, tri, chord
+            np.maximum.at(chord, (off + f[:, c][None]).ravel(), d[:, len(e):].ravel())
+        out = worst.reshape(k, n), tri.reshape(k, n), chord.reshape(k, n)
+        return tuple(a[0] for a in out) if single else out
 
     _, _, chord = measures(target, np.zeros(0, dtype=np.int64), edges, ql)
     active = _grow(chord > CHORD_REFIT * h, edges, 1)
@@ -709,33 +721,29 @@ def _fit_rims(q_in: SurfaceQuery, grid: np.ndarray, q: np.ndarray, stair: np.nda
         between[far] = target[far]
         changed = 0
         for col, (m, near) in enumerate(by_colour):
+            if not m.any():
+                continue
             best, best_worst, best_chord = target[m], worst[m], chord[m]
             candidates = [closest, along, between]
             if slides:  # along the surface towards each neighbour (a padded one is the vertex itself)
                 idx = np.flatnonzero(m)
-                for j in range(nbr.shape[1]):
-                    for fraction in slides:
-                        goal = target[idx] + fraction * (target[nbr[idx, j]] - target[idx])
-                        slid, sface, _, _ = q_in.query(goal, max_distance=h, signed=False)
-                        slid[sface < 0] = target[idx][sface < 0]
-                        candidate = target.copy()
-                        candidate[idx] = slid
-                        candidates.append(candidate)
-            cr, en, fn = near
-            for candidate in candidates:
-                # Measured where it moves a vertex only (where it leaves one where it is, that
-                # one cannot come out better: its cells and faces hold no other vertex of its colour)
-                moving = m & np.any(candidate != target, axis=1)
-                if not moving.any():
-                    continue
-                trial = target.copy()
-                trial[moving] = candidate[moving]
-                w, tq, c = measures(trial, cr[moving[outer[cr]].any(axis=1)], en[moving[en].any(axis=1)],
-                                    fn[moving[fn].any(axis=1)])
-                w, tq, c = w[m], tq[m], c[m]
+                here = target[idx]
+                goal = np.concatenate([here + fraction * (target[nbr[idx, j]] - here)
+                                       for j in range(nbr.shape[1]) for fraction in slides])
+                slid, sface, _, _ = q_in.query(goal, max_distance=h, signed=False)  # all in one query
+                slid[sface < 0] = np.tile(here, (len(goal) // max(len(idx), 1), 1))[sface < 0]
+                for piece in np.split(slid, nbr.shape[1] * len(slides)):
+                    candidate = target.copy()
+                    candidate[idx] = piece
+                    candidates.append(candidate)
+            trials = np.repeat(target[None], len(candidates), axis=0)
+            for k, candidate in enumerate(candidates):
+                trials[k][m] = candidate[m]
+            ws, tqs, cs = measures(trials, *near)
+            for k, candidate in enumerate(candidates):
+                w, tq, c = ws[k][m], tqs[k][m], cs[k][m]
                 a, b = np.minimum(w, QUALITY_ENOUGH), np.minimum(best_worst, QUALITY_ENOUGH)
                 better = ((a > b + 1e-9) | ((a >= b - 1e-9) & (c < best_chord - 1e-3 * h))) & (tq >= tri_floor[m])
-                better &= moving[m]
                 best, best_worst, best_chord = (np.where(better[:, None], candidate[m], best),
                                                 np.where(better, w, best_worst), np.where(better, c, best_chord))
                 changed += int(better.sum())
