@@ -21,9 +21,11 @@ the outer vertices whose faces cut a chord across it get their surface point
 re-chosen (``_fit_rims``: closest point, the hit along the core's normal, or the
 point between their neighbours, by cell quality and then chord); then the outer
 vertices nearest to the surface's creases (``feature_lines``: edges bent by more than
-``CREASE_ANGLE``, chained) are snapped onto them (``_fit_creases``), and an outer face
-whose default diagonal cuts a chord across a crease or a fillet is split along its other
-one (``_choose_diagonals``). Quality
+``CREASE_ANGLE``, chained) are snapped onto them (``_fit_creases``); the rim fit runs again
+with the snapped vertices held and slides along the surface towards each neighbour among
+its candidates (``RIM_SLIDES``), which spread the outer vertices along a fillet's arc or
+towards a crease where one chord spanned it; and an outer face whose default diagonal cuts
+a chord across a crease or a fillet is split along its other one (``_choose_diagonals``). Quality
 (``cell_quality``: smallest corner Jacobian
 or Kuhn tetrahedron against a cube's): a pillow cell at most ``ERODE_BELOW`` within
 ``POCKET_REACH`` cells of a pocket has the core cell under it taken out and the pillow rebuilt (``EROSION_ROUNDS``); what is still
@@ -83,6 +85,20 @@ CHORD_REFIT = 0.1  # [h] outer vertices with a chord farther than this off the s
 QUALITY_ENOUGH = 0.05  # pillow cell quality above which the re-choice looks only at the chords
 TRIANGLE_FLOOR = 0.1  # (triangle_quality) the re-choice keeps outer triangles above this, or as they were
 RIM_SWEEPS = 4
+RIM_SLIDES = (0.125, 0.25, 0.5)  # after the crease fit, the rim fit again with these slides: each vertex also
+# tries the surface point nearest to the point this fraction of the way to each neighbour. Empty: no second
+# pass. Measured (teardrop08_4 / cylinder 4 mm / 3 mm / mound5, Hausdorff [h]): none 0.407 / 0.550 / 0.665 / 0.151;
+# (0.5,) 0.168 / - / - / 0.137; (0.1, 0.2, 0.4) 0.126 / 0.081 / 0.422 / 0.126; these 0.111 / 0.077 / 0.455 / 0.108.
+# Slides in the first rim fit instead (before the crease fit) took the box at 3 mm 0.244 -> 0.315 h and the
+# mound's smallest cell 0.191 -> 0.156 of the median; after it, with the snapped vertices held, neither changes
+AGAIN_RINGS = 2
+CREASES_AGAIN = 1  # then the crease fit again, and the sliding pass within AGAIN_RINGS edges of what it snapped
+# (box at 4 mm: 0.757 -> 0.000 h, at 3 mm 0.244 -> 0.132 h, the faceted sphere 0.144 -> 0.127 h; a second time
+# changed none of the crease shapes; the second sliding pass over every vertex gave the same figures there)
+SLIDE_SWEEPS = 8  # sweeps of the sliding pass (4: the cylinder at 4 mm 0.107 h; 12: as 8)
+SLIDE_HOLD_BELOW = 0.05  # the sliding pass leaves the outer vertices of pillow cells below this quality as they
+# are (what the quality guard pulls back and leaves out): with all of them free the bunny at 2.5 mm left 130 cells
+# out instead of 117, its smallest 0.074 of the median instead of 0.082
 CREASE_ANGLE = 18.0  # [deg] an edge is a crease where its triangles' normals differ by more: a face diagonal
 # (sqrt(2) h) across a crease of this angle sags 0.11 h, past CHORD_REFIT. The smooth references' edges reach
 # 2.9 deg (icospheres), 8.5 (teardrop), 14.1 (the mound's fillet facets); Warp's faceted sphere's 18.8-22.8
@@ -623,7 +639,8 @@ def _grow(mask: np.ndarray, edges: np.ndarray, rings: int) -> np.ndarray:
 
 
 def _fit_rims(q_in: SurfaceQuery, grid: np.ndarray, q: np.ndarray, stair: np.ndarray, pillow: np.ndarray,
-              target: np.ndarray, h: float, ijk: np.ndarray) -> np.ndarray:
+              target: np.ndarray, h: float, ijk: np.ndarray, slides: tuple = (), held: np.ndarray | None = None,
+              sweeps: int = RIM_SWEEPS) -> np.ndarray:
     """Re-chooses the surface point of the outer vertices where the pillow's outer faces
     cut a chord (an edge's midpoint or a face's centre) more than ``CHORD_REFIT`` h from
     the surface, and of their neighbours: where a rim or a fillet turns within a cell or
@@ -636,7 +653,15 @@ def _fit_rims(q_in: SurfaceQuery, grid: np.ndarray, q: np.ndarray, stair: np.nda
     the one that keeps its pillow cells' smallest quality highest up to ``QUALITY_ENOUGH``
     and then makes its chords shortest. Vertices move one colour at a time (grid
     parity: a face's four corners have four colours), so each trial is measured on
-    exactly the cells and faces it changes."""
+    exactly the cells and faces it changes.
+
+    ``slides`` (fractions): each vertex also tries the surface point nearest to the point
+    that fraction of the way to each of its neighbours. Where a fillet turns within a
+    cell or two, or between the vertices snapped onto a crease, one chord spans most of
+    the arc and every candidate above keeps its ends on the flanks; sliding its ends
+    towards each other (and their other neighbours after them, sweep by sweep) spreads
+    the outer vertices along the arc. ``held`` (S,) bool: vertices left where they are
+    (those snapped onto a crease). ``sweeps``: at most this many sweeps."""
     _, ql, edges, degree = _outer_face_graph(len(grid), q, stair)
     outer = pillow[:, 4:] - len(grid)
     colour = (ijk[:, 0] % 2) + 2 * (ijk[:, 1] % 2) + 4 * (ijk[:, 2] % 2)
@@ -644,28 +669,44 @@ def _fit_rims(q_in: SurfaceQuery, grid: np.ndarray, q: np.ndarray, stair: np.nda
     def measures(t, cell_rows, e, f):
         """Per vertex: the smallest quality of its pillow cells among ``cell_rows``, that
         of the triangles of its faces ``f`` (the body's outer triangles; a skinny one
-        skews the skin's stretch), and the largest chord [m] of its edges ``e`` and ``f``."""
-        worst = np.full(len(stair), np.inf)
-        cq = cell_quality(np.concatenate([grid, t]), pillow[cell_rows], h)
+        skews the skin's stretch), and the largest chord [m] of its edges ``e`` and ``f``.
+        ``t`` (S, 3) gives (S,) each; a stack of trials (K, S, 3) gives (K, S) each, measured
+        together (one call per colour and sweep: per trial, the calls' overhead was most of
+        the fit's time)."""
+        single = t.ndim == 2
+        ts = t[None] if single else t
+        k, n = len(ts), len(stair)
+        flat = ts.reshape(-1, 3)
+        off = (np.arange(k) * n)[:, None]  # trial k's vertex v is row k n + v of ``flat``
+        cells = pillow[cell_rows]  # their own corners only (not the whole grid copied per trial)
+        inner = np.broadcast_to(grid[cells[:, :4]], (k,) + cells[:, :4].shape + (3,))
+        corner_x = np.concatenate([inner, flat[off[:, :, None] + (cells[:, 4:] - len(grid))[None]]], axis=2)
+        corner_x = corner_x.reshape(-1, 3)
+        cq = cell_quality(corner_x, np.arange(len(corner_x)).reshape(-1, 8), h)
+        worst = np.full(k * n, np.inf)
         for c in range(4):
-            np.minimum.at(worst, outer[cell_rows, c], cq)
-        tri = np.full(len(stair), np.inf)
+            np.minimum.at(worst, (off + outer[cell_rows, c][None]).ravel(), cq)
+        tri = np.full(k * n, np.inf)
         for corners in ((0, 1, 2), (0, 2, 3)):
-            tq = triangle_quality(t[f[:, list(corners)]])
+            tq = triangle_quality(flat[off[:, :, None] + f[:, list(corners)][None]].reshape(-1, 3, 3))
             for c in corners:
-                np.minimum.at(tri, f[:, c], tq)
-        mid = np.concatenate([0.5 * (t[e[:, 0]] + t[e[:, 1]]), t[f].mean(axis=1)])
+                np.minimum.at(tri, (off + f[:, c][None]).ravel(), tq)
+        mid = np.concatenate([0.5 * (flat[off + e[:, 0][None]] + flat[off + e[:, 1][None]]),
+                              flat[off[:, :, None] + f[None]].mean(axis=2)], axis=1).reshape(-1, 3)
         closest, face, _, _ = q_in.query(mid, max_distance=h, signed=False)
-        d = np.where(face >= 0, np.linalg.norm(mid - closest, axis=1), h)
-        chord = np.zeros(len(stair))
-        np.maximum.at(chord, e[:, 0], d[:len(e)])
-        np.maximum.at(chord, e[:, 1], d[:len(e)])
+        d = np.where(face >= 0, np.linalg.norm(mid - closest, axis=1), h).reshape(k, -1)
+        chord = np.zeros(k * n)
+        np.maximum.at(chord, (off + e[:, 0][None]).ravel(), d[:, :len(e)].ravel())
+        np.maximum.at(chord, (off + e[:, 1][None]).ravel(), d[:, :len(e)].ravel())
         for c in range(4):
-            np.maximum.at(chord, f[:, c], d[len(e):])
-        return worst, tri, chord
+            np.maximum.at(chord, (off + f[:, c][None]).ravel(), d[:, len(e):].ravel())
+        out = worst.reshape(k, n), tri.reshape(k, n), chord.reshape(k, n)
+        return tuple(a[0] for a in out) if single else out
 
     _, _, chord = measures(target, np.zeros(0, dtype=np.int64), edges, ql)
     active = _grow(chord > CHORD_REFIT * h, edges, 1)
+    if held is not None:
+        active &= ~held
     if not active.any():
         return target
     cell_rows = np.flatnonzero(active[outer].any(axis=1))
@@ -677,12 +718,18 @@ def _fit_rims(q_in: SurfaceQuery, grid: np.ndarray, q: np.ndarray, stair: np.nda
     target = target.copy()
     worst, tri, chord = measures(target, cell_rows, e_near, f_near)
     tri_floor = np.minimum(tri, TRIANGLE_FLOOR)  # no re-choice makes a face's triangle skinnier than this
+    # Each vertex's neighbours on the outer faces, padded with itself (S, largest degree).
+    e2 = np.concatenate([edges, edges[:, ::-1]])
+    e2 = e2[np.lexsort((e2[:, 1], e2[:, 0]))]
+    rank = np.arange(len(e2)) - np.searchsorted(e2[:, 0], e2[:, 0])
+    nbr = np.repeat(np.arange(len(stair))[:, None], int(degree.max()), axis=1)
+    nbr[e2[:, 0], rank] = e2[:, 1]
     by_colour = []  # each colour's vertices, and the cells, edges and faces they touch
     for col in range(8):
         m = (colour == col) & active
         by_colour.append((m, (cell_rows[m[outer[cell_rows]].any(axis=1)], e_near[m[e_near].any(axis=1)],
                               f_near[m[f_near].any(axis=1)])))
-    for _ in range(RIM_SWEEPS):
+    for _ in range(sweeps):
         mean = _neighbour_sum(target, edges)
         mean /= degree[:, None]
         between, _, _, _ = q_in.query(mean, signed=False)
@@ -690,12 +737,27 @@ def _fit_rims(q_in: SurfaceQuery, grid: np.ndarray, q: np.ndarray, stair: np.nda
         between[far] = target[far]
         changed = 0
         for col, (m, near) in enumerate(by_colour):
+            if not m.any():
+                continue
             best, best_worst, best_chord = target[m], worst[m], chord[m]
-            for candidate in (closest, along, between):
-                trial = target.copy()
-                trial[m] = candidate[m]
-                w, tq, c = measures(trial, *near)
-                w, tq, c = w[m], tq[m], c[m]
+            candidates = [closest, along, between]
+            if slides:  # along the surface towards each neighbour (a padded one is the vertex itself)
+                idx = np.flatnonzero(m)
+                here = target[idx]
+                goal = np.concatenate([here + fraction * (target[nbr[idx, j]] - here)
+                                       for j in range(nbr.shape[1]) for fraction in slides])
+                slid, sface, _, _ = q_in.query(goal, max_distance=h, signed=False)  # all in one query
+                slid[sface < 0] = np.tile(here, (len(goal) // max(len(idx), 1), 1))[sface < 0]
+                for piece in np.split(slid, nbr.shape[1] * len(slides)):
+                    candidate = target.copy()
+                    candidate[idx] = piece
+                    candidates.append(candidate)
+            trials = np.repeat(target[None], len(candidates), axis=0)
+            for k, candidate in enumerate(candidates):
+                trials[k][m] = candidate[m]
+            ws, tqs, cs = measures(trials, *near)
+            for k, candidate in enumerate(candidates):
+                w, tq, c = ws[k][m], tqs[k][m], cs[k][m]
                 a, b = np.minimum(w, QUALITY_ENOUGH), np.minimum(best_worst, QUALITY_ENOUGH)
                 better = ((a > b + 1e-9) | ((a >= b - 1e-9) & (c < best_chord - 1e-3 * h))) & (tq >= tri_floor[m])
                 best, best_worst, best_chord = (np.where(better[:, None], candidate[m], best),
@@ -1286,7 +1348,8 @@ def body_from_surface(
     embed: attach ``body.imported_surface`` (the input, embedded; for the USD)
     creases: snap outer vertices onto the surface's creases (``feature_lines``,
         ``_fit_creases``) and split outer faces along them (``_choose_diagonals``);
-        False builds as before both (for comparison)
+        then the rim fit's sliding pass (``RIM_SLIDES``); False builds as before all three
+        (for comparison)
 
     vertex_sets: "surface" (outer boundary), "inner" (a shell's cavity wall), "pocket"
     (the pocket's wall), and one per region. ``body.mesh_report`` holds the measures.
@@ -1401,6 +1464,22 @@ def body_from_surface(
     if creases:
         chains, corners = feature_lines(surface.vertices, surface.triangles, min_length=CREASE_MIN_LENGTH * h)
         target, on_crease = _fit_creases(q_in, positions, q, stair, pillow, target, h, ijk, chains, corners)
+    if creases and RIM_SLIDES:  # the chords left across fillets and between the snapped crease vertices
+        poor = np.zeros(len(stair), dtype=bool)
+        if SLIDE_HOLD_BELOW > 0.0:
+            bad_cells = cell_quality(np.concatenate([positions, target]), pillow, h) < SLIDE_HOLD_BELOW
+            poor[pillow[bad_cells][:, 4:].ravel() - len(grid)] = True
+        free = np.ones(len(stair), dtype=bool)
+        for again in range(1 + CREASES_AGAIN):
+            if again:  # the slides made room: the corners and samples the guard refused before
+                target, snapped = _fit_creases(q_in, positions, q, stair, pillow, target, h, ijk, chains, corners)
+                new = snapped & ~on_crease
+                if not new.any():
+                    break
+                on_crease |= new
+                free = _grow(new, _outer_face_graph(len(grid), q, stair)[2], AGAIN_RINGS)  # slides round those only
+            target = _fit_rims(q_in, positions, q, stair, pillow, target, h, ijk, slides=RIM_SLIDES,
+                               held=on_crease | poor | ~free, sweeps=SLIDE_SWEEPS)
     split = 0
     if SPLIT_TWO_SIDED:
         stair, target, pillow, on_crease, split = _split_two_sided(q_in, positions, stair, pillow, target, h,
