@@ -17,7 +17,7 @@ of voxcol).
     .venv/bin/python tools/contact_bounds.py [SPACINGS [MODES]]   e.g. 0.005,0.0033 VTM
 
 Measured (2026-12-24): 5 mm V 0.935, T 1.304, M 1.201; 3.3 mm V 0.960, T 1.197, M 1.151;
-2.5 mm V 0.940, T 1.162. The "surface" rule itself reads 1.143-1.189 at 5 mm (README,
+2.5 mm V 0.940, T 1.162, M 1.116. The "surface" rule itself reads 1.143-1.189 at 5 mm (README,
 "Validation"): between V and T, as a penalty rule with a band must.
 """
 
