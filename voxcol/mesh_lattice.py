@@ -740,7 +740,7 @@ def _fit_rims(q_in: SurfaceQuery, grid: np.ndarray, q: np.ndarray, stair: np.nda
             if not m.any():
                 continue
             best, best_worst, best_chord = target[m], worst[m], chord[m]
-            candidates = [closest, along, between]
+            candidates = [closest[m], along[m], between[m]]  # each: its points for this colour's vertices
             if slides:  # along the surface towards each neighbour (a padded one is the vertex itself)
                 idx = np.flatnonzero(m)
                 here = target[idx]
@@ -748,19 +748,16 @@ def _fit_rims(q_in: SurfaceQuery, grid: np.ndarray, q: np.ndarray, stair: np.nda
                                        for j in range(nbr.shape[1]) for fraction in slides])
                 slid, sface, _, _ = q_in.query(goal, max_distance=h, signed=False)  # all in one query
                 slid[sface < 0] = np.tile(here, (len(goal) // max(len(idx), 1), 1))[sface < 0]
-                for piece in np.split(slid, nbr.shape[1] * len(slides)):
-                    candidate = target.copy()
-                    candidate[idx] = piece
-                    candidates.append(candidate)
+                candidates += np.split(slid, nbr.shape[1] * len(slides))
             trials = np.repeat(target[None], len(candidates), axis=0)
             for k, candidate in enumerate(candidates):
-                trials[k][m] = candidate[m]
+                trials[k][m] = candidate
             ws, tqs, cs = measures(trials, *near)
             for k, candidate in enumerate(candidates):
                 w, tq, c = ws[k][m], tqs[k][m], cs[k][m]
                 a, b = np.minimum(w, QUALITY_ENOUGH), np.minimum(best_worst, QUALITY_ENOUGH)
                 better = ((a > b + 1e-9) | ((a >= b - 1e-9) & (c < best_chord - 1e-3 * h))) & (tq >= tri_floor[m])
-                best, best_worst, best_chord = (np.where(better[:, None], candidate[m], best),
+                best, best_worst, best_chord = (np.where(better[:, None], candidate, best),
                                                 np.where(better, w, best_worst), np.where(better, c, best_chord))
                 changed += int(better.sum())
             target[m] = best
