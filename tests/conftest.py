@@ -4,6 +4,7 @@ is present, on CUDA too. Also how the suite shares out over pytest-xdist workers
 
 import os
 
+import numpy as np
 import pytest
 import warp as wp
 
@@ -19,8 +20,6 @@ def device(request):
 
 def hex_grid(cells=(2, 2, 2), spacing=0.01, origin=(0.0, 0.0, 0.0)):
     """A regular block of hexahedral cells: vertices (N, 3) [m], cells (C, 8) in bit order."""
-    import numpy as np
-
     nx, ny, nz = cells
     ijk = np.stack(np.meshgrid(np.arange(nx + 1), np.arange(ny + 1), np.arange(nz + 1), indexing="ij"), -1)
     vertices = ijk.reshape(-1, 3) * spacing + np.asarray(origin, dtype=float)
@@ -46,6 +45,17 @@ def block():
 def hex_mesh():
     """``hex_grid`` itself, for tests that shape the vertices before building a Body."""
     return hex_grid
+
+
+@pytest.fixture
+def corner_down() -> np.ndarray:
+    """A rotation (3 x 3) that turns the unit cube's diagonal (1, 1, 1) to -z: corner 0
+    lowest, for tests that stand a cube on its corner."""
+    a = np.array([1.0, 1.0, 1.0]) / np.sqrt(3.0)
+    b = np.array([0.0, 0.0, -1.0])
+    v, c = np.cross(a, b), float(a @ b)
+    k = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
+    return np.eye(3) + k + k @ k / (1.0 + c)
 
 
 # The longest tests (seconds: `pytest --durations=60`, serial, 2195 s in all, at load

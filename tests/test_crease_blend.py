@@ -14,21 +14,13 @@ H = 0.01
 THICKNESS = 0.1 * H
 SLOPE = 0.2  # the groove's flanks rise 0.2 m/m: normals 2 x 11.3 deg apart
 hex_grid = None
+corner_down_rotation = None
 
 
 @pytest.fixture(autouse=True)
-def _hex(hex_mesh):
-    global hex_grid
-    hex_grid = hex_mesh
-
-
-def _rotation_corner_down() -> np.ndarray:
-    """A rotation that turns the unit cube's diagonal (1, 1, 1) to -z: corner 0 lowest."""
-    a = np.array([1.0, 1.0, 1.0]) / np.sqrt(3.0)
-    b = np.array([0.0, 0.0, -1.0])
-    v, c = np.cross(a, b), float(a @ b)
-    k = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
-    return np.eye(3) + k + k @ k / (1.0 + c)
+def _hex(hex_mesh, corner_down):
+    global hex_grid, corner_down_rotation
+    hex_grid, corner_down_rotation = hex_mesh, corner_down
 
 
 def _groove(device, offset, height=0.5 * THICKNESS, blend=True, slope=SLOPE):
@@ -41,7 +33,7 @@ def _groove(device, offset, height=0.5 * THICKNESS, blend=True, slope=SLOPE):
     v[top, 2] += slope * np.abs(v[top, 0] - 2 * H)
     a = Body.from_hex_mesh(v, c, Material(youngs_modulus=3e3), spacing=H, device=device, name="groove")
     vb, cb = hex_grid((1, 1, 1), 0.7 * H)
-    vb = vb @ _rotation_corner_down().T
+    vb = vb @ corner_down_rotation.T
     lowest = vb[np.argmin(vb[:, 2])]
     vb = vb - lowest + np.array([2 * H + offset, 1.5 * H, 2 * H + height])
     b = Body.from_hex_mesh(vb, cb, Material(youngs_modulus=3e3), spacing=0.7 * H, device=device, name="corner")

@@ -22,22 +22,14 @@ SLOPE = 0.2  # the flanks rise 0.2 m/m
 OVERSHOOT = 2.0e-5  # [m]: the corner's step over the groove, -20 um to +20 um across it
 
 
-def _corner_down() -> np.ndarray:
-    a = np.array([1.0, 1.0, 1.0]) / np.sqrt(3.0)
-    b = np.array([0.0, 0.0, -1.0])
-    v, c = np.cross(a, b), float(a @ b)
-    k = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
-    return np.eye(3) + k + k @ k / (1.0 + c)
-
-
-def _groove(device, hex_mesh):
+def _groove(device, hex_mesh, corner_down):
     v, c = hex_mesh((4, 4, 2), H)
     top = v[:, 2] > 2 * H - 1e-9
     v[top, 2] += SLOPE * np.abs(v[top, 0] - 2 * H)
     a = Body.from_hex_mesh(v, c, Material(youngs_modulus=3e3), spacing=H, fixed=np.ones(len(v), bool),
                            device=device, name="groove")
     vb, cb = hex_mesh((1, 1, 1), 0.7 * H)
-    vb = vb @ _corner_down().T
+    vb = vb @ corner_down.T
     # the corner 0.5 mm below the groove's bottom line: in contact with both flanks
     vb = vb - vb[np.argmin(vb[:, 2])] + np.array([2 * H, 1.5 * H, 2 * H - 5e-4])
     free = np.ones(len(vb), bool)
@@ -69,8 +61,8 @@ def _stepped(sim, corner, start_x, end_x):
     return res, phi
 
 
-def test_a_step_over_the_crease_is_bisected_back_to_where_the_force_turns(device, hex_mesh):
-    sim, corner = _groove(device, hex_mesh)
+def test_a_step_over_the_crease_is_bisected_back_to_where_the_force_turns(device, hex_mesh, corner_down):
+    sim, corner = _groove(device, hex_mesh, corner_down)
     nb = sim._newton_buffers()
     bottom = 2 * H
     res, phi = _stepped(sim, corner, bottom - OVERSHOOT, bottom + OVERSHOOT)
@@ -99,11 +91,11 @@ def test_a_step_over_the_crease_is_bisected_back_to_where_the_force_turns(device
     np.testing.assert_array_equal(sim.model.positions.numpy(), before)
 
 
-def test_a_step_that_stays_on_one_flank_is_left_as_it_is(device, hex_mesh):
+def test_a_step_that_stays_on_one_flank_is_left_as_it_is(device, hex_mesh, corner_down):
     """The control: a step towards the bottom line that stops short of it (the force
     still points along it) is no overshoot: no force evaluation moves anything, and the
     iterate is bit for bit the one the step reached."""
-    sim, corner = _groove(device, hex_mesh)
+    sim, corner = _groove(device, hex_mesh, corner_down)
     bottom = 2 * H
     res, phi = _stepped(sim, corner, bottom - 3 * OVERSHOOT, bottom - OVERSHOOT)
     assert sim._nb["r"].numpy()[corner, 0] > 0.0
@@ -129,13 +121,13 @@ def _load_step(sim, corner, monkeypatch):
     return sim.solve_equilibrium(1e-7, 40), log
 
 
-def test_a_load_step_settles_sooner_and_never_raises_the_energy(device, hex_mesh, monkeypatch):
+def test_a_load_step_settles_sooner_and_never_raises_the_energy(device, hex_mesh, corner_down, monkeypatch):
     """A whole load step (the corner pressed from 1 mm up one flank, the crease blend on
     as every load step has it): every settle kept lowered the net force and did not
     raise the potential beyond its rounding noise, and the step converged in fewer
     Newton iterations than without settles (measured 11 with one settle against 16,
     whose iterates 4-8 stayed at 7.7e-3-2.9e-3 N while the corner crossed the bottom)."""
-    sim, corner = _groove(device, hex_mesh)
+    sim, corner = _groove(device, hex_mesh, corner_down)
     info, log = _load_step(sim, corner, monkeypatch)
     assert info["converged"] and info["settled_overshoots"] >= 1
     assert info["settled_overshoots"] == sum(1 for *_, out in log if out[0])
@@ -145,7 +137,7 @@ def test_a_load_step_settles_sooner_and_never_raises_the_energy(device, hex_mesh
             _, scale = sim.potential()
             assert new_phi <= phi + newton_module.ENERGY_NOISE * scale
     monkeypatch.setattr(quasi_static, "STAGNATION", float("inf"))  # the control: no settle
-    bare, _ = _groove(device, hex_mesh)
+    bare, _ = _groove(device, hex_mesh, corner_down)
     without, bare_log = _load_step(bare, corner, monkeypatch)
     print(f"Newton iterations: {info['steps']} with {info['settled_overshoots']} settles, {without['steps']} without")
     assert without["converged"] and not bare_log
@@ -153,14 +145,14 @@ def test_a_load_step_settles_sooner_and_never_raises_the_energy(device, hex_mesh
 
 
 
-def test_a_settle_either_guard_refuses_leaves_the_iterate_bit_for_bit(device, hex_mesh):
+def test_a_settle_either_guard_refuses_leaves_the_iterate_bit_for_bit(device, hex_mesh, corner_down):
     """The refused path: the same overshoot as above, judged against a potential 1 J
     below the iterate's (no move can reach it: the energy guard refuses) and then against
     a net force of 0 N (no move can beat it: the force guard refuses). Either way the
     iterate is restored bit for bit, and the net force returned and left in the Newton
     buffer are those evaluated there afresh (the potential returned is the one passed:
     the caller's, of the state left)."""
-    sim, corner = _groove(device, hex_mesh)
+    sim, corner = _groove(device, hex_mesh, corner_down)
     bottom = 2 * H
     res, phi = _stepped(sim, corner, bottom - OVERSHOOT, bottom + OVERSHOOT)
     x_end = sim.model.positions.numpy().copy()
@@ -173,12 +165,12 @@ def test_a_settle_either_guard_refuses_leaves_the_iterate_bit_for_bit(device, he
         np.testing.assert_array_equal(sim._nb["r"].numpy(), r_end)
 
 
-def test_a_move_up_a_flank_against_its_force_is_no_overshoot(device, hex_mesh):
+def test_a_move_up_a_flank_against_its_force_is_no_overshoot(device, hex_mesh, corner_down):
     """The control for the start's test (f0 . dx > 0): a move away from the bottom line
     up one flank, the force pointing back along it at both ends (a vertex carried uphill
     by its neighbours), crossed no turn: nothing is bisected, bit for bit. Without the
     start's test the corner would be walked back to the move's start."""
-    sim, corner = _groove(device, hex_mesh)
+    sim, corner = _groove(device, hex_mesh, corner_down)
     bottom = 2 * H
     res, phi = _stepped(sim, corner, bottom + OVERSHOOT, bottom + 3 * OVERSHOOT)
     assert sim._nb["r"].numpy()[corner, 0] < 0.0 and sim._nb["r_start"].numpy()[corner, 0] < 0.0
@@ -188,12 +180,13 @@ def test_a_move_up_a_flank_against_its_force_is_no_overshoot(device, hex_mesh):
     np.testing.assert_array_equal(sim.model.positions.numpy(), before)
 
 
-def test_the_line_start_force_is_the_iterates_after_a_refused_predictor(device, hex_mesh, monkeypatch):
+def test_the_line_start_force_is_the_iterates_after_a_refused_predictor(device, hex_mesh, corner_down,
+                                                                        monkeypatch):
     """The settle reads the net force at each line's start ("r_start"): a predictor whose
     line search is refused after reading a trial's slope leaves "r" at that trial (the
     state restored). The first Newton line's "r_start" is still the start's net force,
     bit for bit as evaluated there afresh."""
-    sim, corner = _groove(device, hex_mesh)
+    sim, corner = _groove(device, hex_mesh, corner_down)
     x = sim.model.positions.numpy().copy()
     x[corner, 0] += 1e-3
     sim.model.positions.assign(x)
