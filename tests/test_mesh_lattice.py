@@ -217,14 +217,16 @@ def test_the_bunny_builds_at_two_spacings():
         body = body_from_surface(s, h, SOFT, name="bunny", embed=False)
         r = reports[h] = body.mesh_report
         # The input's vertices below the ears against the body's outer surface (measured
-        # 95th percentile 0.087 h and 0.084 h, worst 0.333 h and 0.331 h; before the rim
+        # 95th percentile 0.086 h and 0.084 h, worst 0.241 h and 0.186 h; 0.333 h and 0.338 h
+        # with every vertex snapped onto a crease held in the sliding pass, those whose chords
+        # are beyond 0.15 h too; before the rim
         # fit's slides 0.092 h and 0.088 h, worst 0.429 h and 0.349 h; before crease
         # fitting and the diagonal choice 0.133 h and 0.126 h, worst 0.48 h and 0.42 h)
         x = body.rest_positions.numpy().astype(np.float64)
         d = SurfaceQuery(x, body.outer_surface_triangles_np, winding=False).distance(s.vertices[below_ears]) / h
-        assert np.percentile(d, 95) <= 0.15 and d.max() <= 0.4  # 0.4 h fails the 2.5 mm build without slides
+        assert np.percentile(d, 95) <= 0.15 and d.max() <= 0.3  # 0.3 h fails both with the snapped vertices held
         assert r.inverted_cells == 0
-        assert abs(r.volume_error) < 0.02  # measured -0.24 % at 2.5 mm, -0.13 % at 2 mm
+        assert abs(r.volume_error) < 0.02  # measured -0.22 % at 2.5 mm, -0.12 % at 2 mm
         # The body's surface stays near the bunny's everywhere (measured 1.65 h and 1.63 h
         # at its worst sample, in the ears: a rim face whose corners' surface points fall
         # on both flanks; 1.65 h and 1.73 h with the relaxation guard's outer vertices left
@@ -238,7 +240,8 @@ def test_the_bunny_builds_at_two_spacings():
         # Folded cells left out (holes in the pillow: the core face is the surface there):
         # measured 94 of 116 671 and 90 of 225 361 cells with per-side corners where the core is
         # one cell thin (90 and 88 with the guard's chords, 117 and 108 without the per-side
-        # corners, 352 of 115 800 with the old guard); the builder itself refuses 5 % of the outer faces
+        # corners, 352 of 115 800 with the old guard; 95 of 116 670 and 90 of 225 361 now); the builder
+        # itself refuses 5 % of the outer faces
         assert r.pillow_cells_removed <= 0.001 * r.cells
         assert r.outer_vertices_split > 0
     assert abs(reports[0.002].volume_error) < abs(reports[0.0025].volume_error)  # converging
@@ -350,7 +353,7 @@ def test_a_box_s_edges_are_drawn_in_by_crease_fitting(h, monkeypatch):
     # volume -10.13 % and -6.08 %). Crease fitting alone: 0.757 h and 0.244 h (at 4 mm one
     # corner whose four nearest vertices the guard refused); with the rim fit's slides
     # after it, the crease fit again and the slides again, 0.000 h and 0.132 h, volume
-    # +0.03 % both.
+    # +0.03 % both (0.104 h and -0.05 % at 3 mm since the snapped vertices still beyond 0.15 h slide).
     import voxcol.mesh_lattice as ml
 
     extent = np.array([0.04, 0.03, 0.025])
@@ -367,7 +370,7 @@ def test_a_box_s_edges_are_drawn_in_by_crease_fitting(h, monkeypatch):
     x = reports[True].rest_positions.numpy().astype(np.float64)
     gap = np.abs(x[np.unique(reports[True].outer_surface_triangles_np)]) - 0.5 * extent
     assert gap.max() < 1e-7 and np.abs(gap).min(axis=1).max() < 1e-7  # none outside, each on a face
-    assert r.hausdorff <= 0.15 * h and abs(r.volume_error) < 0.01  # measured 0.000 h / 0.132 h, +0.03 %
+    assert r.hausdorff <= 0.15 * h and abs(r.volume_error) < 0.01  # measured 0.000 h / 0.104 h, +0.03 % / -0.05 %
     assert r0.hausdorff > 1.0 * h and abs(r0.volume_error) > 0.05  # the positive control: >= 1.177 h, <= -6.08 %
     monkeypatch.setattr(ml, "RIM_SLIDES", ())  # the crease fit once, no slides: measured 0.757 h / 0.244 h
     r1 = body_from_surface(s, h, SOFT, name="box", embed=False).mesh_report
@@ -473,7 +476,7 @@ def test_a_cylinder_s_right_angled_rims_are_followed(monkeypatch):
     r, rim_off = build()
     assert r.hausdorff <= 0.15 * h and rim_off <= 0.15  # the criterion; measured 0.088 h and 0.094 h
     assert r.inverted_cells == 0 and r.pillow_cells_removed == 0
-    assert abs(r.volume_error) < 0.01  # measured -0.69 % (-1.60 % without the slides)
+    assert abs(r.volume_error) < 0.01  # measured -0.67 % (-1.60 % without the slides)
     # Positive control: without the slides (crease fitting still on)
     monkeypatch.setattr(ml, "RIM_SLIDES", ())
     r0, rim_off0 = build()

@@ -22,7 +22,7 @@ re-chosen (``_fit_rims``: closest point, the hit along the core's normal, or the
 point between their neighbours, by cell quality and then chord); then the outer
 vertices nearest to the surface's creases (``feature_lines``: edges bent by more than
 ``CREASE_ANGLE``, chained) are snapped onto them (``_fit_creases``); the rim fit runs again
-with the snapped vertices held and slides along the surface towards each neighbour among
+with the snapped vertices held (those whose chords are still beyond 0.15 h excepted) and slides along the surface towards each neighbour among
 its candidates (``RIM_SLIDES``), which spread the outer vertices along a fillet's arc or
 towards a crease where one chord spanned it; and an outer face whose default diagonal cuts
 a chord across a crease or a fillet is split along its other one (``_choose_diagonals``). Quality
@@ -640,7 +640,7 @@ def _grow(mask: np.ndarray, edges: np.ndarray, rings: int) -> np.ndarray:
 
 def _fit_rims(q_in: SurfaceQuery, grid: np.ndarray, q: np.ndarray, stair: np.ndarray, pillow: np.ndarray,
               target: np.ndarray, h: float, ijk: np.ndarray, slides: tuple = (), held: np.ndarray | None = None,
-              sweeps: int = RIM_SWEEPS) -> np.ndarray:
+              sweeps: int = RIM_SWEEPS, snapped: np.ndarray | None = None) -> np.ndarray:
     """Re-chooses the surface point of the outer vertices where the pillow's outer faces
     cut a chord (an edge's midpoint or a face's centre) more than ``CHORD_REFIT`` h from
     the surface, and of their neighbours: where a rim or a fillet turns within a cell or
@@ -660,8 +660,18 @@ def _fit_rims(q_in: SurfaceQuery, grid: np.ndarray, q: np.ndarray, stair: np.nda
     cell or two, or between the vertices snapped onto a crease, one chord spans most of
     the arc and every candidate above keeps its ends on the flanks; sliding its ends
     towards each other (and their other neighbours after them, sweep by sweep) spreads
-    the outer vertices along the arc. ``held`` (S,) bool: vertices left where they are
-    (those snapped onto a crease). ``sweeps``: at most this many sweeps."""
+    the outer vertices along the arc. ``held`` (S,) bool: vertices left where they are.
+    ``snapped`` (S,) bool: the vertices snapped onto a crease, left where they are unless
+    one of their chords is still more than ``ON_SURFACE_TOL`` h off (the issue's bar): there
+    the snap did not draw the crease in (the bunny's scan has 1 121 chains of edges over
+    ``CREASE_ANGLE``, and at 2.5 mm 119 of the 135 outer faces more than 0.15 h off with
+    their corners' normals agreeing had a snapped corner); with them slid too its outer
+    triangles more than 0.15 h off went 243 -> 207 (233 -> 175 at 2 mm), the input's samples
+    1 487 -> 1 341 (1 229 -> 1 081), and the worst below the ears 0.333 -> 0.241 h (0.338 ->
+    0.186 h); the icospheres, hollow ball, faceted sphere, teardrops and mounds build
+    bit-identically, the box at 3 mm 0.132 -> 0.104 h. All of them free moved the faceted
+    sphere too (0.127 -> 0.121 h, but ball_press's largest skin stretch 1.413 -> 1.534).
+    ``sweeps``: at most this many sweeps."""
     _, ql, edges, degree = _outer_face_graph(len(grid), q, stair)
     outer = pillow[:, 4:] - len(grid)
     colour = (ijk[:, 0] % 2) + 2 * (ijk[:, 1] % 2) + 4 * (ijk[:, 2] % 2)
@@ -707,6 +717,8 @@ def _fit_rims(q_in: SurfaceQuery, grid: np.ndarray, q: np.ndarray, stair: np.nda
     active = _grow(chord > CHORD_REFIT * h, edges, 1)
     if held is not None:
         active &= ~held
+    if snapped is not None:  # a snap whose chords are within the bar drew its crease in
+        active &= ~(snapped & (chord <= ON_SURFACE_TOL * h))
     if not active.any():
         return target
     cell_rows = np.flatnonzero(active[outer].any(axis=1))
@@ -1476,7 +1488,7 @@ def body_from_surface(
                 on_crease |= new
                 free = _grow(new, _outer_face_graph(len(grid), q, stair)[2], AGAIN_RINGS)  # slides round those only
             target = _fit_rims(q_in, positions, q, stair, pillow, target, h, ijk, slides=RIM_SLIDES,
-                               held=on_crease | poor | ~free, sweeps=SLIDE_SWEEPS)
+                               held=poor | ~free, sweeps=SLIDE_SWEEPS, snapped=on_crease)
     split = 0
     if SPLIT_TWO_SIDED:
         stair, target, pillow, on_crease, split = _split_two_sided(q_in, positions, stair, pillow, target, h,
