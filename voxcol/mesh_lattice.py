@@ -130,6 +130,13 @@ THIN_BELOW = 1.9  # [h] a thin part: no grid vertex within THIN_REACH cells lies
 # mesh->body at 2.5 / 2 mm: 1.25 h 3.4 h / -, 1.6 h 2.0 h / -, 1.8 h 1.57 / 2.36 h, 1.9 h 1.14 / 1.40 h; 2.0 h also
 # took in the hollow ball's 4-cell wall at 2 mm (smallest cell 0.259 -> 0.239 of the median), 2.5 h the teardrop's rim)
 THIN_REACH = 2  # [cells]
+THIN_DROP_ROUNDS = 0  # rounds in which the thin cells whose corners the guard kept from moving in are dropped.
+# 4 before: the core's manifold repair after each drop then took out their neighbours, and the bunny's ears lost
+# cells whose corners all lay 0.2 h deep (34 at 2.5 mm, 10 of them 0.5 h deep; 12 and 2 now, from the first repair):
+# holes in a one-cell-thin core, whose walls' pillow faces spanned the sheet from flank to flank (its worst body
+# sample, 1.65 h). Kept, the failed cells' pillow cells fold
+# and are left out where they must: at 2.5 mm 95 -> 57 cells left out, 90 -> 33 at 2 mm (with the odd corners
+# of _split_two_sided and the miss guard of _smooth_on_surface, which came with it).
 THIN_CENTRE = 0.3  # [h] in a thin part a cell whose centre lies this deep joins the core, its shallow corners
 # moved in (0: corners up to 0.8 h out, squashed to a median quality of 0.10 and mostly backed off; with THIN_BELOW
 # at 1.6 h the bunny's mesh->body at 2.5 mm was 1.77, 2.03 and 1.84 h for 0.2, 0.3 and 0.4 h: not tuned further)
@@ -1422,8 +1429,10 @@ def body_from_surface(
     may_add = (depth_g[cells_all] > 0.05 * h).all(axis=1).reshape(labels.shape)
     dropped = _make_manifold(labels, may_add)
     dropped += _keep_largest(labels, surface.source, h)
-    # A thin part's cell that its corners cannot be moved into goes (and what that cuts off).
-    for _ in range(4):
+    # A thin part's cell that its corners cannot be moved into keeps them where the guard left
+    # them (THIN_DROP_ROUNDS = 0); dropping it (and what that cuts off) also took cells out
+    # whose corners all lay deep inside, to keep the core a manifold there.
+    for _ in range(THIN_DROP_ROUNDS):
         start, failed = _thin_corners_in(q_in, grid, depth_g, labels, thin_cells, cells_all, h)
         if len(failed) == 0:
             break
