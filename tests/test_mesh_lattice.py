@@ -405,9 +405,9 @@ def test_a_one_cell_thin_core_gets_a_pillow_corner_per_side(monkeypatch):
     s = surface_from_arrays(m.vertices, m.faces, name="disc")
     r = body_from_surface(s, h, SOFT, name="disc", embed=False).mesh_report
     assert r.inverted_cells == 0
-    assert r.outer_vertices_split >= 2  # measured 4
+    assert r.outer_vertices_split >= 2  # measured 7 (4 before the odd corners, _odd_corners)
     assert r.pillow_cells_removed <= 8  # measured 7
-    assert r.hausdorff <= 0.7 * h  # measured 0.641 h (mesh -> body, the disc's rim), the same without the split
+    assert r.hausdorff <= 0.7 * h  # measured 0.620 h (mesh -> body, the disc's rim), the same without the split
     # Positive control: one outer vertex per core vertex (measured 10 left out)
     monkeypatch.setattr(ml, "SPLIT_TWO_SIDED", False)
     r0 = body_from_surface(s, h, SOFT, name="disc", embed=False).mesh_report
@@ -510,3 +510,25 @@ def test_the_planning_implant_s_rim_is_followed(monkeypatch):
     monkeypatch.setattr(ml, "RIM_SLIDES", ())  # positive control
     r0 = build()
     assert r0.hausdorff > 0.3 * h and r0.inverted_cells == 0  # measured 0.407 h
+
+
+def test_a_corner_on_the_far_side_from_its_cell_s_three_others_is_odd():
+    # _split_two_sided's odd corners: a pillow cell whose outer corners' surface normals
+    # agree but for one pointing against each of the others (a staircase riser over a
+    # one-cell-thin core, that corner on the sheet's far flank). Each pair of normals at
+    # 30 deg off the sheet's normal, so that the rule is not a mere sign test on one axis.
+    from voxcol.mesh_lattice import _odd_corners
+
+    up = np.array([0.0, 0.5, math.sqrt(0.75)])
+    tilt = np.array([0.5, 0.0, math.sqrt(0.75)])
+    tn = np.array([up, tilt, up, -up, -tilt, tilt])  # per outer vertex
+    rows = np.array([
+        [0, 1, 2, 3],  # three agree, the fourth against all three: odd at 3
+        [0, 3, 1, 4],  # two and two (a rim face's corners on both flanks): none odd
+        [0, 1, 2, 5],  # all four agree: none
+        [3, 4, 0, 1],  # two and two again, the other way round
+        [4, 3, 0, 4],  # three agree (on the far side), the third corner against them: odd at 2
+    ])
+    odd = _odd_corners(tn, rows)
+    assert odd.tolist() == [[False, False, False, True], [False] * 4, [False] * 4, [False] * 4,
+                            [False, False, True, False]]

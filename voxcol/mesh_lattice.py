@@ -1261,16 +1261,32 @@ def _thin_corners_in(q_in, grid, depth_g, labels, thin_cells, cells_all, h) -> t
     return x, rows[short[cells_all[rows]].any(axis=1)]
 
 
+def _odd_corners(tn: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """(F, 4) bool: the corners of the cells ``rows`` (F, 4) (their outer vertices) whose
+    surface normal (``tn`` (S, 3), unit, per outer vertex) points against each of the
+    three other corners', those three agreeing pairwise (a face with two corners on each
+    side, a rim's, has none)."""
+    pair = np.einsum("fai,fbi->fab", tn[rows], tn[rows])
+    odd = np.zeros(rows.shape, dtype=bool)
+    for c in range(4):
+        others = [k for k in range(4) if k != c]
+        agree = np.all([pair[:, a, b] > 0.0 for a in others for b in others if a < b], axis=0)
+        odd[:, c] = agree & (pair[:, c, others] < 0.0).all(axis=1)
+    return odd
+
+
 def _split_two_sided(q_in, x, stair, pillow, target, h, on_crease):
     """Per-side pillow corners where the core is one cell thin. An outer vertex serves
     every pillow cell round its core vertex, at one surface point; where the core is
     one cell thin (a sheet 2-3 h thick: the bunny's ears) some of those cells' core faces
-    point against the surface there (the sheet's other side), and they fold or cut across
-    the sheet. Those cells get a second outer vertex of their own, shared among them:
+    point against the surface there (the sheet's other side), or have that corner alone
+    on the other side from their three others (``_odd_corners``), and they fold or cut
+    across the sheet. Those cells get a second outer vertex of their own, shared among them:
     the surface hit from the core vertex (``x``, the relaxed positions) along their faces'
-    mean normal or against the first point's surface normal (across the sheet; the
-    first ray runs along the sheet where the faces are a rim's), whichever leaves the
-    cells round the vertex the higher smallest quality; kept where that raises their
+    mean normal, against the first point's surface normal (across the sheet; the
+    first ray runs along the sheet where the faces are a rim's) or along the far side's
+    own normal at those cells' other corners (across a wedge, whose sides are not
+    parallel), whichever leaves the cells round the vertex the higher smallest quality; kept where that raises their
     smallest quality or leaves it at least RELAX_FLOOR. The two sides' pillow cells then
     share the core vertex only (the outer surface opens by a sliver between them, as
     where a folded cell is left out).
@@ -1286,6 +1302,13 @@ def _split_two_sided(q_in, x, stair, pillow, target, h, on_crease):
     # A corner's cell whose core face points against the surface at the corner's point
     # (-0.2: not a rim face, which stands square to both sides)
     against = np.einsum("fi,fci->fc", fn, tn[rows]) < -0.2
+    # or a corner whose point lies on the far side from its cell's three others, which agree
+    # (a riser of the core's staircase standing oblique to the sheet: its face points at
+    # neither side, and that corner's core vertex lies nearer the far one)
+    odd = _odd_corners(tn, rows)
+    for c in range(4):
+        odd[:, c] &= ~against[:, [k for k in range(4) if k != c]].any(axis=1)
+    against |= odd
     serves_own = np.zeros(len(stair), dtype=bool)
     serves_own[rows[~against]] = True  # only a vertex with cells on both sides is split
     f_idx, c_idx = np.nonzero(against & serves_own[rows])
@@ -1295,6 +1318,15 @@ def _split_two_sided(q_in, x, stair, pillow, target, h, on_crease):
     side_n = np.zeros((len(verts), 3))
     np.add.at(side_n, inv, fn[f_idx])
     side_n /= np.maximum(np.linalg.norm(side_n, axis=1, keepdims=True), 1e-300)
+    # The far side's own normal: the mean surface normal at those cells' corners on that
+    # side (across a wedge, not the first point's normal reversed)
+    side_tn = np.zeros((len(verts), 3))
+    for c in range(4):
+        t_c = tn[rows[f_idx, c]]
+        far = np.einsum("fi,fi->f", t_c, tn[rows[f_idx, c_idx]]) < 0.0
+        np.add.at(side_tn, inv, np.where(far[:, None], t_c, 0.0))
+    norm = np.linalg.norm(side_tn, axis=1, keepdims=True)
+    side_tn = np.where(norm > 0.0, side_tn / np.maximum(norm, 1e-300), -tn[verts])
     origin = x[stair[verts]]
     new_rows = len(stair) + np.arange(len(verts))
     split = pillow.copy()
@@ -1312,7 +1344,7 @@ def _split_two_sided(q_in, x, stair, pillow, target, h, on_crease):
 
     worst_old = worst_of(target, pillow[cell_rows])[verts]
     best_t, worst_new = np.zeros((len(verts), 3)), np.full(len(verts), -np.inf)
-    for direction in (side_n, -tn[verts]):
+    for direction in (side_n, -tn[verts], side_tn):
         t_hit = q_in.rays(origin, direction, 3.0 * h)
         cand = origin + t_hit[:, None] * direction
         w = worst_of(np.concatenate([target, cand]), split[cell_rows])
