@@ -167,14 +167,16 @@ def test_a_thin_part_keeps_its_core(monkeypatch):
 
     r, worst = build()
     assert r.inverted_cells == 0
-    assert abs(r.volume_error) < 0.1  # measured -6.95 %: a rod 3.5 h across is still coarse for the pillow
-    assert r.hausdorff_mesh_to_body <= 0.5 * h  # measured 0.318 h
+    assert abs(r.volume_error) < 0.1  # measured -6.87 %: a rod 3.5 h across is still coarse for the pillow
+    assert r.hausdorff_mesh_to_body <= 0.5 * h  # measured 0.239 h (0.318 h before the smoothing's miss guard)
     assert worst <= 0.15  # the body's outer vertices, analytically (measured 0.067 h)
-    # Positive control: without the thin parts' core (measured -30.2 %, mesh->body 1.05 h,
-    # the outer vertices 0.89 h off)
+    # Positive control: without the thin parts' core (measured -28.2 %, mesh->body 0.776 h,
+    # body->mesh 1.686 h; before the smoothing's miss guard -30.2 % and 1.05 h, and its
+    # outer vertices 0.89 h off, where a neighbours' mean with no surface within h was
+    # taken for a surface point: 0.024 h now)
     monkeypatch.setattr(ml, "THIN_BELOW", 0.0)
-    r0, worst0 = build()
-    assert abs(r0.volume_error) > 0.2 and r0.hausdorff_mesh_to_body > h and worst0 > 0.5
+    r0, _ = build()
+    assert abs(r0.volume_error) > 0.2 and r0.hausdorff_mesh_to_body > 0.5 * h and r0.hausdorff_body_to_mesh > h
 
 
 @pytest.mark.slow
@@ -226,23 +228,27 @@ def test_the_bunny_builds_at_two_spacings():
         d = SurfaceQuery(x, body.outer_surface_triangles_np, winding=False).distance(s.vertices[below_ears]) / h
         assert np.percentile(d, 95) <= 0.15 and d.max() <= 0.3  # 0.3 h fails both with the snapped vertices held
         assert r.inverted_cells == 0
-        assert abs(r.volume_error) < 0.02  # measured -0.22 % at 2.5 mm, -0.12 % at 2 mm
-        # The body's surface stays near the bunny's everywhere (measured 1.65 h and 1.63 h
-        # at its worst sample, in the ears: a rim face whose corners' surface points fall
+        assert abs(r.volume_error) < 0.02  # measured -0.16 % at 2.5 mm, -0.09 % at 2 mm
+        # The body's surface stays near the bunny's everywhere (measured 0.97 h and 1.32 h
+        # at its worst sample, in the ears; 1.65 h and 1.63 h with the failed thin cells
+        # dropped, the split's odd corners left and the smoothing taking a miss for a surface
+        # point (holes in the core's middle, a riser's corner on the far flank: a face from
+        # flank to flank); before, a rim face whose corners' surface points fall
         # on both flanks; 1.65 h and 1.73 h with the relaxation guard's outer vertices left
         # on chords up to 0.75 h inside the ears, 1.75 h at 2.5 mm with outer vertices left
-        # 3 h along a missed ray); the other way round the ears' tips are reached to 1.02 h
-        # and 1.36 h (1.39 h at 2 mm with the chords; 1.15 h and 1.40 h with one outer vertex
+        # 3 h along a missed ray); the other way round the ears' tips are reached to 1.30 h
+        # and 0.97 h (1.02 h and 1.36 h before those three changes; 1.39 h at 2 mm with the chords; 1.15 h and 1.40 h with one outer vertex
         # per core vertex; 4.77 h and 6.78 h before the thin parts' core and the guard that
         # leaves folded cells as they are; see README): 0.15 h is not met there
-        assert r.hausdorff_body_to_mesh <= 1.7 * h  # room for the ears' worst sample to move with h
+        assert r.hausdorff_body_to_mesh <= 1.4 * h  # fails the 1.63-1.65 h before the three changes
         assert r.hausdorff_mesh_to_body <= 1.4 * h  # fails the old builder's 4.77 h
         # Folded cells left out (holes in the pillow: the core face is the surface there):
         # measured 94 of 116 671 and 90 of 225 361 cells with per-side corners where the core is
         # one cell thin (90 and 88 with the guard's chords, 117 and 108 without the per-side
-        # corners, 352 of 115 800 with the old guard; 95 of 116 670 and 90 of 225 361 now); the builder
+        # corners, 352 of 115 800 with the old guard; 95 of 116 670 and 90 of 225 361 with the
+        # failed thin cells dropped; 57 of 116 851 and 33 of 225 515 now); the builder
         # itself refuses 5 % of the outer faces
-        assert r.pillow_cells_removed <= 0.001 * r.cells
+        assert r.pillow_cells_removed <= 0.0006 * r.cells  # 70 and 135: fails the 95 at 2.5 mm before
         assert r.outer_vertices_split > 0
     assert abs(reports[0.002].volume_error) < abs(reports[0.0025].volume_error)  # converging
 
@@ -446,6 +452,35 @@ def test_the_relaxation_guard_s_chord_points_go_back_onto_the_surface():
     # and a vertex the guard did not back off (beta 1: its own surface point) is not its business
     assert np.array_equal(_guard_on_surface(q, x, t, np.ones(4), cells, np.array([0.05]), h), t)
 
+
+def test_the_tangential_smoothing_leaves_a_vertex_whose_neighbours_mean_is_off_the_surface():
+    # _relax_pillow's smoothing moves an outer vertex to the surface point closest to its
+    # neighbours' mean. A query that finds no surface within its reach returns the point
+    # itself (face -1), which read as a point on the surface: the vertex went to the mean,
+    # off the surface by more than h. On the sphere (R = 30 mm, h = 2 mm): the north pole
+    # with its neighbours on the equator at +x and -x (their mean the centre, R = 15 h off)
+    # stays; the equator point 10 deg from +y, with neighbours 5 deg either side of +y (their
+    # mean 0.0038 R = 0.06 h inside), goes onto the surface between them.
+    from voxcol.mesh_lattice import SurfaceQuery, _smooth_on_surface
+
+    h = 0.002
+    s = _sphere()
+    q = SurfaceQuery(s.vertices, s.triangles, winding=False)
+    a = math.radians(5.0)
+    t = R * np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [-1.0, 0.0, 0.0],
+                      [math.sin(2 * a), math.cos(2 * a), 0.0], [math.sin(a), math.cos(a), 0.0],
+                      [-math.sin(a), math.cos(a), 0.0]])
+    t, _, _, _ = q.query(t, signed=False)  # onto the facets
+    edges = np.array([[0, 1], [0, 2], [3, 4], [3, 5]])
+    degree = np.bincount(edges.ravel(), minlength=len(t)).astype(np.float64)
+    active = np.array([True, False, False, True, False, False])
+    out = _smooth_on_surface(q, t, edges, degree, active, h, rounds=1)
+    assert np.array_equal(out[0], t[0])  # its mean is 15 h off: no surface point within reach, it stays
+    assert np.array_equal(out[[1, 2, 4, 5]], t[[1, 2, 4, 5]])  # not active
+    # Positive control: the vertex with a near mean moves, onto the surface by it
+    mean = 0.5 * (t[4] + t[5])
+    assert np.linalg.norm(out[3] - t[3]) > 2.0 * h  # 10 deg of R: 2.6 h
+    assert q.distance(out[3:4])[0] < 1e-3 * h and np.linalg.norm(out[3] - mean) < 0.1 * h  # the mean's 0.06 h
 
 
 def test_a_cylinder_s_right_angled_rims_are_followed(monkeypatch):

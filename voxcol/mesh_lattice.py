@@ -5,8 +5,9 @@ The *core* is the cells whose eight corners the surface's generalised winding nu
 (``wp.Mesh``, robust to small holes and scan noise) puts inside, at least ``DEEP`` h
 deep, and in thin parts (no grid vertex within ``THIN_REACH`` cells deeper than
 ``THIN_BELOW`` h: the bunny's ears) also the cells whose centre lies ``THIN_CENTRE`` h
-deep, their shallower corners moved in to ``DEEP`` h (``_thin_corners_in``; a 2 h sheet
-holds too few all-corners-deep cells, and those meet by edges); it is made manifold at
+deep, their shallower corners moved in to ``DEEP`` h (``_thin_corners_in``, as far as the
+cell-quality guard lets them; a 2 h sheet holds too few all-corners-deep cells, and those
+meet by edges); it is made manifold at
 every vertex and kept to its largest face-connected piece. A *pillow* then joins it to the surface: every outer face of the core is
 extruded to the surface, each core corner to its closest surface point (one new
 vertex per corner, so pillow cells share their sides), every pillow cell having
@@ -1067,6 +1068,26 @@ def _split_along_13(body: Body, quads: np.ndarray) -> None:
     body.surface_triangles = wp.array(body.surface_triangles_np, dtype=wp.int32, device=body.device)
 
 
+def _smooth_on_surface(q_in, target, edges, degree, active, h, rounds):
+    """Tangential smoothing of the outer vertices ``active`` (S,) bool: each round, each
+    goes to the surface point closest to its neighbours' mean along ``edges`` (E, 2)
+    (``degree`` (S,) of them) where that lies within 0.5 h of the mean (not across a
+    thin part to its far side). A mean with no surface within h is left alone: the query
+    then answers the point itself (face -1), which was taken for a surface point, and
+    the vertex went off the surface by more than h (the bunny's ears: 16 vertices at
+    2.5 mm and 15 at 2 mm, up to 1.52 h and 1.64 h off).
+    Returns the targets (S, 3) [m]."""
+    new_target = target.copy()
+    for _ in range(rounds):
+        mean = _neighbour_sum(new_target, edges)
+        mean /= degree[:, None]
+        closest, face, _, _ = q_in.query(mean[active], max_distance=h, signed=False)
+        ok = (face >= 0) & (np.linalg.norm(closest - mean[active], axis=1) < 0.5 * h)
+        idx = np.flatnonzero(active)[ok]
+        new_target[idx] = closest[ok]
+    return new_target
+
+
 def _relax_pillow(q_in, grid, q, stair, core, pillow, target, h, floor, held):
     """Where pillow cells come out thin (below ``RELAX_BELOW``: on a staircase riser under a
     gently sloping surface the outer corners' closest points nearly coincide, so the
@@ -1093,14 +1114,7 @@ def _relax_pillow(q_in, grid, q, stair, core, pillow, target, h, floor, held):
     active = np.zeros(len(stair), dtype=bool)
     active[local[pillow[thin][:, :4].ravel()]] = True
     active = _grow(active, edges, RELAX_RINGS) & ~held[stair]
-    new_target = target.copy()
-    for _ in range(RELAX_ROUNDS):
-        mean = _neighbour_sum(new_target, edges)
-        mean /= degree[:, None]
-        closest, _, _, _ = q_in.query(mean[active], max_distance=h, signed=False)
-        ok = np.linalg.norm(closest - mean[active], axis=1) < 0.5 * h  # not onto a thin part's far side
-        idx = np.flatnonzero(active)[ok]
-        new_target[idx] = closest[ok]
+    new_target = _smooth_on_surface(q_in, target, edges, degree, active, h, RELAX_ROUNDS)
     _, face, bary, _ = q_in.query(new_target[active], max_distance=h, signed=False)
     normal = q_in.normals(face, bary)
     inner = x[stair].copy()
