@@ -5,8 +5,9 @@ The *core* is the cells whose eight corners the surface's generalised winding nu
 (``wp.Mesh``, robust to small holes and scan noise) puts inside, at least ``DEEP`` h
 deep, and in thin parts (no grid vertex within ``THIN_REACH`` cells deeper than
 ``THIN_BELOW`` h: the bunny's ears) also the cells whose centre lies ``THIN_CENTRE`` h
-deep, their shallower corners moved in to ``DEEP`` h (``_thin_corners_in``; a 2 h sheet
-holds too few all-corners-deep cells, and those meet by edges); it is made manifold at
+deep, their shallower corners moved in to ``DEEP`` h (``_thin_corners_in``, as far as the
+cell-quality guard lets them; a 2 h sheet holds too few all-corners-deep cells, and those
+meet by edges); it is made manifold at
 every vertex and kept to its largest face-connected piece. A *pillow* then joins it to the surface: every outer face of the core is
 extruded to the surface, each core corner to its closest surface point (one new
 vertex per corner, so pillow cells share their sides), every pillow cell having
@@ -130,6 +131,13 @@ THIN_BELOW = 1.9  # [h] a thin part: no grid vertex within THIN_REACH cells lies
 # mesh->body at 2.5 / 2 mm: 1.25 h 3.4 h / -, 1.6 h 2.0 h / -, 1.8 h 1.57 / 2.36 h, 1.9 h 1.14 / 1.40 h; 2.0 h also
 # took in the hollow ball's 4-cell wall at 2 mm (smallest cell 0.259 -> 0.239 of the median), 2.5 h the teardrop's rim)
 THIN_REACH = 2  # [cells]
+THIN_DROP_ROUNDS = 0  # rounds in which the thin cells whose corners the guard kept from moving in are dropped.
+# 4 before: the core's manifold repair after each drop then took out their neighbours, and the bunny's ears lost
+# cells whose corners all lay 0.2 h deep (34 at 2.5 mm, 10 of them 0.5 h deep; 12 and 2 now, from the first repair):
+# holes in a one-cell-thin core, whose walls' pillow faces spanned the sheet from flank to flank (its worst body
+# sample, 1.65 h). Kept, the failed cells' pillow cells fold
+# and are left out where they must: at 2.5 mm 95 -> 57 cells left out, 90 -> 33 at 2 mm (with the odd corners
+# of _split_two_sided and the miss guard of _smooth_on_surface, which came with it).
 THIN_CENTRE = 0.3  # [h] in a thin part a cell whose centre lies this deep joins the core, its shallow corners
 # moved in (0: corners up to 0.8 h out, squashed to a median quality of 0.10 and mostly backed off; with THIN_BELOW
 # at 1.6 h the bunny's mesh->body at 2.5 mm was 1.77, 2.03 and 1.84 h for 0.2, 0.3 and 0.4 h: not tuned further)
@@ -1060,6 +1068,26 @@ def _split_along_13(body: Body, quads: np.ndarray) -> None:
     body.surface_triangles = wp.array(body.surface_triangles_np, dtype=wp.int32, device=body.device)
 
 
+def _smooth_on_surface(q_in, target, edges, degree, active, h, rounds):
+    """Tangential smoothing of the outer vertices ``active`` (S,) bool: each round, each
+    goes to the surface point closest to its neighbours' mean along ``edges`` (E, 2)
+    (``degree`` (S,) of them) where that lies within 0.5 h of the mean (not across a
+    thin part to its far side). A mean with no surface within h is left alone: the query
+    then answers the point itself (face -1), which was taken for a surface point, and
+    the vertex went off the surface by more than h (the bunny's ears: 16 vertices at
+    2.5 mm and 15 at 2 mm, up to 1.52 h and 1.64 h off).
+    Returns the targets (S, 3) [m]."""
+    new_target = target.copy()
+    for _ in range(rounds):
+        mean = _neighbour_sum(new_target, edges)
+        mean /= degree[:, None]
+        closest, face, _, _ = q_in.query(mean[active], max_distance=h, signed=False)
+        ok = (face >= 0) & (np.linalg.norm(closest - mean[active], axis=1) < 0.5 * h)
+        idx = np.flatnonzero(active)[ok]
+        new_target[idx] = closest[ok]
+    return new_target
+
+
 def _relax_pillow(q_in, grid, q, stair, core, pillow, target, h, floor, held):
     """Where pillow cells come out thin (below ``RELAX_BELOW``: on a staircase riser under a
     gently sloping surface the outer corners' closest points nearly coincide, so the
@@ -1086,14 +1114,7 @@ def _relax_pillow(q_in, grid, q, stair, core, pillow, target, h, floor, held):
     active = np.zeros(len(stair), dtype=bool)
     active[local[pillow[thin][:, :4].ravel()]] = True
     active = _grow(active, edges, RELAX_RINGS) & ~held[stair]
-    new_target = target.copy()
-    for _ in range(RELAX_ROUNDS):
-        mean = _neighbour_sum(new_target, edges)
-        mean /= degree[:, None]
-        closest, _, _, _ = q_in.query(mean[active], max_distance=h, signed=False)
-        ok = np.linalg.norm(closest - mean[active], axis=1) < 0.5 * h  # not onto a thin part's far side
-        idx = np.flatnonzero(active)[ok]
-        new_target[idx] = closest[ok]
+    new_target = _smooth_on_surface(q_in, target, edges, degree, active, h, RELAX_ROUNDS)
     _, face, bary, _ = q_in.query(new_target[active], max_distance=h, signed=False)
     normal = q_in.normals(face, bary)
     inner = x[stair].copy()
@@ -1254,16 +1275,32 @@ def _thin_corners_in(q_in, grid, depth_g, labels, thin_cells, cells_all, h) -> t
     return x, rows[short[cells_all[rows]].any(axis=1)]
 
 
+def _odd_corners(tn: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """(F, 4) bool: the corners of the cells ``rows`` (F, 4) (their outer vertices) whose
+    surface normal (``tn`` (S, 3), unit, per outer vertex) points against each of the
+    three other corners', those three agreeing pairwise (a face with two corners on each
+    side, a rim's, has none)."""
+    pair = np.einsum("fai,fbi->fab", tn[rows], tn[rows])
+    odd = np.zeros(rows.shape, dtype=bool)
+    for c in range(4):
+        others = [k for k in range(4) if k != c]
+        agree = np.all([pair[:, a, b] > 0.0 for a in others for b in others if a < b], axis=0)
+        odd[:, c] = agree & (pair[:, c, others] < 0.0).all(axis=1)
+    return odd
+
+
 def _split_two_sided(q_in, x, stair, pillow, target, h, on_crease):
     """Per-side pillow corners where the core is one cell thin. An outer vertex serves
     every pillow cell round its core vertex, at one surface point; where the core is
     one cell thin (a sheet 2-3 h thick: the bunny's ears) some of those cells' core faces
-    point against the surface there (the sheet's other side), and they fold or cut across
-    the sheet. Those cells get a second outer vertex of their own, shared among them:
+    point against the surface there (the sheet's other side), or have that corner alone
+    on the other side from their three others (``_odd_corners``), and they fold or cut
+    across the sheet. Those cells get a second outer vertex of their own, shared among them:
     the surface hit from the core vertex (``x``, the relaxed positions) along their faces'
-    mean normal or against the first point's surface normal (across the sheet; the
-    first ray runs along the sheet where the faces are a rim's), whichever leaves the
-    cells round the vertex the higher smallest quality; kept where that raises their
+    mean normal, against the first point's surface normal (across the sheet; the
+    first ray runs along the sheet where the faces are a rim's) or along the far side's
+    own normal at those cells' other corners (across a wedge, whose sides are not
+    parallel), whichever leaves the cells round the vertex the higher smallest quality; kept where that raises their
     smallest quality or leaves it at least RELAX_FLOOR. The two sides' pillow cells then
     share the core vertex only (the outer surface opens by a sliver between them, as
     where a folded cell is left out).
@@ -1279,6 +1316,13 @@ def _split_two_sided(q_in, x, stair, pillow, target, h, on_crease):
     # A corner's cell whose core face points against the surface at the corner's point
     # (-0.2: not a rim face, which stands square to both sides)
     against = np.einsum("fi,fci->fc", fn, tn[rows]) < -0.2
+    # or a corner whose point lies on the far side from its cell's three others, which agree
+    # (a riser of the core's staircase standing oblique to the sheet: its face points at
+    # neither side, and that corner's core vertex lies nearer the far one)
+    odd = _odd_corners(tn, rows)
+    for c in range(4):
+        odd[:, c] &= ~against[:, [k for k in range(4) if k != c]].any(axis=1)
+    against |= odd
     serves_own = np.zeros(len(stair), dtype=bool)
     serves_own[rows[~against]] = True  # only a vertex with cells on both sides is split
     f_idx, c_idx = np.nonzero(against & serves_own[rows])
@@ -1288,6 +1332,15 @@ def _split_two_sided(q_in, x, stair, pillow, target, h, on_crease):
     side_n = np.zeros((len(verts), 3))
     np.add.at(side_n, inv, fn[f_idx])
     side_n /= np.maximum(np.linalg.norm(side_n, axis=1, keepdims=True), 1e-300)
+    # The far side's own normal: the mean surface normal at those cells' corners on that
+    # side (across a wedge, not the first point's normal reversed)
+    side_tn = np.zeros((len(verts), 3))
+    for c in range(4):
+        t_c = tn[rows[f_idx, c]]
+        far = np.einsum("fi,fi->f", t_c, tn[rows[f_idx, c_idx]]) < 0.0
+        np.add.at(side_tn, inv, np.where(far[:, None], t_c, 0.0))
+    norm = np.linalg.norm(side_tn, axis=1, keepdims=True)
+    side_tn = np.where(norm > 0.0, side_tn / np.maximum(norm, 1e-300), -tn[verts])
     origin = x[stair[verts]]
     new_rows = len(stair) + np.arange(len(verts))
     split = pillow.copy()
@@ -1305,7 +1358,7 @@ def _split_two_sided(q_in, x, stair, pillow, target, h, on_crease):
 
     worst_old = worst_of(target, pillow[cell_rows])[verts]
     best_t, worst_new = np.zeros((len(verts), 3)), np.full(len(verts), -np.inf)
-    for direction in (side_n, -tn[verts]):
+    for direction in (side_n, -tn[verts], side_tn):
         t_hit = q_in.rays(origin, direction, 3.0 * h)
         cand = origin + t_hit[:, None] * direction
         w = worst_of(np.concatenate([target, cand]), split[cell_rows])
@@ -1422,8 +1475,10 @@ def body_from_surface(
     may_add = (depth_g[cells_all] > 0.05 * h).all(axis=1).reshape(labels.shape)
     dropped = _make_manifold(labels, may_add)
     dropped += _keep_largest(labels, surface.source, h)
-    # A thin part's cell that its corners cannot be moved into goes (and what that cuts off).
-    for _ in range(4):
+    # A thin part's cell that its corners cannot be moved into keeps them where the guard left
+    # them (THIN_DROP_ROUNDS = 0); dropping it (and what that cuts off) also took cells out
+    # whose corners all lay deep inside, to keep the core a manifold there.
+    for _ in range(THIN_DROP_ROUNDS):
         start, failed = _thin_corners_in(q_in, grid, depth_g, labels, thin_cells, cells_all, h)
         if len(failed) == 0:
             break
