@@ -217,7 +217,8 @@ def test_the_bunny_builds_at_two_spacings():
         body = body_from_surface(s, h, SOFT, name="bunny", embed=False)
         r = reports[h] = body.mesh_report
         # The input's vertices below the ears against the body's outer surface (measured
-        # 95th percentile 0.086 h and 0.084 h, worst 0.241 h and 0.186 h; 0.333 h and 0.338 h
+        # 95th percentile 0.086 h and 0.084 h, worst 0.217 h and 0.153 h; 0.241 h and 0.186 h
+        # before _fit_rims_paired; 0.333 h and 0.338 h
         # with every vertex snapped onto a crease held in the sliding pass, those whose chords
         # are beyond 0.15 h too; before the rim
         # fit's slides 0.092 h and 0.088 h, worst 0.429 h and 0.349 h; before crease
@@ -482,6 +483,40 @@ def test_a_cylinder_s_right_angled_rims_are_followed(monkeypatch):
     r0, rim_off0 = build()
     assert r0.hausdorff > 0.4 * h and rim_off0 > 0.4  # measured 0.550 h and 0.568 h
     assert r0.inverted_cells == 0
+
+
+def test_rim_corners_move_with_their_inner_vertices(monkeypatch):
+    # The cylinder of the test above at 3 mm: after the slides two outer faces still cut
+    # across a rim more than 0.3 h deep (measured Hausdorff 0.455 h), and moving the
+    # corner alone onto the rim folds its pillow cell. _fit_rims_paired moves the corner's
+    # inner vertex with it: no outer triangle beyond 0.15 h (by 15 samples each against
+    # the input) and measured 0.169 h (the rest is mesh -> body, the body's faces between
+    # the input's 128 sections), with every cell above the guard's floor.
+    import voxcol.mesh_lattice as ml
+    from voxcol.mesh_lattice import SurfaceQuery
+
+    h = 0.003
+    m = trimesh.creation.cylinder(radius=0.02, height=0.03, sections=128)
+    s = surface_from_arrays(m.vertices, m.faces, name="cylinder")
+    q_in = SurfaceQuery(s.vertices, s.triangles, winding=False)
+    bary = np.array([(i / 4, j / 4, (4 - i - j) / 4) for i in range(5) for j in range(5 - i)])
+
+    def build():
+        body = body_from_surface(s, h, SOFT, name="cylinder", embed=False)
+        x = body.rest_positions.numpy().astype(np.float64)
+        p = np.einsum("kb,tbd->tkd", bary, x[body.outer_surface_triangles_np]).reshape(-1, 3)
+        off = q_in.distance(p).reshape(len(body.outer_surface_triangles_np), -1).max(axis=1) / h
+        return body, off
+
+    body, off = build()
+    r = body.mesh_report
+    assert (off > 0.15).sum() == 0 and r.hausdorff <= 0.2 * h  # measured 0 and 0.169 h
+    x = body.rest_positions.numpy().astype(np.float64)
+    assert cell_quality(x, body.cells_np, h).min() >= ml.RELAX_FLOOR  # measured 0.053
+    assert r.inverted_cells == 0 and r.pillow_cells_removed == 0
+    monkeypatch.setattr(ml, "PAIRED_SWEEPS", 0)  # positive control: measured 2 beyond 0.3 h, 0.455 h
+    body0, off0 = build()
+    assert (off0 > 0.3).sum() >= 2 and body0.mesh_report.hausdorff > 0.4 * h
 
 
 def test_the_planning_implant_s_rim_is_followed(monkeypatch):

@@ -24,7 +24,9 @@ vertices nearest to the surface's creases (``feature_lines``: edges bent by more
 ``CREASE_ANGLE``, chained) are snapped onto them (``_fit_creases``); the rim fit runs again
 with the snapped vertices held (those whose chords are still beyond 0.15 h excepted) and slides along the surface towards each neighbour among
 its candidates (``RIM_SLIDES``), which spread the outer vertices along a fillet's arc or
-towards a crease where one chord spanned it; and an outer face whose default diagonal cuts
+towards a crease where one chord spanned it; a face still beyond 0.15 h has a corner moved
+towards the rim with its inner vertex, so the pillow cell shears instead of folding
+(``_fit_rims_paired``); and an outer face whose default diagonal cuts
 a chord across a crease or a fillet is split along its other one (``_choose_diagonals``). Quality
 (``cell_quality``: smallest corner Jacobian
 or Kuhn tetrahedron against a cube's): a pillow cell at most ``ERODE_BELOW`` within
@@ -99,6 +101,9 @@ SLIDE_SWEEPS = 8  # sweeps of the sliding pass (4: the cylinder at 4 mm 0.107 h;
 SLIDE_HOLD_BELOW = 0.05  # the sliding pass leaves the outer vertices of pillow cells below this quality as they
 # are (what the quality guard pulls back and leaves out): with all of them free the bunny at 2.5 mm left 130 cells
 # out instead of 117, its smallest 0.074 of the median instead of 0.082
+PAIRED_SWEEPS = 4  # sweeps of _fit_rims_paired (0: off)
+PAIRED_STEPS = (1.0, 0.5, 0.25, 0.125)  # an outer vertex tries these fractions of its step to the rim point
+PAIRED_SHARES = (1.0, 0.5, 0.0)  # the inner vertex moves this share of its outer vertex's step
 CREASE_ANGLE = 18.0  # [deg] an edge is a crease where its triangles' normals differ by more: a face diagonal
 # (sqrt(2) h) across a crease of this angle sags 0.11 h, past CHORD_REFIT. The smooth references' edges reach
 # 2.9 deg (icospheres), 8.5 (teardrop), 14.1 (the mound's fillet facets); Warp's faceted sphere's 18.8-22.8
@@ -779,6 +784,96 @@ def _fit_rims(q_in: SurfaceQuery, grid: np.ndarray, q: np.ndarray, stair: np.nda
     return target
 
 
+def _fit_rims_paired(q_in: SurfaceQuery, grid: np.ndarray, q: np.ndarray, stair: np.ndarray, core: np.ndarray,
+                     pillow: np.ndarray, target: np.ndarray, h: float, held: np.ndarray, fixed: np.ndarray,
+                     sweeps: int) -> tuple[np.ndarray, np.ndarray]:
+    """After ``_fit_rims``: an outer face still more than ``ON_SURFACE_TOL`` h off the surface
+    (its worst of 5 x 5 bilinear samples) whose corners' surface normals agree has a
+    corner moved towards the surface point nearest its worst sample (``PAIRED_STEPS`` of
+    the way, each put back onto the surface), and that corner's inner vertex (a core
+    corner) moved by ``PAIRED_SHARES`` of the same step, so the pillow cell shears rather
+    than folds: moved alone, the outer vertex folded its cells and ``_fit_rims``' quality
+    rule refused it (174 times on the bunny at 2.5 mm, of the faces whose normals agree;
+    the sliding pass's 0.05 hold 78 more). Of a face's corners and their trials the one
+    that brings their faces' worst sample nearest the surface is kept, where every cell it
+    changes (core and pillow) stays at or above ``RELAX_FLOOR`` (or what it was) and its
+    outer triangles above ``TRIANGLE_FLOOR`` (or what they were). Snapped crease vertices
+    may move too: the measure is their faces' dense samples, so a snap moves only where
+    its faces come nearer the surface (the bunny at 2.5 mm: outer triangles beyond 0.15 h
+    207 -> 174 with the snaps held, 139 with them free). Grid vertices in ``held`` (N,)
+    bool and outer vertices in ``fixed`` (S,) bool stay where they are. ``sweeps``: at
+    most this many passes over the faces beyond the bar.
+    Returns (positions of the grid vertices (N, 3) [m], targets (S, 3) [m])."""
+    n = len(grid)
+    _, ql, _, _ = _outer_face_graph(n, q, stair)
+    x = np.concatenate([grid, target])
+    uv = np.array([(a, b) for a in np.linspace(0.0, 1.0, 5) for b in np.linspace(0.0, 1.0, 5)])
+    u, w = uv[:, 0][None, :, None], uv[:, 1][None, :, None]
+
+    def worst(p):  # p (F, 4, 3) faces' corners (cyclic): per face the largest distance of its samples [m], that sample
+        s = (1 - u) * ((1 - w) * p[:, None, 0] + w * p[:, None, 3]) + u * ((1 - w) * p[:, None, 1] + w * p[:, None, 2])
+        closest, _, _, _ = q_in.query(s.reshape(-1, 3), max_distance=2.0 * h, signed=False)
+        d = np.linalg.norm(s.reshape(-1, 3) - closest, axis=1).reshape(len(p), -1)
+        k = d.argmax(axis=1)
+        return d[np.arange(len(p)), k], s[np.arange(len(p)), k]
+
+    def tri(p):  # p (F, 4, 3): per face the smaller quality of its two triangles
+        return np.minimum(triangle_quality(p[:, [0, 1, 2]]), triangle_quality(p[:, [0, 2, 3]]))
+
+    def rows_of(table):  # per value, the rows of ``table`` (R, C) holding it
+        order = np.argsort(table.ravel(), kind="stable")
+        flat = table.ravel()[order]
+        return lambda v: order[np.searchsorted(flat, v):np.searchsorted(flat, v + 1)] // table.shape[1]
+
+    faces_of, pillow_of, core_of = rows_of(ql), rows_of(pillow[:, 4:] - n), rows_of(core)
+    steps, shares = np.array(PAIRED_STEPS), np.array(PAIRED_SHARES)
+    for _ in range(sweeps):
+        d, at = worst(x[n + ql])
+        _, face, bary, _ = q_in.query(x[n:], signed=False)
+        tn = q_in.normals(face, bary)[ql]  # a face whose corners' normals disagree spans a thin part's two sides
+        agree = np.einsum("fai,fbi->fab", tn, tn).reshape(len(ql), -1).min(axis=1) >= 0.0
+        bad = np.flatnonzero((d > ON_SURFACE_TOL * h) & agree)
+        if len(bad) == 0:
+            break
+        rim, _, _, _ = q_in.query(at[bad], signed=False)
+        changed = 0
+        for i in np.argsort(-d[bad]):
+            best = None
+            for v in ql[bad[i]]:
+                g = stair[v]
+                if held[g] or fixed[v]:
+                    continue
+                fv = ql[faces_of(v)]
+                cells = np.concatenate([core[core_of(g)], pillow[pillow_of(v)]])
+                q0 = cell_quality(x, cells, h)
+                d0 = worst(x[n + fv])[0].max()
+                t0 = tri(x[n + fv]).min()
+                out, _, _, _ = q_in.query(x[n + v] + steps[:, None] * (rim[i] - x[n + v]), signed=False)
+                out = np.repeat(out, len(shares), axis=0)  # (K, 3) trials: each step with each share
+                inner = x[g] + np.tile(shares, len(steps))[:, None] * (out - x[n + v])
+                pc = np.repeat(x[cells][None], len(out), axis=0)  # (K, C, 8, 3)
+                pc = np.where((cells == g)[None, :, :, None], inner[:, None, None], pc)
+                pc = np.where((cells == n + v)[None, :, :, None], out[:, None, None], pc)
+                q1 = cell_quality(pc.reshape(-1, 3), np.arange(pc.size // 3).reshape(-1, 8), h).reshape(len(out), -1)
+                pf = np.repeat(x[n + fv][None], len(out), axis=0)  # (K, F, 4, 3)
+                pf = np.where((fv == v)[None, :, :, None], out[:, None, None], pf)
+                ok = (q1 >= np.minimum(RELAX_FLOOR, q0) - 1e-12).all(axis=1)
+                ok &= tri(pf.reshape(-1, 4, 3)).reshape(len(out), -1).min(axis=1) >= min(t0, TRIANGLE_FLOOR)
+                if not ok.any():
+                    continue
+                d1 = worst(pf[ok].reshape(-1, 4, 3))[0].reshape(int(ok.sum()), -1).max(axis=1)
+                k = int(d1.argmin())
+                if d1[k] < d0 - 1e-3 * h and (best is None or d1[k] < best[0]):
+                    best = (d1[k], v, g, out[ok][k], inner[ok][k])
+            if best is not None:
+                _, v, g, xo, xi = best
+                x[n + v], x[g] = xo, xi
+                changed += 1
+        if not changed:
+            break
+    return x[:n], x[n:]
+
+
 def feature_lines(vertices: np.ndarray, triangles: np.ndarray, angle: float | None = None,
                   min_length: float = 0.0) -> tuple[list, np.ndarray]:
     """The surface's creases: its edges whose two triangles' normals differ by more
@@ -1254,6 +1349,27 @@ def _thin_corners_in(q_in, grid, depth_g, labels, thin_cells, cells_all, h) -> t
     return x, rows[short[cells_all[rows]].any(axis=1)]
 
 
+def _two_sided(q_in, x, stair, pillow, target):
+    """Which pillow cells' corners lie on the core's far side (``_split_two_sided``'s test).
+    Returns (each pillow cell's core face's outward unit normal (F, 3), the cells' outer
+    corners as rows into ``stair`` (F, 4), the surface normal at each target (S, 3), per
+    cell and corner whether its core face points against the surface there (F, 4) bool,
+    per outer vertex whether it has a cell that does not (S,) bool)."""
+    n = len(x)
+    qx = x[pillow[:, [0, 1, 3, 2]]]  # each pillow cell's core face, outward
+    fn = np.cross(qx[:, 2] - qx[:, 0], qx[:, 3] - qx[:, 1])
+    fn /= np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-300)
+    rows = pillow[:, 4:] - n  # (F, 4) rows into stair / target
+    _, face, bary, _ = q_in.query(target, signed=False)
+    tn = q_in.normals(face, bary)
+    # A corner's cell whose core face points against the surface at the corner's point
+    # (-0.2: not a rim face, which stands square to both sides)
+    against = np.einsum("fi,fci->fc", fn, tn[rows]) < -0.2
+    serves_own = np.zeros(len(stair), dtype=bool)
+    serves_own[rows[~against]] = True  # only a vertex with cells on both sides is split
+    return fn, rows, tn, against, serves_own
+
+
 def _split_two_sided(q_in, x, stair, pillow, target, h, on_crease):
     """Per-side pillow corners where the core is one cell thin. An outer vertex serves
     every pillow cell round its core vertex, at one surface point; where the core is
@@ -1270,17 +1386,7 @@ def _split_two_sided(q_in, x, stair, pillow, target, h, on_crease):
     Returns (stair, target, pillow, on_crease, how many split), a row appended to
     ``stair`` (the core vertex once more) and ``target`` per second outer vertex."""
     n = len(x)
-    qx = x[pillow[:, [0, 1, 3, 2]]]  # each pillow cell's core face, outward
-    fn = np.cross(qx[:, 2] - qx[:, 0], qx[:, 3] - qx[:, 1])
-    fn /= np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-300)
-    rows = pillow[:, 4:] - n  # (F, 4) rows into stair / target
-    _, face, bary, _ = q_in.query(target, signed=False)
-    tn = q_in.normals(face, bary)
-    # A corner's cell whose core face points against the surface at the corner's point
-    # (-0.2: not a rim face, which stands square to both sides)
-    against = np.einsum("fi,fci->fc", fn, tn[rows]) < -0.2
-    serves_own = np.zeros(len(stair), dtype=bool)
-    serves_own[rows[~against]] = True  # only a vertex with cells on both sides is split
+    fn, rows, tn, against, serves_own = _two_sided(q_in, x, stair, pillow, target)
     f_idx, c_idx = np.nonzero(against & serves_own[rows])
     if len(f_idx) == 0:
         return stair, target, pillow, on_crease, 0
@@ -1489,6 +1595,13 @@ def body_from_surface(
                 free = _grow(new, _outer_face_graph(len(grid), q, stair)[2], AGAIN_RINGS)  # slides round those only
             target = _fit_rims(q_in, positions, q, stair, pillow, target, h, ijk, slides=RIM_SLIDES,
                                held=poor | ~free, sweeps=SLIDE_SWEEPS, snapped=on_crease)
+    if creases and RIM_SLIDES and PAIRED_SWEEPS:  # faces still beyond the bar: corners moved with their inner vertices
+        _, rows, _, against, serves_own = _two_sided(q_in, positions, stair, pillow, target)
+        fixed = np.zeros(len(stair), dtype=bool)  # those _split_two_sided splits: the core is one cell thin there
+        fixed[rows[against & serves_own[rows]]] = True
+        positions, target = _fit_rims_paired(q_in, positions, q, stair, core, pillow, target, h, held, fixed,
+                                             PAIRED_SWEEPS)
+        vertices = np.concatenate([positions, target])
     split = 0
     if SPLIT_TWO_SIDED:
         stair, target, pillow, on_crease, split = _split_two_sided(q_in, positions, stair, pillow, target, h,
