@@ -229,25 +229,27 @@ def test_the_bunny_builds_at_two_spacings():
         d = SurfaceQuery(x, body.outer_surface_triangles_np, winding=False).distance(s.vertices[below_ears]) / h
         assert np.percentile(d, 95) <= 0.15 and d.max() <= 0.3  # 0.3 h fails both with the snapped vertices held
         assert r.inverted_cells == 0
-        assert abs(r.volume_error) < 0.02  # measured -0.16 % at 2.5 mm, -0.09 % at 2 mm
-        # The body's surface stays near the bunny's everywhere (measured 0.97 h and 1.32 h
-        # at its worst sample, in the ears; 1.65 h and 1.63 h with the failed thin cells
+        assert abs(r.volume_error) < 0.02  # measured -0.15 % at 2.5 mm, -0.08 % at 2 mm
+        # The body's surface stays near the bunny's everywhere (measured 1.05 h and 0.92 h
+        # at its worst sample, in the ears; 0.97 h and 1.32 h with the manifold repair's
+        # table alone, which took out deep cells meeting the core by an edge; 1.65 h and 1.63 h with the failed thin cells
         # dropped, the split's odd corners left and the smoothing taking a miss for a surface
         # point (holes in the core's middle, a riser's corner on the far flank: a face from
         # flank to flank); before, a rim face whose corners' surface points fall
         # on both flanks; 1.65 h and 1.73 h with the relaxation guard's outer vertices left
         # on chords up to 0.75 h inside the ears, 1.75 h at 2.5 mm with outer vertices left
-        # 3 h along a missed ray); the other way round the ears' tips are reached to 1.30 h
-        # and 0.97 h (1.02 h and 1.36 h before those three changes; 1.39 h at 2 mm with the chords; 1.15 h and 1.40 h with one outer vertex
+        # 3 h along a missed ray); the other way round the ears' tips are reached to 0.96 h
+        # and 0.84 h (1.30 h and 0.97 h with the table alone; 1.02 h and 1.36 h before those three changes; 1.39 h at 2 mm with the chords; 1.15 h and 1.40 h with one outer vertex
         # per core vertex; 4.77 h and 6.78 h before the thin parts' core and the guard that
         # leaves folded cells as they are; see README): 0.15 h is not met there
-        assert r.hausdorff_body_to_mesh <= 1.4 * h  # fails the 1.63-1.65 h before the three changes
-        assert r.hausdorff_mesh_to_body <= 1.4 * h  # fails the old builder's 4.77 h
+        assert r.hausdorff_body_to_mesh <= 1.2 * h  # fails 1.32 h at 2 mm with the table alone
+        assert r.hausdorff_mesh_to_body <= 1.1 * h  # fails 1.30 h at 2.5 mm with the table alone
         # Folded cells left out (holes in the pillow: the core face is the surface there):
         # measured 94 of 116 671 and 90 of 225 361 cells with per-side corners where the core is
         # one cell thin (90 and 88 with the guard's chords, 117 and 108 without the per-side
         # corners, 352 of 115 800 with the old guard; 95 of 116 670 and 90 of 225 361 with the
-        # failed thin cells dropped; 57 of 116 851 and 33 of 225 515 now); the builder
+        # failed thin cells dropped; 57 of 116 851 and 31 of 225 517 with the repair's table
+        # alone, 47 of 116 872 and 21 of 225 523 now); the builder
         # itself refuses 5 % of the outer faces
         assert r.pillow_cells_removed <= 0.0006 * r.cells  # 70 and 135: fails the 95 at 2.5 mm before
         assert r.outer_vertices_split > 0
@@ -602,3 +604,54 @@ def test_a_corner_on_the_far_side_from_its_cell_s_three_others_is_odd():
     odd = _odd_corners(tn, rows)
     assert odd.tolist() == [[False, False, False, True], [False] * 4, [False] * 4, [False] * 4,
                             [False, False, True, False]]
+
+
+def _edge_pair(extra=()):
+    """Labels (k, j, i) of a 4 x 4 x 4 grid with cells A (i, j, k) = (1, 1, 1) and B = (2, 2, 1),
+    which meet by an edge only, and the cells ``extra`` kept too."""
+    from voxcol.mesh_lattice import KEPT, OUTSIDE
+
+    labels = np.full((4, 4, 4), OUTSIDE, dtype=np.int64)
+    for i, j, k in ((1, 1, 1), (2, 2, 1)) + tuple(extra):
+        labels[k, j, i] = KEPT
+    return labels
+
+
+@pytest.mark.parametrize("bridge", [(2, 1, 1), (1, 2, 1)])
+def test_the_manifold_repair_bridges_an_edge_through_whichever_cell_may_go_in(bridge):
+    # Two kept cells meeting by an edge share pillow corners that must be two: the repair
+    # puts in a cell beside both (either of two does it) where that cell may go in (wholly
+    # inside the surface). Its table names one of the two; with only the other allowed it
+    # took a cell out instead (on the bunny: cells whose corners all lay 0.2 h deep).
+    from voxcol.mesh_lattice import KEPT, _make_manifold
+
+    labels = _edge_pair()
+    may_add = np.zeros(labels.shape, dtype=bool)
+    i, j, k = bridge
+    may_add[k, j, i] = True
+    assert _make_manifold(labels, may_add) == 0  # none taken out
+    assert labels[1, 1, 1] == KEPT and labels[1, 2, 2] == KEPT and labels[k, j, i] == KEPT
+    assert (labels == KEPT).sum() == 3  # the bridge only
+    # Positive control: with no cell allowed in, one of the two goes
+    labels = _edge_pair()
+    assert _make_manifold(labels, np.zeros(labels.shape, dtype=bool)) == 1 and (labels == KEPT).sum() == 1
+
+
+def test_the_manifold_repair_keeps_the_deepest_group():
+    # A (1, 1, 1) meets B (2, 2, 1) by an edge, B with D (2, 2, 0) under it: with no cell
+    # allowed in, the repair takes one group out. By size it keeps {B, D}; given the cells'
+    # depths it keeps the one holding the deepest cell: A, 0.5 h deep, against 0.1 h (a hole
+    # in the core's middle costs the surface more than a shaved cell at its edge).
+    from voxcol.mesh_lattice import KEPT, _make_manifold
+
+    depth = np.full((4, 4, 4), 0.1)
+    depth[1, 1, 1] = 0.5
+    none = np.zeros((4, 4, 4), dtype=bool)
+    labels = _edge_pair(extra=[(2, 2, 0)])
+    _make_manifold(labels, none, depth)
+    assert labels[1, 1, 1] == KEPT and labels[1, 2, 2] != KEPT and labels[0, 2, 2] != KEPT
+    # Positive control: by size (no depths) A goes (and B with it: at the edge's upper end
+    # A and B alone are two groups of one, and the table keeps the first)
+    labels = _edge_pair(extra=[(2, 2, 0)])
+    _make_manifold(labels, none)
+    assert labels[1, 1, 1] != KEPT and labels[0, 2, 2] == KEPT

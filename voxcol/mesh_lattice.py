@@ -60,6 +60,7 @@ and the input, the smallest cell volume against the median, inverted cells.
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass, field
 from typing import Callable, Sequence
 
@@ -535,10 +536,81 @@ def _scatter_blocks(bits: np.ndarray) -> np.ndarray:
     return out[1:-1, 1:-1, 1:-1]
 
 
-def _make_manifold(labels: np.ndarray, may_add: np.ndarray) -> int:
+_FEWEST_ADDITIONS: dict = {}
+
+
+def _block_is_manifold(p: int) -> bool:
+    return len(_block_groups(p, 1)) <= 1 and len(_block_groups(p, 0)) <= 1
+
+
+def _fewest_additions(pattern: np.ndarray, addable: np.ndarray) -> np.ndarray:
+    """Per 2x2x2 block (``_block_patterns``), the cells to put in (bits) that make it
+    manifold, fewest first, from those ``addable`` allows; 0 where none does or none is
+    needed. The table's one fix (``_MANIFOLD_ADD``) may need a cell that is not
+    addable where another one would do."""
+    out = np.zeros_like(pattern)
+    bad = np.flatnonzero((_MANIFOLD_REMOVE[pattern] != pattern).ravel())
+    if len(bad) == 0:
+        return out
+    flat_p, flat_a = pattern.ravel()[bad], addable.ravel()[bad]
+    fixes = np.zeros(len(bad), dtype=np.int64)
+    for k, (p, a) in enumerate(zip(flat_p.tolist(), flat_a.tolist())):
+        key = (p, a & ~p & 255)
+        if key not in _FEWEST_ADDITIONS:
+            free = [c for c in range(8) if (key[1] >> c) & 1]
+            best = 0
+            for n in range(1, len(free) + 1):
+                for combo in itertools.combinations(free, n):
+                    extra = sum(1 << c for c in combo)
+                    if _block_is_manifold(p | extra):
+                        best = extra
+                        break
+                if best:
+                    break
+            _FEWEST_ADDITIONS[key] = best
+        fixes[k] = _FEWEST_ADDITIONS[key]
+    out.reshape(-1)[bad] = fixes
+    return out
+
+
+def _keep_deepest(pattern: np.ndarray, out: np.ndarray, depth: np.ndarray) -> np.ndarray:
+    """The cells to take out per block (bits; ``out`` the table's choice) given each
+    cell's ``depth`` (labels' shape [m], its shallowest corner's): where a block's kept
+    cells form several groups, the group holding the deepest cell stays (the table keeps
+    the largest); then the fewest kept cells go that make the block manifold, the
+    shallowest such set (the table takes the one touching most empty cells by a face)."""
+    bad = np.argwhere(out != 0)
+    if len(bad) == 0:
+        return out
+    out = out.copy()
+    d = np.pad(depth, 1, constant_values=-np.inf)
+    for k, j, i in bad:
+        p = int(pattern[k, j, i])
+        cd = [d[k + ((c >> 2) & 1), j + ((c >> 1) & 1), i + (c & 1)] for c in range(8)]
+        groups = _block_groups(p, 1)
+        keep = max(groups, key=lambda g: (max(cd[c] for c in g), len(g)))
+        q = sum(1 << c for c in keep)
+        if not _block_is_manifold(q):
+            kept = [c for c in range(8) if (q >> c) & 1]
+            for n in range(1, len(kept) + 1):
+                sets = [combo for combo in itertools.combinations(kept, n)
+                        if _block_is_manifold(q & ~sum(1 << c for c in combo))]
+                if sets:
+                    q &= ~sum(1 << c for c in min(sets, key=lambda combo: max(cd[c] for c in combo)))
+                    break
+        out[k, j, i] = p & ~q
+    return out
+
+
+def _make_manifold(labels: np.ndarray, may_add: np.ndarray, depth: np.ndarray | None = None) -> int:
     """Make the core's boundary a manifold at every vertex (cells meeting by an edge or
     a corner only would share pillow corners that must be two): cells are put in where
-    ``may_add`` allows (wholly inside the surface), else taken out (to OUTSIDE).
+    ``may_add`` allows (wholly inside the surface; the table's fix, else the fewest
+    others that do it), else taken out (to OUTSIDE): where the kept cells round a vertex
+    fall in groups, all but the largest, or with ``depth`` (per cell [m], its shallowest
+    corner's) all but the one holding the deepest cell (on the bunny at 2 mm a cell 0.5 h
+    deep went, touching the body by an edge there and by a face elsewhere; its walls'
+    pillow faces then spanned the ear).
     Returns how many were taken out."""
     taken = 0
     for _ in range(100):
@@ -550,7 +622,16 @@ def _make_manifold(labels: np.ndarray, may_add: np.ndarray) -> int:
         if add.any():
             labels[add] = KEPT
             continue
-        remove = _scatter_blocks(pattern & ~_MANIFOLD_REMOVE[pattern]) & (labels == KEPT)
+        # the table's one fix needs a cell that may not go in: another that may, fewest first
+        add = _scatter_blocks(_fewest_additions(pattern, _block_patterns((labels == OUTSIDE) & may_add)))
+        add &= (labels == OUTSIDE) & may_add
+        if add.any():
+            labels[add] = KEPT
+            continue
+        out = pattern & ~_MANIFOLD_REMOVE[pattern]
+        if depth is not None:
+            out = _keep_deepest(pattern, out, depth)
+        remove = _scatter_blocks(out) & (labels == KEPT)
         taken += int(remove.sum())
         labels[remove] = OUTSIDE
     return taken
@@ -1580,7 +1661,7 @@ def body_from_surface(
         # would open the shell there or pinch it to nothing: it becomes shell.
         labels[(labels == CAVITY) & _touching((labels == OUTSIDE) | (labels == POCKET), outside=True)] = KEPT
     may_add = (depth_g[cells_all] > 0.05 * h).all(axis=1).reshape(labels.shape)
-    dropped = _make_manifold(labels, may_add)
+    dropped = _make_manifold(labels, may_add, depth_g[cells_all].min(axis=1).reshape(labels.shape))
     dropped += _keep_largest(labels, surface.source, h)
     # A thin part's cell that its corners cannot be moved into keeps them where the guard left
     # them (THIN_DROP_ROUNDS = 0); dropping it (and what that cuts off) also took cells out
