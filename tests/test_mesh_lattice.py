@@ -629,12 +629,28 @@ def test_the_manifold_repair_bridges_an_edge_through_whichever_cell_may_go_in(br
     may_add = np.zeros(labels.shape, dtype=bool)
     i, j, k = bridge
     may_add[k, j, i] = True
-    assert _make_manifold(labels, may_add) == 0  # none taken out
+    depth = np.full(labels.shape, 0.1)  # given the depths, the repair looks beyond the table's fix
+    assert _make_manifold(labels, may_add, depth) == 0  # none taken out
     assert labels[1, 1, 1] == KEPT and labels[1, 2, 2] == KEPT and labels[k, j, i] == KEPT
     assert (labels == KEPT).sum() == 3  # the bridge only
     # Positive control: with no cell allowed in, one of the two goes
     labels = _edge_pair()
-    assert _make_manifold(labels, np.zeros(labels.shape, dtype=bool)) == 1 and (labels == KEPT).sum() == 1
+    assert _make_manifold(labels, np.zeros(labels.shape, dtype=bool), depth) == 1 and (labels == KEPT).sum() == 1
+
+
+def test_the_manifold_repair_s_table_alone_bridges_through_one_cell_only():
+    # The positive control of the test above: by the table alone (no depths, as next to a
+    # pocket) one of the two bridges is its fix and the other is not, so that with only the
+    # other allowed in a cell is taken out instead
+    from voxcol.mesh_lattice import KEPT, _make_manifold
+
+    taken = []
+    for i, j, k in ((2, 1, 1), (1, 2, 1)):
+        labels = _edge_pair()
+        may_add = np.zeros(labels.shape, dtype=bool)
+        may_add[k, j, i] = True
+        taken.append(_make_manifold(labels, may_add))
+    assert sorted(taken) == [0, 1]
 
 
 def test_the_manifold_repair_keeps_the_deepest_group():

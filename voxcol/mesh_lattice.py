@@ -605,12 +605,13 @@ def _keep_deepest(pattern: np.ndarray, out: np.ndarray, depth: np.ndarray) -> np
 def _make_manifold(labels: np.ndarray, may_add: np.ndarray, depth: np.ndarray | None = None) -> int:
     """Make the core's boundary a manifold at every vertex (cells meeting by an edge or
     a corner only would share pillow corners that must be two): cells are put in where
-    ``may_add`` allows (wholly inside the surface; the table's fix, else the fewest
-    others that do it), else taken out (to OUTSIDE): where the kept cells round a vertex
-    fall in groups, all but the largest, or with ``depth`` (per cell [m], its shallowest
-    corner's) all but the one holding the deepest cell (on the bunny at 2 mm a cell 0.5 h
-    deep went, touching the body by an edge there and by a face elsewhere; its walls'
-    pillow faces then spanned the ear).
+    ``may_add`` allows (wholly inside the surface: the table's fix), else taken out (to
+    OUTSIDE): where the kept cells round a vertex fall in groups, all but the largest.
+    Given ``depth`` (per cell [m], its shallowest corner's), also the fewest other cells
+    that may go in where the table's fix may not, and where cells must go all but the
+    group holding the deepest cell, then the shallowest cells (on the bunny at 2 mm a
+    cell 0.5 h deep went by size, touching the body by an edge there and by a face
+    elsewhere; its walls' pillow faces then spanned the ear).
     Returns how many were taken out."""
     taken = 0
     for _ in range(100):
@@ -622,12 +623,12 @@ def _make_manifold(labels: np.ndarray, may_add: np.ndarray, depth: np.ndarray | 
         if add.any():
             labels[add] = KEPT
             continue
-        # the table's one fix needs a cell that may not go in: another that may, fewest first
-        add = _scatter_blocks(_fewest_additions(pattern, _block_patterns((labels == OUTSIDE) & may_add)))
-        add &= (labels == OUTSIDE) & may_add
-        if add.any():
-            labels[add] = KEPT
-            continue
+        if depth is not None:  # the table's one fix needs a cell that may not go in: another that may
+            add = _scatter_blocks(_fewest_additions(pattern, _block_patterns((labels == OUTSIDE) & may_add)))
+            add &= (labels == OUTSIDE) & may_add
+            if add.any():
+                labels[add] = KEPT
+                continue
         out = pattern & ~_MANIFOLD_REMOVE[pattern]
         if depth is not None:
             out = _keep_deepest(pattern, out, depth)
@@ -1661,7 +1662,10 @@ def body_from_surface(
         # would open the shell there or pinch it to nothing: it becomes shell.
         labels[(labels == CAVITY) & _touching((labels == OUTSIDE) | (labels == POCKET), outside=True)] = KEPT
     may_add = (depth_g[cells_all] > 0.05 * h).all(axis=1).reshape(labels.shape)
-    dropped = _make_manifold(labels, may_add, depth_g[cells_all].min(axis=1).reshape(labels.shape))
+    # By depth only without a pocket: next to one it changed planning_teardrop's tissue by 3 cells and moved its
+    # figures (projection change 12.13 -> 11.42 mm, largest skin stretch 1.971 -> 1.686), not yet weighed there
+    by_depth = depth_g[cells_all].min(axis=1).reshape(labels.shape) if pocket is None else None
+    dropped = _make_manifold(labels, may_add, by_depth)
     dropped += _keep_largest(labels, surface.source, h)
     # A thin part's cell that its corners cannot be moved into keeps them where the guard left
     # them (THIN_DROP_ROUNDS = 0); dropping it (and what that cuts off) also took cells out
