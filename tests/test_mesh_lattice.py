@@ -414,9 +414,9 @@ def test_a_one_cell_thin_core_gets_a_pillow_corner_per_side(monkeypatch):
     s = surface_from_arrays(m.vertices, m.faces, name="disc")
     r = body_from_surface(s, h, SOFT, name="disc", embed=False).mesh_report
     assert r.inverted_cells == 0
-    assert r.outer_vertices_split >= 2  # measured 7 (4 before the odd corners, _odd_corners)
+    assert r.outer_vertices_split >= 2  # measured 8 (4 before the odd corners, _odd_corners; 7 before _fit_rims_paired)
     assert r.pillow_cells_removed <= 8  # measured 7
-    assert r.hausdorff <= 0.7 * h  # measured 0.620 h (mesh -> body, the disc's rim), the same without the split
+    assert r.hausdorff <= 0.7 * h  # measured 0.533 h (mesh -> body, the disc's rim; 0.620 h before _fit_rims_paired), the same without the split
     # Positive control: one outer vertex per core vertex (measured 10 left out)
     monkeypatch.setattr(ml, "SPLIT_TWO_SIDED", False)
     r0 = body_from_surface(s, h, SOFT, name="disc", embed=False).mesh_report
