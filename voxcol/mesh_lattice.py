@@ -137,13 +137,6 @@ THIN_BELOW = 1.9  # [h] a thin part: no grid vertex within THIN_REACH cells lies
 # mesh->body at 2.5 / 2 mm: 1.25 h 3.4 h / -, 1.6 h 2.0 h / -, 1.8 h 1.57 / 2.36 h, 1.9 h 1.14 / 1.40 h; 2.0 h also
 # took in the hollow ball's 4-cell wall at 2 mm (smallest cell 0.259 -> 0.239 of the median), 2.5 h the teardrop's rim)
 THIN_REACH = 2  # [cells]
-THIN_DROP_ROUNDS = 0  # rounds in which the thin cells whose corners the guard kept from moving in are dropped.
-# 4 before: the core's manifold repair after each drop then took out their neighbours, and the bunny's ears lost
-# cells whose corners all lay 0.2 h deep (34 at 2.5 mm, 10 of them 0.5 h deep; 12 and 2 now, from the first repair):
-# holes in a one-cell-thin core, whose walls' pillow faces spanned the sheet from flank to flank (its worst body
-# sample, 1.65 h). Kept, the failed cells' pillow cells fold
-# and are left out where they must: at 2.5 mm 95 -> 57 cells left out, 90 -> 33 at 2 mm (with the odd corners
-# of _split_two_sided and the miss guard of _smooth_on_surface, which came with it).
 THIN_CENTRE = 0.3  # [h] in a thin part a cell whose centre lies this deep joins the core, its shallow corners
 # moved in (0: corners up to 0.8 h out, squashed to a median quality of 0.10 and mostly backed off; with THIN_BELOW
 # at 1.6 h the bunny's mesh->body at 2.5 mm was 1.77, 2.03 and 1.84 h for 0.2, 0.3 and 0.4 h: not tuned further)
@@ -1412,24 +1405,22 @@ def _thin_cells(q_in, grid, depth_g, labels, cells_all, h) -> np.ndarray:
     return out.reshape(labels.shape)
 
 
-def _thin_corners_in(q_in, grid, depth_g, labels, thin_cells, cells_all, h) -> tuple[np.ndarray, np.ndarray]:
+def _thin_corners_in(q_in, grid, depth_g, labels, thin_cells, cells_all, h) -> np.ndarray:
     """Grid positions (N, 3) [m] with the corners of the kept thin cells that lie less than
     DEEP h inside moved to DEEP h below their closest surface point, along its inward
     normal (the pillow then has room above them everywhere), each backed off by halves
-    (then not moved) where a core cell it touches would fall below RELAX_FLOOR; and the
-    rows (into ``cells_all``) of the thin cells with a corner not moved all the way.
+    (then not moved) where a core cell it touches would fall below RELAX_FLOOR.
     A corner of a cavity or pocket cell stays (their walls are held)."""
     x = grid.copy()
     rows = np.flatnonzero(thin_cells.ravel() & (labels.ravel() == KEPT))
-    none = np.zeros(0, dtype=np.int64)
     if len(rows) == 0:
-        return x, none
+        return x
     v = np.unique(cells_all[rows])
     walls = np.zeros(len(grid), dtype=bool)
     walls[cells_all[np.isin(labels.ravel(), (CAVITY, POCKET))].ravel()] = True
     v = v[(depth_g[v] < DEEP * h) & ~walls[v]]
     if len(v) == 0:
-        return x, none
+        return x
     closest, face, bary, _ = q_in.query(grid[v], signed=False)
     goal = closest - DEEP * h * q_in.normals(face, bary)
     core_rows = np.flatnonzero(labels.ravel() == KEPT)
@@ -1447,9 +1438,7 @@ def _thin_corners_in(q_in, grid, depth_g, labels, thin_cells, cells_all, h) -> t
         lv = local[cells_all[near[bad]].ravel()]
         lv = np.unique(lv[lv >= 0])
         beta[lv] = 0.0 if attempt >= 6 else 0.5 * beta[lv]
-    short = np.zeros(len(grid), dtype=bool)
-    short[v[beta < 1.0]] = True
-    return x, rows[short[cells_all[rows]].any(axis=1)]
+    return x
 
 
 def _odd_corners(tn: np.ndarray, rows: np.ndarray) -> np.ndarray:
@@ -1667,18 +1656,15 @@ def body_from_surface(
     by_depth = depth_g[cells_all].min(axis=1).reshape(labels.shape) if pocket is None else None
     dropped = _make_manifold(labels, may_add, by_depth)
     dropped += _keep_largest(labels, surface.source, h)
-    # A thin part's cell that its corners cannot be moved into keeps them where the guard left
-    # them (THIN_DROP_ROUNDS = 0); dropping it (and what that cuts off) also took cells out
-    # whose corners all lay deep inside, to keep the core a manifold there.
-    for _ in range(THIN_DROP_ROUNDS):
-        start, failed = _thin_corners_in(q_in, grid, depth_g, labels, thin_cells, cells_all, h)
-        if len(failed) == 0:
-            break
-        labels.reshape(-1)[failed] = OUTSIDE
-        dropped += len(failed) + _make_manifold(labels, np.zeros(labels.shape, dtype=bool))
-        dropped += _keep_largest(labels, surface.source, h)
-    else:  # what still fails keeps its corners where the guard left them (above RELAX_FLOOR)
-        start, _ = _thin_corners_in(q_in, grid, depth_g, labels, thin_cells, cells_all, h)
+    # A thin part's cell whose corners the guard keeps from moving in keeps them where it left
+    # them (above RELAX_FLOOR); its pillow cells fold and are left out where they must. Dropping
+    # it instead (4 rounds, until 5d7ecd3) made the manifold repair after each drop take out its
+    # neighbours too, and the bunny's ears lost cells whose corners all lay 0.2 h deep (34 at
+    # 2.5 mm, 10 of them 0.5 h deep): holes in a one-cell-thin core, whose walls' pillow faces
+    # spanned the sheet from flank to flank (its worst body sample, 1.65 h); kept, 95 -> 57
+    # cells left out at 2.5 mm and 90 -> 33 at 2 mm, with the split's odd corners and the
+    # smoothing's miss guard.
+    start = _thin_corners_in(q_in, grid, depth_g, labels, thin_cells, cells_all, h)
 
     # The pillow: each outer face of the core extruded to the surface, its corners to
     # the surface (one new vertex per core vertex, so neighbouring pillow cells share
