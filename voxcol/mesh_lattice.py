@@ -536,6 +536,18 @@ def _block_is_manifold(p: int) -> bool:
     return len(_block_groups(p, 1)) <= 1 and len(_block_groups(p, 0)) <= 1
 
 
+def _smallest_flips(p: int, cells: list[int]) -> list[tuple[int, ...]]:
+    """The smallest sets of the block's ``cells`` (bit indices) whose flip (in if out, out
+    if in) makes the block pattern ``p`` manifold, in ``itertools.combinations`` order;
+    none if no set of them does."""
+    for n in range(1, len(cells) + 1):
+        sets = [combo for combo in itertools.combinations(cells, n)
+                if _block_is_manifold(p ^ sum(1 << c for c in combo))]
+        if sets:
+            return sets
+    return []
+
+
 def _fewest_additions(pattern: np.ndarray, addable: np.ndarray) -> np.ndarray:
     """Per 2x2x2 block (``_block_patterns``), the cells to put in (bits) that make it
     manifold, fewest first, from those ``addable`` allows; 0 where none does or none is
@@ -550,17 +562,8 @@ def _fewest_additions(pattern: np.ndarray, addable: np.ndarray) -> np.ndarray:
     for k, (p, a) in enumerate(zip(flat_p.tolist(), flat_a.tolist())):
         key = (p, a & ~p & 255)
         if key not in _FEWEST_ADDITIONS:
-            free = [c for c in range(8) if (key[1] >> c) & 1]
-            best = 0
-            for n in range(1, len(free) + 1):
-                for combo in itertools.combinations(free, n):
-                    extra = sum(1 << c for c in combo)
-                    if _block_is_manifold(p | extra):
-                        best = extra
-                        break
-                if best:
-                    break
-            _FEWEST_ADDITIONS[key] = best
+            sets = _smallest_flips(p, [c for c in range(8) if (key[1] >> c) & 1])
+            _FEWEST_ADDITIONS[key] = sum(1 << c for c in sets[0]) if sets else 0
         fixes[k] = _FEWEST_ADDITIONS[key]
     out.reshape(-1)[bad] = fixes
     return out
@@ -584,13 +587,9 @@ def _keep_deepest(pattern: np.ndarray, out: np.ndarray, depth: np.ndarray) -> np
         keep = max(groups, key=lambda g: (max(cd[c] for c in g), len(g)))
         q = sum(1 << c for c in keep)
         if not _block_is_manifold(q):
-            kept = [c for c in range(8) if (q >> c) & 1]
-            for n in range(1, len(kept) + 1):
-                sets = [combo for combo in itertools.combinations(kept, n)
-                        if _block_is_manifold(q & ~sum(1 << c for c in combo))]
-                if sets:
-                    q &= ~sum(1 << c for c in min(sets, key=lambda combo: max(cd[c] for c in combo)))
-                    break
+            sets = _smallest_flips(q, [c for c in range(8) if (q >> c) & 1])
+            if sets:
+                q &= ~sum(1 << c for c in min(sets, key=lambda combo: max(cd[c] for c in combo)))
         out[k, j, i] = p & ~q
     return out
 
