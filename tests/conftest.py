@@ -29,6 +29,29 @@ def hex_grid(cells=(2, 2, 2), spacing=0.01, origin=(0.0, 0.0, 0.0)):
     return vertices, np.stack(corners, axis=1)
 
 
+def point_triangle_distances(x, tri_points):
+    """Unsigned distances (T,) [m] from x (3,) to triangles (T, 3, 3), float64: the
+    plane distance where the projection is inside, else the nearest edge."""
+    a, b, c = tri_points[:, 0], tri_points[:, 1], tri_points[:, 2]
+    n = np.cross(b - a, c - a)
+    area2 = np.einsum("ij,ij->i", n, n)
+    ok = area2 > 0
+    nn = np.where(ok[:, None], n / np.sqrt(np.where(ok, area2, 1.0))[:, None], 0.0)
+    q = x - np.einsum("ij,ij->i", x - a, nn)[:, None] * nn
+    inside = ok.copy()
+    for p0, p1 in ((a, b), (b, c), (c, a)):
+        inside &= np.einsum("ij,ij->i", np.cross(p1 - p0, q - p0), n) >= 0
+    plane = np.linalg.norm(x - q, axis=1)
+
+    def seg(p0, p1):
+        e = p1 - p0
+        t = np.clip(np.einsum("ij,ij->i", x - p0, e) / np.maximum(np.einsum("ij,ij->i", e, e), 1e-300), 0, 1)
+        return np.linalg.norm(x - (p0 + t[:, None] * e), axis=1)
+
+    edges = np.minimum(np.minimum(seg(a, b), seg(b, c)), seg(c, a))
+    return np.where(inside, plane, edges)
+
+
 @pytest.fixture
 def block():
     """Factory: a hex-grid Body, ``block(cells, spacing, material, device=..., **kw)``."""
@@ -45,6 +68,12 @@ def block():
 def hex_mesh():
     """``hex_grid`` itself, for tests that shape the vertices before building a Body."""
     return hex_grid
+
+
+@pytest.fixture
+def triangle_distances():
+    """``point_triangle_distances`` itself: a numpy brute-force reference."""
+    return point_triangle_distances
 
 
 @pytest.fixture

@@ -144,6 +144,51 @@ def test_usd_shows_the_imported_surface_moving_with_the_lattice(tmp_path):
     assert np.allclose(np.asarray(pv.GetPrimvar("contactPressure").Get(1)), 250.0, rtol=1e-6)
 
 
+def test_usd_shows_where_the_imported_surface_is_not_the_lattice(tmp_path, triangle_distances):
+    # fitDistance: each imported vertex's rest distance from the lattice's outer surface,
+    # against a numpy brute force over every outer triangle. The control: a pocket cut
+    # through the top of the sphere leaves the imported vertices over it unfollowed.
+    from pxr import Usd, UsdGeom
+
+    from voxcol.usd_writer import UsdWriter
+
+    s, h = _sphere(subdivisions=3), 0.004
+    centre, radius = np.array([0.0, 0.0, R]), 0.012
+
+    def fit(**kw):
+        body = body_from_surface(s, h, SOFT, name="ball", **kw)
+        x = body.rest_positions.numpy().astype(np.float64)
+        tri = x[body.outer_surface_triangles_np]
+        ref = np.array([triangle_distances(v, tri).min() for v in s.vertices])
+        return body, ref
+
+    body, ref = fit()
+    fit_distance = body.imported_surface.fit_distance
+    assert np.abs(fit_distance - ref).max() < 1e-7  # measured 3.1e-9 m: the query's float32 about the box centre
+    assert fit_distance.max() <= 0.15 * h  # measured 0.067 h, the body's Hausdorff distance
+    # The report names where its Hausdorff distance is: a point on one surface that far from the other.
+    r, at = body.mesh_report, np.asarray(body.mesh_report.hausdorff_at)
+    x = body.rest_positions.numpy().astype(np.float64)
+    off = [triangle_distances(at, x[body.outer_surface_triangles_np]).min(),
+           triangle_distances(at, s.vertices[s.triangles]).min()]
+    assert min(off) < 1e-9 and max(off) == pytest.approx(r.hausdorff, rel=1e-4)  # float32 queries
+    assert "at ({:.1f}, {:.1f}, {:.1f}) mm".format(*(round(c, 1) + 0.0 for c in at * 1e3)) in r.line()
+    writer = UsdWriter(tmp_path / "ball.usda", [body], frame_rate=10.0, meters_per_unit=0.001)
+    writer.write_frame(0, {"ball": body.rest_positions.numpy()})
+    writer.close()
+    stage = Usd.Stage.Open(str(tmp_path / "ball.usda"))
+    pv = UsdGeom.PrimvarsAPI(stage.GetPrimAtPath("/World/ball_imported")).GetPrimvar("fitDistance")
+    assert pv.GetInterpolation() == UsdGeom.Tokens.vertex
+    assert np.allclose(np.asarray(pv.Get(), dtype=np.float64), fit_distance * 1e3, rtol=1e-6, atol=0.0)  # in mm
+    assert not UsdGeom.PrimvarsAPI(stage.GetPrimAtPath("/World/ball")).HasPrimvar("fitDistance")
+
+    cut, ref = fit(pocket=lambda p: np.linalg.norm(p - centre, axis=1) < radius)
+    fit_distance = cut.imported_surface.fit_distance
+    assert np.abs(fit_distance - ref).max() < 1e-7
+    over = np.linalg.norm(s.vertices - centre, axis=1) < 0.5 * radius
+    assert over.sum() >= 5 and fit_distance[over].min() > 1.5 * h  # measured 7 vertices, at least 2.17 h
+
+
 @pytest.mark.slow
 def test_a_thin_part_keeps_its_core(monkeypatch):
     # A torus whose tube is 7 mm across (3.5 cells at 2 mm), tilted off the grid: a thin

@@ -14,13 +14,13 @@ from voxcol.implicit import ImplicitSimulator
 from voxcol.kernels import surface as surface_kernels
 
 H = 0.01
-hex_grid = None  # conftest's, set by the autouse fixture below
+hex_grid = point_triangle_distances = None  # conftest's, set by the autouse fixture below
 
 
 @pytest.fixture(autouse=True)
-def _hex(hex_mesh):
-    global hex_grid
-    hex_grid = hex_mesh
+def _hex(hex_mesh, triangle_distances):
+    global hex_grid, point_triangle_distances
+    hex_grid, point_triangle_distances = hex_mesh, triangle_distances
 
 
 def _block(cells, spacing=H, origin=(0.0, 0.0, 0.0), device="cpu", stretch=(1.0, 1.0, 1.0), jitter=0.0, seed=0,
@@ -33,29 +33,6 @@ def _block(cells, spacing=H, origin=(0.0, 0.0, 0.0), device="cpu", stretch=(1.0,
         v = v + np.random.default_rng(seed).uniform(-jitter, jitter, v.shape)
     return Body.from_hex_mesh(v, c, material or Material(youngs_modulus=3e3), spacing=spacing, device=device,
                               name=name or f"block{seed}_{origin[2]:g}", **kw)
-
-
-def point_triangle_distances(x, tri_points):
-    """Unsigned distances (T,) [m] from x (3,) to triangles (T, 3, 3), float64: the
-    plane distance where the projection is inside, else the nearest edge."""
-    a, b, c = tri_points[:, 0], tri_points[:, 1], tri_points[:, 2]
-    n = np.cross(b - a, c - a)
-    area2 = np.einsum("ij,ij->i", n, n)
-    ok = area2 > 0
-    nn = np.where(ok[:, None], n / np.sqrt(np.where(ok, area2, 1.0))[:, None], 0.0)
-    q = x - np.einsum("ij,ij->i", x - a, nn)[:, None] * nn
-    inside = ok.copy()
-    for p0, p1 in ((a, b), (b, c), (c, a)):
-        inside &= np.einsum("ij,ij->i", np.cross(p1 - p0, q - p0), n) >= 0
-    plane = np.linalg.norm(x - q, axis=1)
-
-    def seg(p0, p1):
-        e = p1 - p0
-        t = np.clip(np.einsum("ij,ij->i", x - p0, e) / np.maximum(np.einsum("ij,ij->i", e, e), 1e-300), 0, 1)
-        return np.linalg.norm(x - (p0 + t[:, None] * e), axis=1)
-
-    edges = np.minimum(np.minimum(seg(a, b), seg(b, c)), seg(c, a))
-    return np.where(inside, plane, edges)
 
 
 def brute_force(points, positions, triangles, band):

@@ -285,6 +285,7 @@ class MeshReport:
     pillow_cells_removed: int = 0  # pillow cells still folded at the end, left out
     outer_vertices_split: int = 0  # second outer vertices where the core is one cell thin (_split_two_sided)
     pocket_cells: int = 0
+    hausdorff_at: tuple | None = None  # (x, y, z) [m], scene coordinates: where the larger of the two distances is
     notes: list = field(default_factory=list)
 
     @property
@@ -300,7 +301,10 @@ class MeshReport:
         """One line for the run summary."""
         return (f"{self.cells} cells at {self.spacing * 1e3:.3g} mm; volume {self.volume_lattice * 1e6:.2f} ml vs mesh "
                 f"{self.volume_mesh * 1e6:.2f} ml ({self.volume_error:+.2%}); Hausdorff {self.hausdorff * 1e3:.3f} mm "
-                f"({self.hausdorff / self.spacing:.3f} h); smallest cell {self.min_cell_volume / self.median_cell_volume:.3f}"
+                f"({self.hausdorff / self.spacing:.3f} h)"
+                + ("" if self.hausdorff_at is None else
+                   " at ({:.1f}, {:.1f}, {:.1f}) mm".format(*(round(1e3 * c, 1) + 0.0 for c in self.hausdorff_at)))
+                + f"; smallest cell {self.min_cell_volume / self.median_cell_volume:.3f}"
                 f" of the median; {self.inverted_cells} inverted"
                 + (f"; {self.pillow_cells_removed} folded or sliver surface cells left out" if self.pillow_cells_removed else ""))
 
@@ -313,10 +317,14 @@ class ImportedSurface:
     is the barycentric blend of the lattice surface triangle closest to it
     (``pressure_vertices`` (V, 3), ``pressure_weights`` (V, 3)), since the pressure
     lives on the lattice's surface vertices only (trilinear weights would mix in the
-    cell's inner corners, which carry none).
+    cell's inner corners, which carry none). ``fit_distance`` (V,) [m]: each imported
+    vertex's distance at rest from the lattice's outer surface, the one the contact acts
+    on: where it is large (a thin part's rim, the pocket) the imported surface shows a
+    shape the simulation did not have.
     """
 
-    def __init__(self, vertices, triangles, cell_corners, weights, pressure_vertices, pressure_weights, source):
+    def __init__(self, vertices, triangles, cell_corners, weights, pressure_vertices, pressure_weights, source,
+                 fit_distance=None):
         self.rest = np.asarray(vertices, dtype=np.float64)
         self.triangles = np.asarray(triangles, dtype=np.int32)
         self.cell_corners = cell_corners
@@ -324,6 +332,7 @@ class ImportedSurface:
         self.pressure_vertices = pressure_vertices
         self.pressure_weights = pressure_weights
         self.source = source
+        self.fit_distance = None if fit_distance is None else np.asarray(fit_distance, dtype=np.float64)
 
     def positions(self, body_positions: np.ndarray) -> np.ndarray:
         """Imported vertex positions (V, 3) [m] from all body vertex positions (N, 3)."""
@@ -1819,16 +1828,18 @@ def body_from_surface(
     lattice_query = SurfaceQuery(x_body, outer_tris, device=device, winding=False)
     body_samples = _sample_triangles(x_body, outer_tris)
     mesh_samples = _sample_triangles(surface.vertices, surface.triangles)
+    if pocket is not None:
+        mesh_samples = mesh_samples[~np.asarray(pocket(mesh_samples), dtype=bool)]
+    body_off, mesh_off = q_in.distance(body_samples), lattice_query.distance(mesh_samples)
+    worst_at = body_samples[body_off.argmax()] if body_off.max() >= mesh_off.max() else mesh_samples[mesh_off.argmax()]
     report = MeshReport(
         source=surface.source, spacing=h, cells=len(cells), volume_mesh=surface.volume,
         volume_lattice=float(vol.sum()) + cavity_volume,
-        hausdorff_body_to_mesh=float(q_in.distance(body_samples).max()),
-        hausdorff_mesh_to_body=float(lattice_query.distance(
-            mesh_samples if pocket is None else mesh_samples[~np.asarray(pocket(mesh_samples), dtype=bool)]).max()),
+        hausdorff_body_to_mesh=float(body_off.max()), hausdorff_mesh_to_body=float(mesh_off.max()),
         min_cell_volume=float(vol.min()), median_cell_volume=float(np.median(vol)), inverted_cells=inverted,
         vertices_moved=int((alpha > 0.0).sum()), vertices_held_back=held_back, thinnest=thin,
         cells_dropped=dropped, cells_eroded=eroded, pillow_cells_removed=int(folded_pillow.sum()),
-        outer_vertices_split=split, pocket_cells=pocket_cells,
+        outer_vertices_split=split, pocket_cells=pocket_cells, hausdorff_at=tuple(float(c) for c in worst_at),
     )
     if pocket is not None:
         report.notes.append(f"the pocket took {pocket_cells} cells ({pocket_cells * h ** 3 * 1e6:.1f} ml of grid) out of "
@@ -1850,7 +1861,8 @@ def body_from_surface(
         # wp.mesh_eval_position: p = u a + v b + (1 - u - v) c
         tri_w = np.stack([bary_l[:, 0], bary_l[:, 1], 1.0 - bary_l[:, 0] - bary_l[:, 1]], axis=1)
         body.imported_surface = ImportedSurface(surface.vertices, surface.triangles, corners, weights, tri_v, tri_w,
-                                                surface.source)
+                                                surface.source,
+                                                fit_distance=np.linalg.norm(surface.vertices - closest_l, axis=1))
         report.notes.append(f"imported surface embedded: largest rest residual {residual.max():.2e} m")
     return body
 

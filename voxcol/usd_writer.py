@@ -18,6 +18,10 @@ Layout of the stage::
                            that mesh's own vertices and triangles, moved with the
                            cells embedding them, with the same primvars
                            (bodyVertexIndex -1: its points are no body vertices)
+                           and ``fitDistance`` (float, stage units, default time
+                           only): each vertex's rest distance from the lattice's
+                           outer surface, where the imported shape is not the
+                           simulated one
 
 Per mesh, authored once (default time): ``faceVertexCounts``, ``faceVertexIndices``,
 ``orientation`` rightHanded, ``subdivisionScheme`` none, ``doubleSided`` false, the rest
@@ -267,8 +271,11 @@ class UsdWriter(UsdFile):
                 used.add(candidate)
                 im = _ImportedOut(body, f"/World/{candidate}", tint)
                 self._define_mesh(im)
-                UsdGeom.PrimvarsAPI(self._stage.GetPrimAtPath(im.path)).GetPrimvar("bodyVertexIndex").Set(
-                    Vt.IntArray.FromNumpy(np.full(len(im.rest), -1, dtype=np.int32)))
+                pv = UsdGeom.PrimvarsAPI(self._stage.GetPrimAtPath(im.path))
+                pv.GetPrimvar("bodyVertexIndex").Set(Vt.IntArray.FromNumpy(np.full(len(im.rest), -1, dtype=np.int32)))
+                if body.imported_surface.fit_distance is not None:
+                    pv.CreatePrimvar("fitDistance", Sdf.ValueTypeNames.FloatArray, UsdGeom.Tokens.vertex).Set(
+                        Vt.FloatArray.FromNumpy(self._to_stage_units(body.imported_surface.fit_distance)))
                 self._imported[body.name] = im
 
     def _define_mesh(self, m: _MeshOut):
