@@ -187,6 +187,14 @@ def test_usd_shows_where_the_imported_surface_is_not_the_lattice(tmp_path, trian
     assert np.abs(fit_distance - ref).max() < 1e-7
     over = np.linalg.norm(s.vertices - centre, axis=1) < 0.5 * radius
     assert over.sum() >= 5 and fit_distance[over].min() > 1.5 * h  # measured 7 vertices, at least 2.17 h
+    # Vertices over the pocket lie beyond their cells' trilinear reach, yet at rest the
+    # USD shows them where the user put them, and a rigid shift moves them by the shift.
+    im, x = cut.imported_surface, cut.rest_positions.numpy().astype(np.float64)
+    reach = np.einsum("vc,vci->vi", im.weights, x[im.cell_corners])  # the trilinear map alone
+    assert (np.linalg.norm(reach - s.vertices, axis=1) > 0.5 * h).sum() >= 5  # measured 23 vertices, up to 2.6 h
+    assert np.abs(im.positions(x) - s.vertices).max() < 1e-8  # float32 rest positions
+    shift = np.array([0.002, -0.001, 0.003])
+    assert np.abs(im.positions(x + shift) - im.positions(x) - shift).max() < 1e-12
 
 
 @pytest.mark.slow

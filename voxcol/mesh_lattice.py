@@ -317,14 +317,18 @@ class ImportedSurface:
     is the barycentric blend of the lattice surface triangle closest to it
     (``pressure_vertices`` (V, 3), ``pressure_weights`` (V, 3)), since the pressure
     lives on the lattice's surface vertices only (trilinear weights would mix in the
-    cell's inner corners, which carry none). ``fit_distance`` (V,) [m]: each imported
+    cell's inner corners, which carry none). A vertex more than half a cell outside the
+    cell holding it (over a pocket, or a thin part's rim the lattice cut off) follows the
+    trilinear point its clipped parameters reach at their rest offset ``rest_offsets``
+    (V, 3) [m] (zero elsewhere): a translation, not an extrapolation that would multiply
+    the cell's deformation, and at rest the input's own point. ``fit_distance`` (V,) [m]: each imported
     vertex's distance at rest from the lattice's outer surface, the one the contact acts
     on: where it is large (a thin part's rim, the pocket) the imported surface shows a
     shape the simulation did not have.
     """
 
     def __init__(self, vertices, triangles, cell_corners, weights, pressure_vertices, pressure_weights, source,
-                 fit_distance=None):
+                 fit_distance=None, rest_offsets=None):
         self.rest = np.asarray(vertices, dtype=np.float64)
         self.triangles = np.asarray(triangles, dtype=np.int32)
         self.cell_corners = cell_corners
@@ -333,11 +337,15 @@ class ImportedSurface:
         self.pressure_weights = pressure_weights
         self.source = source
         self.fit_distance = None if fit_distance is None else np.asarray(fit_distance, dtype=np.float64)
+        self.rest_offsets = np.zeros((len(self.rest), 3)) if rest_offsets is None else np.asarray(rest_offsets, np.float64)
+        self._offset_rows = np.flatnonzero(np.any(self.rest_offsets != 0.0, axis=1))
 
     def positions(self, body_positions: np.ndarray) -> np.ndarray:
         """Imported vertex positions (V, 3) [m] from all body vertex positions (N, 3)."""
         x = np.asarray(body_positions, dtype=np.float64)
-        return np.einsum("vc,vci->vi", self.weights, x[self.cell_corners])
+        p = np.einsum("vc,vci->vi", self.weights, x[self.cell_corners])
+        p[self._offset_rows] += self.rest_offsets[self._offset_rows]
+        return p
 
     def pressure(self, body_pressure: np.ndarray) -> np.ndarray:
         """Contact pressure (V,) [Pa] from the body's per-vertex pressure (N,)."""
@@ -1857,13 +1865,20 @@ def body_from_surface(
         rows = tri_row[face_l]
         corners = body.cells_np[rows].astype(np.int64)
         weights, residual = _trilinear(surface.vertices, x_body[corners])
+        # 1 nm: below the USD file's float32 at a body's coordinates, so a vertex Newton reached keeps its weights only
+        outside = residual > 1.0e-9
+        offsets = np.zeros_like(surface.vertices)
+        offsets[outside] = surface.vertices[outside] - np.einsum("vc,vci->vi", weights[outside], x_body[corners[outside]])
         tri_v = outer_tris[face_l]
         # wp.mesh_eval_position: p = u a + v b + (1 - u - v) c
         tri_w = np.stack([bary_l[:, 0], bary_l[:, 1], 1.0 - bary_l[:, 0] - bary_l[:, 1]], axis=1)
         body.imported_surface = ImportedSurface(surface.vertices, surface.triangles, corners, weights, tri_v, tri_w,
                                                 surface.source,
-                                                fit_distance=np.linalg.norm(surface.vertices - closest_l, axis=1))
-        report.notes.append(f"imported surface embedded: largest rest residual {residual.max():.2e} m")
+                                                fit_distance=np.linalg.norm(surface.vertices - closest_l, axis=1),
+                                                rest_offsets=offsets)
+        report.notes.append("imported surface embedded" + (
+            f": {outside.sum()} of {len(outside)} vertices more than half a cell outside their cells (up to "
+            f"{residual.max() * 1e3:.3g} mm) follow them at their rest offsets" if outside.any() else ""))
     return body
 
 
