@@ -58,3 +58,36 @@ def test_ball_press_runs_and_writes_the_imported_surface(tmp_path, capsys):
     # Warp's sphere.usd has 114 vertices; they are what the USD shows, time-sampled.
     assert len(mesh.GetPointsAttr().Get(2)) == 114
     assert list(mesh.GetPointsAttr().GetTimeSamples()) == [0.0, 1.0, 2.0]
+
+
+def _inverted_by_determinants(x, cells):
+    """Cells with a corner or Kuhn tetrahedron of non-positive orientation: numpy's
+    determinants, independent of ``cell_quality``'s triple products."""
+    from voxcol.kernels.cells import KUHN_TETS
+
+    p = x[cells]
+    bad = np.zeros(len(cells), dtype=bool)
+    for c in range(8):
+        edges = [(p[:, c ^ (1 << a)] - p[:, c]) * (1 - 2 * ((c >> a) & 1)) for a in range(3)]
+        bad |= np.linalg.det(np.stack(edges, axis=2)) <= 0.0
+    for t in KUHN_TETS:
+        bad |= np.linalg.det(np.stack([p[:, t[k]] - p[:, t[0]] for k in (1, 2, 3)], axis=2)) <= 0.0
+    return int(bad.sum())
+
+
+@pytest.mark.slow
+def test_a_tangled_tissue_is_reported(tmp_path):
+    # planning_teardrop's tissue at 4 mm, the bundled spacing before the spacing study: six
+    # cells of the pocket's wall at the implant's rim turn inside out in the first frame.
+    # The per-frame count, against numpy, and the run summary's warning.
+    from voxcol.runner import run_scene
+
+    result = run_scene("planning_teardrop", usd=tmp_path / "p.usdc", frames=1, overrides=["bodies.tissue.spacing=0.004"])
+    tissue = result.world.bodies["tissue"]
+    x = tissue.positions.numpy().astype(np.float64)
+    row = result.metrics[-1]
+    assert row["tissue.inverted_cells"] == _inverted_by_determinants(x, tissue.cells_np) > 0  # measured 6
+    assert _inverted_by_determinants(tissue.rest_positions.numpy().astype(np.float64), tissue.cells_np) == 0
+    assert row["implant.inverted_cells"] == 0
+    assert f"WARNING       tissue: cells inverted in 1 of 1 frames (frames 1; {row['tissue.inverted_cells']} at the last" \
+        in result.summary()

@@ -156,3 +156,23 @@ def test_max_displacement_is_the_largest_vertex_offset(block, device):
     x[5] += (0.0, 0.0, 0.002)
     body.positions.assign(x)
     assert max_displacement(body) == pytest.approx(0.005, abs=1e-8)
+
+
+def test_inverted_cells_counts_a_cell_turned_inside_out(device):
+    # A 2 x 1 x 1 slab of 10 mm cells: a corner that only cell 0 holds, pushed past that
+    # cell's opposite corner, turns cell 0 inside out and leaves cell 1 as it was.
+    from voxcol.lattice import slab
+    from voxcol.metrics import inverted_cells
+
+    body = slab((0.02, 0.01, 0.01), H, Material(), fix_bottom=False, device=device)
+    assert len(body.cells_np) == 2 and inverted_cells(body) == 0
+    x0 = body.positions.numpy().copy()
+    corner = int(np.argmin(x0.sum(axis=1)))  # (-10, -5, -10) mm: cell 0's corner 0 only
+    assert (body.cells_np == corner).sum() == 1
+    x = x0.copy()
+    x[corner] += (0.003, 0.002, 0.001)  # a few mm in: distorted, not inverted
+    body.positions.assign(x)
+    assert inverted_cells(body) == 0
+    x[corner] = x0[corner] + 1.2 * H  # beyond the opposite corner (+10 mm each way)
+    body.positions.assign(x)
+    assert inverted_cells(body) == 1

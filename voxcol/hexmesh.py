@@ -12,6 +12,7 @@ from typing import NamedTuple, Sequence
 
 import numpy as np
 
+from .kernels.cells import KUHN_TETS
 from .materials import CELL_COEFFICIENTS, Material
 
 # Links of class n join corners differing in n bits (edges, face and body diagonals).
@@ -46,6 +47,24 @@ def hex_volumes(vertices: np.ndarray, cells: np.ndarray) -> np.ndarray:
         a, b, c = (quads[:, :, t] for t in tri)
         vol += np.einsum("cfi,cfi->c", a, np.cross(b, c)) / 6.0
     return vol
+
+
+_CORNER_SIGNS = np.array([[1 - 2 * ((c >> a) & 1) for a in range(3)] for c in range(8)], dtype=np.float64)
+
+
+def cell_quality(x: np.ndarray, cells: np.ndarray, h: float) -> np.ndarray:
+    """Per cell: the smaller of its smallest corner Jacobian over h^3 and its smallest
+    Kuhn tetrahedron over a regular one's (h^3/6): 1 for a cube, <= 0 when inverted."""
+    p = x[cells]  # (C, 8, 3)
+    q = np.full(len(cells), np.inf)
+    for c in range(8):  # the corner's three edges' triple product (np.linalg.det took half a bunny's build)
+        e = [(p[:, c ^ (1 << a)] - p[:, c]) * _CORNER_SIGNS[c, a] for a in range(3)]
+        q = np.minimum(q, np.einsum("ij,ij->i", e[0], np.cross(e[1], e[2])) / h ** 3)
+    for tet in KUHN_TETS:
+        a, b, c, d = (p[:, i] for i in tet)
+        vol = np.einsum("ij,ij->i", b - a, np.cross(c - a, d - a)) / 6.0
+        q = np.minimum(q, vol / (h ** 3 / 6.0))
+    return q
 
 
 def _morton_keys(points: np.ndarray, cell: float) -> np.ndarray:

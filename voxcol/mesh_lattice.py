@@ -68,7 +68,7 @@ import numpy as np
 
 from . import _checks
 from .body import Body, signed_volume
-from .hexmesh import HEX_FACES, hex_volumes
+from .hexmesh import HEX_FACES, cell_quality, hex_volumes
 from .lattice import _build, _check_common, _check_material, _grid_cells
 from .materials import DEFAULT_NEIGHBOURHOOD, Material
 from .mesh_input import MeshError, Surface
@@ -143,7 +143,6 @@ THIN_CENTRE = 0.3  # [h] in a thin part a cell whose centre lies this deep joins
 SPLIT_TWO_SIDED = True  # per-side pillow corners where the core is one cell thin (_split_two_sided); False for
 # comparison (the bunny at 2.5 mm: 90 pillow cells left out instead of 114, mesh->body 1.015 h instead of 1.389 h)
 _HEX_EDGES = np.array([(c, c | (1 << a)) for c in range(8) for a in range(3) if not (c >> a) & 1])
-KUHN_TETS = ((0, 1, 3, 7), (0, 1, 7, 5), (0, 2, 7, 3), (0, 2, 6, 7), (0, 4, 5, 7), (0, 4, 7, 6))
 
 
 class SurfaceQuery:
@@ -354,24 +353,6 @@ class ImportedSurface:
 
 
 # -- geometry helpers ----------------------------------------------------------------
-_CORNER_SIGNS = np.array([[1 - 2 * ((c >> a) & 1) for a in range(3)] for c in range(8)], dtype=np.float64)
-
-
-def cell_quality(x: np.ndarray, cells: np.ndarray, h: float) -> np.ndarray:
-    """Per cell: the smaller of its smallest corner Jacobian over h^3 and its smallest
-    Kuhn tetrahedron over a regular one's (h^3/6): 1 for a cube, <= 0 when inverted."""
-    p = x[cells]  # (C, 8, 3)
-    q = np.full(len(cells), np.inf)
-    for c in range(8):  # the corner's three edges' triple product (np.linalg.det took half a bunny's build)
-        e = [(p[:, c ^ (1 << a)] - p[:, c]) * _CORNER_SIGNS[c, a] for a in range(3)]
-        q = np.minimum(q, np.einsum("ij,ij->i", e[0], np.cross(e[1], e[2])) / h ** 3)
-    for tet in KUHN_TETS:
-        a, b, c, d = (p[:, i] for i in tet)
-        vol = np.einsum("ij,ij->i", b - a, np.cross(c - a, d - a)) / 6.0
-        q = np.minimum(q, vol / (h ** 3 / 6.0))
-    return q
-
-
 def triangle_quality(p: np.ndarray) -> np.ndarray:
     """Per triangle (T, 3, 3): 4 sqrt(3) area / (sum of squared edges), 1 equilateral, 0 flat."""
     e2 = sum(((p[:, (i + 1) % 3] - p[:, i]) ** 2).sum(axis=1) for i in range(3))

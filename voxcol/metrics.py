@@ -1,4 +1,5 @@
-"""Per-frame measurements of a run: contacts, penetration, forces, volume, displacement.
+"""Per-frame measurements of a run: contacts, penetration, forces, volume, displacement,
+inverted cells.
 
 Penetration is judged independently of the voxel grid and of the contact rule: a
 vertex of one body is inside the other when that body's closed outer surface winds
@@ -25,6 +26,7 @@ import numpy as np
 import warp as wp
 
 from .body import Body
+from .hexmesh import cell_quality
 from .kernels import metrics as metric_kernels
 
 
@@ -196,6 +198,17 @@ def max_displacement(body: Body) -> float:
     """Largest |x - x_rest| [m] over the body."""
     u = body.positions.numpy() - body.rest_positions.numpy()
     return float(np.sqrt((u * u).sum(axis=1).max()))
+
+
+def inverted_cells(body: Body) -> int | None:
+    """Cells with a corner Jacobian or a Kuhn tetrahedron <= 0 at the body's current
+    positions (``cell_quality``, the builder's test of its rest cells): a lattice
+    tangled there, whose figures nearby mean nothing. None for a body built without
+    its cell list (``cells_np``)."""
+    cells = getattr(body, "cells_np", None)
+    if cells is None:
+        return None
+    return int((cell_quality(body.positions.numpy().astype(np.float64), cells, 1.0) <= 0.0).sum())
 
 
 class ContactForceMeter:

@@ -27,7 +27,7 @@ import warp as wp
 
 from . import __version__
 from .collision import GridOverflowError
-from .metrics import ContactForceMeter, PairProbe, max_displacement, vertex_areas
+from .metrics import ContactForceMeter, PairProbe, inverted_cells, max_displacement, vertex_areas
 from . import planning
 from .scene import Scene, SceneError, World, load_scene
 from .output import MetricsFile, OutputLock
@@ -174,6 +174,13 @@ class RunResult:
                 lines.append(f"  WARNING       no equilibrium within {result.scene.simulation['equilibrium_max_steps']} "
                              f"steps in {len(unsettled)} of {len(rows)} load steps (frames {_frame_list(unsettled)}): raise "
                              "simulation.equilibrium_max_steps, equilibrium_tolerance or equilibrium_step_tolerance")
+        for name in result.world.bodies:
+            tangled = [r["frame"] for r in rows if r.get(f"{name}.inverted_cells", 0) > 0]
+            if tangled:
+                lines.append(f"  WARNING       {name}: cells inverted in {len(tangled)} of {len(rows)} frames (frames "
+                             f"{_frame_list(tangled)}; {rows[-1][name + '.inverted_cells']} at the last, at most "
+                             f"{max(r[name + '.inverted_cells'] for r in rows)}): its lattice tangled, and figures near "
+                             "there mean nothing; a finer spacing gives the cells room (the CSV's inverted_cells)")
         lines.extend(planning.summary_lines(rows))
         lines.append(f"  wrote         {result.usd_path}")
         lines.append(f"                {result.metrics_path}")
@@ -308,6 +315,9 @@ class _Frames:
             row[f"{name}.force_z_N"] = float(wall_term.mean_force()[2])  # averaged over the frame's substeps
         for name, b in w.bodies.items():
             row[f"{name}.max_displacement_m"] = max_displacement(b)
+            inverted = inverted_cells(b)
+            if inverted is not None:
+                row[f"{name}.inverted_cells"] = inverted
         row.update(w.simulator.frame_metrics())  # the implicit integrator's CG figures
         row.update(self.planning.row())
         return row
