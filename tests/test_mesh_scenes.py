@@ -40,6 +40,11 @@ def test_planning_scene_builds():
     assert len(tissue.vertex_sets["pocket"]) and len(tissue.vertex_sets["chest"])
     assert tissue.fixed_np[tissue.vertex_sets["chest"]].all()
     assert len(set(tissue.cell_materials_np)) == 2  # skin and fat by depth
+    # At the bundled 2.5 mm the pocket leaves the tissue under the implant's rim joined to
+    # the rest and no surface cell folds (at 4 mm 1 686 cells were cut off and 111 left out).
+    assert tissue.mesh_report.cells_dropped == 0 and tissue.mesh_report.pillow_cells_removed == 0
+    beyond = tissue.imported_surface.fit_distance > 0.15 * 0.0025
+    assert beyond.sum() <= 3  # measured 1 of 3 530: the chest-wall vertex under the implant (297 at 4 mm)
     # The fill starts at the cavity the schedule names (27.46 ml, built at 4 mm; 24.7 ml before the relaxed pillow).
     from voxcol.lattice import cavity_volume
 
