@@ -94,5 +94,9 @@ def test_a_tangled_tissue_is_reported(tmp_path):
     assert row["tissue.inverted_cells"] == _inverted_by_determinants(x, tissue.cells_np) > 0  # measured 6
     assert _inverted_by_determinants(tissue.rest_positions.numpy().astype(np.float64), tissue.cells_np) == 0
     assert row["implant.inverted_cells"] == 0
+    summary = result.summary()
     assert f"WARNING       tissue: cells inverted in 1 of 1 frames (frames 1; {row['tissue.inverted_cells']} at the last" \
-        in result.summary()
+        in summary
+    # The build's notes follow its mesh line: here the tissue under the implant's rim, cut off by the pocket.
+    dropped = tissue.mesh_report.cells_dropped
+    assert dropped > 0 and f"\n                {dropped} cells in pieces joined to the body by no face were left out" in summary

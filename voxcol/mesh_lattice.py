@@ -1857,9 +1857,9 @@ def body_from_surface(
                                                 surface.source,
                                                 fit_distance=np.linalg.norm(surface.vertices - closest_l, axis=1),
                                                 rest_offsets=offsets)
-        report.notes.append("imported surface embedded" + (
-            f": {outside.sum()} of {len(outside)} vertices more than half a cell outside their cells (up to "
-            f"{residual.max() * 1e3:.3g} mm) follow them at their rest offsets" if outside.any() else ""))
+        if outside.any():
+            report.notes.append(f"{outside.sum()} of {len(outside)} imported vertices lie more than half a cell outside "
+                                f"their cells (up to {residual.max() * 1e3:.3g} mm) and follow them at their rest offsets")
     return body
 
 

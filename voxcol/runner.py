@@ -121,6 +121,7 @@ class RunResult:
             report = getattr(body, "mesh_report", None)
             if report is not None:
                 lines.append(f"  mesh          {body.name}: {report.line()}")
+                lines.extend(f"                {note}" for note in report.notes)
         if rows:
             last = rows[-1]
             lines.append(f"  contacts      {last['contacts']} at the last frame, max {max(r['contacts'] for r in rows)}")
