@@ -73,14 +73,15 @@ def test_contact_pressure_of_a_known_load():
     # 2 kPa on the first three vertices, none on the last: peak = mean = 2 kPa over 4 cm^2.
     f = np.zeros((5, 3))
     f[:3] = (2e3 * areas[:3])[:, None] * np.array([0.6, 0.0, 0.8])
-    peak, mean, area = contact_pressure(f, areas)
-    assert (peak, mean, area) == pytest.approx((2e3, 2e3, 4e-4), rel=1e-12)
-    # Doubling one vertex's force: peak 4 kPa there, mean (2 + 4 + 2 x 2) kPa cm^2 / 4 cm^2.
+    peak, p95, mean, area = contact_pressure(f, areas)
+    assert (peak, p95, mean, area) == pytest.approx((2e3, 2e3, 2e3, 4e-4), rel=1e-12)
+    # Doubling one vertex's force: peak 4 kPa there, mean (2 + 4 + 2 x 2) kPa cm^2 / 4 cm^2;
+    # that vertex carries half the area, so 95 % of it is under 4 kPa, not 2.
     f[1] *= 2.0
-    peak, mean, area = contact_pressure(f, areas)
-    assert (peak, mean, area) == pytest.approx((4e3, 3e3, 4e-4), rel=1e-12)
+    peak, p95, mean, area = contact_pressure(f, areas)
+    assert (peak, p95, mean, area) == pytest.approx((4e3, 4e3, 3e3, 4e-4), rel=1e-12)
     # No force: zero, with a positive control above.
-    assert contact_pressure(np.zeros((5, 3)), areas) == (0.0, 0.0, 0.0)
+    assert contact_pressure(np.zeros((5, 3)), areas) == (0.0, 0.0, 0.0, 0.0)
 
 
 def tissue_slab():
@@ -161,3 +162,26 @@ def test_the_stretched_place_is_reported_in_world_coordinates():
         key = f"tissue.max_skin_stretch_at_{axis}_m"
         # 1 m plus float64 rounding of the sum (the local values are the same bits).
         assert moved[key] - base[key] == pytest.approx(1.0, abs=1e-12)
+
+
+def test_p95_contact_pressure_is_what_95_percent_of_the_contact_area_carries_at_most():
+    # Against an independent count: each vertex's area in whole 1 mm^2 tiles, every tile
+    # a sample of its vertex's pressure, and the ceil(0.95 n)-th smallest tile.
+    from voxcol.planning import contact_pressure
+
+    rng = np.random.default_rng(7)
+    tiles = rng.integers(1, 40, 200)  # [mm^2]
+    pressure = rng.uniform(10.0, 5000.0, 200)  # [Pa]
+    areas = tiles * 1e-6
+    forces = np.zeros((230, 3))
+    forces[:200, 2] = -pressure * areas
+    all_areas = np.concatenate([areas, np.full(30, 1e-6)])  # 30 vertices without force: not in contact
+    peak, p95, mean, area = contact_pressure(forces, all_areas)
+    samples = np.sort(np.repeat(pressure, tiles))
+    assert p95 == pytest.approx(samples[int(np.ceil(0.95 * len(samples))) - 1], rel=1e-12)
+    assert peak == pytest.approx(pressure.max(), rel=1e-12) and area == pytest.approx(areas.sum(), rel=1e-12)
+    assert mean == pytest.approx((pressure * areas).sum() / areas.sum(), rel=1e-12)
+    # One spike on a small vertex sets the peak, not the p95.
+    forces[0, 2], all_areas[0] = -1e6 * 1e-7, 1e-7
+    spiked = contact_pressure(forces, all_areas)
+    assert spiked[0] == pytest.approx(1e6) and spiked[1] < 5000.0

@@ -18,11 +18,13 @@ that faces away from the chest wall. Definitions (columns of the metrics row):
     stretched direction, 1 = unstretched) over the skin's triangles, from each
     triangle's deformation gradient against its rest shape, and the rest position [m]
     of that triangle's centroid (where it is on the undeformed body).
-``<pair>.peak_contact_pressure_Pa``, ``<pair>.mean_contact_pressure_Pa``, ``<pair>.contact_area_m2``
+``<pair>.peak_contact_pressure_Pa``, ``<pair>.p95_contact_pressure_Pa``, ``<pair>.mean_contact_pressure_Pa``, ``<pair>.contact_area_m2``
     On body B's surface vertices that carry contact force in the frame's last substep:
     the pressure of a vertex is |f_i|/a_i, a_i a third of the current area of its
-    outer-surface triangles; the peak is the largest, the area Σa_i, the mean
-    Σ|f_i|/Σa_i (the area-weighted mean pressure). 0 without contact.
+    outer-surface triangles; the peak is the largest, the p95 the least pressure that
+    95 % of the contact area carries at most (sorted by pressure, the first whose
+    cumulative area reaches 0.95 Σa_i), the area Σa_i, the mean Σ|f_i|/Σa_i (the
+    area-weighted mean pressure). 0 without contact.
 Fill volume and pressure are the inflation driver's ``<fill>.volume_ml`` and
 ``<fill>.pressure_Pa`` (``voxcol.drivers.InflationDriver.metrics``).
 
@@ -70,15 +72,23 @@ def volume_under(points: np.ndarray, triangles: np.ndarray, normal: np.ndarray) 
     return float((projected_area * (p @ normal).mean(axis=1)).sum())
 
 
-def contact_pressure(forces: np.ndarray, areas: np.ndarray) -> tuple[float, float, float]:
-    """(peak [Pa], area-weighted mean [Pa], contact area [m^2]) over the vertices whose
-    contact force (N, 3) [N] is nonzero, each carrying ``areas`` (N,) [m^2]."""
+def contact_pressure(forces: np.ndarray, areas: np.ndarray) -> tuple[float, float, float, float]:
+    """(peak [Pa], 95th percentile by area [Pa], area-weighted mean [Pa], contact area
+    [m^2]) over the vertices whose contact force (N, 3) [N] is nonzero, each carrying
+    ``areas`` (N,) [m^2]. The percentile is the least pressure that 95 % of the contact
+    area carries at most: unlike the peak, one vertex's spike on a lattice corner does
+    not set it (planning_teardrop's peak doubled from a 2.5 to a 2 mm tissue; this moved 9 %)."""
     f = np.linalg.norm(np.asarray(forces, dtype=np.float64), axis=1)
     touching = (f > 0.0) & (areas > 0.0)
     if not touching.any():
-        return 0.0, 0.0, 0.0
-    area = float(areas[touching].sum())
-    return float((f[touching] / areas[touching]).max()), float(f[touching].sum() / area), area
+        return 0.0, 0.0, 0.0, 0.0
+    a = areas[touching]
+    pressure = f[touching] / a
+    area = float(a.sum())
+    order = np.argsort(pressure, kind="stable")
+    covered = np.cumsum(a[order])
+    p95 = float(pressure[order][min(int(np.searchsorted(covered, 0.95 * covered[-1])), len(order) - 1)])
+    return float(pressure.max()), p95, float(f[touching].sum() / area), area
 
 
 def chest_wall_normal(world, tissue) -> np.ndarray:
@@ -150,8 +160,9 @@ class PlanningMeter:
             if x is None:
                 x = b.positions.numpy().astype(np.float64)
             areas = vertex_areas(x, self.outer[b.name], b.num_vertices)
-            peak, mean, area = contact_pressure(c.contact_force_b.numpy(), areas)
+            peak, p95, mean, area = contact_pressure(c.contact_force_b.numpy(), areas)
             row[f"{pair}.peak_contact_pressure_Pa"] = peak
+            row[f"{pair}.p95_contact_pressure_Pa"] = p95
             row[f"{pair}.mean_contact_pressure_Pa"] = mean
             row[f"{pair}.contact_area_m2"] = area
         return row
@@ -179,7 +190,8 @@ def summary_lines(rows: list[dict]) -> list[str]:
     for p in _ending(rows, ".peak_contact_pressure_Pa"):
         peak = max(r[f"{p}.peak_contact_pressure_Pa"] for r in rows)
         lines.append(f"                {p}: peak contact pressure {peak:.0f} Pa (over the frames); last frame mean "
-                     f"{last[f'{p}.mean_contact_pressure_Pa']:.0f} Pa over {last[f'{p}.contact_area_m2'] * 1e4:.1f} cm^2")
+                     f"{last[f'{p}.mean_contact_pressure_Pa']:.0f} Pa over {last[f'{p}.contact_area_m2'] * 1e4:.1f} cm^2, "
+                     f"95 % of it under {last[f'{p}.p95_contact_pressure_Pa']:.0f} Pa")
     for f in _ending(rows, ".pressure_Pa"):
         if f"{f}.volume_ml" in last:
             lines.append(f"                {f}: fill {last[f'{f}.volume_ml']:.1f} ml at {last[f'{f}.pressure_Pa']:.0f} Pa "

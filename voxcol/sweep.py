@@ -51,7 +51,8 @@ from .schema import SceneError
 # Summary columns: (metric column suffix, how it is reduced over the frames).
 PLANNING_SUMMARY = (
     (".projection_change_m", "last"), (".projection_change_m", "max"), (".displaced_volume_ml", "last"),
-    (".max_skin_stretch", "max"), (".peak_contact_pressure_Pa", "max"), (".mean_contact_pressure_Pa", "last"),
+    (".max_skin_stretch", "max"), (".peak_contact_pressure_Pa", "max"), (".p95_contact_pressure_Pa", "last"),
+    (".mean_contact_pressure_Pa", "last"),
     (".contact_area_m2", "last"), (".volume_ml", "last"), (".pressure_Pa", "last"), (".max_penetration_m", "max"),
 )
 STATUS_BY_EXIT = {0: "completed", 2: "refused", 3: "blow-up", 130: "interrupted", 143: "interrupted"}
