@@ -158,6 +158,26 @@ def test_translate_moves_the_world_not_the_local_coordinates(scene_name):
     assert moved.scene.content_hash != base.scene.content_hash
 
 
+def test_mesh_report_names_its_hausdorff_point_in_world_coordinates(triangle_distances):
+    """The run summary's mesh line says where the Hausdorff distance is, for the user
+    to find on the scan: in world coordinates, a metre out when the scene is. The
+    reference: that point lies on one of the two surfaces (the lattice's outer surface,
+    the imported mesh), each placed in the world by ``origin`` + its local points, and
+    the other surface's distance from it is the report's Hausdorff distance."""
+    ball = load_scene("ball_press", overrides=[f"translate=[{SHIFT}, {SHIFT}, {SHIFT}]"]).build().bodies["ball"]
+    report, at = ball.mesh_report, np.asarray(ball.mesh_report.hausdorff_at)
+    lattice_world = ball.origin + ball.rest_positions.numpy().astype(np.float64)
+    imported_world = ball.origin + ball.imported_surface.rest
+    off = [triangle_distances(at, lattice_world[ball.outer_surface_triangles_np]).min(),
+           triangle_distances(at, imported_world[ball.imported_surface.triangles]).min()]
+    # Measured: 0 from the imported mesh (one of its vertices), 0.3823 mm from the lattice
+    # (1.1e-6 relative to the report's, whose queries are float32 about the box centre);
+    # before this, the body-local point: 1.69 m from both.
+    assert min(off) < 1e-9 and max(off) == pytest.approx(report.hausdorff, rel=1e-4)
+    assert "at ({:.1f}, {:.1f}, {:.1f}) mm".format(*(round(c, 1) + 0.0 for c in at * 1e3)) in report.line()
+    assert at.min() > 0.9 * SHIFT  # world, not local: a 50 mm ball about (1, 1, 1) m
+
+
 def test_a_wall_is_given_in_world_coordinates():
     """The chest wall moves with the scene: its kernels get the local point."""
     world = load_scene("implant_inflate", overrides=[f"translate=[{SHIFT}, {SHIFT}, {SHIFT}]"]).build()

@@ -284,7 +284,7 @@ class MeshReport:
     pillow_cells_removed: int = 0  # pillow cells still folded at the end, left out
     outer_vertices_split: int = 0  # second outer vertices where the core is one cell thin (_split_two_sided)
     pocket_cells: int = 0
-    hausdorff_at: tuple | None = None  # (x, y, z) [m], scene coordinates: where the larger of the two distances is
+    hausdorff_at: tuple | None = None  # (x, y, z) [m], world (build_world adds the origin): where the larger distance is
     notes: list = field(default_factory=list)
 
     @property

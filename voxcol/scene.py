@@ -571,6 +571,10 @@ def build_world(scene: Scene, device: str | None = None) -> World:
                 raise SceneError(src, f"{key}.fix", f"this {b['shape']} has no vertex set {s!r}")
             body.fix(body.vertex_sets[s])
         body.origin = origin.copy()
+        report = getattr(body, "mesh_report", None)
+        if report is not None and report.hausdorff_at is not None:
+            # built about the origin: the summary names the point where the user's scan has it
+            report.hausdorff_at = tuple(float(c) for c in np.add(report.hausdorff_at, origin))
         bodies[name] = body
 
     drivers, expanders = {}, {}
