@@ -89,6 +89,28 @@ def test_compressed_cell_pushes_out_and_rest_is_force_free(block, device):
     assert energy == pytest.approx(k_v * 0.01**3 * (0.8 - 1.0) ** 2 / 2, rel=1e-5)  # measured 5e-7
 
 
+def test_cells_with_warped_faces_are_force_free_at_rest(hex_mesh, device):
+    # A mesh body's relaxed cells have non-planar faces, where the Kuhn split the kernel
+    # sums and a face triangulation give different volumes: the rest volume must be the
+    # kernel's, or the cell pushes at rest. Every vertex of 2 x 2 x 2 cubes of 10 mm moved
+    # by up to 1.5 mm: no face stays planar, no cell folds.
+    from voxcol import Body
+
+    x, cells = hex_mesh((2, 2, 2), 0.01)
+    x = x + np.random.default_rng(3).uniform(-1.5e-3, 1.5e-3, size=x.shape)
+    body = Body.from_hex_mesh(x, cells, Material(youngs_modulus=1e4, poisson_ratio=0.45), spacing=0.01,
+                              device=device)
+    rest = body.rest_positions.numpy().astype(np.float64)
+    k, v0 = body.cells.modulus.numpy().astype(np.float64), body.cells.rest_volume.numpy().astype(np.float64)
+    # The control: a face triangulation's volume is not the Kuhn sum on these cells
+    # (measured up to 6.0 % apart), so the test can tell which one the rest volume is.
+    assert np.abs(hex_volumes(rest, body.cells.corners.numpy()) / kuhn_volumes(rest, body.cells.corners.numpy()) - 1).max() > 1e-3
+    # As the cube's (test_compressed_cell_pushes_out_and_rest_is_force_free): float32
+    # rounding of V/V0 only: measured 1.1e-7 k h^2; with the face triangulation's V0 (before), 0.058 k h^2.
+    assert np.abs(forces(body, device)).max() < 1e-5 * k.max() * 0.01**2
+    assert energies(body, rest, device) < (0.5 * k * v0 * (4 * 2.0**-23) ** 2).sum()
+
+
 # -- the README's claim: the volume term keeps a deep press from folding cells ----------
 def corner_jacobians(x, cells):
     """Signed volume spanned by the three cell edges at each of the 8 corners (C, 8):

@@ -81,18 +81,25 @@ def _inverted_by_determinants(x, cells):
 
 
 @pytest.mark.slow
-def test_a_tangled_tissue_is_reported(tmp_path):
-    # planning_teardrop's tissue at 4 mm, the bundled spacing before the spacing study: six
-    # cells of the pocket's wall at the implant's rim turn inside out in the first frame.
-    # The per-frame count, against numpy, and the run summary's warning.
+def test_a_tangled_lattice_is_reported(tmp_path):
+    # test_cells' deep press with springs alone (nu = 0.25, no volume term): cells of the
+    # slab under the indenter fold from about frame 21 on (measured 85 at frame 22, none
+    # before). The per-frame count, against numpy, and the run summary's warning.
+    # (planning_teardrop's tissue at 4 mm was the case here: its 6 cells at the implant's
+    # rim folded in frame 1 only while the cells' rest volumes were not the volume term's.)
+    from voxcol.bench.common import VERTEX_RULE
     from voxcol.runner import run_scene
 
-    result = run_scene("planning_teardrop", usd=tmp_path / "p.usdc", frames=1, overrides=["bodies.tissue.spacing=0.004"])
+    overrides = [*VERTEX_RULE["cylinder_press"], "bodies.tissue.size=[0.05, 0.05, 0.03]", "materials.fat.law=\"linear\"",
+                 "materials.skin.poisson_ratio=0.25", "materials.fat.poisson_ratio=0.25"]
+    result = run_scene("cylinder_press", usd=tmp_path / "p.usdc", frames=24, overrides=overrides)
     tissue = result.world.bodies["tissue"]
     x = tissue.positions.numpy().astype(np.float64)
     row = result.metrics[-1]
-    assert row["tissue.inverted_cells"] == _inverted_by_determinants(x, tissue.cells_np) > 0  # measured 6
+    assert row["tissue.inverted_cells"] == _inverted_by_determinants(x, tissue.cells_np) > 0
     assert _inverted_by_determinants(tissue.rest_positions.numpy().astype(np.float64), tissue.cells_np) == 0
-    assert row["implant.inverted_cells"] == 0
-    assert f"WARNING       tissue: cells inverted in 1 of 1 frames (frames 1; {row['tissue.inverted_cells']} at the last" \
+    assert row["indenter.inverted_cells"] == 0
+    tangled = [r["frame"] for r in result.metrics if r["tissue.inverted_cells"] > 0]
+    assert f"WARNING       tissue: cells inverted in {len(tangled)} of 24 frames (frames {', '.join(map(str, tangled))}; " \
+        f"{row['tissue.inverted_cells']} at the last, at most {max(r['tissue.inverted_cells'] for r in result.metrics)})" \
         in result.summary()

@@ -9,7 +9,7 @@ import numpy as np
 import warp as wp
 
 from . import _checks
-from .hexmesh import boundary_triangles, cell_springs, hex_volumes, lumped_masses, vertex_order
+from .hexmesh import boundary_triangles, cell_springs, hex_volumes, kuhn_volumes, lumped_masses, vertex_order
 from .kernels import springs as spring_kernels
 from .kernels.cells import KUHN_TETS
 from .materials import CELL_COEFFICIENTS, DEFAULT_NEIGHBOURHOOD, Material
@@ -248,7 +248,7 @@ class Body:
         # kernels' own float32 arithmetic). Masses stay the cells' as given: they load
         # nothing at rest.
         x = x.astype(np.float32).astype(np.float64)
-        rest_volumes = hex_volumes(x, cells)
+        rest_volumes = kuhn_volumes(x, cells)  # the kernel's volume: a warped cell is at rest at its rest volume
         springs = cell_springs(x, cells, mats, cm, neighbourhood, name)
         density = np.array([m.density for m in mats])[cm]
         masses = lumped_masses(len(x), cells, density * vol)

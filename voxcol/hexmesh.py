@@ -49,6 +49,18 @@ def hex_volumes(vertices: np.ndarray, cells: np.ndarray) -> np.ndarray:
     return vol
 
 
+def kuhn_volumes(vertices: np.ndarray, cells: np.ndarray) -> np.ndarray:
+    """Volume [m^3] of each hexahedral cell as the cell volume term's kernel sums it: its
+    6 Kuhn tetrahedra along the diagonal 0-7 (``kernels.cells``). It is ``hex_volumes``
+    where the faces are planar; on a warped cell (a mesh body's relaxed surface cells)
+    the two differ, and a rest volume that is not this one pushes at rest."""
+    p = vertices[cells]  # (C, 8, 3)
+    vol = np.zeros(len(cells))
+    for a, b, c, d in KUHN_TETS:
+        vol += np.einsum("ij,ij->i", p[:, b] - p[:, a], np.cross(p[:, c] - p[:, a], p[:, d] - p[:, a])) / 6.0
+    return vol
+
+
 _CORNER_SIGNS = np.array([[1 - 2 * ((c >> a) & 1) for a in range(3)] for c in range(8)], dtype=np.float64)
 
 
