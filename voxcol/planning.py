@@ -77,7 +77,7 @@ def contact_pressure(forces: np.ndarray, areas: np.ndarray) -> tuple[float, floa
     [m^2]) over the vertices whose contact force (N, 3) [N] is nonzero, each carrying
     ``areas`` (N,) [m^2]. The percentile is the least pressure that 95 % of the contact
     area carries at most: unlike the peak, one vertex's spike on a lattice corner does
-    not set it (planning_teardrop's peak doubled from a 2.5 to a 2 mm tissue; this moved 9 %)."""
+    not set it (planning_teardrop's peak grows 17–18 % a spacing step from a 3 mm tissue on; this moves 8 %)."""
     f = np.linalg.norm(np.asarray(forces, dtype=np.float64), axis=1)
     touching = (f > 0.0) & (areas > 0.0)
     if not touching.any():

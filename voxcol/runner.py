@@ -180,8 +180,8 @@ class RunResult:
             if tangled:
                 lines.append(f"  WARNING       {name}: cells inverted in {len(tangled)} of {len(rows)} frames (frames "
                              f"{_frame_list(tangled)}; {rows[-1][name + '.inverted_cells']} at the last, at most "
-                             f"{max(r[name + '.inverted_cells'] for r in rows)}): its lattice tangled, and figures near "
-                             "there mean nothing; a finer spacing gives the cells room (the CSV's inverted_cells)")
+                             f"{max(r[name + '.inverted_cells'] for r in rows)}): its lattice tangled there, and figures near "
+                             "those cells mean nothing (the CSV's inverted_cells; a finer spacing, or a gentler load)")
         lines.extend(planning.summary_lines(rows))
         lines.append(f"  wrote         {result.usd_path}")
         lines.append(f"                {result.metrics_path}")
