@@ -614,7 +614,8 @@ def test_the_planning_implant_s_rim_is_followed(monkeypatch):
     # its upper pole the rim's meridian radius is about 1.4 h, and the pillow cell at the tip
     # of the core's thin edge wraps it, one outer edge spanning some 75 deg of its arc
     # (0.407 h off, the worst input points at the rim's apex). Sliding the outer vertices
-    # along the surface towards their neighbours spreads them along the arc: measured 0.111 h.
+    # along the surface towards their neighbours spreads them along the arc: measured 0.111 h
+    # (0.108 h since the grid's count ignores a shift's rounding, which moved this grid half a cell).
     import os
 
     import voxcol.mesh_lattice as ml
@@ -628,13 +629,13 @@ def test_the_planning_implant_s_rim_is_followed(monkeypatch):
         return body_from_surface(s, h, SOFT, shell_layers=1, name="implant", embed=False).mesh_report
 
     r = build()
-    assert r.hausdorff <= 0.15 * h  # the criterion; measured 0.111 h
+    assert r.hausdorff <= 0.15 * h  # the criterion; measured 0.108 h
     assert r.inverted_cells == 0 and r.pillow_cells_removed == 0
-    assert r.min_cell_volume > 0.15 * r.median_cell_volume  # measured 0.209 (0.210 without the slides)
-    assert abs(r.volume_error) < 0.02  # measured -1.18 % (-1.20 % without)
+    assert r.min_cell_volume > 0.15 * r.median_cell_volume  # measured 0.272 (0.271 without the slides)
+    assert abs(r.volume_error) < 0.02  # measured -1.13 % (-1.15 % without)
     monkeypatch.setattr(ml, "RIM_SLIDES", ())  # positive control
     r0 = build()
-    assert r0.hausdorff > 0.3 * h and r0.inverted_cells == 0  # measured 0.407 h
+    assert r0.hausdorff > 0.3 * h and r0.inverted_cells == 0  # measured 0.341 h (0.407 h on the grid before)
 
 
 def test_a_corner_on_the_far_side_from_its_cell_s_three_others_is_odd():

@@ -45,10 +45,11 @@ def test_planning_scene_builds():
     assert tissue.mesh_report.cells_dropped == 0 and tissue.mesh_report.pillow_cells_removed == 0
     beyond = tissue.imported_surface.fit_distance > 0.15 * 0.0025
     assert beyond.sum() <= 3  # measured 1 of 3 530: the chest-wall vertex under the implant (297 at 4 mm)
-    # The fill starts at the cavity the schedule names (27.46 ml, built at 4 mm; 24.7 ml before the relaxed pillow).
+    # The fill starts at the cavity the schedule names (27.78 ml, built at 4 mm; 27.46 ml before the grid's count
+    # ignored a shift's rounding, 24.7 ml before the relaxed pillow).
     from voxcol.lattice import cavity_volume
 
-    assert cavity_volume(implant) * 1e6 == pytest.approx(27.46, abs=0.05)
+    assert cavity_volume(implant) * 1e6 == pytest.approx(27.78, abs=0.05)
 
 
 @pytest.mark.slow

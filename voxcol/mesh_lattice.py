@@ -1617,9 +1617,12 @@ def body_from_surface(
                                         f"thinnest part ({thin * 1e3:.3g} mm; {what}): use at most "
                                         f"{thin / (need / h) * 1e3:.3g} mm")
 
-    # The grid: the box with two spare cells each side, centred on the box.
+    # The grid: the box with two spare cells each side, centred on the box. A box a whole
+    # number of cells across reads a hair above or below it after a shift (the 160 mm mound at
+    # 2.5 mm: 64 at the origin, 64.0000000001 moved by 1 m), and the count's parity moved the
+    # grid by half a cell: the same scene built another lattice in scanner coordinates.
     lo, hi = surface.vertices.min(axis=0), surface.vertices.max(axis=0)
-    counts = np.ceil((hi - lo) / h).astype(np.int64) + 4
+    counts = np.ceil((hi - lo) / h - 1.0e-6).astype(np.int64) + 4
     origin = 0.5 * (lo + hi) - 0.5 * counts * h
     ni, nj, nk = (int(c) for c in counts)
     if ni * nj * nk > 4_000_000:
