@@ -156,6 +156,11 @@ def test_translate_moves_the_world_not_the_local_coordinates(scene_name):
             step = np.spacing(np.float32(np.abs(x_b).max()))
             assert np.abs(x_m - x_b).max() <= 4 * step
             assert np.abs(r_m - r_b).max() <= 4 * step
+            # The imported surface in the same vertex order (the merge keyed vertices at 1e-9
+            # of the largest coordinate: moved, 17 of the ball's 114 came out reordered, 41 mm apart).
+            im_m, im_b = m.imported_surface, b.imported_surface
+            assert np.array_equal(im_m.triangles, im_b.triangles)
+            assert np.abs(im_m.rest - im_b.rest).max() < 1e-12  # measured 1.8e-16 m, float64 rounding of c + 1 - 1
     # The content hash sees the key only when it moves something.
     assert load_scene(scene_name, overrides=["translate=[0, 0, 0]"]).content_hash == \
         load_scene(scene_name).content_hash

@@ -152,8 +152,12 @@ def edge_counts(triangles: np.ndarray) -> tuple[int, int]:
 def _merge(vertices: np.ndarray, triangles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Coincident vertices merged (STL stores each triangle's corners apart), unused and
     degenerate (two equal corners) triangles dropped."""
-    scale = float(np.abs(vertices).max()) or 1.0
-    key = np.round(vertices / (scale * 1e-9)).astype(np.int64)
+    # Keyed from the box's corner at 1e-9 of its size, not of the largest coordinate: the
+    # order np.unique gives is then the same wherever the mesh sits (a 50 mm ball moved by
+    # 1 m listed 17 of its 114 vertices in another order, and the USD's imported mesh with them).
+    lo = vertices.min(axis=0)
+    scale = float((vertices.max(axis=0) - lo).max()) or 1.0
+    key = np.round((vertices - lo) / (scale * 1e-9)).astype(np.int64)
     _, first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)
     inverse = inverse.ravel()
     t = inverse[triangles]
