@@ -54,11 +54,17 @@ def kuhn_volumes(vertices: np.ndarray, cells: np.ndarray) -> np.ndarray:
     6 Kuhn tetrahedra along the diagonal 0-7 (``kernels.cells``). It is ``hex_volumes``
     where the faces are planar; on a warped cell (a mesh body's relaxed surface cells)
     the two differ, and a rest volume that is not this one pushes at rest."""
-    p = vertices[cells]  # (C, 8, 3)
     vol = np.zeros(len(cells))
-    for a, b, c, d in KUHN_TETS:
-        vol += np.einsum("ij,ij->i", p[:, b] - p[:, a], np.cross(p[:, c] - p[:, a], p[:, d] - p[:, a])) / 6.0
+    for tet in _kuhn_tetrahedra(vertices[cells]):
+        vol += tet
     return vol
+
+
+def _kuhn_tetrahedra(p: np.ndarray):
+    """The signed volumes [m^3] of the 6 Kuhn tetrahedra of cells with corners ``p``
+    (C, 8, 3), one (C,) array per tetrahedron in ``KUHN_TETS`` order."""
+    for a, b, c, d in KUHN_TETS:
+        yield np.einsum("ij,ij->i", p[:, b] - p[:, a], np.cross(p[:, c] - p[:, a], p[:, d] - p[:, a])) / 6.0
 
 
 _CORNER_SIGNS = np.array([[1 - 2 * ((c >> a) & 1) for a in range(3)] for c in range(8)], dtype=np.float64)
@@ -72,9 +78,7 @@ def cell_quality(x: np.ndarray, cells: np.ndarray, h: float) -> np.ndarray:
     for c in range(8):  # the corner's three edges' triple product (np.linalg.det took half a bunny's build)
         e = [(p[:, c ^ (1 << a)] - p[:, c]) * _CORNER_SIGNS[c, a] for a in range(3)]
         q = np.minimum(q, np.einsum("ij,ij->i", e[0], np.cross(e[1], e[2])) / h ** 3)
-    for tet in KUHN_TETS:
-        a, b, c, d = (p[:, i] for i in tet)
-        vol = np.einsum("ij,ij->i", b - a, np.cross(c - a, d - a)) / 6.0
+    for vol in _kuhn_tetrahedra(p):
         q = np.minimum(q, vol / (h ** 3 / 6.0))
     return q
 
