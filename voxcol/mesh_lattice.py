@@ -362,7 +362,9 @@ def triangle_quality(p: np.ndarray) -> np.ndarray:
 
 def _trilinear(ref: np.ndarray, corners: np.ndarray, iterations: int = 12) -> tuple[np.ndarray, np.ndarray]:
     """Weights (V, 8) with sum_c w_c corners[:, c] = ref, by Newton on the trilinear map
-    (parameters kept in [-0.5, 1.5]: a point just outside its cell extrapolates)."""
+    (parameters kept in [-0.5, 1.5]: a point just outside its cell extrapolates), and
+    what is left, ref - sum_c w_c corners[:, c] (V, 3) [m]: zero where Newton reached
+    the point, a point's offset from its cell's reach where the clip held it back."""
     xi = np.full((len(ref), 3), 0.5)
     bits = np.array([[(c >> a) & 1 for a in range(3)] for c in range(8)], dtype=np.float64)  # (8, 3)
 
@@ -380,7 +382,7 @@ def _trilinear(ref: np.ndarray, corners: np.ndarray, iterations: int = 12) -> tu
             jac[:, :, a] = np.einsum("vc,vci->vi", df.prod(axis=2), corners)
         xi = np.clip(xi - np.linalg.solve(jac, r[..., None])[..., 0], -0.5, 1.5)
     f, w = shape(xi)
-    return w, np.linalg.norm(np.einsum("vc,vci->vi", w, corners) - ref, axis=1)
+    return w, ref - np.einsum("vc,vci->vi", w, corners)
 
 
 def _sample_triangles(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
@@ -1848,11 +1850,11 @@ def body_from_surface(
         closest_l, face_l, bary_l, _ = lattice_query.query(surface.vertices)
         rows = tri_row[face_l]
         corners = body.cells_np[rows].astype(np.int64)
-        weights, residual = _trilinear(surface.vertices, x_body[corners])
+        weights, offsets = _trilinear(surface.vertices, x_body[corners])
+        residual = np.linalg.norm(offsets, axis=1)
         # 1 nm: below the USD file's float32 at a body's coordinates, so a vertex Newton reached keeps its weights only
         outside = residual > 1.0e-9
-        offsets = np.zeros_like(surface.vertices)
-        offsets[outside] = surface.vertices[outside] - np.einsum("vc,vci->vi", weights[outside], x_body[corners[outside]])
+        offsets[~outside] = 0.0
         tri_v = outer_tris[face_l]
         # wp.mesh_eval_position: p = u a + v b + (1 - u - v) c
         tri_w = np.stack([bary_l[:, 0], bary_l[:, 1], 1.0 - bary_l[:, 0] - bary_l[:, 1]], axis=1)
