@@ -194,21 +194,23 @@ def _spread(gaps: np.ndarray) -> tuple[float, float]:
     return float(np.median(gaps)), float(np.percentile(gaps, 95.0))
 
 
-def max_displacement(body: Body) -> float:
-    """Largest |x - x_rest| [m] over the body."""
-    u = body.positions.numpy() - body.rest_positions.numpy()
+def max_displacement(body: Body, positions: np.ndarray | None = None) -> float:
+    """Largest |x - x_rest| [m] over the body (``positions``: its current ones read
+    already, (N, 3) [m]; on CUDA each read is a copy and a sync)."""
+    u = (body.positions.numpy() if positions is None else positions) - body.rest_positions.numpy()
     return float(np.sqrt((u * u).sum(axis=1).max()))
 
 
-def inverted_cells(body: Body) -> int | None:
+def inverted_cells(body: Body, positions: np.ndarray | None = None) -> int | None:
     """Cells with a corner Jacobian or a Kuhn tetrahedron <= 0 at the body's current
     positions (``cell_quality``, the builder's test of its rest cells): a lattice
     tangled there, whose figures nearby mean nothing. None for a body built without
-    its cell list (``cells_np``)."""
+    its cell list (``cells_np``). ``positions``: as ``max_displacement``'s."""
     cells = getattr(body, "cells_np", None)
     if cells is None:
         return None
-    return int((cell_quality(body.positions.numpy().astype(np.float64), cells, 1.0) <= 0.0).sum())
+    x = body.positions.numpy() if positions is None else positions
+    return int((cell_quality(x.astype(np.float64), cells, 1.0) <= 0.0).sum())
 
 
 class ContactForceMeter:

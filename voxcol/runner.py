@@ -315,8 +315,9 @@ class _Frames:
         for name, wall_term in w.walls.items():
             row[f"{name}.force_z_N"] = float(wall_term.mean_force()[2])  # averaged over the frame's substeps
         for name, b in w.bodies.items():
-            row[f"{name}.max_displacement_m"] = max_displacement(b)
-            inverted = inverted_cells(b)
+            x = b.positions.numpy()  # one read for both
+            row[f"{name}.max_displacement_m"] = max_displacement(b, x)
+            inverted = inverted_cells(b, x)
             if inverted is not None:
                 row[f"{name}.inverted_cells"] = inverted
         row.update(w.simulator.frame_metrics())  # the implicit integrator's CG figures
